@@ -1,0 +1,386 @@
+"""The ``amadeo`` command line: sessions, batch simulation and the paper's experiments."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from amadeo_tui.sessions import SessionRequest, SetupError, build_session, run_many
+from amadeo_tui.termplot import line_plot
+from core.controllers import ControllerConfig, ControllerKind
+from core.engine import SessionInfo, Summary
+from core.protocol import N_FINGERS, Mode
+from core.rlnn import RLNNConfig, WeightsFileError
+from emulator.patient import PatientFileError, load
+
+app = typer.Typer(
+    help="Assist-as-needed session console for the Amadeo finger robot.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+out = Console()
+err = Console(stderr=True)
+
+
+class ModeName(StrEnum):
+    active = "active"
+    passive = "passive"
+
+
+def fail(message: str) -> None:
+    err.print(f"error: {message}", highlight=False, markup=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def parse_sensitivity(text: str) -> tuple[float, ...]:
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if len(parts) == 1:
+        parts *= N_FINGERS
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        fail(f"--sensitivity takes percentages, one or five comma-separated (got {text!r})")
+    if len(values) != N_FINGERS or any(not 0 <= v <= 100 for v in values):
+        fail(f"--sensitivity needs one or five values within 0-100 % (got {text!r})")
+    return tuple(v / 100.0 for v in values)
+
+
+def progress_bar(label: str) -> Progress:
+    return Progress(
+        TextColumn(label),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+        disable=not err.is_terminal,
+    )
+
+
+def summary_table(summary: Summary) -> Table:
+    table = Table(
+        title=f"{summary.controller} on {summary.patient}: {summary.duration_s:g} s, "
+        f"{summary.steps} steps, seed {summary.seed}"
+    )
+    for col in (
+        "finger",
+        "tracking RMS (mm)",
+        "mean |assist| (N)",
+        "participation",
+        "peak force (N)",
+    ):
+        table.add_column(col, justify="left" if col == "finger" else "right")
+    for f in summary.fingers:
+        table.add_row(
+            f.name,
+            f"{f.tracking_rms_mm:.2f}",
+            f"{f.mean_assist_n:.2f}",
+            f"{f.participation * 100:.1f} %",
+            f"{f.peak_force_n:.2f}",
+        )
+    return table
+
+
+@app.command()
+def run(
+    device: Annotated[str, typer.Option(help="Device URL: sim (in-process emulator).")] = "sim",
+    patient: Annotated[
+        str,
+        typer.Option(
+            help="Preset (healthy, mild, moderate, severe, flaccid, spastic) or a .toml file."
+        ),
+    ] = "moderate",
+    controller: Annotated[
+        ControllerKind, typer.Option(help="rlnn (RLNN+PID), pid, or constant (standard protocol).")
+    ] = ControllerKind.RLNN,
+    duration: Annotated[float, typer.Option(help="Session length, s.", min=0.01)] = 60.0,
+    seed: Annotated[
+        int, typer.Option(help="Seed of every random thing in the session.", min=0)
+    ] = 1,
+    mode: Annotated[
+        ModeName, typer.Option(help="active (assist-as-needed) or passive (CPM).")
+    ] = ModeName.active,
+    sensitivity: Annotated[
+        str, typer.Option(help="Assistance per finger, %: one value or five (thumb..little).")
+    ] = "100",
+    period_ms: Annotated[
+        float, typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0)
+    ] = 10.0,
+    weights: Annotated[
+        Path | None,
+        typer.Option(help="Start the RLNN from weights saved by 'amadeo train' (.npz)."),
+    ] = None,
+    save_weights: Annotated[
+        Path | None, typer.Option(help="Save the RLNN's weights at the end (.npz).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Run one rehabilitation session and print its summary per finger."""
+    req = SessionRequest(
+        device=device,
+        patient=patient,
+        controller=controller,
+        duration_s=duration,
+        seed=seed,
+        mode=Mode.PASSIVE if mode == ModeName.passive else Mode.ACTIVE,
+        sensitivity=parse_sensitivity(sensitivity),
+        period_s=period_ms / 1000.0,
+        weights=weights,
+    )
+    session, _ = build_session(req)
+    with progress_bar("session") as bar:
+        task = bar.add_task("run", total=session.n_steps)
+        every = max(1, session.n_steps // 200)
+        for k, _rec in enumerate(session.steps(), start=1):
+            if k % every == 0:
+                bar.update(task, completed=k)
+    summary = session.summary()
+    if save_weights is not None:
+        if session.controller.rlnn is None:
+            fail("--save-weights needs --controller rlnn")
+        save_npz(session.controller.rlnn, save_weights, summary.patient)
+    if as_json:
+        print(json.dumps(summary.to_json()))
+        return
+    out.print(summary_table(summary))
+    conv = summary.converged_s
+    if conv:
+        text = ", ".join("-" if c is None else f"{c:.1f} s" for c in conv)
+        out.print(f"online error first stayed below its preset: {text}")
+    if summary.events:
+        out.print(f"events: {len(summary.events)} (first: {summary.events[0]})")
+
+
+def save_npz(rlnn, path: Path, patient: str) -> None:  # noqa: ANN001
+    try:
+        rlnn.save(path, meta={"patient": patient})
+    except OSError as exc:
+        fail(f"cannot write weights to {path}: {exc.strerror or exc}")
+
+
+@app.command()
+def batch(
+    patients: Annotated[
+        str, typer.Option(help="Comma-separated presets or .toml files.")
+    ] = "healthy,mild,moderate,severe,flaccid",
+    controller: Annotated[
+        ControllerKind, typer.Option(help="rlnn, pid or constant.")
+    ] = ControllerKind.RLNN,
+    sessions: Annotated[int, typer.Option(help="Sessions per patient.", min=1, max=10000)] = 1,
+    duration: Annotated[float, typer.Option(help="Session length, s.", min=0.01)] = 60.0,
+    seed: Annotated[int, typer.Option(help="Seed of the batch.", min=0)] = 1,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON summary per session.")
+    ] = False,
+) -> None:
+    """Run many simulated sessions at once (vectorised) and tabulate them."""
+    names = [p.strip() for p in patients.split(",") if p.strip()]
+    if not names:
+        fail("--patients needs at least one patient")
+    params = [load(n) for n in names for _ in range(sessions)]
+    config = ControllerConfig(kind=controller)
+    with progress_bar(f"{len(params)} sessions") as bar:
+        task = bar.add_task("batch", total=100)
+        result = run_many(
+            params, config, duration, seed, lambda k, n: bar.update(task, completed=100 * k / n)
+        )
+    summaries = [
+        result.summary(i, SessionInfo(p.name, seed, str(controller), "sim"))
+        for i, p in enumerate(params)
+    ]
+    if as_json:
+        print(json.dumps([s.to_json() for s in summaries]))
+        return
+    table = Table(title=f"{controller}: {len(params)} sessions of {duration:g} s")
+    for col in (
+        "session",
+        "patient",
+        "tracking RMS (mm)",
+        "mean |assist| (N)",
+        "participation",
+        "robot work (J)",
+    ):
+        table.add_column(col, justify="left" if col in ("patient",) else "right")
+    for i, s in enumerate(summaries):
+        f = s.fingers
+        table.add_row(
+            str(i),
+            s.patient,
+            f"{np.mean([x.tracking_rms_mm for x in f]):.2f}",
+            f"{np.mean([x.mean_assist_n for x in f]):.2f}",
+            f"{np.mean([x.participation for x in f]) * 100:.1f} %",
+            f"{sum(x.robot_work_j for x in f):.2f}",
+        )
+    out.print(table)
+
+
+@app.command("step-response")
+def step_response_cmd(
+    target: Annotated[float, typer.Option(help="Force step, N.", min=0.5, max=20.0)] = 10.0,
+    weights: Annotated[
+        Path | None,
+        typer.Option(help="RLNN weights from 'amadeo train'; without, it trains first."),
+    ] = None,
+    epochs: Annotated[
+        int, typer.Option(help="Training epochs when no --weights is given.", min=1)
+    ] = 150,
+    seed: Annotated[int, typer.Option(min=0)] = 1,
+    csv_path: Annotated[
+        Path | None, typer.Option("--csv", help="Write time_s,target_n,pid_n,rlnn_n here.")
+    ] = None,
+) -> None:
+    """The paper's Fig. 8: PID alone vs RLNN+PID on a force step, on the emulator."""
+    from amadeo_tui.experiments import TrainConfig, step_response, train
+
+    config = ControllerConfig()
+    if weights is not None:
+        from core.rlnn import RLNN
+
+        holder = RLNN(config.rlnn, N_FINGERS, 0.01, np.random.default_rng(0))
+        holder.load(weights)
+        trained = holder.weights()
+    else:
+        with progress_bar("training the RLNN") as bar:
+            task = bar.add_task("train", total=epochs)
+            res = train(
+                config,
+                TrainConfig(max_epochs=epochs, seed=seed),
+                lambda log: bar.update(task, completed=log.epoch),
+            )
+        assert res.rig.controller.rlnn is not None
+        trained = res.rig.controller.rlnn.weights()
+    result = step_response(trained, config, target_n=target, seed=seed)
+    table = Table(title=f"force step to {target:g} N on an isometric finger (mean of 5 fingers)")
+    for col in (
+        "controller",
+        "rise time 10-90 % (s)",
+        "overshoot (%)",
+        "settling 2 % (s)",
+        "steady state (N)",
+    ):
+        table.add_column(col, justify="left" if col == "controller" else "right")
+    for name, m in (("PID alone", result.pid), ("RLNN+PID", result.rlnn)):
+        table.add_row(
+            name,
+            f"{m.rise_time_s:.3f}",
+            f"{m.overshoot_pct:.2f}",
+            f"{m.settling_time_s:.2f}",
+            f"{m.final_n:.2f}",
+        )
+    out.print(table)
+    out.print(
+        line_plot(
+            {
+                "target": (result.time_s, result.target_n),
+                "PID": (result.time_s, result.pid_n),
+                "RLNN+PID": (result.time_s, result.rlnn_n),
+            },
+            x_label="time (s)",
+            y_label="force (N)",
+        ),
+        highlight=False,
+        markup=False,
+    )
+    if csv_path is not None:
+        rows = zip(result.time_s, result.target_n, result.pid_n, result.rlnn_n, strict=True)
+        try:
+            with csv_path.open("w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(["time_s", "target_n", "pid_n", "rlnn_n"])
+                w.writerows([f"{v:.6g}" for v in row] for row in rows)
+        except OSError as exc:
+            fail(f"cannot write {csv_path}: {exc.strerror or exc}")
+        out.print(f"wrote {csv_path}")
+
+
+def train_cmd(
+    out_path: Annotated[
+        Path, typer.Option("--out", help="Where to save the weights (.npz).")
+    ] = Path("sessions/rlnn_weights.npz"),
+    max_epochs: Annotated[int, typer.Option(help="Stop after this many epochs.", min=1)] = 1000,
+    preset_error: Annotated[
+        float, typer.Option(help="Stop once an epoch's error is below this.", min=0.0)
+    ] = 5e-5,
+    hidden: Annotated[int, typer.Option(help="Hidden units per network.", min=1, max=200)] = 10,
+    learning_rate: Annotated[float, typer.Option(help="Learning rate (manual).", min=1e-6)] = 0.05,
+    seed: Annotated[int, typer.Option(min=0)] = 1,
+) -> None:
+    """Offline pre-training on the emulator (the paper's Figs. 5 and 6)."""
+    from amadeo_tui.experiments import TrainConfig, train
+
+    if preset_error <= 0:
+        fail("--preset-error must be > 0")
+    config = ControllerConfig(
+        rlnn=RLNNConfig(hidden_units=hidden, learning_rate=learning_rate, preset_error=preset_error)
+    )
+    logs = []
+    with progress_bar("training") as bar:
+        task = bar.add_task("train", total=max_epochs)
+
+        def on_epoch(log) -> None:  # noqa: ANN001
+            logs.append(log)
+            bar.update(task, completed=log.epoch, description=f"error {log.error:.2e}")
+            if not err.is_terminal and (log.epoch % 50 == 0 or log.epoch == 1):
+                err.print(f"epoch {log.epoch}: error {log.error:.3e}", highlight=False)
+
+        res = train(config, TrainConfig(max_epochs=max_epochs, seed=seed), on_epoch)
+    assert res.rig.controller.rlnn is not None
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    save_npz(res.rig.controller.rlnn, out_path, "isometric")
+    table = Table(title="training (every 10th epoch and the last)")
+    for col in ("epoch", "error", "reward difference", "policy-update difference"):
+        table.add_column(col, justify="right")
+    shown = logs[::10] + ([logs[-1]] if (len(logs) - 1) % 10 else [])
+    for log in shown:
+        table.add_row(
+            str(log.epoch),
+            f"{log.error:.3e}",
+            f"{log.reward_difference:.3e}",
+            f"{log.policy_difference:.3e}",
+        )
+    out.print(table)
+    out.print(
+        line_plot(
+            {"error": ([e.epoch for e in logs], [e.error for e in logs])},
+            x_label="epoch",
+            y_label="training error",
+            log_y=True,
+        ),
+        highlight=False,
+        markup=False,
+    )
+    verdict = "reached the preset error" if res.reached_preset else "stopped at max epochs"
+    out.print(f"{verdict} after {len(logs)} epochs; weights saved to {out_path}")
+
+
+app.command("train")(train_cmd)
+
+
+def main() -> None:
+    """Entry point: known errors become one line on stderr and exit code 2."""
+    try:
+        app()
+    except (SetupError, PatientFileError, WeightsFileError) as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False, soft_wrap=True)
+        sys.exit(2)
+    except ValueError as exc:
+        err.print(f"error: {exc}", highlight=False, markup=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err.print("interrupted", highlight=False)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""Assist-as-needed logic (the paper's section II), vectorised over fingers.
+
+For each finger the direction of the exercise (grasp + or extension -) and the force
+needed to follow it are compared with the force the patient applies (measured, or as
+predicted by the RLNN):
+
+* ``TRACK``: the slide moves under the patient's force: help only with the deficit;
+* ``SUPPLY``: force but no motion: supply the force still missing;
+* ``FRICTION``: no helping force: only friction compensation (about 2 N), plus the
+  passive resistance of the hand and the tracking term that keeps the exercise going;
+* ``ADEQUATE``: the patient's force is enough: no assistance.
+
+The force needed to follow the exercise is friction plus the slide's damping at the
+target speed, plus a spring-damper toward the target that acts only outside a
+tolerance tunnel around it. A patient who keeps up (lags the target by less than the
+tunnel) gets no assistance at all: the help ramps in over ``ramp_mm`` before the
+tunnel's edge, so the patient always has the chance to move the slide first. Each
+finger's sensitivity (0-1) scales its assistance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+
+class AANCase(IntEnum):
+    TRACK = 0
+    SUPPLY = 1
+    FRICTION = 2
+    ADEQUATE = 3
+
+
+@dataclass(frozen=True)
+class AANConfig:
+    friction_compensation_n: float = 2.0
+    """Coulomb friction of the slide the assistance compensates, N."""
+    slide_damping_n_s_per_mm: float = 0.005
+    tunnel_mm: float = 3.0
+    """A patient lagging the target by less than this gets no assistance, mm."""
+    ramp_mm: float = 1.0
+    """Assistance ramps in over this distance before the tunnel's edge, mm."""
+    tracking_stiffness_n_per_mm: float = 1.0
+    tracking_damping_n_s_per_mm: float = 0.02
+    force_threshold_n: float = 0.3
+    motion_threshold_mm_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if (
+            min(
+                self.friction_compensation_n,
+                self.tunnel_mm,
+                self.tracking_stiffness_n_per_mm,
+                self.force_threshold_n,
+                self.motion_threshold_mm_s,
+            )
+            < 0
+        ):
+            raise ValueError("AAN parameters must be >= 0")
+
+
+def motion_direction(
+    x: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, cfg: AANConfig
+) -> np.ndarray:
+    """+1 toward grasp, -1 toward extension: the target's direction, or toward the target."""
+    moving = np.abs(v_ref) > cfg.motion_threshold_mm_s
+    return np.where(moving, np.sign(v_ref), np.sign(x_ref - x))
+
+
+def dead_band(e: np.ndarray, width: float) -> np.ndarray:
+    return np.sign(e) * np.maximum(0.0, np.abs(e) - width)
+
+
+def required_force(
+    x: np.ndarray,
+    v: np.ndarray,
+    x_ref: np.ndarray,
+    v_ref: np.ndarray,
+    direction: np.ndarray,
+    cfg: AANConfig,
+) -> np.ndarray:
+    """Signed force (N) the slide needs in total to follow the exercise."""
+    lag = dead_band(x_ref - x, cfg.tunnel_mm)
+    in_tunnel = np.abs(x_ref - x) <= cfg.tunnel_mm
+    damping = np.where(in_tunnel, 0.0, cfg.tracking_damping_n_s_per_mm * (v_ref - v))
+    return (
+        cfg.friction_compensation_n * direction
+        + cfg.slide_damping_n_s_per_mm * v_ref
+        + cfg.tracking_stiffness_n_per_mm * lag
+        + damping
+    )
+
+
+def assist(
+    x: np.ndarray,
+    v: np.ndarray,
+    x_ref: np.ndarray,
+    v_ref: np.ndarray,
+    patient_force: np.ndarray,
+    sensitivity: np.ndarray,
+    cfg: AANConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Desired robot assistance (N, signed) and the AAN case of each finger."""
+    direction = motion_direction(x, x_ref, v_ref, cfg)
+    need = required_force(x, v, x_ref, v_ref, direction, cfg)
+    deficit = (need - patient_force) * direction
+    # Inside the tunnel the patient is keeping up: no help. Help ramps in at its edge.
+    lag = (x_ref - x) * direction
+    gate = np.clip((lag - cfg.tunnel_mm) / cfg.ramp_mm + 1.0, 0.0, 1.0)
+    help_ = np.maximum(0.0, deficit) * gate * direction * sensitivity
+    effort = patient_force * direction
+    moving = np.abs(v) > cfg.motion_threshold_mm_s
+    case = np.where(
+        (deficit <= 0.0) | (gate <= 0.0),
+        AANCase.ADEQUATE,
+        np.where(
+            effort < cfg.force_threshold_n,
+            AANCase.FRICTION,
+            np.where(moving, AANCase.TRACK, AANCase.SUPPLY),
+        ),
+    )
+    return help_, case.astype(np.int8)

@@ -1,0 +1,254 @@
+"""The session engine: runs a controller against a device, one period at a time.
+
+``Session`` drives any ``Device`` (the engine cannot tell sim, emulator and robot
+apart) and yields one ``StepRecord`` per period; ``run_batch`` steps many emulated
+sessions at once with the same vectorised controller, for batch simulation. Every
+command passes ``core.safety.SafetyStage`` last, in both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from core.controllers import Controller, ControllerConfig, Internals
+from core.device import Device
+from core.metrics import FingerSummary, Metrics, finger_dicts
+from core.protocol import N_FINGERS, Command, State
+from core.safety import SafetyStage
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    t: float
+    state: State
+    command: Command
+    internals: Internals
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    patient: str
+    seed: int
+    controller: str
+    device: str
+
+
+@dataclass(frozen=True)
+class Summary:
+    duration_s: float
+    steps: int
+    controller: str
+    patient: str
+    seed: int
+    fingers: list[FingerSummary]
+    events: list[dict[str, object]] = field(default_factory=list)
+    converged_s: list[float | None] = field(default_factory=list)
+    safety: dict[str, int] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "duration_s": self.duration_s,
+            "steps": self.steps,
+            "controller": self.controller,
+            "patient": self.patient,
+            "seed": self.seed,
+            "fingers": finger_dicts(self.fingers),
+            "events": self.events,
+            "online_error_below_preset_s": self.converged_s,
+            "safety": self.safety,
+        }
+
+
+class BatchDevice(Protocol):
+    """Many devices stepped together, as flat per-finger arrays (session-major)."""
+
+    @property
+    def period_s(self) -> float: ...
+
+    @property
+    def n_sessions(self) -> int: ...
+
+    def start(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured position (mm) and force (N) of every finger."""
+        ...
+
+    def exchange(
+        self, mode: np.ndarray, flags: np.ndarray, setpoint_mm: np.ndarray, speed_cm_s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Apply one period's commands; return the next measurements."""
+        ...
+
+
+class Loop:
+    """One control period, the same for a single session and a batch: controller, then
+    the safety stage (always last), then the measures."""
+
+    def __init__(
+        self, config: ControllerConfig, n_sessions: int, period_s: float, rng: np.random.Generator
+    ) -> None:
+        self.controller = Controller(config, n_sessions, period_s, rng)
+        self.safety = SafetyStage(config.safety, n_sessions, period_s)
+        self.metrics = Metrics(n_sessions, period_s)
+        self.convergence = ConvergenceWatch(n_sessions * N_FINGERS)
+
+    def period(
+        self, t: float, position: np.ndarray, force: np.ndarray
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
+        ctrl = self.controller
+        proposal, internals = ctrl.step(t, position, force)
+        safe = self.safety.apply(
+            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force
+        )
+        ctrl.commanded(safe[2])
+        target, _ = ctrl.reference(t)
+        self.metrics.update(
+            position, target, internals.velocity_mm_s, force, internals.robot_force_n
+        )
+        if ctrl.rlnn is not None:
+            self.convergence.update(t, ctrl.rlnn.error, ctrl.rlnn.cfg.preset_error)
+        return safe, internals
+
+
+class ConvergenceWatch:
+    """When each finger's online error first stays below the preset error (for 1 s)."""
+
+    def __init__(self, n: int, hold_s: float = 1.0) -> None:
+        self.below_since = np.full(n, np.nan)
+        self.first = np.full(n, np.nan)
+        self.hold_s = hold_s
+
+    def update(self, t: float, error: np.ndarray, preset: float) -> None:
+        below = error < preset
+        self.below_since = np.where(
+            below, np.where(np.isnan(self.below_since), t, self.below_since), np.nan
+        )
+        held = below & (t - self.below_since >= self.hold_s) & np.isnan(self.first)
+        self.first = np.where(held, self.below_since, self.first)
+
+    def times(self, session: int = 0) -> list[float | None]:
+        s = self.first[session * N_FINGERS : (session + 1) * N_FINGERS]
+        return [None if np.isnan(v) else round(float(v), 3) for v in s]
+
+
+class Session:
+    """One session: a controller driving a device for a duration."""
+
+    def __init__(
+        self,
+        device: Device,
+        config: ControllerConfig,
+        duration_s: float,
+        info: SessionInfo,
+        rng: np.random.Generator,
+    ) -> None:
+        if not duration_s > 0:
+            raise ValueError("duration must be > 0 s")
+        self.device = device
+        self.config = config
+        self.info = info
+        self.period_s = device.period_s
+        self.duration_s = duration_s
+        self.n_steps = round(duration_s / self.period_s)
+        self.loop = Loop(config, 1, self.period_s, rng)
+        self.controller = self.loop.controller
+        self.safety = self.loop.safety
+        self.metrics = self.loop.metrics
+        self.steps_done = 0
+        self._reset_next = False
+
+    def protective_stop(self) -> None:
+        self.safety.protective_stop()
+
+    def reset(self) -> None:
+        """Clear the protective stop here and, with the next command, at the device."""
+        self.safety.reset()
+        self._reset_next = True
+
+    def steps(self) -> Iterator[StepRecord]:
+        state = self.device.start()
+        t0 = state.device_time_us
+        try:
+            for _ in range(self.n_steps):
+                t = (state.device_time_us - t0) * 1e-6
+                safe, internals = self.loop.period(t, state.position, state.force)
+                command = self.safety.command(state.seq, *safe, reset=self._reset_next)
+                self._reset_next = False
+                self.steps_done += 1
+                yield StepRecord(t, state, command, internals)
+                state = self.device.exchange(command)
+        finally:
+            self.device.close()
+
+    def run(self) -> Summary:
+        for _ in self.steps():
+            pass
+        return self.summary()
+
+    def summary(self) -> Summary:
+        c = self.safety.counts
+        return Summary(
+            duration_s=round(self.steps_done * self.period_s, 6),
+            steps=self.steps_done,
+            controller=self.info.controller,
+            patient=self.info.patient,
+            seed=self.info.seed,
+            fingers=self.metrics.fingers(0),
+            events=[
+                {"t_s": round(t, 3), "finger": i, "event": e} for t, i, e in self.controller.events
+            ],
+            converged_s=self.loop.convergence.times(0) if self.controller.rlnn is not None else [],
+            safety=dict(vars(c)),
+        )
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    steps: int
+    period_s: float
+    loop: Loop
+
+    def summary(self, session: int, info: SessionInfo) -> Summary:
+        events = [
+            {"t_s": round(t, 3), "finger": i % N_FINGERS, "event": e}
+            for t, i, e in self.loop.controller.events
+            if i // N_FINGERS == session
+        ]
+        rl = self.loop.controller.rlnn
+        return Summary(
+            duration_s=round(self.steps * self.period_s, 6),
+            steps=self.steps,
+            controller=info.controller,
+            patient=info.patient,
+            seed=info.seed,
+            fingers=self.loop.metrics.fingers(session),
+            events=events,
+            converged_s=self.loop.convergence.times(session) if rl is not None else [],
+            safety=dict(vars(self.loop.safety.counts)),
+        )
+
+
+def run_batch(
+    device: BatchDevice,
+    config: ControllerConfig,
+    duration_s: float,
+    rng: np.random.Generator,
+    progress: Callable[[int, int], None] | None = None,
+) -> BatchResult:
+    """Run ``device.n_sessions`` sessions at once, vectorised, for ``duration_s``."""
+    if not duration_s > 0:
+        raise ValueError("duration must be > 0 s")
+    period = device.period_s
+    n_steps = round(duration_s / period)
+    loop = Loop(config, device.n_sessions, period, rng)
+    position, force = device.start()
+    every = max(1, n_steps // 100)
+    for k in range(n_steps):
+        (mode, flags, setpoint, speed), _ = loop.period(k * period, position, force)
+        position, force = device.exchange(mode, flags, setpoint, speed)
+        if progress is not None and (k + 1) % every == 0:
+            progress(k + 1, n_steps)
+    return BatchResult(n_steps, period, loop)

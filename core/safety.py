@@ -1,0 +1,173 @@
+"""The one safety stage every command to the device passes, last.
+
+Per finger, in this order:
+
+1. NaN guard: a non-finite setpoint, speed or measurement holds the finger at its last
+   finite position with zero speed (the controller has already dropped it to friction
+   compensation and restored its weights; this is the last line).
+2. Force limit: the commanded interaction force is the setpoint offset times the
+   device's servo stiffness; the offset is clamped so it never asks for more than
+   ``max_force_n``. A finger whose measured force already exceeds the limit gets no
+   command against it: the slide yields to the finger.
+3. Slew limit on the commanded force.
+4. Range: position 0-100 mm, velocity 0-10 cm/s.
+5. Protective stop: once requested, every command is IDLE with STOP set, until an
+   explicit ``reset()``.
+
+The stage counts what it changed so the session summary can report it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.protocol import (
+    N_FINGERS,
+    POSITION_MAX_MM,
+    POSITION_MIN_MM,
+    VELOCITY_MAX_CM_S,
+    Command,
+    Flag,
+    Mode,
+)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    max_force_n: float = 20.0
+    """Largest interaction force a command may ask for, N."""
+    max_velocity_cm_s: float = VELOCITY_MAX_CM_S
+    position_min_mm: float = POSITION_MIN_MM
+    position_max_mm: float = POSITION_MAX_MM
+    servo_stiffness_n_per_mm: float = 2.0
+    """The device servo's documented stiffness: converts setpoint offset to force, N/mm."""
+    max_force_slew_n_per_s: float = 1000.0
+    yield_force_n: float = 2.0
+    """Offset (as force) given in the finger's direction when it exceeds the limit, N."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.max_force_n <= 40.0:
+            raise ValueError("max_force_n must be in (0, 40] N")
+        if not 0.0 < self.max_velocity_cm_s <= VELOCITY_MAX_CM_S:
+            raise ValueError("max_velocity_cm_s must be in (0, 10] cm/s")
+        if not POSITION_MIN_MM <= self.position_min_mm < self.position_max_mm <= POSITION_MAX_MM:
+            raise ValueError("position limits must lie within 0-100 mm")
+        if not self.servo_stiffness_n_per_mm > 0:
+            raise ValueError("servo_stiffness_n_per_mm must be > 0")
+
+
+@dataclass
+class SafetyCounts:
+    nan_holds: int = 0
+    force_clamps: int = 0
+    yields: int = 0
+    slew_limits: int = 0
+    range_clamps: int = 0
+    stopped_commands: int = 0
+
+
+class SafetyStage:
+    """Vectorised over ``n_sessions`` sessions of five fingers."""
+
+    def __init__(self, cfg: SafetyConfig, n_sessions: int, period_s: float) -> None:
+        self.cfg = cfg
+        self.n_sessions = n_sessions
+        n = n_sessions * N_FINGERS
+        self.period_s = period_s
+        self.last_position = np.full(n, np.nan)
+        self.last_offset = np.zeros(n)
+        self.stop_latched = np.zeros(n_sessions, dtype=bool)
+        self.counts = SafetyCounts()
+        self._seq = 0
+
+    def protective_stop(self, sessions: np.ndarray | None = None) -> None:
+        """Latch the protective stop (all sessions by default)."""
+        if sessions is None:
+            self.stop_latched[:] = True
+        else:
+            self.stop_latched |= sessions
+
+    def reset(self, sessions: np.ndarray | None = None) -> None:
+        """Clear the protective stop: the only way out of it."""
+        if sessions is None:
+            self.stop_latched[:] = False
+        else:
+            self.stop_latched &= ~sessions
+
+    def apply(
+        self,
+        mode: np.ndarray,
+        setpoint_mm: np.ndarray,
+        speed_cm_s: np.ndarray,
+        position_mm: np.ndarray,
+        force_n: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Make a proposal safe. Returns (mode, flags, setpoint mm, speed cm/s)."""
+        cfg = self.cfg
+        c = self.counts
+        pos_ok = np.isfinite(position_mm)
+        self.last_position = np.where(pos_ok, position_mm, self.last_position)
+        anchor = np.where(np.isfinite(self.last_position), self.last_position, 50.0)
+        bad = ~(pos_ok & np.isfinite(setpoint_mm) & np.isfinite(speed_cm_s) & np.isfinite(force_n))
+        c.nan_holds += int(bad.sum())
+        k = cfg.servo_stiffness_n_per_mm
+        offset = np.where(bad, 0.0, setpoint_mm - anchor)
+        speed = np.where(bad, 0.0, speed_cm_s)
+        # Force limit on the commanded force.
+        limit = cfg.max_force_n / k
+        clamped = np.clip(offset, -limit, limit)
+        c.force_clamps += int(np.count_nonzero(clamped != offset))
+        offset = clamped
+        # Yield to a finger already pushing beyond the limit.
+        force = np.where(np.isfinite(force_n), force_n, 0.0)
+        over_pos = force > cfg.max_force_n
+        over_neg = force < -cfg.max_force_n
+        give = cfg.yield_force_n / k
+        yielded = np.where(over_pos, np.maximum(offset, give), offset)
+        yielded = np.where(over_neg, np.minimum(yielded, -give), yielded)
+        c.yields += int(np.count_nonzero(over_pos | over_neg))
+        offset = yielded
+        # Slew limit on the commanded force.
+        max_step = cfg.max_force_slew_n_per_s * self.period_s / k
+        slewed = np.clip(offset, self.last_offset - max_step, self.last_offset + max_step)
+        c.slew_limits += int(np.count_nonzero(slewed != offset))
+        offset = slewed
+        # Range.
+        target = anchor + offset
+        ranged = np.clip(target, cfg.position_min_mm, cfg.position_max_mm)
+        speed_r = np.clip(speed, 0.0, cfg.max_velocity_cm_s)
+        c.range_clamps += int(np.count_nonzero((ranged != target) | (speed_r != speed)))
+        # Protective stop.
+        stop_f = np.repeat(self.stop_latched, N_FINGERS)
+        ranged = np.where(stop_f, np.clip(anchor, cfg.position_min_mm, cfg.position_max_mm), ranged)
+        speed_r = np.where(stop_f, 0.0, speed_r)
+        mode_out = np.where(self.stop_latched, int(Mode.IDLE), np.asarray(mode, dtype=np.int64))
+        mode_out = np.clip(mode_out, int(Mode.IDLE), int(Mode.ACTIVE))
+        flags = np.where(self.stop_latched, int(Flag.STOP), 0)
+        c.stopped_commands += int(self.stop_latched.sum())
+        self.last_offset = np.where(mode_out.repeat(N_FINGERS) == Mode.IDLE, 0.0, ranged - anchor)
+        return mode_out, flags, ranged, speed_r
+
+    def command(
+        self,
+        ack: int,
+        mode: np.ndarray,
+        flags: np.ndarray,
+        setpoint_mm: np.ndarray,
+        speed_cm_s: np.ndarray,
+        reset: bool = False,
+    ) -> Command:
+        """The COMMAND a single session sends, from what ``apply`` let through."""
+        if self.n_sessions != 1:
+            raise ValueError("command() is for a single session")
+        self._seq = (self._seq % 0xFFFFFFFF) + 1
+        return Command(
+            seq=self._seq,
+            ack=ack,
+            mode=Mode(int(mode[0])),
+            flags=int(flags[0]) | (int(Flag.RESET) if reset else 0),
+            position_setpoint=setpoint_mm,
+            velocity_setpoint=speed_cm_s,
+        )
