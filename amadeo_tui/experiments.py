@@ -210,7 +210,7 @@ class StepMetrics:
     settling_time_s: float
     """Until the response stays within 2 % of the steady state, s."""
     final_n: float
-    """Steady state: the mean of the last tenth of the record, N."""
+    """Steady state: the mean of the last fifth of the record, N."""
 
 
 @dataclass(frozen=True)
@@ -223,13 +223,20 @@ class StepResult:
     rlnn: StepMetrics
 
 
+SMOOTH_SAMPLES = 5
+"""The response is read through a centred moving average this long (50 ms at 100 Hz),
+so single sensor-noise samples do not count as overshoot."""
+
+
 def step_metrics(time_s: np.ndarray, response: np.ndarray, step_at_s: float) -> StepMetrics:
     """Rise time (10-90 %), overshoot and 2 % settling time, all against the steady
-    state (the mean of the last tenth of the record), as in textbook step analysis."""
+    state (the mean of the last fifth of the record), as in textbook step analysis."""
     after = time_s >= step_at_s - 1e-9
     t = time_s[after] - step_at_s
-    y = response[after]
-    final = float(y[-max(1, len(y) // 10) :].mean())
+    kernel = np.ones(SMOOTH_SAMPLES) / SMOOTH_SAMPLES
+    smooth = np.convolve(np.pad(response, SMOOTH_SAMPLES // 2, mode="edge"), kernel, "valid")
+    y = smooth[after]
+    final = float(y[-max(1, len(y) // 5) :].mean())
 
     def first(level: float) -> float:
         hit = np.flatnonzero(y >= level)
@@ -248,7 +255,7 @@ def step_response(
     *,
     target_n: float = 10.0,
     step_at_s: float = 0.5,
-    duration_s: float = 3.0,
+    duration_s: float = 5.0,
     seed: int = 1,
 ) -> StepResult:
     """PID alone vs RLNN+PID on a force step; curves are the mean over the five fingers.

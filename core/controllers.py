@@ -181,8 +181,9 @@ class Controller:
         force: np.ndarray,
         force_target: np.ndarray | None = None,
     ) -> tuple[Proposal, Internals]:
-        """One period. ``force_target`` (N, per finger) replaces the AAN's desired
-        robot force: the force-control experiments (step response, training)."""
+        """One period. ``force_target`` (N, per finger) replaces the AAN: the loop then
+        regulates the force each finger receives from its slide (``-force``), as in
+        the force-control experiments (step response, training)."""
         cfg = self.cfg
         dt = self.period_s
         finite_in = np.isfinite(position) & np.isfinite(force)
@@ -203,8 +204,8 @@ class Controller:
                 [
                     (x - 50.0) / 50.0,
                     v / 100.0,
-                    f / 20.0,
-                    (f - self.prev_force) / 2.0,
+                    f * (1.0 / cfg.rlnn.input_force_n),
+                    (f - self.prev_force) * 2.0,
                     (x_ref - x) / 20.0,
                     v_ref / 100.0,
                     self.last_offset / 5.0,
@@ -212,9 +213,13 @@ class Controller:
                 axis=1,
             )
             assert inputs.shape[1] == N_INPUTS
-            u = self.rlnn.step(inputs, f / scale)
             rl = self.rlnn
-            estimate = scale * u
+            if rl.cfg.residual:
+                u = rl.step(inputs, (f - self.prev_force) / scale)
+                estimate = f + scale * u
+            else:
+                u = rl.step(inputs, f / scale)
+                estimate = scale * u
             trust = rl.trust
             patient_est = trust * estimate + (1.0 - trust) * f
             extra = (estimate, rl.j, rl.td_error, rl.learning_rate, rl.error)
@@ -243,7 +248,11 @@ class Controller:
         acceleration = (v - self.prev_velocity) * (1.0 / dt)
         self.prev_velocity = v
         robot_now = self.robot_force_estimate(v, acceleration, f)
-        robot_est = self.robot_force_estimate(v, acceleration, patient_est)
+        if force_target is None:
+            robot_est = self.robot_force_estimate(v, acceleration, patient_est)
+        else:
+            # Force control on the finger: the force it receives from its slide.
+            robot_est = -patient_est
         reference = desired
         if self.rlnn is not None:
             # The RLNN regulates the desired force it hands the PID: never more than

@@ -67,9 +67,14 @@ class RLNNConfig:
     """Discount factor gamma of the critic's cost-to-go."""
     critic_gain: float = 0.1
     """Weight beta of the ADHDP critic term in the actor's update."""
-    force_scale_n: float = 20.0
+    force_scale_n: float = 10.0
     """The actor's output ``u`` = 1 stands for this force, N; the online error is
     measured in these units too."""
+    residual: bool = True
+    """Estimate = measured force + force_scale_n * u (the networks learn what changes);
+    False: estimate = force_scale_n * u."""
+    input_force_n: float = 10.0
+    """Force that normalises the measured-force input, N."""
     prediction_discount: float = 0.75
     """Discount ``g`` of the future force the actor estimates (horizon ~1/(1-g) periods)."""
     turn_steps: int = 0
