@@ -28,6 +28,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,
 )
 out = Console()
 err = Console(stderr=True)
@@ -368,13 +369,10 @@ app.command("train")(train_cmd)
 
 
 def main() -> None:
-    """Entry point: known errors become one line on stderr and exit code 2."""
+    """Entry point: every known error is one line on stderr and exit code 2."""
     try:
         app()
-    except (SetupError, PatientFileError, WeightsFileError) as exc:
-        err.print(f"error: {exc}", highlight=False, markup=False, soft_wrap=True)
-        sys.exit(2)
-    except ValueError as exc:
+    except (SetupError, PatientFileError, WeightsFileError, ValueError) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:

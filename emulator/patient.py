@@ -170,8 +170,8 @@ def _parse(text: str, name: str, source: str) -> PatientParams:
     if not isinstance(table, dict):
         raise PatientFileError(f"{source}: needs a [patient] table")
     base_name = table.get("base")
-    base = preset(str(base_name)) if base_name is not None else None
     try:
+        base = preset(str(base_name)) if base_name is not None else None
         return from_mapping(name, table, base)
     except PatientFileError as exc:
         raise PatientFileError(f"{source}: {exc}") from None

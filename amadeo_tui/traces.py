@@ -1,0 +1,67 @@
+"""Per-step traces of a sim session, with the emulator's ground truth beside the host's
+view: for the results script, the tests and anyone checking the controller."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from amadeo_tui.sessions import SessionRequest, build_session
+from core.engine import Summary
+
+
+@dataclass
+class Trace:
+    """Per-step arrays of one session, shape (steps, 5) except ``t`` (steps,)."""
+
+    t: np.ndarray
+    position: np.ndarray
+    force: np.ndarray
+    estimate: np.ndarray
+    """The RLNN's force estimate (the measured force for controllers without one), N."""
+    robot_force: np.ndarray
+    """The host's estimate of the robot's force on the slide, N."""
+    strength_cap: np.ndarray
+    true_motor: np.ndarray
+    true_finger: np.ndarray
+
+
+def run_traced(req: SessionRequest) -> tuple[Trace, Summary]:
+    session, emulator = build_session(req)
+    rows: dict[str, list[np.ndarray]] = {f.name: [] for f in fields(Trace)}
+    for rec in session.steps():
+        truth = emulator.truth()
+        rows["t"].append(np.array(rec.t))
+        rows["position"].append(rec.state.position)
+        rows["force"].append(rec.state.force)
+        rows["estimate"].append(rec.internals.rlnn_force_n.copy())
+        rows["robot_force"].append(rec.internals.robot_force_n.copy())
+        rows["strength_cap"].append(truth.strength_cap_n)
+        rows["true_motor"].append(truth.motor_force_n)
+        rows["true_finger"].append(truth.finger_force_n)
+    return Trace(**{k: np.array(v) for k, v in rows.items()}), session.summary()
+
+
+def estimate_error_windows(
+    trace: Trace, early: tuple[float, float], late: tuple[float, float]
+) -> tuple[float, float]:
+    """Mean |estimate - next measured force| over two time windows (s), N."""
+    error = np.abs(trace.estimate[:-1] - trace.force[1:])
+    t = trace.t[1:]
+
+    def window(lo: float, hi: float) -> float:
+        return float(error[(t >= lo) & (t < hi)].mean())
+
+    return window(*early), window(*late)
+
+
+def window_means(trace: Trace, width_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean |robot force| and mean strength cap over consecutive windows."""
+    starts = np.arange(0.0, trace.t[-1] + 1e-9 - width_s + trace.t[1], width_s)
+    assist, cap = [], []
+    for lo in starts:
+        m = (trace.t >= lo) & (trace.t < lo + width_s)
+        assist.append(np.abs(trace.robot_force[m]).mean())
+        cap.append(trace.strength_cap[m].mean())
+    return np.array(assist), np.array(cap)

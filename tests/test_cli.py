@@ -1,0 +1,155 @@
+"""The amadeo command line: outputs, files and one-line errors (never a traceback)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+
+FINGER_KEYS = {
+    "name",
+    "tracking_rms_mm",
+    "mean_assist_n",
+    "participation",
+    "peak_force_n",
+    "robot_work_j",
+    "patient_work_j",
+}
+
+
+def amadeo(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "amadeo_tui.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
+def test_run_json_has_the_documented_shape() -> None:
+    res = amadeo(
+        "run",
+        "--device",
+        "sim",
+        "--patient",
+        "mild",
+        "--controller",
+        "pid",
+        "--duration",
+        "3",
+        "--seed",
+        "2",
+        "--json",
+    )
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert {"duration_s", "steps", "controller", "patient", "seed", "fingers"} <= doc.keys()
+    assert doc["duration_s"] == 3.0 and doc["steps"] == 300
+    assert doc["controller"] == "pid" and doc["patient"] == "mild" and doc["seed"] == 2
+    assert [f["name"] for f in doc["fingers"]] == ["thumb", "index", "middle", "ring", "little"]
+    for f in doc["fingers"]:
+        assert set(f) == FINGER_KEYS
+        assert 0.0 <= f["participation"] <= 1.0
+
+
+def test_run_prints_a_table_per_finger() -> None:
+    res = amadeo("run", "--patient", "healthy", "--duration", "2")
+    assert res.returncode == 0, res.stderr
+    for name in ("thumb", "index", "middle", "ring", "little", "participation"):
+        assert name in res.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["run", "--patient", "superman"], "unknown patient 'superman'"),
+        (["run", "--patient", "missing.toml"], "cannot read patient file"),
+        (["run", "--device", "udp://127.0.0.1:47200"], "is not available"),
+        (["run", "--weights", "nowhere.npz"], "cannot read weights file"),
+        (["run", "--sensitivity", "50,50"], "--sensitivity needs one or five"),
+        (["run", "--sensitivity", "lots"], "--sensitivity takes percentages"),
+        (
+            ["run", "--controller", "pid", "--save-weights", "w.npz", "--duration", "0.1"],
+            "needs --controller rlnn",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args: list[str], message: str, tmp_path: Path) -> None:
+    res = amadeo(*args, cwd=tmp_path)
+    assert res.returncode == 2
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_a_corrupt_weights_file_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "bad.npz").write_bytes(b"not a zip at all")
+    res = amadeo("run", "--weights", str(tmp_path / "bad.npz"))
+    assert res.returncode == 2 and "cannot read weights file" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_a_wrong_option_value_is_a_usage_error() -> None:
+    res = amadeo("run", "--controller", "magic")
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
+    errors = [line for line in res.stderr.splitlines() if line.startswith("Error:")]
+    assert len(errors) == 1 and "'magic' is not one of" in errors[0]
+
+
+@pytest.mark.parametrize("command", ["", "run", "batch", "step-response", "train"])
+def test_every_command_has_help(command: str) -> None:
+    res = amadeo(*([command] if command else []), "--help")
+    assert res.returncode == 0
+    assert "Usage" in res.stdout
+
+
+def test_weights_saved_by_one_run_start_the_next(tmp_path: Path) -> None:
+    w = tmp_path / "w.npz"
+    first = amadeo(
+        "run", "--patient", "mild", "--duration", "2", "--save-weights", str(w), "--json"
+    )
+    assert first.returncode == 0, first.stderr
+    with np.load(w) as data:
+        assert data["wa1"].shape == (5, 10, 8)
+    again = amadeo("run", "--patient", "mild", "--duration", "2", "--weights", str(w), "--json")
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["fingers"] != json.loads(first.stdout)["fingers"]
+
+
+def test_train_saves_weights_and_logs_epochs(tmp_path: Path) -> None:
+    out = tmp_path / "trained.npz"
+    res = amadeo("train", "--max-epochs", "3", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert out.exists()
+    assert "policy-update difference" in res.stdout
+    assert "stopped at max epochs after 3 epochs" in res.stdout
+
+
+def test_step_response_writes_its_csv(tmp_path: Path) -> None:
+    out = tmp_path / "step.csv"
+    res = amadeo("step-response", "--epochs", "2", "--csv", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "PID alone" in res.stdout and "RLNN+PID" in res.stdout
+    with out.open() as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["time_s", "target_n", "pid_n", "rlnn_n"]
+    assert len(rows) == 501
+    assert float(rows[-1][1]) == 10.0
+
+
+def test_batch_runs_sessions_vectorised() -> None:
+    res = amadeo(
+        "batch", "--patients", "healthy,flaccid", "--sessions", "2", "--duration", "2", "--json"
+    )
+    assert res.returncode == 0, res.stderr
+    docs = json.loads(res.stdout)
+    assert [d["patient"] for d in docs] == ["healthy", "healthy", "flaccid", "flaccid"]

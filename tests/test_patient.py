@@ -1,0 +1,77 @@
+"""Patient presets and the TOML patient file format."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emulator.patient import PARAMETER_NAMES, PRESETS, PatientFileError, load, preset
+from tests.conftest import EXAMPLES
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_every_preset_loads_with_five_values_per_parameter(name: str) -> None:
+    p = preset(name)
+    assert p.name == name
+    for key in PARAMETER_NAMES:
+        assert len(getattr(p, key)) == 5
+
+
+def test_presets_weaken_from_healthy_to_flaccid() -> None:
+    strength = [
+        preset(n).array("strength_n").mean()
+        for n in ("healthy", "mild", "moderate", "severe", "flaccid")
+    ]
+    assert strength == sorted(strength, reverse=True)
+    assert strength[-1] == 0.0
+
+
+def test_example_files_load_and_fill_the_rest_from_their_base() -> None:
+    p = load(str(EXAMPLES / "per_finger.toml"))
+    assert p.strength_n == (6.0, 6.0, 5.5, 2.5, 1.5)
+    assert p.gain_n_per_mm == preset("mild").gain_n_per_mm
+    assert load(str(EXAMPLES / "fatiguing.toml")).fatigue_per_j == (0.4,) * 5
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[patient\nname=", "not valid TOML"),
+        ("name = 'x'", "needs a [patient] table"),
+        ("[patient]\nbase='mild'\nstrenght_n = 3", "unknown parameter 'strenght_n'"),
+        ("[patient]\nbase='mild'\nstrength_n = [1, 2]", "needs 5 values"),
+        ("[patient]\nbase='mild'\nstrength_n = -1", "must be >= 0"),
+        ("[patient]\nbase='mild'\nstrength_n = 'strong'", "expected a number"),
+        ("[patient]\nbase='mild'\nstrength_n = nan", "finite"),
+        ("[patient]\nbase='mild'\nactive_rom_min_mm = 90\nactive_rom_max_mm = 10", "active range"),
+        ("[patient]\nstrength_n = 3", "missing parameter"),
+        ("[patient]\nbase='superman'", "unknown patient preset"),
+    ],
+)
+def test_a_broken_patient_file_gets_a_clear_error(tmp_path: Path, text: str, message: str) -> None:
+    f = tmp_path / "p.toml"
+    f.write_text(text)
+    with pytest.raises(PatientFileError, match=re.escape(message)) as info:
+        load(str(f))
+    assert "\n" not in str(info.value)
+    assert str(f) in str(info.value)
+
+
+def test_missing_and_unreadable_files(tmp_path: Path) -> None:
+    with pytest.raises(PatientFileError, match="cannot read"):
+        load(str(tmp_path / "absent.toml"))
+    (tmp_path / "bin.toml").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(PatientFileError, match="cannot read"):
+        load(str(tmp_path / "bin.toml"))
+    with pytest.raises(PatientFileError, match="unknown patient"):
+        load("strongest")
+
+
+def test_scaled_copies_only_change_what_is_asked() -> None:
+    p = preset("moderate")
+    q = p.scaled(strength_n=0.5)
+    assert np.allclose(q.array("strength_n"), 0.5 * p.array("strength_n"))
+    assert q.gain_n_per_mm == p.gain_n_per_mm
