@@ -39,6 +39,11 @@ class ModeName(StrEnum):
     passive = "passive"
 
 
+def plot_width() -> int:
+    """Plot columns that fit the terminal (80 columns when not a terminal)."""
+    return max(30, min(100, out.width - 1))
+
+
 def fail(message: str) -> None:
     err.print(f"error: {message}", highlight=False, markup=False, soft_wrap=True)
     raise typer.Exit(2)
@@ -289,6 +294,7 @@ def step_response_cmd(
             },
             x_label="time (s)",
             y_label="force (N)",
+            width=plot_width(),
         ),
         highlight=False,
         markup=False,
@@ -356,6 +362,7 @@ def train_cmd(
             {"error": ([e.epoch for e in logs], [e.error for e in logs])},
             x_label="epoch",
             y_label="training error",
+            width=plot_width(),
             log_y=True,
         ),
         highlight=False,

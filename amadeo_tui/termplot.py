@@ -18,7 +18,8 @@ def line_plot(
     y_label: str = "",
     log_y: bool = False,
 ) -> str:
-    """Draw each (x, y) series with its own marker; returns the plot as text."""
+    """Draw each (x, y) series with its own marker; returns the plot as text no wider
+    than ``width`` columns."""
     if not series:
         return "(nothing to plot)"
     xs = [np.asarray(x, dtype=float) for x, _ in series.values()]
@@ -36,6 +37,13 @@ def line_plot(
         y_hi, y_lo = y_hi + 1.0, y_lo - 1.0
     if x_hi == x_lo:
         x_hi = x_lo + 1.0
+
+    def fmt(v: float) -> str:
+        return f"{10.0**v:.1e}" if log_y else f"{v:.3g}"
+
+    top, bottom = fmt(y_hi), fmt(y_lo)
+    pad = max(len(top), len(bottom))
+    width = max(10, width - pad - 2)
     grid = [[" "] * width for _ in range(height)]
     for (x, y), mark in zip(zip(xs, ys, strict=True), MARKERS, strict=False):
         ok = np.isfinite(y)
@@ -48,12 +56,7 @@ def line_plot(
         for r, c in zip(rows, cols, strict=True):
             grid[r][c] = mark
 
-    def fmt(v: float) -> str:
-        return f"1e{v:.1f}" if log_y else f"{v:.3g}"
-
-    top, bottom = fmt(y_hi), fmt(y_lo)
-    pad = max(len(top), len(bottom), len(y_label))
-    lines = [y_label.rjust(pad)] if y_label else []
+    lines = [y_label] if y_label else []
     for i, row in enumerate(grid):
         label = top if i == 0 else bottom if i == height - 1 else ""
         lines.append(f"{label.rjust(pad)} |{''.join(row)}")
