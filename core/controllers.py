@@ -17,17 +17,40 @@ makes it a command.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
 
-from core.aan import AANCase, AANConfig, assist, motion_direction
+from core.aan import (
+    AANCase,
+    AANConfig,
+    assist_from_error,
+    direction_from_error,
+    motion_direction,
+)
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
 from core.pid import PID, PIDConfig
 from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from core.rlnn import N_INPUTS, RLNN, RLNNConfig
 from core.safety import SafetyConfig
+
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
+# Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars
+# (and gives the same results).
+_ZERO = np.array(0.0)
+_ONE = np.array(1.0)
+_TWO = np.array(2.0)
+_FIVE = np.array(5.0)
+_TWENTY = np.array(20.0)
+_FIFTY = np.array(50.0)
+_HUNDRED = np.array(100.0)
+_PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
 
 
 class ControllerKind(StrEnum):
@@ -99,7 +122,12 @@ class Internals:
 
 
 class Controller:
-    """One controller for ``n_sessions`` sessions of five fingers."""
+    """One controller for ``n_sessions`` sessions of five fingers.
+
+    The per-period work is vectorised over all ``n`` fingers and skips, with the same
+    results, what cannot change them this period (a NaN path when everything is
+    finite, a mode's branch no session is in); every array it hands out is new.
+    """
 
     def __init__(
         self,
@@ -108,10 +136,10 @@ class Controller:
         period_s: float,
         rng: np.random.Generator,
     ) -> None:
-        self.cfg = cfg
+        self._cfg = cfg
         self.n_sessions = n_sessions
         self.n = n = n_sessions * N_FINGERS
-        self.period_s = period_s
+        self._period_s = period_s
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
         self.mode = np.full(n_sessions, int(cfg.mode), dtype=np.int64)
@@ -128,7 +156,76 @@ class Controller:
         self.last_offset = np.zeros(n)
         self.position_now = np.full(n, 50.0)
         self.events: list[tuple[float, int, str]] = []
-        self.lead_s = cfg.lead_periods * period_s
+        self._lead_s = cfg.lead_periods * period_s
+        # The exercise at the two instants of the last period (t + lead, t).
+        self._ref_t: tuple[float, float, tuple[object, ...]] | None = None
+        self._ref_active: tuple[np.ndarray, np.ndarray] | None = None
+        self._ref_passive: tuple[np.ndarray, np.ndarray] | None = None
+        # Per finger: its session, and the index of the two exercise instants.
+        self._session_of = np.repeat(np.arange(n_sessions), N_FINGERS)
+        self._at_lead = np.zeros(n, dtype=np.intp)
+        self._at_now = np.ones(n, dtype=np.intp)
+        self._max_speed = np.full(n, VELOCITY_MAX_CM_S)
+        self._supply = np.full(n, AANCase.SUPPLY, dtype=np.int8)
+        self._track = np.full(n, AANCase.TRACK, dtype=np.int8)
+        if self.rlnn is not None:
+            assert self.rlnn.input_buffer.shape[1] == N_INPUTS
+        self._derive()
+
+    # -- settings (the per-period work uses constants derived from them) -----------
+    @property
+    def cfg(self) -> ControllerConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, value: ControllerConfig) -> None:
+        self._cfg = value
+        self._derive()
+
+    @property
+    def period_s(self) -> float:
+        return self._period_s
+
+    @period_s.setter
+    def period_s(self, value: float) -> None:
+        self._period_s = value
+        self._derive()
+
+    @property
+    def lead_s(self) -> float:
+        """How far ahead setpoints aim, s (``lead_periods`` periods at construction)."""
+        return self._lead_s
+
+    @lead_s.setter
+    def lead_s(self, value: float) -> None:
+        self._lead_s = value
+        self._derive()
+
+    def _derive(self) -> None:
+        """The settings' constants, as 0-d arrays: numpy combines those with arrays
+        faster than Python floats, with the same results."""
+        cfg, period_s = self._cfg, self._period_s
+        a = cfg.velocity_filter
+        self._k_filter = np.array(a)
+        self._k_one_minus_filter = np.array(1.0 - a)
+        self._k_dt = np.array(period_s)
+        self._k_inv_dt = np.array(1.0 / period_s)
+        self._k_lead = np.array(self._lead_s)
+        self._k_mass = np.array(cfg.slide_mass_kg * 1e-3)
+        self._k_friction = np.array(cfg.aan.friction_compensation_n)
+        self._k_damping = np.array(cfg.aan.slide_damping_n_s_per_mm)
+        self._k_inv_fv = np.array(1.0 / cfg.friction_velocity_mm_s)
+        self._k_governor = np.array(cfg.governor_n)
+        self._k_neg_governor = np.array(-cfg.governor_n)
+        self._k_max_force = np.array(cfg.safety.max_force_n)
+        self._k_neg_max_force = np.array(-cfg.safety.max_force_n)
+        self._k_constant_assist = np.array(cfg.constant_assist_n)
+        self._k_constant_stiffness = np.array(cfg.constant_stiffness_n_per_mm)
+        self._unit_stiffness = cfg.constant_stiffness_n_per_mm == 1.0  # x * 1.0 is x
+        self._cpm_speed = min(VELOCITY_MAX_CM_S, (1.5 * cfg.exercise.cpm_speed_mm_s + 5.0) / 10.0)
+        self._cpm_speeds = np.full(self.n, self._cpm_speed)
+        self._k_scale = np.array(cfg.rlnn.force_scale_n)
+        self._k_inv_input_force = np.array(1.0 / cfg.rlnn.input_force_n)
 
     # -- knobs ------------------------------------------------------------------
     def set_sensitivity(self, finger: int, value: float, session: int = 0) -> None:
@@ -142,12 +239,68 @@ class Controller:
         else:
             self.mode[session] = int(mode)
 
+    def _passive(self) -> tuple[int, np.ndarray | None]:
+        """How many sessions are PASSIVE, and (only if some but not all) the finger mask."""
+        passive = self.mode == _PASSIVE
+        count = _count(passive)
+        if count == 0 or count == self.n_sessions:
+            return count, None
+        return count, passive[self._session_of]
+
+    def _exercise_key(self) -> tuple[object, ...] | None:
+        """What the exercise values depend on besides time (None: do not keep them)."""
+        active, passive = self.active_exercise, self.passive_exercise
+        if not (getattr(active, "elementwise", False) and getattr(passive, "elementwise", False)):
+            return None
+        return (active, active._version, passive, passive._version)
+
+    def _exercise(self, t_lead: float, t: float, active: bool, passive: bool) -> None:
+        """The exercises at ``t_lead`` and ``t`` (index 0 and 1), kept for ``reference``."""
+        times = np.array([t_lead, t])
+        key = self._exercise_key()
+        self._ref_t = None if key is None else (t_lead, t, key)
+        self._ref_active = self.active_exercise(times) if active else None
+        self._ref_passive = self.passive_exercise(times) if passive else None
+
+    def _targets(
+        self, which: int, count: int, mask: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The per-finger target of the exercise computed at instant ``which``."""
+        at = self._at_now if which else self._at_lead
+        if count == 0:
+            xa, va = self._ref_active  # type: ignore[misc]
+            return xa[at], va[at]
+        xp, vp = self._ref_passive  # type: ignore[misc]
+        if mask is None:
+            return xp[at], vp[at]
+        xa, va = self._ref_active  # type: ignore[misc]
+        return (
+            np.where(mask, xp[which], xa[which]),
+            np.where(mask, vp[which], va[which]),
+        )
+
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The exercise target at time t for every finger (per its session's mode)."""
-        xa, va = self.active_exercise(np.full(self.n, t))
-        xp, vp = self.passive_exercise(np.full(self.n, t))
-        passive = np.repeat(self.mode == Mode.PASSIVE, N_FINGERS)
-        return np.where(passive, xp, xa), np.where(passive, vp, va)
+        count, mask = self._passive()
+        need_active = count < self.n_sessions
+        need_passive = count > 0
+        key = self._exercise_key()
+        if key is None:
+            # An exercise of another kind: evaluated finger by finger, as it asks.
+            xa, va = self.active_exercise(np.full(self.n, t))
+            xp, vp = self.passive_exercise(np.full(self.n, t))
+            passive = np.repeat(self.mode == Mode.PASSIVE, N_FINGERS)
+            return np.where(passive, xp, xa), np.where(passive, vp, va)
+        cached = self._ref_t
+        if (
+            cached is None
+            or cached[1] != t
+            or cached[2] != key
+            or (need_active and self._ref_active is None)
+            or (need_passive and self._ref_passive is None)
+        ):
+            self._exercise(t, t, need_active, need_passive)
+        return self._targets(1, count, mask)
 
     def robot_force_estimate(
         self, velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray
@@ -157,21 +310,19 @@ class Controller:
         The slide needs inertia, friction and damping to move; what the finger does not
         give, the robot does: ``F_robot = m a + F_c tanh(v / v_s) + b v - F_finger``.
         """
-        cfg = self.cfg
-        aan = cfg.aan
-        smooth = np.tanh(velocity * (1.0 / cfg.friction_velocity_mm_s))
-        return (
-            cfg.slide_mass_kg * 1e-3 * acceleration
-            + aan.friction_compensation_n * smooth
-            + aan.slide_damping_n_s_per_mm * velocity
-            - force
-        )
+        return self._slide_force(velocity, acceleration) - force
+
+    def _slide_force(self, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
+        """``m a + F_c tanh(v / v_s) + b v``: the force the slide needs to move."""
+        smooth = np.tanh(velocity * self._k_inv_fv)
+        return self._k_mass * acceleration + self._k_friction * smooth + self._k_damping * velocity
 
     def commanded(self, setpoint_mm: np.ndarray) -> None:
         """What the safety stage let through: the PID follows it (anti-windup) and the
         RLNN sees the command it was under."""
-        self.pid.limit(setpoint_mm - self.position_now - self.velocity * self.lead_s)
-        self.last_offset = setpoint_mm - self.position_now
+        offset = setpoint_mm - self.position_now
+        self.pid.limit(offset - self.velocity * self._k_lead)
+        self.last_offset = offset
 
     # -- one period -------------------------------------------------------------
     def step(
@@ -185,103 +336,138 @@ class Controller:
         regulates the force each finger receives from its slide (``-force``), as in
         the force-control experiments (step response, training)."""
         cfg = self.cfg
-        dt = self.period_s
-        finite_in = np.isfinite(position) & np.isfinite(force)
-        x = np.where(finite_in, position, self.last_good_position)
-        f = np.where(finite_in, force, self.last_good_force)
+        n = self.n
+        position = np.array(position, dtype=float)
+        force = np.array(force, dtype=float)
+        finite_in: np.ndarray | None = None  # None: every measurement is finite
+        if _finite(position) and _finite(force):
+            x, f = position, force
+        else:
+            finite_in = np.isfinite(position) & np.isfinite(force)
+            x = np.where(finite_in, position, self.last_good_position)
+            f = np.where(finite_in, force, self.last_good_force)
         self.last_good_position, self.last_good_force = x, f
-        prev = np.where(np.isnan(self.prev_position), x, self.prev_position)
-        a = cfg.velocity_filter
-        self.velocity = a * self.velocity + (1.0 - a) * (x - prev) / dt
+        prev = self.prev_position
+        if not _finite(prev):  # NaN before the first period
+            prev = np.where(np.isnan(prev), x, prev)
+        self.velocity = (
+            self._k_filter * self.velocity + self._k_one_minus_filter * (x - prev) / self._k_dt
+        )
         v = self.velocity
-        x_ref, v_ref = self.reference(t + self.lead_s)
-        passive = np.repeat(self.mode == Mode.PASSIVE, N_FINGERS)
+        count, mask = self._passive()
+        if self._exercise_key() is None:
+            x_ref, v_ref = self.reference(t + self._lead_s)
+        else:
+            self._exercise(t + self._lead_s, t, count < self.n_sessions, count > 0)
+            x_ref, v_ref = self._targets(0, count, mask)
+        error = x_ref - x
+        df = f - self.prev_force
 
         # High level: the RLNN's estimate of the finger's next force.
-        if self.rlnn is not None:
-            scale = cfg.rlnn.force_scale_n
-            inputs = np.stack(
-                [
-                    (x - 50.0) / 50.0,
-                    v / 100.0,
-                    f * (1.0 / cfg.rlnn.input_force_n),
-                    (f - self.prev_force) * 2.0,
-                    (x_ref - x) / 20.0,
-                    v_ref / 100.0,
-                    self.last_offset / 5.0,
-                ],
-                axis=1,
-            )
-            assert inputs.shape[1] == N_INPUTS
-            rl = self.rlnn
+        rl = self.rlnn
+        if rl is not None:
+            c = rl.input_columns
+            np.divide(np.subtract(x, _FIFTY, out=c[0]), _FIFTY, out=c[0])
+            np.divide(v, _HUNDRED, out=c[1])
+            np.multiply(f, self._k_inv_input_force, out=c[2])
+            np.multiply(df, _TWO, out=c[3])
+            np.divide(error, _TWENTY, out=c[4])
+            np.divide(v_ref, _HUNDRED, out=c[5])
+            np.divide(self.last_offset, _FIVE, out=c[6])
+            scale = self._k_scale
             if rl.cfg.residual:
-                u = rl.step(inputs, (f - self.prev_force) / scale)
+                u = rl.step(rl.input_buffer, df / scale)
                 estimate = f + scale * u
             else:
-                u = rl.step(inputs, f / scale)
+                u = rl.step(rl.input_buffer, f / scale)
                 estimate = scale * u
             trust = rl.trust
-            patient_est = trust * estimate + (1.0 - trust) * f
+            patient_est = trust * estimate + (_ONE - trust) * f
             extra = (estimate, rl.j, rl.td_error, rl.learning_rate, rl.error)
         else:
             patient_est = f
-            zeros = np.zeros(self.n)
+            zeros = np.zeros(n)
             trust = zeros
             extra = (f, zeros, zeros, zeros, zeros)
         self.prev_position, self.prev_force = x, f
 
         # AAN: the robot force the finger needs.
         if force_target is not None:
-            desired = np.asarray(force_target, dtype=float)
-            case = np.full(self.n, AANCase.SUPPLY, dtype=np.int8)
+            desired = np.array(force_target, dtype=float)
+            case = self._supply.copy()
         elif cfg.kind == ControllerKind.CONSTANT:
-            direction = motion_direction(x, x_ref, v_ref, cfg.aan)
-            desired = cfg.constant_assist_n * direction + cfg.constant_stiffness_n_per_mm * (
-                x_ref - x
-            )
-            desired = np.clip(desired, -cfg.safety.max_force_n, cfg.safety.max_force_n)
-            case = np.full(self.n, AANCase.TRACK, dtype=np.int8)
+            direction = direction_from_error(error, v_ref, cfg.aan)
+            spring = error if self._unit_stiffness else self._k_constant_stiffness * error
+            desired = self._k_constant_assist * direction + spring
+            # np.clip(desired, -max, max), bit for bit.
+            desired = np.minimum(self._k_max_force, np.maximum(self._k_neg_max_force, desired))
+            case = self._track.copy()
         else:
-            desired, case = assist(x, v, x_ref, v_ref, patient_est, self.sensitivity, cfg.aan)
+            desired, case = assist_from_error(
+                error, v, v_ref, patient_est, self.sensitivity, cfg.aan
+            )
 
         # Low level: the admittance PID on the robot-force error sets the offset.
-        acceleration = (v - self.prev_velocity) * (1.0 / dt)
+        acceleration = (v - self.prev_velocity) * self._k_inv_dt
         self.prev_velocity = v
-        robot_now = self.robot_force_estimate(v, acceleration, f)
-        if force_target is None:
-            robot_est = self.robot_force_estimate(v, acceleration, patient_est)
-        else:
-            # Force control on the finger: the force it receives from its slide.
-            robot_est = -patient_est
+        slide = self._slide_force(v, acceleration)
+        robot_now = slide - f
+        # With a force target: force control on the force the finger receives (-force).
+        robot_est = slide - patient_est if force_target is None else -patient_est
         reference = desired
-        if self.rlnn is not None:
+        if rl is not None:
             # The RLNN regulates the desired force it hands the PID: never more than
             # ``governor_n`` ahead of the force it anticipates (no overshoot, slower).
-            lead = np.clip(desired - robot_est, -cfg.governor_n, cfg.governor_n)
-            reference = np.where(trust > 0.0, robot_est + lead, desired)
+            trusted = trust > _ZERO
+            n_trusted = _count(trusted)
+            if n_trusted:
+                # np.clip(desired - robot_est, -governor, governor), bit for bit.
+                lead = np.minimum(
+                    self._k_governor, np.maximum(self._k_neg_governor, desired - robot_est)
+                )
+                if n_trusted == n:
+                    reference = robot_est + lead
+                else:
+                    reference = np.where(trusted, robot_est + lead, desired)
         offset = self.pid.update(reference - robot_est, robot_est)
-        setpoint = x + v * self.lead_s + offset
-        speed = np.full(self.n, VELOCITY_MAX_CM_S)
+        setpoint = x + v * self._k_lead + offset
+        speed = self._max_speed.copy()
 
         # PASSIVE: position control along the CPM profile.
-        cpm_speed = min(VELOCITY_MAX_CM_S, (1.5 * cfg.exercise.cpm_speed_mm_s + 5.0) / 10.0)
-        setpoint = np.where(passive, x_ref, setpoint)
-        speed = np.where(passive, cpm_speed, speed)
-        desired = np.where(passive, 0.0, desired)
+        if count:
+            if mask is None:
+                setpoint = x_ref.copy()
+                speed = self._cpm_speeds.copy()
+                desired = np.zeros(n)
+            else:
+                setpoint = np.where(mask, x_ref, setpoint)
+                speed = np.where(mask, self._cpm_speed, speed)
+                desired = np.where(mask, 0.0, desired)
 
         # NaN guard: drop the finger to friction compensation, restore its weights.
-        bad = ~(finite_in & np.isfinite(setpoint) & np.isfinite(desired))
-        if self.rlnn is not None:
-            bad |= ~self.rlnn.finite_fingers()
-        if bad.any():
+        if (
+            finite_in is None
+            and _finite(setpoint)
+            and _finite(desired)
+            and (rl is None or rl.all_finite())
+        ):
+            bad = np.zeros(n, dtype=bool)
+            any_bad = False
+        else:
+            ok = np.isfinite(setpoint) & np.isfinite(desired)
+            bad = ~(ok if finite_in is None else finite_in & ok)
+            if rl is not None:
+                bad |= ~rl.finite_fingers()
+            any_bad = bool(bad.any())
+        if any_bad:
             direction = motion_direction(x, x_ref, v_ref, cfg.aan)
             friction = cfg.aan.friction_compensation_n * direction
             desired = np.where(bad, friction, desired)
             setpoint = np.where(bad, x + friction / self.k_servo, setpoint)
             speed = np.where(bad, VELOCITY_MAX_CM_S, speed)
             self.pid.reset(bad)
-            if self.rlnn is not None:
-                self.rlnn.restore(bad)
+            if rl is not None:
+                rl.restore(bad)
             for i in np.flatnonzero(bad):
                 self.events.append((t, int(i), "nan_recovery"))
         self.position_now = x
@@ -303,3 +489,9 @@ class Controller:
             nan_recovered=bad,
         )
         return proposal, internals
+
+
+def _finite(a: np.ndarray) -> bool:
+    """True if every value of the 1-D float array ``a`` is finite (False may also mean
+    values so large their squares overflow: callers then take the exact path)."""
+    return math.isfinite(a.dot(a))

@@ -20,6 +20,11 @@ from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import N_FINGERS, Command, State
 from core.safety import SafetyStage
 
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
 
 @dataclass(frozen=True)
 class StepRecord:
@@ -104,7 +109,7 @@ class Loop:
             proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force
         )
         ctrl.commanded(safe[2])
-        target, _ = ctrl.reference(t)
+        target, _ = ctrl.reference(t)  # computed along with the step (no cos/sin again)
         self.metrics.update(
             position, target, internals.velocity_mm_s, force, internals.robot_force_n
         )
@@ -120,9 +125,14 @@ class ConvergenceWatch:
         self.below_since = np.full(n, np.nan)
         self.first = np.full(n, np.nan)
         self.hold_s = hold_s
+        self._nan = np.full(n, np.nan)
 
     def update(self, t: float, error: np.ndarray, preset: float) -> None:
         below = error < preset
+        if not _count(below):
+            # Nothing below the preset: no finger is holding, none can have held.
+            self.below_since = self._nan.copy()
+            return
         self.below_since = np.where(
             below, np.where(np.isnan(self.below_since), t, self.below_since), np.nan
         )

@@ -15,6 +15,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+_ZERO = np.array(0.0)
+_ONE = np.array(1.0)
+_TWO = np.array(2.0)
+_HALF = np.array(0.5)
+
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
 
 @dataclass(frozen=True)
 class ExerciseConfig:
@@ -39,34 +49,128 @@ class ExerciseConfig:
 class GraspRelease:
     """Cosine grasp/release cycles: starts at the extension end, grasps, releases."""
 
+    elementwise = True
+    """Each time maps to its target on its own (whatever its place in the array)."""
+
     def __init__(self, cfg: ExerciseConfig) -> None:
         self.cfg = cfg
-        self.lo = cfg.rom_min_mm
-        self.span = cfg.rom_max_mm - cfg.rom_min_mm
-        self.omega = 2.0 * np.pi / cfg.cycle_s
+        self._lo = cfg.rom_min_mm
+        self._span = cfg.rom_max_mm - cfg.rom_min_mm
+        self._omega = 2.0 * np.pi / cfg.cycle_s
+        self._derive()
+
+    @property
+    def lo(self) -> float:
+        """Extension end of the cycles, mm."""
+        return self._lo
+
+    @lo.setter
+    def lo(self, value: float) -> None:
+        self._lo = value
+        self._derive()
+
+    @property
+    def span(self) -> float:
+        """Range of the cycles, mm."""
+        return self._span
+
+    @span.setter
+    def span(self, value: float) -> None:
+        self._span = value
+        self._derive()
+
+    @property
+    def omega(self) -> float:
+        """Angular frequency of the cycles, rad/s."""
+        return self._omega
+
+    @omega.setter
+    def omega(self, value: float) -> None:
+        self._omega = value
+        self._derive()
+
+    def _derive(self) -> None:
+        # Constants as 0-d arrays (numpy combines them faster than Python floats); the
+        # version tells users who keep values that they changed.
+        self._version = getattr(self, "_version", 0) + 1
+        self._k_lo = np.array(self._lo)
+        self._k_half_span = np.array(0.5 * self._span)
+        self._k_peak_speed = np.array(0.5 * self._span * self._omega)
+        self._k_omega = np.array(self._omega)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        t = np.maximum(np.asarray(t, dtype=float), 0.0)
-        x = self.lo + 0.5 * self.span * (1.0 - np.cos(self.omega * t))
-        v = 0.5 * self.span * self.omega * np.sin(self.omega * t)
+        t = np.maximum(np.asarray(t, dtype=float), _ZERO)
+        phase = self._k_omega * t
+        x = self._k_lo + self._k_half_span * (_ONE - np.cos(phase))
+        v = self._k_peak_speed * np.sin(phase)
         return x, v
 
 
 class ContinuousPassiveMotion:
     """Constant-speed sweeps between the ends of the range (a triangle wave)."""
 
+    elementwise = True
+    """Each time maps to its target on its own (whatever its place in the array)."""
+
     def __init__(self, cfg: ExerciseConfig) -> None:
         self.cfg = cfg
-        self.lo = cfg.rom_min_mm
-        self.span = cfg.rom_max_mm - cfg.rom_min_mm
+        self._lo = cfg.rom_min_mm
+        self._span = cfg.rom_max_mm - cfg.rom_min_mm
         self.speed = cfg.cpm_speed_mm_s
-        self.period = 2.0 * self.span / self.speed
+        self._period = 2.0 * self._span / self.speed
+        self._derive()
+
+    @property
+    def lo(self) -> float:
+        """Extension end of the sweeps, mm."""
+        return self._lo
+
+    @lo.setter
+    def lo(self, value: float) -> None:
+        self._lo = value
+        self._derive()
+
+    @property
+    def span(self) -> float:
+        """Range of the sweeps, mm."""
+        return self._span
+
+    @span.setter
+    def span(self, value: float) -> None:
+        self._span = value
+        self._derive()
+
+    @property
+    def period(self) -> float:
+        """Duration of one sweep there and back, s."""
+        return self._period
+
+    @period.setter
+    def period(self, value: float) -> None:
+        self._period = value
+        self._derive()
+
+    def _derive(self) -> None:
+        # Constants as 0-d arrays (numpy combines them faster than Python floats); the
+        # version tells users who keep values that they changed.
+        self._version = getattr(self, "_version", 0) + 1
+        self._k_period = np.array(self._period)
+        self._k_lo = np.array(self._lo)
+        self._k_span = np.array(self._span)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        t = np.maximum(np.asarray(t, dtype=float), 0.0)
-        phase = np.mod(t, self.period) / self.period
-        rising = phase < 0.5
-        frac = np.where(rising, 2.0 * phase, 2.0 - 2.0 * phase)
-        x = self.lo + self.span * frac
-        v = np.where(rising, self.speed, -self.speed)
+        t = np.maximum(np.asarray(t, dtype=float), _ZERO)
+        phase = np.mod(t, self._k_period) / self._k_period
+        rising = phase < _HALF
+        count = _count(rising)
+        if count == rising.size:
+            frac = _TWO * phase
+            v = np.full(rising.shape, self.speed)
+        elif count == 0:
+            frac = _TWO - _TWO * phase
+            v = np.full(rising.shape, -self.speed)
+        else:
+            frac = np.where(rising, _TWO * phase, _TWO - _TWO * phase)
+            v = np.where(rising, self.speed, -self.speed)
+        x = self._k_lo + self._k_span * frac
         return x, v

@@ -14,11 +14,21 @@ one on the emulator.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from core.protocol import FINGERS, N_FINGERS
+
+_ZERO = np.array(0.0)
+_MILLI = np.array(1e-3)
+
+
+def _finite(a: np.ndarray) -> bool:
+    """True if every value of the 1-D float array ``a`` is finite (False may also mean
+    values so large their squares overflow: callers then take the exact path)."""
+    return math.isfinite(a.dot(a))
 
 
 @dataclass(frozen=True)
@@ -36,13 +46,23 @@ class Metrics:
     def __init__(self, n_sessions: int, period_s: float) -> None:
         n = n_sessions * N_FINGERS
         self.n_sessions = n_sessions
-        self.period_s = period_s
+        self._period_s = period_s
+        self._k_dt = np.array(period_s)
         self.steps = 0
         self.sq_error = np.zeros(n)
         self.assist_abs = np.zeros(n)
         self.robot_work = np.zeros(n)
         self.patient_work = np.zeros(n)
         self.peak_force = np.zeros(n)
+
+    @property
+    def period_s(self) -> float:
+        return self._period_s
+
+    @period_s.setter
+    def period_s(self, value: float) -> None:
+        self._period_s = value
+        self._k_dt = np.array(value)  # numpy combines 0-d arrays faster than floats
 
     def update(
         self,
@@ -52,14 +72,30 @@ class Metrics:
         force: np.ndarray,
         robot_force: np.ndarray,
     ) -> None:
-        dt = self.period_s
-        err = np.nan_to_num(position - target)
-        self.sq_error += err * err
-        self.assist_abs += np.abs(np.nan_to_num(robot_force))
+        error = position - target
+        robot_power = robot_force * velocity
+        patient_power = force * velocity
+        if (
+            _finite(error)
+            and _finite(robot_force)
+            and _finite(robot_power)
+            and _finite(patient_power)
+            and _finite(force)
+        ):
+            # np.nan_to_num would change nothing.
+            abs_robot, abs_force = np.abs(robot_force), np.abs(force)
+        else:
+            error = np.nan_to_num(error)
+            abs_robot = np.abs(np.nan_to_num(robot_force))
+            robot_power = np.nan_to_num(robot_power)
+            patient_power = np.nan_to_num(patient_power)
+            abs_force = np.abs(np.nan_to_num(force))
+        self.sq_error += error * error
+        self.assist_abs += abs_robot
         # N * mm/s * s = mJ
-        self.robot_work += np.maximum(0.0, np.nan_to_num(robot_force * velocity)) * dt * 1e-3
-        self.patient_work += np.maximum(0.0, np.nan_to_num(force * velocity)) * dt * 1e-3
-        self.peak_force = np.maximum(self.peak_force, np.abs(np.nan_to_num(force)))
+        self.robot_work += np.maximum(_ZERO, robot_power) * self._k_dt * _MILLI
+        self.patient_work += np.maximum(_ZERO, patient_power) * self._k_dt * _MILLI
+        self.peak_force = np.maximum(self.peak_force, abs_force)
         self.steps += 1
 
     def fingers(self, session: int = 0) -> list[FingerSummary]:

@@ -19,9 +19,15 @@ stage let through (``limit``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
 
 
 @dataclass(frozen=True)
@@ -50,37 +56,101 @@ class PID:
     """``n`` independent admittance PID loops; ``offset`` is their output, mm."""
 
     def __init__(self, cfg: PIDConfig, n: int, period_s: float) -> None:
-        self.cfg = cfg
+        self._cfg = cfg
         scale = period_s / cfg.nominal_period_s
         # The offset's rate per N must stay the same in mm/s: per-sample gains scale.
-        self.kp = cfg.kp_um_per_n * 1e-3 * scale
-        self.ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
-        self.kd = cfg.kd_um_per_n_per_sample * 1e-3
+        self._kp = cfg.kp_um_per_n * 1e-3 * scale
+        self._ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
+        self._kd = cfg.kd_um_per_n_per_sample * 1e-3
         self.integral = np.zeros(n)
         self.derivative = np.zeros(n)
         self.prev_measured = np.full(n, np.nan)
         self.offset = np.zeros(n)
         self.rate = np.zeros(n)
+        self._derive()
+
+    # -- settings (update uses constants derived from them) --------------------------
+    @property
+    def cfg(self) -> PIDConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, value: PIDConfig) -> None:
+        self._cfg = value
+        self._derive()
+
+    @property
+    def kp(self) -> float:
+        """Proportional gain at this period, mm per sample per N."""
+        return self._kp
+
+    @kp.setter
+    def kp(self, value: float) -> None:
+        self._kp = value
+        self._derive()
+
+    @property
+    def ki(self) -> float:
+        """Integral gain at this period, mm per sample per N-sample."""
+        return self._ki
+
+    @ki.setter
+    def ki(self, value: float) -> None:
+        self._ki = value
+        self._derive()
+
+    @property
+    def kd(self) -> float:
+        """Derivative gain, mm per sample per (N per sample)."""
+        return self._kd
+
+    @kd.setter
+    def kd(self, value: float) -> None:
+        self._kd = value
+        self._derive()
+
+    def _derive(self) -> None:
+        """The settings as 0-d arrays (numpy combines them faster than Python floats)."""
+        cfg = self._cfg
+        self._k_p = np.array(self._kp)
+        self._k_i = np.array(self._ki)
+        self._k_d = np.array(self._kd)
+        a = cfg.derivative_filter
+        self._k_filter = np.array(a)
+        self._k_one_minus_filter = np.array(1.0 - a)
+        self._k_lim = np.array(cfg.output_limit_mm)
+        self._k_neg_lim = np.array(-cfg.output_limit_mm)
+        self._k_ilim = np.array(cfg.integral_limit_mm)
+        self._k_neg_ilim = np.array(-cfg.integral_limit_mm)
 
     def update(self, error: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """One sample: returns the new setpoint offset in mm."""
-        cfg = self.cfg
-        prev = np.where(np.isnan(self.prev_measured), measured, self.prev_measured)
-        a = cfg.derivative_filter
-        self.derivative = a * self.derivative + (1.0 - a) * (prev - measured)
+        prev = self.prev_measured
+        if not _finite(prev):
+            prev = np.where(np.isnan(prev), measured, prev)
+        self.derivative = self._k_filter * self.derivative + self._k_one_minus_filter * (
+            prev - measured
+        )
         self.prev_measured = measured
-        lim = cfg.output_limit_mm
-        into_clamp = (np.abs(self.offset) >= lim) & (error * self.offset > 0)
-        ilim = cfg.integral_limit_mm
-        grown = np.minimum(np.maximum(self.integral + self.ki * error, -ilim), ilim)
-        self.integral = np.where(into_clamp, self.integral, grown)
-        self.rate = self.kp * error + self.integral + self.kd * self.derivative
-        self.offset = np.minimum(np.maximum(self.offset + self.rate, -lim), lim)
+        at_limit = np.abs(self.offset) >= self._k_lim
+        grown = np.minimum(
+            np.maximum(self.integral + self._k_i * error, self._k_neg_ilim), self._k_ilim
+        )
+        if _count(at_limit):
+            into_clamp = at_limit & (error * self.offset > 0)
+            self.integral = np.where(into_clamp, self.integral, grown)
+        else:
+            self.integral = grown
+        self.rate = self._k_p * error + self.integral + self._k_d * self.derivative
+        self.offset = np.minimum(np.maximum(self.offset + self.rate, self._k_neg_lim), self._k_lim)
         return self.offset
 
     def limit(self, offset: np.ndarray) -> None:
         """The offset actually commanded: where the safety stage cut it, follow it."""
         cut = np.abs(offset) < np.abs(self.offset)
+        if not _count(cut):
+            self.offset = self.offset.copy()
+            return
         self.offset = np.where(cut, offset, self.offset)
         self.integral = np.where(cut & (self.integral * self.offset > 0), 0.0, self.integral)
 
@@ -91,3 +161,9 @@ class PID:
         self.prev_measured[m] = np.nan
         self.offset[m] = 0.0
         self.rate[m] = 0.0
+
+
+def _finite(a: np.ndarray) -> bool:
+    """True if every value of the 1-D float array ``a`` is finite (False may also mean
+    values so large their squares overflow: callers then take the exact path)."""
+    return math.isfinite(a.dot(a))

@@ -33,16 +33,31 @@ networks produce a NaN or infinity is restored from them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+try:  # einsum without its Python dispatch layer (same kernels, same results)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - numpy < 2
+    from numpy.core.multiarray import c_einsum as _einsum
 
 N_INPUTS = 7
 """Actor inputs: position, velocity, force, force change, tracking error, target
 velocity, last setpoint offset (each normalised to about -1..1)."""
 
 WEIGHT_FORMAT = 1
+
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
+_HALF = np.array(0.5)
+_ONE = np.array(1.0)
+_ZERO = np.array(0.0)
 
 
 class WeightsFileError(ValueError):
@@ -109,34 +124,250 @@ def bipolar_sigmoid(q: np.ndarray) -> np.ndarray:
     return np.tanh(0.5 * q)
 
 
+def _packed(n: int, h: int, cols: int) -> np.ndarray:
+    """One network's (or its trace's) parameters per finger, both layers side by side:
+    (n, h * cols + h + 1), so a per-finger update of both layers is one operation."""
+    return np.zeros((n, h * cols + h + 1))
+
+
+def _layers(buf: np.ndarray, h: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """The two layer views of a ``_packed`` buffer: (n, h, cols) and (n, h + 1)."""
+    k = h * cols
+    w1 = buf[:, :k].reshape(len(buf), h, cols)
+    assert np.shares_memory(w1, buf)
+    return w1, buf[:, k:]
+
+
+def _ones_column(n: int, cols: int) -> np.ndarray:
+    """A (n, cols) buffer whose last column is the constant bias input 1."""
+    buf = np.zeros((n, cols))
+    buf[:, -1] = 1.0
+    return buf
+
+
 class RLNN:
-    """``n`` fingers' actor and critic networks."""
+    """``n`` fingers' actor and critic networks.
+
+    ``wa1``, ``wa2``, ``wc1``, ``wc2`` and the traces are views into one buffer per
+    network (each finger's two layers side by side, so one numpy operation updates
+    both); assigning one copies the values in. The per-period work runs in
+    preallocated buffers with the same operations, in the same order, as the plain
+    formulas (bit-identical results); every array it hands out (``u``, ``j``,
+    ``td_error``, ``miss``, ``error``, ``critic_error``) is new each period.
+    """
 
     def __init__(self, cfg: RLNNConfig, n: int, period_s: float, rng: np.random.Generator) -> None:
-        self.cfg = cfg
+        self._cfg = cfg
         self.n = n
         h, i = cfg.hidden_units, N_INPUTS
         r = cfg.init_range
-        self.wa1 = rng.uniform(-r, r, (n, h, i + 1))
-        self.wa2 = rng.uniform(-r, r, (n, h + 1))
-        self.wc1 = rng.uniform(-r, r, (n, h, i + 2))
-        self.wc2 = rng.uniform(-r, r, (n, h + 1))
+        # Buffers (the named arrays are views of them, see _make_views).
+        self._wa = _packed(n, h, i + 1)
+        self._wc = _packed(n, h, i + 2)
+        self._xb = _ones_column(n, i + 1)  # actor input and bias
+        self._cb = _ones_column(n, i + 2)  # critic input, action and bias
+        self._gb = _ones_column(n, h + 1)  # actor hidden layer and bias
+        self._ga = _packed(n, h, i + 1)  # actor gradient of this period
+        # The critic's gradient: two buffers written in turn (their layer-2 part is the
+        # critic's hidden layer and bias: the bias column stays 1), and zeros for "no
+        # previous period". _gc_prev / _gc_now index them.
+        self._gc = [_packed(n, h, i + 2) for _ in range(3)]
+        for buf in self._gc[1:]:
+            buf[:, -1] = 1.0
+        self._q = np.zeros((n, h))
+        self._dq = np.zeros((n, h))
+        self._hh = np.zeros((n, h))
+        self._s = np.zeros(n)
+        self._du = np.zeros(n)
+        self._dj_du = np.zeros(n)
+        self._k_critic = np.zeros(n)
+        self._k_actor = np.zeros(n)
+        self._adhdp = np.zeros(n)
+        self._scratch_a = np.zeros_like(self._wa)
+        self._scratch_a2 = np.zeros_like(self._wa)
+        self._scratch_c = np.zeros_like(self._wc)
+        self._ta = _packed(n, h, i + 1)
+        self._tc = _packed(n, h, i + 2)
+        self._gc_prev, self._gc_now = 0, 1
+        self._make_views()
+        self.wa1[...] = rng.uniform(-r, r, (n, h, i + 1))
+        self.wa2[...] = rng.uniform(-r, r, (n, h + 1))
+        self.wc1[...] = rng.uniform(-r, r, (n, h, i + 2))
+        self.wc2[...] = rng.uniform(-r, r, (n, h + 1))
         self._alloc_state()
-        self.error_alpha = min(1.0, period_s / cfg.error_window_s)
+        self._error_alpha = min(1.0, period_s / cfg.error_window_s)
+        self._derive()
         self.steps = 0
         self.snapshot()
         self.initial = self.weights()
 
+    # -- settings (the per-period work uses constants derived from them) -----------
+    @property
+    def cfg(self) -> RLNNConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, value: RLNNConfig) -> None:
+        self._cfg = value
+        self._derive()
+
+    @property
+    def error_alpha(self) -> float:
+        """Smoothing factor of the online error per period (period / error window)."""
+        return self._error_alpha
+
+    @error_alpha.setter
+    def error_alpha(self, value: float) -> None:
+        self._error_alpha = value
+        self._derive()
+
+    def _derive(self) -> None:
+        """The constants of the update, as 0-d arrays (numpy combines them faster than
+        Python floats, with the same results)."""
+        cfg = self._cfg
+        g = cfg.prediction_discount
+        self._k_one_minus_g = np.array(1.0 - g)
+        self._k_g = np.array(g)
+        self._k_lam_c = np.array(cfg.discount * cfg.trace_decay)
+        self._k_lam_a = np.array(cfg.trace_decay)
+        self._k_discount = np.array(cfg.discount)
+        self._k_critic_gain = np.array(cfg.critic_gain)
+        self._k_resume = np.array(cfg.resume_factor * cfg.preset_error)
+        self._k_preset = np.array(cfg.preset_error)
+        hi = cfg.distrust_factor * cfg.preset_error
+        self._k_distrust = np.array(hi)
+        self._k_trust_span = np.array(hi - cfg.preset_error)
+        a = self._error_alpha
+        self._k_alpha = np.array(a)
+        self._k_one_minus_alpha = np.array(1 - a)
+
+    def _make_views(self) -> None:
+        """(Re)build every view of the buffers."""
+        h, i = self.cfg.hidden_units, N_INPUTS
+        self._v_wa1, self._v_wa2 = _layers(self._wa, h, i + 1)
+        self._v_wc1, self._v_wc2 = _layers(self._wc, h, i + 2)
+        self._v_trace_a1, self._v_trace_a2 = _layers(self._ta, h, i + 1)
+        self._v_trace_c1, self._v_trace_c2 = _layers(self._tc, h, i + 2)
+        self._v_ga1, self._v_ga2 = _layers(self._ga, h, i + 1)
+        # Per critic-gradient buffer: (buffer, layer 1, layer 2, hidden part of layer 2).
+        self._v_gc = []
+        for buf in self._gc:
+            w1, w2 = _layers(buf, h, i + 2)
+            self._v_gc.append((buf, w1, w2, w2[:, :-1]))
+        self._v_wa_flat = self._wa.reshape(-1)
+        self._v_wc_flat = self._wc.reshape(-1)
+        self._v_wa2_hidden = self._v_wa2[:, :-1]
+        self._v_wc2_hidden = self._v_wc2[:, :-1]
+        self._v_wc1_action = self._v_wc1[:, :, N_INPUTS]
+        self._v_x_in = self._xb[:, :N_INPUTS]
+        self._v_x_columns = [self._v_x_in[:, k] for k in range(N_INPUTS)]
+        self._v_g = self._gb[:, :h]
+        # Broadcasting views, made once.
+        self._v_du_col = self._du[:, None]
+        self._v_dq_col = self._dq[:, :, None]
+        self._v_xb_row = self._xb[:, None, :]
+        self._v_cb_row = self._cb[:, None, :]
+        self._v_cb_x = self._cb[:, :N_INPUTS]
+        self._v_cb_u = self._cb[:, N_INPUTS]
+        self._v_k_critic_col = self._k_critic[:, None]
+        self._v_k_actor_col = self._k_actor[:, None]
+        self._v_adhdp_col = self._adhdp[:, None]
+
+    def __getstate__(self) -> dict[str, object]:
+        return {k: v for k, v in self.__dict__.items() if k[:3] != "_v_"}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._make_views()
+
+    # The weights, traces and last gradient: views into the buffers. Assigning one
+    # copies the values in (the buffers stay the ones the per-period work uses).
+    @property
+    def wa1(self) -> np.ndarray:
+        """Actor hidden layer, (n, hidden, N_INPUTS + 1)."""
+        return self._v_wa1
+
+    @wa1.setter
+    def wa1(self, value: np.ndarray) -> None:
+        self._v_wa1[...] = value
+
+    @property
+    def wa2(self) -> np.ndarray:
+        """Actor output layer, (n, hidden + 1)."""
+        return self._v_wa2
+
+    @wa2.setter
+    def wa2(self, value: np.ndarray) -> None:
+        self._v_wa2[...] = value
+
+    @property
+    def wc1(self) -> np.ndarray:
+        """Critic hidden layer, (n, hidden, N_INPUTS + 2)."""
+        return self._v_wc1
+
+    @wc1.setter
+    def wc1(self, value: np.ndarray) -> None:
+        self._v_wc1[...] = value
+
+    @property
+    def wc2(self) -> np.ndarray:
+        """Critic output layer, (n, hidden + 1)."""
+        return self._v_wc2
+
+    @wc2.setter
+    def wc2(self, value: np.ndarray) -> None:
+        self._v_wc2[...] = value
+
+    @property
+    def trace_a1(self) -> np.ndarray:
+        return self._v_trace_a1
+
+    @trace_a1.setter
+    def trace_a1(self, value: np.ndarray) -> None:
+        self._v_trace_a1[...] = value
+
+    @property
+    def trace_a2(self) -> np.ndarray:
+        return self._v_trace_a2
+
+    @trace_a2.setter
+    def trace_a2(self, value: np.ndarray) -> None:
+        self._v_trace_a2[...] = value
+
+    @property
+    def trace_c1(self) -> np.ndarray:
+        return self._v_trace_c1
+
+    @trace_c1.setter
+    def trace_c1(self, value: np.ndarray) -> None:
+        self._v_trace_c1[...] = value
+
+    @property
+    def trace_c2(self) -> np.ndarray:
+        return self._v_trace_c2
+
+    @trace_c2.setter
+    def trace_c2(self, value: np.ndarray) -> None:
+        self._v_trace_c2[...] = value
+
+    @property
+    def grad_c1(self) -> np.ndarray:
+        """The critic's hidden-layer gradient of the last period (read only)."""
+        return self._v_gc[self._gc_prev][1]
+
+    @property
+    def grad_c2(self) -> np.ndarray:
+        """The critic's output-layer gradient of the last period (read only)."""
+        return self._v_gc[self._gc_prev][2]
+
     def _alloc_state(self) -> None:
         n = self.n
-        self.trace_a1 = np.zeros_like(self.wa1)
-        self.trace_a2 = np.zeros_like(self.wa2)
-        self.trace_c1 = np.zeros_like(self.wc1)
-        self.trace_c2 = np.zeros_like(self.wc2)
+        self._ta[...] = 0.0
+        self._tc[...] = 0.0
+        # The critic's gradient: last period's (used now) and this period's (written now).
+        self._gc_prev, self._gc_now = 0, 1
         self.u = np.zeros(n)
         self.j = np.zeros(n)
-        self.grad_c1 = np.zeros_like(self.wc1)
-        self.grad_c2 = np.zeros_like(self.wc2)
         self.have_prev = np.zeros(n, dtype=bool)
         self.td_error = np.zeros(n)
         self.miss = np.zeros(n)
@@ -207,86 +438,131 @@ class RLNN:
             raise WeightsFileError(f"weights file {path}: {exc}") from None
 
     # -- forward --------------------------------------------------------------
-    def _actor(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        xb = np.concatenate([x, np.ones((self.n, 1))], axis=1)
-        g = bipolar_sigmoid(np.einsum("nhi,ni->nh", self.wa1, xb))
-        gb = np.concatenate([g, np.ones((self.n, 1))], axis=1)
-        u = bipolar_sigmoid(np.einsum("nh,nh->n", self.wa2, gb))
-        du = 0.5 * (1.0 - u * u)
-        grad2 = du[:, None] * gb
-        dq = du[:, None] * self.wa2[:, :-1] * 0.5 * (1.0 - g * g)
-        grad1 = dq[:, :, None] * xb[:, None, :]
-        return u, grad1, grad2
+    @property
+    def input_buffer(self) -> np.ndarray:
+        """(n, N_INPUTS) view the caller may fill with the actor's inputs and pass to
+        ``step`` (saves a copy)."""
+        return self._v_x_in
 
-    def _critic(
-        self, x: np.ndarray, u: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        cb = np.concatenate([x, u[:, None], np.ones((self.n, 1))], axis=1)
-        p = bipolar_sigmoid(np.einsum("nhi,ni->nh", self.wc1, cb))
-        pb = np.concatenate([p, np.ones((self.n, 1))], axis=1)
-        j = np.einsum("nh,nh->n", self.wc2, pb)
-        dp = self.wc2[:, :-1] * 0.5 * (1.0 - p * p)
-        grad1 = dp[:, :, None] * cb[:, None, :]
-        dj_du = np.einsum("nh,nh->n", dp, self.wc1[:, :, N_INPUTS])
-        return j, grad1, pb, dj_du
+    @property
+    def input_columns(self) -> list[np.ndarray]:
+        """The columns of ``input_buffer``, one (n,) view per input."""
+        return self._v_x_columns
+
+    def _actor(self, x: np.ndarray) -> np.ndarray:
+        """Actor forward pass; leaves its gradient in ``_ga``. Returns ``u``."""
+        xb = self._xb
+        if x is not self._v_x_in:
+            self._v_x_in[...] = x
+        q = _einsum("nhi,ni->nh", self._v_wa1, xb, out=self._q)
+        q *= _HALF
+        g = np.tanh(q, out=self._v_g)
+        s = _einsum("nh,nh->n", self._v_wa2, self._gb, out=self._s)
+        s *= _HALF
+        u = np.tanh(s)
+        du = np.multiply(u, u, out=self._du)
+        np.subtract(_ONE, du, out=du)
+        du *= _HALF
+        np.multiply(self._v_du_col, self._gb, out=self._v_ga2)
+        dq = np.multiply(self._v_du_col, self._v_wa2_hidden, out=self._dq)
+        dq *= _HALF
+        gg = np.multiply(g, g, out=self._hh)
+        np.subtract(_ONE, gg, out=gg)
+        dq *= gg
+        np.multiply(self._v_dq_col, self._v_xb_row, out=self._v_ga1)
+        return u
+
+    def _critic(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Critic forward pass on the actor's inputs and ``u``; leaves its gradient in
+        ``_gc_now``. Returns ``J`` and ``dJ/du``."""
+        np.copyto(self._v_cb_x, self._v_x_in)
+        np.copyto(self._v_cb_u, u)
+        _, grad1, pb, p = self._v_gc[self._gc_now]
+        q = _einsum("nhi,ni->nh", self._v_wc1, self._cb, out=self._q)
+        q *= _HALF
+        np.tanh(q, out=p)
+        j = _einsum("nh,nh->n", self._v_wc2, pb)
+        dp = np.multiply(self._v_wc2_hidden, _HALF, out=self._dq)
+        pp = np.multiply(p, p, out=self._hh)
+        np.subtract(_ONE, pp, out=pp)
+        dp *= pp
+        np.multiply(self._v_dq_col, self._v_cb_row, out=grad1)
+        dj_du = _einsum("nh,nh->n", dp, self._v_wc1_action, out=self._dj_du)
+        return j, dj_du
 
     # -- one period -----------------------------------------------------------
     def step(self, x: np.ndarray, outcome: np.ndarray) -> np.ndarray:
         """Learn from ``outcome`` (the force measured now, / scale) and estimate anew.
 
-        ``x`` is (n, N_INPUTS). Returns the new output ``u`` (n,).
+        ``x`` is (n, N_INPUTS) (it may be ``input_buffer``). Returns the new output
+        ``u`` (n,).
         """
         cfg = self.cfg
-        u, ga1, ga2 = self._actor(x)
-        j, gc1, gc2, dj_du = self._critic(x, u)
-        g = cfg.prediction_discount
-        delta = np.where(self.have_prev, (1.0 - g) * outcome + g * u - self.u, 0.0)
-        miss = np.where(self.have_prev, outcome - self.u, 0.0)
+        u = self._actor(x)
+        j, dj_du = self._critic(u)
+        all_prev = _count(self.have_prev) == self.n
+        if all_prev:
+            delta = self._k_one_minus_g * outcome + self._k_g * u - self.u
+            miss = outcome - self.u
+        else:
+            g = cfg.prediction_discount
+            delta = np.where(self.have_prev, (1.0 - g) * outcome + g * u - self.u, 0.0)
+            miss = np.where(self.have_prev, outcome - self.u, 0.0)
         cost = miss * miss
-        a = self.error_alpha
-        first = self.have_prev & np.isnan(self.error)
-        self.error = np.where(first, cost, self.error)
-        self.error = np.where(self.have_prev, (1 - a) * self.error + a * cost, self.error)
+        if all_prev and _finite(self.error):
+            # Every finger has a previous estimate and a running error (no NaN in it).
+            self.error = self._k_one_minus_alpha * self.error + self._k_alpha * cost
+        else:
+            a = self.error_alpha
+            first = self.have_prev & np.isnan(self.error)
+            self.error = np.where(first, cost, self.error)
+            self.error = np.where(self.have_prev, (1 - a) * self.error + a * cost, self.error)
+        # np.nan_to_num changes nothing in a finite array.
+        error = self.error if _finite(self.error) else np.nan_to_num(self.error, nan=1.0)
         if cfg.adaptive_learning_rate:
             half = 10.0 * cfg.preset_error
-            e = np.nan_to_num(self.error, nan=1.0)
-            frac = e / (e + half)
+            frac = error / (error + half)
             self.learning_rate = (
                 cfg.learning_rate_min + (cfg.learning_rate_max - cfg.learning_rate_min) * frac
             )
-        error = np.nan_to_num(self.error, nan=1.0)
-        self.converged = np.where(
-            self.converged,
-            error <= cfg.resume_factor * cfg.preset_error,
-            error < cfg.preset_error,
-        )
-        learn = self.have_prev & ~self.converged & cfg.learning
-        lr = np.where(learn, self.learning_rate, 0.0)
+        self.converged = np.where(self.converged, error <= self._k_resume, error < self._k_preset)
+        if not cfg.learning:
+            lr = np.zeros(self.n)
+        elif all_prev:
+            lr = np.where(self.converged, _ZERO, self.learning_rate)
+        else:
+            learn = self.have_prev & ~self.converged
+            lr = np.where(learn, self.learning_rate, 0.0)
         if cfg.turn_steps:
             critic_turn = (self.steps // cfg.turn_steps) % 2 == 1
             actor_turn = not critic_turn
         else:
             critic_turn = actor_turn = True
-        self.critic_error = np.where(self.have_prev, self.j - cost - cfg.discount * j, 0.0)
+        if all_prev:
+            self.critic_error = self.j - cost - self._k_discount * j
+        else:
+            self.critic_error = np.where(self.have_prev, self.j - cost - cfg.discount * j, 0.0)
         if critic_turn:
-            lam = cfg.discount * cfg.trace_decay
-            self.trace_c1 = lam * self.trace_c1 + self.grad_c1
-            self.trace_c2 = lam * self.trace_c2 + self.grad_c2
-            k = lr * self.critic_error
-            self.wc1 -= k[:, None, None] * self.trace_c1
-            self.wc2 -= k[:, None] * self.trace_c2
+            tc = self._tc
+            tc *= self._k_lam_c
+            tc += self._gc[self._gc_prev]
+            np.multiply(lr, self.critic_error, out=self._k_critic)
+            self._wc -= np.multiply(self._v_k_critic_col, tc, out=self._scratch_c)
+        ga = self._ga
         if actor_turn:
-            k = lr * delta
-            adhdp = lr * cfg.critic_gain * j * dj_du
-            self.wa1 += k[:, None, None] * self.trace_a1 - adhdp[:, None, None] * ga1
-            self.wa2 += k[:, None] * self.trace_a2 - adhdp[:, None] * ga2
-        lam = cfg.trace_decay
-        self.trace_a1 = lam * self.trace_a1 + ga1
-        self.trace_a2 = lam * self.trace_a2 + ga2
-        self.grad_c1, self.grad_c2 = gc1, gc2
+            np.multiply(lr, delta, out=self._k_actor)
+            np.multiply(lr * self._k_critic_gain * j, dj_du, out=self._adhdp)
+            change = np.multiply(self._v_k_actor_col, self._ta, out=self._scratch_a)
+            change -= np.multiply(self._v_adhdp_col, ga, out=self._scratch_a2)
+            self._wa += change
+        ta = self._ta
+        ta *= self._k_lam_a
+        ta += ga
+        self._gc_prev, self._gc_now = self._gc_now, 3 - self._gc_now  # 1 <-> 2
         self.u, self.j, self.td_error = u, j, delta
         self.miss = miss
-        self.have_prev[:] = True
+        if not all_prev:
+            self.have_prev[:] = True
         self.steps += 1
         if self.steps % cfg.snapshot_steps == 0 and self.all_finite():
             self.snapshot()
@@ -296,10 +572,9 @@ class RLNN:
     def trust(self) -> np.ndarray:
         """How far the controller relies on each finger's estimate, 0-1: fully once the
         online error is at the preset, not at all above ``distrust_factor`` times it."""
-        cfg = self.cfg
-        e = np.nan_to_num(self.error, nan=np.inf)
-        hi = cfg.distrust_factor * cfg.preset_error
-        return np.clip((hi - e) / (hi - cfg.preset_error), 0.0, 1.0)
+        e = self.error if _finite(self.error) else np.nan_to_num(self.error, nan=np.inf)
+        # np.clip(x, 0, 1), bit for bit.
+        return np.minimum(_ONE, np.maximum(_ZERO, (self._k_distrust - e) / self._k_trust_span))
 
     def finite_fingers(self) -> np.ndarray:
         ok = np.isfinite(self.wa1).all(axis=(1, 2)) & np.isfinite(self.wa2).all(axis=1)
@@ -307,4 +582,18 @@ class RLNN:
         return ok & np.isfinite(self.u) & np.isfinite(self.j)
 
     def all_finite(self) -> bool:
+        """Are all weights, ``u`` and ``J`` finite (``finite_fingers().all()``, faster)?"""
+        if (
+            _finite(self._v_wa_flat)
+            and _finite(self._v_wc_flat)
+            and _finite(self.u)
+            and _finite(self.j)
+        ):
+            return True
         return bool(self.finite_fingers().all())
+
+
+def _finite(a: np.ndarray) -> bool:
+    """True if every value of the 1-D float array ``a`` is finite (False may also mean
+    values so large their squares overflow: callers then take the exact path)."""
+    return math.isfinite(a.dot(a))

@@ -27,10 +27,31 @@ from core.protocol import (
     Status,
 )
 from emulator.patient import PatientModel, PatientParams
-from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams, servo_reference
+from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams, servo_step
+
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
+# Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
+_ZERO = np.array(0.0)
+_TEN = np.array(10.0)
+_FORTY = np.array(40.0)
+_NEG_FORTY = np.array(-40.0)
+_TRAVEL = np.array(TRAVEL_MM)
+_IDLE = np.array(int(Mode.IDLE), dtype=np.int64)
+_NONE = np.array(0, dtype=np.int64)
+_RESET = np.array(int(Flag.RESET), dtype=np.int64)
+_STOP = np.array(int(Flag.STOP), dtype=np.int64)
+_FEW_FINGERS = 40
 
 Intention = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
-"""Maps per-finger times (s) to the target position (mm) and velocity (mm/s) shown."""
+"""Maps per-finger times (s) to the target position (mm) and velocity (mm/s) shown.
+
+One with a true ``elementwise`` attribute (the exercises in ``core.exercise``) maps each
+time to its target whatever finger it belongs to: the emulator then evaluates it once
+per distinct reaction delay."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +108,9 @@ class Emulator:
         self._finger = np.zeros(n)
         self._active = np.zeros(n)
         self._resist = np.zeros(n)
+        self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
+        self._stop_weights = 1 << (3 + np.arange(N_FINGERS))
+        self._resolutions_of: SlideParams | None = None
         self._measure_finger()
 
     # -- commands -------------------------------------------------------------
@@ -98,14 +122,15 @@ class Emulator:
         STOP and RESET act on the latches at once (a protective stop never waits).
         """
         flags = np.asarray(flags, dtype=np.int64)
-        reset = (flags & Flag.RESET) != 0
-        self.safe &= ~reset
-        self.stopped &= ~reset
-        self.stopped |= (flags & Flag.STOP) != 0
+        if _count(flags):
+            reset = (flags & _RESET) != _NONE
+            self.safe &= ~reset
+            self.stopped &= ~reset
+            self.stopped |= (flags & _STOP) != _NONE
         self._pending = (
-            np.asarray(mode, dtype=np.int64).copy(),
-            np.asarray(setpoint_mm, dtype=float).copy(),
-            np.asarray(speed_cm_s, dtype=float) * 10.0,
+            np.array(mode, dtype=np.int64),
+            np.array(setpoint_mm, dtype=float),
+            np.asarray(speed_cm_s, dtype=float) * _TEN,
             flags,
         )
 
@@ -116,8 +141,8 @@ class Emulator:
     @property
     def powered(self) -> np.ndarray:
         """Per finger: is the motor driving the slide now?"""
-        on = (self.mode != Mode.IDLE) & ~self.safe & ~self.stopped
-        return np.repeat(on, N_FINGERS)
+        on = (self.mode != _IDLE) & ~self.safe & ~self.stopped
+        return on[self._session_of]
 
     @property
     def applied_mode(self) -> np.ndarray:
@@ -129,56 +154,81 @@ class Emulator:
         """Integrate one period with the applied command, then apply the pending one."""
         p = self.slide
         integ = self.integrator
-        h = integ.h
         powered = self.powered
+        n_on = _count(powered)
         pat = self.patient
         motor_sum = np.zeros(self.n)
+        if n_on:
+            # The applied command holds for the whole period.
+            reach = self.speed_mm_s * integ._k_h
+            neg_reach = -reach
         for _ in range(p.substeps):
-            if powered.any():
-                ref, ref_rate = servo_reference(self.ref, self.setpoint, self.speed_mm_s, h)
-                self.ref = np.where(powered, ref, self.x)
-                self.ref_rate = ref_rate * powered
+            if n_on:
+                ref, ref_rate = servo_step(
+                    self.ref, self.setpoint, reach, neg_reach, integ._k_inv_h
+                )
+                if n_on == self.n:
+                    # where(powered, ref, x) and ref_rate * powered change nothing.
+                    self.ref, self.ref_rate = ref, ref_rate
+                else:
+                    self.ref = np.where(powered, ref, self.x)
+                    self.ref_rate = ref_rate * powered
             else:
                 self.ref, self.ref_rate = self.x, np.zeros(self.n)
-            x_int, v_int = self.intention(self.t - pat.delay)
-            finger, active, _ = pat.force(self.t, self.x, self.v, x_int, v_int)
+            finger, active, _ = self._patient_force()
             x_new, v_new, motor = integ.step(
                 self.x, self.v, self.ref, self.ref_rate, powered, finger
             )
-            pat.tire(active, v_new, h)
+            pat.tire(active, v_new, integ.h)
             self.x, self.v = x_new, v_new
             motor_sum += motor
-            self.t += h
+            self.t += integ.h
         self.motor = motor_sum / p.substeps
         if self._pending is not None:
             mode, setpoint, speed, _ = self._pending
-            newly_on = (mode != Mode.IDLE) & (self.mode == Mode.IDLE)
-            restart = np.repeat(newly_on, N_FINGERS)
-            self.ref = np.where(restart, self.x, self.ref)
+            newly_on = (mode != _IDLE) & (self.mode == _IDLE)
+            if _count(newly_on):
+                self.ref = np.where(newly_on[self._session_of], self.x, self.ref)
             self.mode, self.setpoint, self.speed_mm_s = mode, setpoint, speed
             self.commands_applied += 1
             self._pending = None
         self._measure_finger()
 
-    def _measure_finger(self) -> None:
+    def _patient_force(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The patient's force in the present state: (total, active, passive part)."""
         pat = self.patient
+        if self.n > _FEW_FINGERS and getattr(self.intention, "elementwise", False):
+            # The same time gives the same target whatever finger asks (the exercises):
+            # evaluated once per distinct reaction delay (for many fingers, it pays).
+            x_int, v_int, shape = pat.intention(self.intention, self.t)
+            return pat.force_with(self.t, self.x, self.v, x_int, v_int, shape)
         x_int, v_int = self.intention(self.t - pat.delay)
-        self._finger, self._active, self._resist = pat.force(self.t, self.x, self.v, x_int, v_int)
+        return pat.force(self.t, self.x, self.v, x_int, v_int)
+
+    def _measure_finger(self) -> None:
+        self._finger, self._active, self._resist = self._patient_force()
 
     # -- measurement ----------------------------------------------------------
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
         """Position (mm) and force (N) as the sensors report them: quantised, noisy."""
         p = self.slide
-        pos = np.round(self.x / p.position_resolution_mm) * p.position_resolution_mm
+        if self._resolutions_of is not p:
+            self._k_pos_res = np.array(p.position_resolution_mm)
+            self._k_force_res = np.array(p.force_resolution_n)
+            self._resolutions_of = p
+        # np.round(a) is np.rint(a).
+        pos = np.rint(self.x / self._k_pos_res) * self._k_pos_res
         noisy = self._finger + self.rng.normal(0.0, p.force_noise_n, self.n)
-        force = np.round(noisy / p.force_resolution_n) * p.force_resolution_n
-        return pos, np.clip(force, -40.0, 40.0)
+        force = np.rint(noisy / self._k_force_res) * self._k_force_res
+        # np.clip(force, -40, 40), bit for bit.
+        return pos, np.minimum(_FORTY, np.maximum(_NEG_FORTY, force))
 
     def status(self) -> np.ndarray:
         """Status word per session."""
-        at_stop = (self.x <= 0.0) | (self.x >= TRAVEL_MM)
-        weights = 1 << (3 + np.arange(N_FINGERS))
-        bits = (at_stop.reshape(self.n_sessions, N_FINGERS) * weights).sum(axis=1)
+        at_stop = (self.x <= _ZERO) | (self.x >= _TRAVEL)
+        if not (_count(at_stop) or _count(self.safe) or _count(self.stopped)):
+            return np.zeros(self.n_sessions, dtype=np.int64)
+        bits = (at_stop.reshape(self.n_sessions, N_FINGERS) * self._stop_weights).sum(axis=1)
         bits = bits | np.where(self.safe, int(Status.SAFE), 0)
         return bits | np.where(self.stopped, int(Status.STOPPED), 0)
 

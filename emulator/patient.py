@@ -25,6 +25,7 @@ table of parameters, each a number (all fingers) or a list of five (thumb .. lit
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
@@ -36,6 +37,19 @@ N_FINGERS = len(FINGERS)
 ACTIVE_FADE_MM = 5.0
 """Outside its active range a finger's force fades to nothing over this distance, mm."""
 PRESETS = ("healthy", "mild", "moderate", "severe", "flaccid", "spastic")
+
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
+# Constants as 0-d arrays: numpy combines them with arrays faster than Python floats.
+_ZERO = np.array(0.0)
+_ONE = np.array(1.0)
+_FIFTH = np.array(0.2)
+_MILLI = np.array(1e-3)
+_INV_FADE = np.array(1.0 / ACTIVE_FADE_MM)
+_MAX_FATIGUE = np.array(0.95)
 
 
 class PatientFileError(ValueError):
@@ -228,6 +242,8 @@ class PatientModel:
         self.any_spastic = bool(np.any(self.spasticity > 0))
         self.any_tremor = bool(np.any(self.tremor_amp > 0))
         self.any_fatigue = bool(np.any(self.fatigue_rate > 0) or np.any(self.fatigue > 0))
+        self._delays_of: np.ndarray | None = None  # the delays _delays was made for
+        self._delays = self._delay_of = self.delay
 
     @property
     def strength_cap(self) -> np.ndarray:
@@ -243,24 +259,59 @@ class PatientModel:
         v_int: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Force on the slide (N) given the intention; returns (total, active, passive part)."""
-        cap = self.strength_cap
-        drive = self.effort * np.tanh(v_int * 0.2) + self.gain * (x_int - x)
+        return self.force_with(t, x, v, x_int, v_int, np.tanh(v_int * _FIFTH))
+
+    def force_with(
+        self,
+        t: float,
+        x: np.ndarray,
+        v: np.ndarray,
+        x_int: np.ndarray,
+        v_int: np.ndarray,
+        effort_shape: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``force`` given ``effort_shape = tanh(v_int / 5 mm/s)`` (which the caller may
+        have computed once per distinct intention)."""
+        cap = self.strength * (_ONE - self.fatigue)  # strength_cap
+        drive = self.effort * effort_shape + self.gain * (x_int - x)
         active = np.minimum(np.maximum(drive + self.damping * (v_int - v), -cap), cap)
         # Outside the active range the finger cannot act: its force fades out over 5 mm.
-        outside = np.maximum(np.maximum(self.rom_lo - x, x - self.rom_hi), 0.0)
-        active *= np.maximum(0.0, 1.0 - outside * (1.0 / ACTIVE_FADE_MM))
+        beyond = np.maximum(self.rom_lo - x, x - self.rom_hi)
+        if _count(beyond > _ZERO):  # inside everywhere: the factor below is exactly 1
+            outside = np.maximum(beyond, _ZERO)
+            active *= np.maximum(_ZERO, _ONE - outside * _INV_FADE)
         resist = -self.k_passive * (x - self.rest)
         if self.any_spastic:
-            resist -= self.spasticity * np.maximum(0.0, -v - self.spastic_threshold)
+            resist -= self.spasticity * np.maximum(_ZERO, -v - self.spastic_threshold)
         total = active + resist
         if self.any_tremor:
             total += self.tremor_amp * np.sin(self.tremor_omega * t + self.tremor_phase)
         return total, active, resist
 
+    def intention(
+        self, intention: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], t: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What each finger intends at time ``t`` (the exercise ``intention`` shows, seen
+        ``reaction_delay_s`` late): position, velocity and ``tanh(v_int / 5 mm/s)``.
+
+        Each is computed once per distinct delay (fingers often share one) and spread to
+        the fingers: the same values as ``intention(t - delay)`` finger by finger.
+        """
+        seen = self._delays_of
+        if seen is None or seen.shape != self.delay.shape or _count(seen != self.delay):
+            # (Re)group the fingers by delay (the delays may have been changed in place).
+            self._delays, at = np.unique(self.delay, return_inverse=True)
+            self._delay_of = at.reshape(-1)
+            self._delays_of = self.delay.copy()
+        x_u, v_u = intention(t - self._delays)
+        shape_u = np.tanh(v_u * _FIFTH)
+        at = self._delay_of
+        return x_u[at], v_u[at], shape_u[at]
+
     def tire(self, active: np.ndarray, v: np.ndarray, h: float) -> None:
         """Advance fatigue by ``h`` seconds of work at force ``active`` and speed ``v``."""
         if not self.any_fatigue:
             return
-        power_w = np.maximum(0.0, active * v) * 1e-3
+        power_w = np.maximum(_ZERO, active * v) * _MILLI
         rate = self.fatigue_rate * power_w - self.fatigue / self.recovery
-        self.fatigue = np.minimum(np.maximum(self.fatigue + h * rate, 0.0), 0.95)
+        self.fatigue = np.minimum(np.maximum(self.fatigue + h * rate, _ZERO), _MAX_FATIGUE)

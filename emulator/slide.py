@@ -31,6 +31,13 @@ import numpy as np
 KG_TO_N_S2_PER_MM = 1e-3
 TRAVEL_MM = 100.0
 
+try:  # the C function behind np.count_nonzero, without its Python dispatch layer
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - numpy < 2
+    _count = np.count_nonzero
+
+_ZERO = np.array(0.0)
+
 
 @dataclass(frozen=True)
 class SlideParams:
@@ -84,21 +91,101 @@ def servo_reference(
     Returns the new reference and its rate (mm/s).
     """
     reach = speed_mm_s * h
-    step = np.minimum(np.maximum(setpoint - reference, -reach), reach)
-    return reference + step, step * (1.0 / h)
+    return servo_step(reference, setpoint, reach, -reach, np.array(1.0 / h))
+
+
+def servo_step(
+    reference: np.ndarray,
+    setpoint: np.ndarray,
+    reach: np.ndarray,
+    neg_reach: np.ndarray,
+    inv_h: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``servo_reference`` with its per-command parts given: ``reach = speed * h``,
+    ``-reach`` and ``1 / h``."""
+    step = np.minimum(np.maximum(setpoint - reference, neg_reach), reach)
+    return reference + step, step * inv_h
 
 
 class SlideIntegrator:
     """Advances slides by one sub-step; constants are precomputed for the step ``h``."""
 
     def __init__(self, p: SlideParams, h: float) -> None:
-        self.p = p
-        self.h = h
+        self._p = p
+        self._h = h
         m = p.moving_mass_kg * KG_TO_N_S2_PER_MM
-        self.m_h = m / h
-        self.gain_on = p.servo_stiffness_n_per_mm * h + p.servo_damping_n_s_per_mm
-        self.denom_free = m / h + p.viscous_damping_n_s_per_mm
-        self.denom_on = self.denom_free + self.gain_on
+        self._m_h = m / h
+        self._gain_on = p.servo_stiffness_n_per_mm * h + p.servo_damping_n_s_per_mm
+        self._denom_free = m / h + p.viscous_damping_n_s_per_mm
+        self.denom_on = self._denom_free + self._gain_on
+        self._derive()
+
+    # -- settings (step uses constants derived from them) ---------------------------
+    @property
+    def p(self) -> SlideParams:
+        return self._p
+
+    @p.setter
+    def p(self, value: SlideParams) -> None:
+        self._p = value
+        self._derive()
+
+    @property
+    def h(self) -> float:
+        """Sub-step, s."""
+        return self._h
+
+    @h.setter
+    def h(self, value: float) -> None:
+        self._h = value
+        self._derive()
+
+    @property
+    def m_h(self) -> float:
+        return self._m_h
+
+    @m_h.setter
+    def m_h(self, value: float) -> None:
+        self._m_h = value
+        self._derive()
+
+    @property
+    def gain_on(self) -> float:
+        return self._gain_on
+
+    @gain_on.setter
+    def gain_on(self, value: float) -> None:
+        self._gain_on = value
+        self._derive()
+
+    @property
+    def denom_free(self) -> float:
+        return self._denom_free
+
+    @denom_free.setter
+    def denom_free(self, value: float) -> None:
+        self._denom_free = value
+        self._derive()
+
+    def _derive(self) -> None:
+        """The settings as 0-d arrays (numpy combines them faster than Python floats)."""
+        p = self._p
+        self._k_h = np.array(self._h)
+        self._k_inv_h = np.array(1.0 / self._h)
+        self._k_m_h = np.array(self._m_h)
+        self._k_stiffness = np.array(p.servo_stiffness_n_per_mm)
+        self._k_damping = np.array(p.servo_damping_n_s_per_mm)
+        self._k_gain_on = np.array(self._gain_on)
+        self._k_denom_free = np.array(self._denom_free)
+        # A powered slide's denominator and friction term (denom_free + gain_on).
+        denom_on = self._denom_free + self._gain_on
+        self._k_denom_on = np.array(denom_on)
+        self._k_coulomb_on = np.array(p.coulomb_friction_n / denom_on)
+        self._k_fmax = np.array(p.motor_force_max_n)
+        self._k_stick = np.array(p.stick_velocity_mm_s)
+        self._k_coulomb = np.array(p.coulomb_friction_n)
+        self._k_static = np.array(p.static_friction_n)
+        self._k_travel = np.array(TRAVEL_MM)
 
     def step(
         self,
@@ -113,39 +200,53 @@ class SlideIntegrator:
 
         Returns the new position, velocity and the motor force over the step.
         """
-        p, h = self.p, self.h
         # Backward Euler on the servo spring-damper and the guide's damping:
         # v' (m/h + ks h + ds + b) = m v / h + ks (r - x) + ds r_rate + F - friction
-        drive = powered * (
-            p.servo_stiffness_n_per_mm * (r - x) + p.servo_damping_n_s_per_mm * r_rate
-        )
-        momentum = self.m_h * v + finger_force
-        gain = powered * self.gain_on
-        denom = self.denom_free + gain
+        servo = self._k_stiffness * (r - x) + self._k_damping * r_rate
+        momentum = self._k_m_h * v + finger_force
+        all_on = _count(powered) == powered.size
+        if all_on:
+            # powered * a == a: the per-slide gain and denominator are the constants.
+            drive = servo
+            gain = self._k_gain_on
+            denom = self._k_denom_on
+        else:
+            drive = powered * servo
+            gain = powered * self._k_gain_on
+            denom = self._k_denom_free + gain
         # Where the servo would exceed the motor's maximum, apply the maximum instead.
         motor_est = drive - gain * ((momentum + drive) / denom)
-        fmax = p.motor_force_max_n
-        saturated = np.abs(motor_est) > fmax
-        if saturated.any():
-            applied = np.where(saturated, np.sign(motor_est) * fmax, drive)
-            gain = np.where(saturated, 0.0, gain)
-            denom = self.denom_free + gain
+        saturated = np.abs(motor_est) > self._k_fmax
+        if _count(saturated):
+            applied = np.where(saturated, np.sign(motor_est) * self._k_fmax, drive)
+            gain = np.where(saturated, _ZERO, gain)
+            denom = self._k_denom_free + gain
+            all_on = False
         else:
             applied = drive
         # Friction, with stiction: at rest, a net force below break-away holds the slide.
-        net = applied + finger_force
         v_nofric = (momentum + applied) / denom
-        at_rest = np.abs(v) < p.stick_velocity_mm_s
-        direction = np.sign(np.where(at_rest, net, v))
-        v_new = v_nofric - direction * (p.coulomb_friction_n / denom)
+        at_rest = np.abs(v) < self._k_stick
+        resting = _count(at_rest)
+        if resting:
+            net = applied + finger_force
+            direction = np.sign(np.where(at_rest, net, v))
+        else:
+            direction = np.sign(v)
+        friction = self._k_coulomb_on if all_on else self._k_coulomb / denom
+        v_new = v_nofric - direction * friction
         # Friction stops a slide within the step but never pushes it backwards.
-        hold = (v_new * v_nofric <= 0.0) | (at_rest & (np.abs(net) <= p.static_friction_n))
-        v_new = np.where(hold, 0.0, v_new)
-        x_new = x + h * v_new
+        hold = v_new * v_nofric <= _ZERO
+        if resting:
+            hold |= at_rest & (np.abs(net) <= self._k_static)
+        if _count(hold):
+            v_new = np.where(hold, _ZERO, v_new)
+        x_new = x + self._k_h * v_new
         # Hard end stops.
-        if (x_new < 0.0).any() or (x_new > TRAVEL_MM).any():
-            low, high = x_new < 0.0, x_new > TRAVEL_MM
-            x_new = np.minimum(np.maximum(x_new, 0.0), TRAVEL_MM)
+        low = x_new < _ZERO
+        high = x_new > self._k_travel
+        if _count(low) or _count(high):
+            x_new = np.minimum(np.maximum(x_new, _ZERO), self._k_travel)
             v_new = np.where((low & (v_new < 0)) | (high & (v_new > 0)), 0.0, v_new)
         motor = applied - gain * v_new
         return x_new, v_new, motor

@@ -1,0 +1,198 @@
+"""Benchmarks of the per-period hot path; prints a markdown table.
+
+Run from the repository root::
+
+    .venv/bin/python benchmarks/bench_core.py          # full run (about a minute)
+    .venv/bin/python benchmarks/bench_core.py --quick  # a few seconds
+
+Rows:
+
+* one controller step for one session of five fingers, as ``core.engine.Loop.period``
+  makes it: ``Controller.step`` + ``SafetyStage.apply`` + ``Controller.commanded``,
+  timed call by call in a closed loop against the emulator (a moderate patient, the
+  RLNN learning online), median and p99 over many calls after a warm-up; the same for
+  the PID controller; and the whole ``Loop.period`` (with metrics) for the RLNN;
+* ``--device sim`` throughput: one 100 Hz session (``build_session`` + ``Session.run``)
+  and its speed against real time;
+* a vectorised batch (``run_many``, presets cycled): finger-steps per second.
+
+Benchmarks are never run by the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from amadeo_tui.sessions import SessionRequest, build_session, run_many  # noqa: E402
+from core.controllers import ControllerConfig, ControllerKind  # noqa: E402
+from core.engine import Session  # noqa: E402
+from emulator.patient import PRESETS, preset  # noqa: E402
+
+
+def machine() -> list[str]:
+    """Lines describing where the benchmark ran."""
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            names = [ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return [
+        f"date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
+        f"machine: {cpu or platform.machine()}, {cores} cores (nproc), {platform.system()} "
+        f"{platform.release()}",
+        f"python {platform.python_version()}, numpy {np.__version__}",
+    ]
+
+
+def closed_loop_session(kind: ControllerKind, duration_s: float) -> Session:
+    """A moderate patient on the emulator, long enough for the timed calls."""
+    req = SessionRequest(patient="moderate", controller=kind, duration_s=duration_s, seed=1)
+    session, _ = build_session(req)
+    return session
+
+
+def time_controller_step(kind: ControllerKind, calls: int, warmup: int) -> np.ndarray:
+    """Time step + safety + commanded (what Loop.period does for control), per call, ns."""
+    session = closed_loop_session(kind, (calls + warmup + 10) * 0.01)
+    loop, device = session.loop, session.device
+    ctrl, safety = loop.controller, loop.safety
+    clock = time.perf_counter_ns
+    out = np.empty(calls)
+    state = device.start()
+    t0 = state.device_time_us
+    for k in range(warmup + calls):
+        t = (state.device_time_us - t0) * 1e-6
+        start = clock()
+        proposal, _ = ctrl.step(t, state.position, state.force)
+        safe = safety.apply(
+            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, state.position, state.force
+        )
+        ctrl.commanded(safe[2])
+        stop = clock()
+        if k >= warmup:
+            out[k - warmup] = stop - start
+        state = device.exchange(safety.command(state.seq, *safe))
+    return out
+
+
+def time_loop_period(kind: ControllerKind, calls: int, warmup: int) -> np.ndarray:
+    """Time the engine's whole Loop.period (controller, safety, metrics), per call, ns."""
+    session = closed_loop_session(kind, (calls + warmup + 10) * 0.01)
+    loop, device = session.loop, session.device
+    clock = time.perf_counter_ns
+    out = np.empty(calls)
+    state = device.start()
+    t0 = state.device_time_us
+    for k in range(warmup + calls):
+        t = (state.device_time_us - t0) * 1e-6
+        start = clock()
+        safe, _ = loop.period(t, state.position, state.force)
+        stop = clock()
+        if k >= warmup:
+            out[k - warmup] = stop - start
+        state = device.exchange(loop.safety.command(state.seq, *safe))
+    return out
+
+
+def time_emulator(calls: int, warmup: int) -> np.ndarray:
+    """Time one SimulatedDevice.exchange (Emulator.receive + advance + STATE), ns."""
+    session = closed_loop_session(ControllerKind.RLNN, (calls + warmup + 10) * 0.01)
+    loop, device = session.loop, session.device
+    clock = time.perf_counter_ns
+    out = np.empty(calls)
+    state = device.start()
+    t0 = state.device_time_us
+    for k in range(warmup + calls):
+        t = (state.device_time_us - t0) * 1e-6
+        safe, _ = loop.period(t, state.position, state.force)
+        command = loop.safety.command(state.seq, *safe)
+        start = clock()
+        state = device.exchange(command)
+        stop = clock()
+        if k >= warmup:
+            out[k - warmup] = stop - start
+    return out
+
+
+def sim_session_wall(kind: ControllerKind, duration_s: float) -> float:
+    req = SessionRequest(patient="moderate", controller=kind, duration_s=duration_s, seed=1)
+    start = time.perf_counter()
+    session, _ = build_session(req)
+    session.run()
+    return time.perf_counter() - start
+
+
+def batch_wall(sessions: int, duration_s: float, kind: ControllerKind) -> float:
+    patients = [preset(PRESETS[i % len(PRESETS)]) for i in range(sessions)]
+    start = time.perf_counter()
+    run_many(patients, ControllerConfig(kind=kind), duration_s, seed=1)
+    return time.perf_counter() - start
+
+
+def us_row(name: str, ns: np.ndarray) -> str:
+    us = ns * 1e-3
+    return (
+        f"| {name} | {np.median(us):.1f} µs median, {np.percentile(us, 99):.1f} µs p99 "
+        f"| {len(us)} calls |"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a smaller, faster run")
+    args = parser.parse_args()
+    quick = args.quick
+    calls, warmup = (1000, 200) if quick else (6000, 500)
+    sim_s = 10.0 if quick else 60.0
+    batch_n, batch_s = (100, 2.0) if quick else (100, 10.0)
+
+    for line in machine():
+        print(f"- {line}")
+    print(f"- mode: {'quick' if quick else 'full'}")
+    print()
+    print("| benchmark | result | size |")
+    print("|---|---|---|")
+    rows = [
+        (
+            "controller step rlnn (step+safety, 5 fingers)",
+            time_controller_step,
+            ControllerKind.RLNN,
+        ),
+        ("controller step pid (step+safety, 5 fingers)", time_controller_step, ControllerKind.PID),
+        ("Loop.period rlnn (incl. metrics, 5 fingers)", time_loop_period, ControllerKind.RLNN),
+    ]
+    for name, fn, kind in rows:
+        print(us_row(name, fn(kind, calls, warmup)), flush=True)
+    print(us_row("emulator exchange (sim device, 2 substeps)", time_emulator(calls, warmup)))
+    for kind in (ControllerKind.RLNN, ControllerKind.PID):
+        wall = sim_session_wall(kind, sim_s)
+        print(
+            f"| sim session {kind.value}, 100 Hz, {sim_s:g} s | {wall:.2f} s wall, "
+            f"{sim_s / wall:.0f}x real time | {round(sim_s / 0.01)} periods |",
+            flush=True,
+        )
+    for kind in (ControllerKind.RLNN, ControllerKind.PID):
+        wall = batch_wall(batch_n, batch_s, kind)
+        steps = round(batch_s / 0.01) * batch_n * 5
+        print(
+            f"| batch {kind.value}, {batch_n} sessions x {batch_s:g} s | "
+            f"{steps / wall:.3g} finger-steps/s ({wall:.2f} s wall) | {steps} finger-steps |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
