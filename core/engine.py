@@ -180,10 +180,11 @@ class Session:
 
     def steps(self) -> Iterator[StepRecord]:
         state = self.device.start()
-        t0 = state.device_time_us
         try:
-            for _ in range(self.n_steps):
-                t = (state.device_time_us - t0) * 1e-6
+            for k in range(self.n_steps):
+                # The device is the clock, one STATE per period: time is k periods (the
+                # same arithmetic as run_batch, so a batch of one is this session).
+                t = k * self.period_s
                 safe, internals = self.loop.period(t, state.position, state.force)
                 command = self.safety.command(state.seq, *safe, reset=self._reset_next)
                 self._reset_next = False

@@ -48,6 +48,7 @@ def patients(draw: st.DrawFn) -> PatientParams:
     )
 
 
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")  # injected NaN/inf
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     patient=patients(),
