@@ -25,6 +25,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from core.fastnp import count_nonzero as _count
+
 
 class AANCase(IntEnum):
     TRACK = 0
@@ -78,11 +80,6 @@ class _Constants:
         self.unit_stiffness = cfg.tracking_stiffness_n_per_mm == 1.0
         self.unit_ramp = cfg.ramp_mm == 1.0
 
-
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 _ZERO = np.array(0.0)
 _ONE = np.array(1.0)

@@ -17,7 +17,6 @@ makes it a command.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -31,15 +30,12 @@ from core.aan import (
     motion_direction,
 )
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
+from core.fastnp import all_finite as _finite
+from core.fastnp import count_nonzero as _count
 from core.pid import PID, PIDConfig
 from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from core.rlnn import N_INPUTS, RLNN, RLNNConfig
 from core.safety import SafetyConfig
-
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars
 # (and gives the same results).
@@ -252,7 +248,7 @@ class Controller:
         active, passive = self.active_exercise, self.passive_exercise
         if not (getattr(active, "elementwise", False) and getattr(passive, "elementwise", False)):
             return None
-        return (active, active._version, passive, passive._version)
+        return (active, passive)
 
     def _exercise(self, t_lead: float, t: float, active: bool, passive: bool) -> None:
         """The exercises at ``t_lead`` and ``t`` (index 0 and 1), kept for ``reference``."""
@@ -489,9 +485,3 @@ class Controller:
             nan_recovered=bad,
         )
         return proposal, internals
-
-
-def _finite(a: np.ndarray) -> bool:
-    """True if every value of the 1-D float array ``a`` is finite (False may also mean
-    values so large their squares overflow: callers then take the exact path)."""
-    return math.isfinite(a.dot(a))

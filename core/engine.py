@@ -16,14 +16,10 @@ import numpy as np
 
 from core.controllers import Controller, ControllerConfig, Internals
 from core.device import Device
+from core.fastnp import count_nonzero as _count
 from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import N_FINGERS, Command, State
 from core.safety import SafetyStage
-
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 
 @dataclass(frozen=True)

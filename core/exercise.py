@@ -15,15 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.fastnp import count_nonzero as _count
+
 _ZERO = np.array(0.0)
 _ONE = np.array(1.0)
 _TWO = np.array(2.0)
 _HALF = np.array(0.5)
-
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 
 @dataclass(frozen=True)
@@ -54,49 +51,14 @@ class GraspRelease:
 
     def __init__(self, cfg: ExerciseConfig) -> None:
         self.cfg = cfg
-        self._lo = cfg.rom_min_mm
-        self._span = cfg.rom_max_mm - cfg.rom_min_mm
-        self._omega = 2.0 * np.pi / cfg.cycle_s
-        self._derive()
-
-    @property
-    def lo(self) -> float:
-        """Extension end of the cycles, mm."""
-        return self._lo
-
-    @lo.setter
-    def lo(self, value: float) -> None:
-        self._lo = value
-        self._derive()
-
-    @property
-    def span(self) -> float:
-        """Range of the cycles, mm."""
-        return self._span
-
-    @span.setter
-    def span(self, value: float) -> None:
-        self._span = value
-        self._derive()
-
-    @property
-    def omega(self) -> float:
-        """Angular frequency of the cycles, rad/s."""
-        return self._omega
-
-    @omega.setter
-    def omega(self, value: float) -> None:
-        self._omega = value
-        self._derive()
-
-    def _derive(self) -> None:
-        # Constants as 0-d arrays (numpy combines them faster than Python floats); the
-        # version tells users who keep values that they changed.
-        self._version = getattr(self, "_version", 0) + 1
-        self._k_lo = np.array(self._lo)
-        self._k_half_span = np.array(0.5 * self._span)
-        self._k_peak_speed = np.array(0.5 * self._span * self._omega)
-        self._k_omega = np.array(self._omega)
+        self.lo = cfg.rom_min_mm
+        self.span = cfg.rom_max_mm - cfg.rom_min_mm
+        self.omega = 2.0 * np.pi / cfg.cycle_s
+        # Constants as 0-d arrays (numpy combines them faster than Python floats).
+        self._k_lo = np.array(self.lo)
+        self._k_half_span = np.array(0.5 * self.span)
+        self._k_peak_speed = np.array(0.5 * self.span * self.omega)
+        self._k_omega = np.array(self.omega)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         t = np.maximum(np.asarray(t, dtype=float), _ZERO)
@@ -114,49 +76,14 @@ class ContinuousPassiveMotion:
 
     def __init__(self, cfg: ExerciseConfig) -> None:
         self.cfg = cfg
-        self._lo = cfg.rom_min_mm
-        self._span = cfg.rom_max_mm - cfg.rom_min_mm
+        self.lo = cfg.rom_min_mm
+        self.span = cfg.rom_max_mm - cfg.rom_min_mm
         self.speed = cfg.cpm_speed_mm_s
-        self._period = 2.0 * self._span / self.speed
-        self._derive()
-
-    @property
-    def lo(self) -> float:
-        """Extension end of the sweeps, mm."""
-        return self._lo
-
-    @lo.setter
-    def lo(self, value: float) -> None:
-        self._lo = value
-        self._derive()
-
-    @property
-    def span(self) -> float:
-        """Range of the sweeps, mm."""
-        return self._span
-
-    @span.setter
-    def span(self, value: float) -> None:
-        self._span = value
-        self._derive()
-
-    @property
-    def period(self) -> float:
-        """Duration of one sweep there and back, s."""
-        return self._period
-
-    @period.setter
-    def period(self, value: float) -> None:
-        self._period = value
-        self._derive()
-
-    def _derive(self) -> None:
-        # Constants as 0-d arrays (numpy combines them faster than Python floats); the
-        # version tells users who keep values that they changed.
-        self._version = getattr(self, "_version", 0) + 1
-        self._k_period = np.array(self._period)
-        self._k_lo = np.array(self._lo)
-        self._k_span = np.array(self._span)
+        self.period = 2.0 * self.span / self.speed
+        # Constants as 0-d arrays (numpy combines them faster than Python floats).
+        self._k_period = np.array(self.period)
+        self._k_lo = np.array(self.lo)
+        self._k_span = np.array(self.span)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         t = np.maximum(np.asarray(t, dtype=float), _ZERO)

@@ -14,21 +14,15 @@ one on the emulator.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from core.fastnp import all_finite as _finite
 from core.protocol import FINGERS, N_FINGERS
 
 _ZERO = np.array(0.0)
 _MILLI = np.array(1e-3)
-
-
-def _finite(a: np.ndarray) -> bool:
-    """True if every value of the 1-D float array ``a`` is finite (False may also mean
-    values so large their squares overflow: callers then take the exact path)."""
-    return math.isfinite(a.dot(a))
 
 
 @dataclass(frozen=True)

@@ -19,15 +19,12 @@ stage let through (``limit``).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
+from core.fastnp import all_finite as _finite
+from core.fastnp import count_nonzero as _count
 
 
 @dataclass(frozen=True)
@@ -161,9 +158,3 @@ class PID:
         self.prev_measured[m] = np.nan
         self.offset[m] = 0.0
         self.rate[m] = 0.0
-
-
-def _finite(a: np.ndarray) -> bool:
-    """True if every value of the 1-D float array ``a`` is finite (False may also mean
-    values so large their squares overflow: callers then take the exact path)."""
-    return math.isfinite(a.dot(a))

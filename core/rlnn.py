@@ -33,16 +33,14 @@ networks produce a NaN or infinity is restored from them.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-try:  # einsum without its Python dispatch layer (same kernels, same results)
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # pragma: no cover - numpy < 2
-    from numpy.core.multiarray import c_einsum as _einsum
+from core.fastnp import all_finite as _finite
+from core.fastnp import count_nonzero as _count
+from core.fastnp import einsum as _einsum
 
 N_INPUTS = 7
 """Actor inputs: position, velocity, force, force change, tracking error, target
@@ -50,10 +48,6 @@ velocity, last setpoint offset (each normalised to about -1..1)."""
 
 WEIGHT_FORMAT = 1
 
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 _HALF = np.array(0.5)
 _ONE = np.array(1.0)
@@ -591,9 +585,3 @@ class RLNN:
         ):
             return True
         return bool(self.finite_fingers().all())
-
-
-def _finite(a: np.ndarray) -> bool:
-    """True if every value of the 1-D float array ``a`` is finite (False may also mean
-    values so large their squares overflow: callers then take the exact path)."""
-    return math.isfinite(a.dot(a))

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.fastnp import count_nonzero as _count
 from core.protocol import (
     DEFAULT_PERIOD_S,
     N_FINGERS,
@@ -28,11 +29,6 @@ from core.protocol import (
 )
 from emulator.patient import PatientModel, PatientParams
 from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams, servo_step
-
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
 _ZERO = np.array(0.0)

@@ -32,16 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
+from core.fastnp import count_nonzero as _count
+
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 N_FINGERS = len(FINGERS)
 ACTIVE_FADE_MM = 5.0
 """Outside its active range a finger's force fades to nothing over this distance, mm."""
 PRESETS = ("healthy", "mild", "moderate", "severe", "flaccid", "spastic")
 
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python floats.
 _ZERO = np.array(0.0)

@@ -28,13 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.fastnp import count_nonzero as _count
+
 KG_TO_N_S2_PER_MM = 1e-3
 TRAVEL_MM = 100.0
 
-try:  # the C function behind np.count_nonzero, without its Python dispatch layer
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - numpy < 2
-    _count = np.count_nonzero
 
 _ZERO = np.array(0.0)
 
