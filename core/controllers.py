@@ -132,10 +132,10 @@ class Controller:
         period_s: float,
         rng: np.random.Generator,
     ) -> None:
-        self._cfg = cfg
+        self.cfg = cfg
         self.n_sessions = n_sessions
         self.n = n = n_sessions * N_FINGERS
-        self._period_s = period_s
+        self.period_s = period_s
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
         self.mode = np.full(n_sessions, int(cfg.mode), dtype=np.int64)
@@ -152,7 +152,7 @@ class Controller:
         self.last_offset = np.zeros(n)
         self.position_now = np.full(n, 50.0)
         self.events: list[tuple[float, int, str]] = []
-        self._lead_s = cfg.lead_periods * period_s
+        self.lead_s = cfg.lead_periods * period_s
         # The exercise at the two instants of the last period (t + lead, t).
         self._ref_t: tuple[float, float, tuple[object, ...]] | None = None
         self._ref_active: tuple[np.ndarray, np.ndarray] | None = None
@@ -168,45 +168,17 @@ class Controller:
             assert self.rlnn.input_buffer.shape[1] == N_INPUTS
         self._derive()
 
-    # -- settings (the per-period work uses constants derived from them) -----------
-    @property
-    def cfg(self) -> ControllerConfig:
-        return self._cfg
-
-    @cfg.setter
-    def cfg(self, value: ControllerConfig) -> None:
-        self._cfg = value
-        self._derive()
-
-    @property
-    def period_s(self) -> float:
-        return self._period_s
-
-    @period_s.setter
-    def period_s(self, value: float) -> None:
-        self._period_s = value
-        self._derive()
-
-    @property
-    def lead_s(self) -> float:
-        """How far ahead setpoints aim, s (``lead_periods`` periods at construction)."""
-        return self._lead_s
-
-    @lead_s.setter
-    def lead_s(self, value: float) -> None:
-        self._lead_s = value
-        self._derive()
-
     def _derive(self) -> None:
         """The settings' constants, as 0-d arrays: numpy combines those with arrays
-        faster than Python floats, with the same results."""
-        cfg, period_s = self._cfg, self._period_s
+        faster than Python floats, with the same results (computed once: the
+        settings do not change after construction)."""
+        cfg, period_s = self.cfg, self.period_s
         a = cfg.velocity_filter
         self._k_filter = np.array(a)
         self._k_one_minus_filter = np.array(1.0 - a)
         self._k_dt = np.array(period_s)
         self._k_inv_dt = np.array(1.0 / period_s)
-        self._k_lead = np.array(self._lead_s)
+        self._k_lead = np.array(self.lead_s)
         self._k_mass = np.array(cfg.slide_mass_kg * 1e-3)
         self._k_friction = np.array(cfg.aan.friction_compensation_n)
         self._k_damping = np.array(cfg.aan.slide_damping_n_s_per_mm)
@@ -352,9 +324,9 @@ class Controller:
         v = self.velocity
         count, mask = self._passive()
         if self._exercise_key() is None:
-            x_ref, v_ref = self.reference(t + self._lead_s)
+            x_ref, v_ref = self.reference(t + self.lead_s)
         else:
-            self._exercise(t + self._lead_s, t, count < self.n_sessions, count > 0)
+            self._exercise(t + self.lead_s, t, count < self.n_sessions, count > 0)
             x_ref, v_ref = self._targets(0, count, mask)
         error = x_ref - x
         df = f - self.prev_force

@@ -40,23 +40,14 @@ class Metrics:
     def __init__(self, n_sessions: int, period_s: float) -> None:
         n = n_sessions * N_FINGERS
         self.n_sessions = n_sessions
-        self._period_s = period_s
-        self._k_dt = np.array(period_s)
+        self.period_s = period_s
+        self._k_dt = np.array(period_s)  # numpy combines 0-d arrays faster than floats
         self.steps = 0
         self.sq_error = np.zeros(n)
         self.assist_abs = np.zeros(n)
         self.robot_work = np.zeros(n)
         self.patient_work = np.zeros(n)
         self.peak_force = np.zeros(n)
-
-    @property
-    def period_s(self) -> float:
-        return self._period_s
-
-    @period_s.setter
-    def period_s(self, value: float) -> None:
-        self._period_s = value
-        self._k_dt = np.array(value)  # numpy combines 0-d arrays faster than floats
 
     def update(
         self,

@@ -53,12 +53,12 @@ class PID:
     """``n`` independent admittance PID loops; ``offset`` is their output, mm."""
 
     def __init__(self, cfg: PIDConfig, n: int, period_s: float) -> None:
-        self._cfg = cfg
+        self.cfg = cfg
         scale = period_s / cfg.nominal_period_s
         # The offset's rate per N must stay the same in mm/s: per-sample gains scale.
-        self._kp = cfg.kp_um_per_n * 1e-3 * scale
-        self._ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
-        self._kd = cfg.kd_um_per_n_per_sample * 1e-3
+        self.kp = cfg.kp_um_per_n * 1e-3 * scale
+        self.ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
+        self.kd = cfg.kd_um_per_n_per_sample * 1e-3
         self.integral = np.zeros(n)
         self.derivative = np.zeros(n)
         self.prev_measured = np.full(n, np.nan)
@@ -66,52 +66,12 @@ class PID:
         self.rate = np.zeros(n)
         self._derive()
 
-    # -- settings (update uses constants derived from them) --------------------------
-    @property
-    def cfg(self) -> PIDConfig:
-        return self._cfg
-
-    @cfg.setter
-    def cfg(self, value: PIDConfig) -> None:
-        self._cfg = value
-        self._derive()
-
-    @property
-    def kp(self) -> float:
-        """Proportional gain at this period, mm per sample per N."""
-        return self._kp
-
-    @kp.setter
-    def kp(self, value: float) -> None:
-        self._kp = value
-        self._derive()
-
-    @property
-    def ki(self) -> float:
-        """Integral gain at this period, mm per sample per N-sample."""
-        return self._ki
-
-    @ki.setter
-    def ki(self, value: float) -> None:
-        self._ki = value
-        self._derive()
-
-    @property
-    def kd(self) -> float:
-        """Derivative gain, mm per sample per (N per sample)."""
-        return self._kd
-
-    @kd.setter
-    def kd(self, value: float) -> None:
-        self._kd = value
-        self._derive()
-
     def _derive(self) -> None:
         """The settings as 0-d arrays (numpy combines them faster than Python floats)."""
-        cfg = self._cfg
-        self._k_p = np.array(self._kp)
-        self._k_i = np.array(self._ki)
-        self._k_d = np.array(self._kd)
+        cfg = self.cfg
+        self._k_p = np.array(self.kp)
+        self._k_i = np.array(self.ki)
+        self._k_d = np.array(self.kd)
         a = cfg.derivative_filter
         self._k_filter = np.array(a)
         self._k_one_minus_filter = np.array(1.0 - a)

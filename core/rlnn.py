@@ -151,7 +151,7 @@ class RLNN:
     """
 
     def __init__(self, cfg: RLNNConfig, n: int, period_s: float, rng: np.random.Generator) -> None:
-        self._cfg = cfg
+        self.cfg = cfg
         self.n = n
         h, i = cfg.hidden_units, N_INPUTS
         r = cfg.init_range
@@ -189,36 +189,16 @@ class RLNN:
         self.wc1[...] = rng.uniform(-r, r, (n, h, i + 2))
         self.wc2[...] = rng.uniform(-r, r, (n, h + 1))
         self._alloc_state()
-        self._error_alpha = min(1.0, period_s / cfg.error_window_s)
+        self.error_alpha = min(1.0, period_s / cfg.error_window_s)
         self._derive()
         self.steps = 0
         self.snapshot()
         self.initial = self.weights()
 
-    # -- settings (the per-period work uses constants derived from them) -----------
-    @property
-    def cfg(self) -> RLNNConfig:
-        return self._cfg
-
-    @cfg.setter
-    def cfg(self, value: RLNNConfig) -> None:
-        self._cfg = value
-        self._derive()
-
-    @property
-    def error_alpha(self) -> float:
-        """Smoothing factor of the online error per period (period / error window)."""
-        return self._error_alpha
-
-    @error_alpha.setter
-    def error_alpha(self, value: float) -> None:
-        self._error_alpha = value
-        self._derive()
-
     def _derive(self) -> None:
         """The constants of the update, as 0-d arrays (numpy combines them faster than
         Python floats, with the same results)."""
-        cfg = self._cfg
+        cfg = self.cfg
         g = cfg.prediction_discount
         self._k_one_minus_g = np.array(1.0 - g)
         self._k_g = np.array(g)
@@ -231,7 +211,7 @@ class RLNN:
         hi = cfg.distrust_factor * cfg.preset_error
         self._k_distrust = np.array(hi)
         self._k_trust_span = np.array(hi - cfg.preset_error)
-        a = self._error_alpha
+        a = self.error_alpha
         self._k_alpha = np.array(a)
         self._k_one_minus_alpha = np.array(1 - a)
 

@@ -109,74 +109,27 @@ class SlideIntegrator:
     """Advances slides by one sub-step; constants are precomputed for the step ``h``."""
 
     def __init__(self, p: SlideParams, h: float) -> None:
-        self._p = p
-        self._h = h
+        self.p = p
+        self.h = h
         m = p.moving_mass_kg * KG_TO_N_S2_PER_MM
-        self._m_h = m / h
-        self._gain_on = p.servo_stiffness_n_per_mm * h + p.servo_damping_n_s_per_mm
-        self._denom_free = m / h + p.viscous_damping_n_s_per_mm
-        self.denom_on = self._denom_free + self._gain_on
-        self._derive()
-
-    # -- settings (step uses constants derived from them) ---------------------------
-    @property
-    def p(self) -> SlideParams:
-        return self._p
-
-    @p.setter
-    def p(self, value: SlideParams) -> None:
-        self._p = value
-        self._derive()
-
-    @property
-    def h(self) -> float:
-        """Sub-step, s."""
-        return self._h
-
-    @h.setter
-    def h(self, value: float) -> None:
-        self._h = value
-        self._derive()
-
-    @property
-    def m_h(self) -> float:
-        return self._m_h
-
-    @m_h.setter
-    def m_h(self, value: float) -> None:
-        self._m_h = value
-        self._derive()
-
-    @property
-    def gain_on(self) -> float:
-        return self._gain_on
-
-    @gain_on.setter
-    def gain_on(self, value: float) -> None:
-        self._gain_on = value
-        self._derive()
-
-    @property
-    def denom_free(self) -> float:
-        return self._denom_free
-
-    @denom_free.setter
-    def denom_free(self, value: float) -> None:
-        self._denom_free = value
+        self.m_h = m / h
+        self.gain_on = p.servo_stiffness_n_per_mm * h + p.servo_damping_n_s_per_mm
+        self.denom_free = m / h + p.viscous_damping_n_s_per_mm
+        self.denom_on = self.denom_free + self.gain_on
         self._derive()
 
     def _derive(self) -> None:
         """The settings as 0-d arrays (numpy combines them faster than Python floats)."""
-        p = self._p
-        self._k_h = np.array(self._h)
-        self._k_inv_h = np.array(1.0 / self._h)
-        self._k_m_h = np.array(self._m_h)
+        p = self.p
+        self._k_h = np.array(self.h)
+        self._k_inv_h = np.array(1.0 / self.h)
+        self._k_m_h = np.array(self.m_h)
         self._k_stiffness = np.array(p.servo_stiffness_n_per_mm)
         self._k_damping = np.array(p.servo_damping_n_s_per_mm)
-        self._k_gain_on = np.array(self._gain_on)
-        self._k_denom_free = np.array(self._denom_free)
+        self._k_gain_on = np.array(self.gain_on)
+        self._k_denom_free = np.array(self.denom_free)
         # A powered slide's denominator and friction term (denom_free + gain_on).
-        denom_on = self._denom_free + self._gain_on
+        denom_on = self.denom_free + self.gain_on
         self._k_denom_on = np.array(denom_on)
         self._k_coulomb_on = np.array(p.coulomb_friction_n / denom_on)
         self._k_fmax = np.array(p.motor_force_max_n)
