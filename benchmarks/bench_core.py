@@ -64,8 +64,13 @@ def closed_loop_session(kind: ControllerKind, duration_s: float) -> Session:
     return session
 
 
-def time_controller_step(kind: ControllerKind, calls: int, warmup: int) -> np.ndarray:
-    """Time step + safety + commanded (what Loop.period does for control), per call, ns."""
+def time_closed_loop(part: str, kind: ControllerKind, calls: int, warmup: int) -> np.ndarray:
+    """Run a closed-loop sim session and time one part of each period, ns:
+
+    * ``controller``: step + safety + commanded (what Loop.period does for control);
+    * ``period``: the engine's whole Loop.period (controller, safety, metrics);
+    * ``device``: one SimulatedDevice.exchange (Emulator.receive + advance + STATE).
+    """
     session = closed_loop_session(kind, (calls + warmup + 10) * 0.01)
     loop, device = session.loop, session.device
     ctrl, safety = loop.controller, loop.safety
@@ -76,52 +81,26 @@ def time_controller_step(kind: ControllerKind, calls: int, warmup: int) -> np.nd
     for k in range(warmup + calls):
         t = (state.device_time_us - t0) * 1e-6
         start = clock()
-        proposal, _ = ctrl.step(t, state.position, state.force)
-        safe = safety.apply(
-            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, state.position, state.force
-        )
-        ctrl.commanded(safe[2])
+        if part == "controller":
+            proposal, _ = ctrl.step(t, state.position, state.force)
+            safe = safety.apply(
+                proposal.mode,
+                proposal.setpoint_mm,
+                proposal.speed_cm_s,
+                state.position,
+                state.force,
+            )
+            ctrl.commanded(safe[2])
+        else:
+            safe, _ = loop.period(t, state.position, state.force)
         stop = clock()
-        if k >= warmup:
-            out[k - warmup] = stop - start
-        state = device.exchange(safety.command(state.seq, *safe))
-    return out
-
-
-def time_loop_period(kind: ControllerKind, calls: int, warmup: int) -> np.ndarray:
-    """Time the engine's whole Loop.period (controller, safety, metrics), per call, ns."""
-    session = closed_loop_session(kind, (calls + warmup + 10) * 0.01)
-    loop, device = session.loop, session.device
-    clock = time.perf_counter_ns
-    out = np.empty(calls)
-    state = device.start()
-    t0 = state.device_time_us
-    for k in range(warmup + calls):
-        t = (state.device_time_us - t0) * 1e-6
-        start = clock()
-        safe, _ = loop.period(t, state.position, state.force)
-        stop = clock()
-        if k >= warmup:
-            out[k - warmup] = stop - start
-        state = device.exchange(loop.safety.command(state.seq, *safe))
-    return out
-
-
-def time_emulator(calls: int, warmup: int) -> np.ndarray:
-    """Time one SimulatedDevice.exchange (Emulator.receive + advance + STATE), ns."""
-    session = closed_loop_session(ControllerKind.RLNN, (calls + warmup + 10) * 0.01)
-    loop, device = session.loop, session.device
-    clock = time.perf_counter_ns
-    out = np.empty(calls)
-    state = device.start()
-    t0 = state.device_time_us
-    for k in range(warmup + calls):
-        t = (state.device_time_us - t0) * 1e-6
-        safe, _ = loop.period(t, state.position, state.force)
-        command = loop.safety.command(state.seq, *safe)
-        start = clock()
-        state = device.exchange(command)
-        stop = clock()
+        command = safety.command(state.seq, *safe)
+        if part == "device":
+            start = clock()
+            state = device.exchange(command)
+            stop = clock()
+        else:
+            state = device.exchange(command)
         if k >= warmup:
             out[k - warmup] = stop - start
     return out
@@ -166,17 +145,13 @@ def main() -> None:
     print("| benchmark | result | size |")
     print("|---|---|---|")
     rows = [
-        (
-            "controller step rlnn (step+safety, 5 fingers)",
-            time_controller_step,
-            ControllerKind.RLNN,
-        ),
-        ("controller step pid (step+safety, 5 fingers)", time_controller_step, ControllerKind.PID),
-        ("Loop.period rlnn (incl. metrics, 5 fingers)", time_loop_period, ControllerKind.RLNN),
+        ("controller step rlnn (step+safety, 5 fingers)", "controller", ControllerKind.RLNN),
+        ("controller step pid (step+safety, 5 fingers)", "controller", ControllerKind.PID),
+        ("Loop.period rlnn (incl. metrics, 5 fingers)", "period", ControllerKind.RLNN),
+        ("emulator exchange (sim device, 2 substeps)", "device", ControllerKind.RLNN),
     ]
-    for name, fn, kind in rows:
-        print(us_row(name, fn(kind, calls, warmup)), flush=True)
-    print(us_row("emulator exchange (sim device, 2 substeps)", time_emulator(calls, warmup)))
+    for name, part, kind in rows:
+        print(us_row(name, time_closed_loop(part, kind, calls, warmup)), flush=True)
     for kind in (ControllerKind.RLNN, ControllerKind.PID):
         wall = sim_session_wall(kind, sim_s)
         print(
