@@ -7,7 +7,7 @@ import json
 import sys
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 import typer
@@ -20,8 +20,11 @@ from amadeo_tui.termplot import line_plot
 from core.controllers import ControllerConfig, ControllerKind
 from core.engine import SessionInfo, Summary
 from core.protocol import N_FINGERS, Mode
-from core.rlnn import RLNNConfig, WeightsFileError
+from core.rlnn import RLNN, RLNNConfig, WeightsFileError
 from emulator.patient import PatientFileError, load
+
+if TYPE_CHECKING:
+    from amadeo_tui.experiments import EpochLog
 
 app = typer.Typer(
     help="Assist-as-needed session console for the Amadeo finger robot.",
@@ -168,7 +171,7 @@ def run(
         out.print(f"events: {len(summary.events)} (first: {summary.events[0]})")
 
 
-def save_npz(rlnn, path: Path, patient: str) -> None:  # noqa: ANN001
+def save_npz(rlnn: RLNN, path: Path, patient: str) -> None:
     try:
         rlnn.save(path, meta={"patient": patient})
     except OSError as exc:
@@ -251,8 +254,6 @@ def step_response_cmd(
 
     config = ControllerConfig()
     if weights is not None:
-        from core.rlnn import RLNN
-
         holder = RLNN(config.rlnn, N_FINGERS, 0.01, np.random.default_rng(0))
         holder.load(weights)
         trained = holder.weights()
@@ -335,7 +336,7 @@ def train_cmd(
     with progress_bar("training") as bar:
         task = bar.add_task("train", total=max_epochs)
 
-        def on_epoch(log) -> None:  # noqa: ANN001
+        def on_epoch(log: EpochLog) -> None:
             logs.append(log)
             bar.update(task, completed=log.epoch, description=f"error {log.error:.2e}")
             if not err.is_terminal and (log.epoch % 50 == 0 or log.epoch == 1):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -97,7 +98,7 @@ def run_many(
     config: ControllerConfig,
     duration_s: float,
     seed: int,
-    progress=None,  # noqa: ANN001
+    progress: Callable[[int, int], None] | None = None,
 ) -> BatchResult:
     """Many sim sessions at once, vectorised over sessions and fingers."""
     device = build_batch(patients, config, seed)
