@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import sys
+import time
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -15,10 +17,18 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from amadeo_tui.sessions import SessionRequest, SetupError, build_session, run_many
+from amadeo_tui.sessions import (
+    DEVICE_HELP,
+    SessionRequest,
+    SetupError,
+    build_session,
+    emulator_for,
+    run_many,
+)
 from amadeo_tui.termplot import line_plot
 from core.controllers import ControllerConfig, ControllerKind
 from core.engine import SessionInfo, Summary
+from core.link import LinkError
 from core.protocol import N_FINGERS, Mode
 from core.rlnn import RLNN, RLNNConfig, WeightsFileError
 from emulator.patient import PatientFileError, load
@@ -103,7 +113,7 @@ def summary_table(summary: Summary) -> Table:
 
 @app.command()
 def run(
-    device: Annotated[str, typer.Option(help="Device URL: sim (in-process emulator).")] = "sim",
+    device: Annotated[str, typer.Option(help=f"Device URL: {DEVICE_HELP}.")] = "sim",
     patient: Annotated[
         str,
         typer.Option(
@@ -161,7 +171,14 @@ def run(
         save_npz(session.controller.rlnn, save_weights, summary.patient)
     if as_json:
         print(json.dumps(summary.to_json()))
-        return
+    else:
+        print_summary(summary)
+    if summary.ended is not None:
+        err.print(f"error: session ended early: {summary.ended}", highlight=False, markup=False)
+        raise typer.Exit(1)
+
+
+def print_summary(summary: Summary) -> None:
     out.print(summary_table(summary))
     conv = summary.converged_s
     if conv:
@@ -169,6 +186,20 @@ def run(
         out.print(f"online error first stayed below its preset: {text}")
     if summary.events:
         out.print(f"events: {len(summary.events)} (first: {summary.events[0]})")
+    if summary.link is not None:
+        out.print(link_line(summary.link), highlight=False)
+
+
+def link_line(link: dict[str, object]) -> str:
+    rtt, react = link["round_trip_ms"], link["reaction_ms"]
+    assert isinstance(rtt, dict) and isinstance(react, dict)
+    rejects = sum(link["rejects"].values())  # type: ignore[attr-defined]
+    return (
+        f"link: {link['states_received']} states, {link['commands_sent']} commands, "
+        f"loss {link['loss_pct']:.2f} %, duplicates {link['duplicates']}, late {link['late']}, "
+        f"rejects {rejects}, link lost {link['losses']}x; reaction p50/p99 "
+        f"{react['p50']}/{react['p99']} ms; round trip p50/p99 {rtt['p50']}/{rtt['p99']} ms"
+    )
 
 
 def save_npz(rlnn: RLNN, path: Path, patient: str) -> None:
@@ -376,11 +407,144 @@ def train_cmd(
 app.command("train")(train_cmd)
 
 
+def parse_address(text: str, option: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        fail(f"{option} takes HOST:PORT, e.g. 127.0.0.1:47200 (got {text!r})")
+    return host, int(port)
+
+
+def warn_if_exposed(host: str) -> None:
+    if not host.startswith("127.") and host != "localhost":
+        err.print(
+            f"warning: listening on {host}, not loopback: other machines can reach this port",
+            highlight=False,
+        )
+
+
+def serve_until_interrupted(status: Callable[[], str], duration: float | None) -> None:
+    """A live one-line status on a terminal (a line every 10 s otherwise) until Ctrl+C
+    or ``duration`` seconds."""
+    end = None if duration is None else time.monotonic() + duration
+    last_line = time.monotonic()
+    try:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.25)
+            if err.is_terminal:
+                err.file.write("\r" + status()[: max(20, err.width - 1)].ljust(err.width - 1))
+                err.file.flush()
+            elif time.monotonic() - last_line >= 10.0:
+                last_line = time.monotonic()
+                err.print(status(), highlight=False, markup=False, soft_wrap=True)
+    except KeyboardInterrupt:
+        pass
+    if err.is_terminal:
+        err.file.write("\n")
+    err.print(status(), highlight=False, markup=False, soft_wrap=True)
+
+
+@app.command("emulator")
+def emulator_cmd(
+    bind: Annotated[str, typer.Option(help="HOST:PORT to listen on (loopback by default).")] = (
+        "127.0.0.1:47200"
+    ),
+    patient: Annotated[
+        str, typer.Option(help="Preset (healthy ... spastic) or a .toml file.")
+    ] = "moderate",
+    period_ms: Annotated[
+        float, typer.Option(help="The device's period, ms (1-50).", min=1.0, max=50.0)
+    ] = 10.0,
+    mode: Annotated[
+        ModeName, typer.Option(help="The exercise the patient follows: active or passive (CPM).")
+    ] = ModeName.active,
+    seed: Annotated[int, typer.Option(help="Seed of the emulated patient and sensors.", min=0)] = 1,
+    duration: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds (default: Ctrl+C).", min=0.1)
+    ] = None,
+) -> None:
+    """The bundled emulator as a UDP device (protocol v1), in real time."""
+    from emulator.server import EmulatorServer
+
+    host, port = parse_address(bind, "--bind")
+    req = SessionRequest(
+        patient=patient,
+        seed=seed,
+        period_s=period_ms / 1000.0,
+        mode=Mode.PASSIVE if mode == ModeName.passive else Mode.ACTIVE,
+    )
+    server = EmulatorServer(emulator_for(req), (host, port))
+    warn_if_exposed(host)
+    name = server.emulator.patient.params[0].name
+    err.print(
+        f"emulator: {name}, {period_ms:g} ms, listening on "
+        f"{server.address[0]}:{server.address[1]} (Ctrl+C stops)",
+        highlight=False,
+    )
+    server.start()
+    try:
+        serve_until_interrupted(server.status_line, duration)
+    finally:
+        server.stop()
+
+
+@app.command("proxy")
+def proxy_cmd(
+    target: Annotated[str, typer.Option(help="The device's HOST:PORT.")] = "127.0.0.1:47200",
+    listen: Annotated[
+        str, typer.Option(help="HOST:PORT the host sends to instead.")
+    ] = "127.0.0.1:47201",
+    loss: Annotated[float, typer.Option(help="Datagrams dropped, %.", min=0, max=100)] = 0.0,
+    duplicate: Annotated[
+        float, typer.Option(help="Datagrams sent twice, %.", min=0, max=100)
+    ] = 0.0,
+    reorder: Annotated[
+        float, typer.Option(help="Datagrams sent after the next one, %.", min=0, max=100)
+    ] = 0.0,
+    delay_ms: Annotated[float, typer.Option(help="Delay, ms.", min=0, max=10000)] = 0.0,
+    jitter_ms: Annotated[
+        float, typer.Option(help="Delay varies uniformly by +/- this, ms.", min=0, max=10000)
+    ] = 0.0,
+    seed: Annotated[int, typer.Option(help="Seed of the impairments.", min=0)] = 1,
+    duration: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds (default: Ctrl+C).", min=0.1)
+    ] = None,
+) -> None:
+    """A seeded network-impairment proxy between a host and a device (UDP)."""
+    from emulator.proxy import DOWN, UP, Impairment, ImpairmentProxy
+
+    imp = Impairment(loss / 100, duplicate / 100, reorder / 100, delay_ms, jitter_ms)
+    host, port = parse_address(listen, "--listen")
+    proxy = ImpairmentProxy(parse_address(target, "--target"), imp, listen=(host, port), seed=seed)
+    warn_if_exposed(host)
+    err.print(
+        f"proxy: {proxy.address[0]}:{proxy.address[1]} -> {target}: loss {loss:g} %, "
+        f"duplicate {duplicate:g} %, reorder {reorder:g} %, delay {delay_ms:g} +/- "
+        f"{jitter_ms:g} ms (Ctrl+C stops)",
+        highlight=False,
+    )
+
+    def status() -> str:
+        parts = []
+        for label, key in (("to device", UP), ("to host", DOWN)):
+            c = proxy.stats[key]
+            parts.append(
+                f"{label}: {c['received']} in, {c['dropped']} dropped, "
+                f"{c['duplicated']} duplicated, {c['reordered']} reordered"
+            )
+        return "; ".join(parts)
+
+    proxy.start()
+    try:
+        serve_until_interrupted(status, duration)
+    finally:
+        proxy.stop()
+
+
 def main() -> None:
     """Entry point: every known error is one line on stderr and exit code 2."""
     try:
         app()
-    except (SetupError, PatientFileError, WeightsFileError, ValueError) as exc:
+    except (SetupError, PatientFileError, WeightsFileError, ValueError, LinkError, OSError) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:

@@ -9,13 +9,16 @@ from pathlib import Path
 import numpy as np
 
 from core.controllers import ControllerConfig, ControllerKind
-from core.engine import BatchResult, Session, SessionInfo, run_batch
+from core.device import Device
+from core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
 from core.exercise import ContinuousPassiveMotion, GraspRelease
+from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from core.protocol import N_FINGERS, Mode
 from emulator.device import BatchSimulator, Emulator, SimulatedDevice
 from emulator.patient import PatientParams, load
+from emulator.server import EmulatorServer
 
-DEVICES_NOW = ("sim",)
+DEVICE_HELP = "sim (in-process), emulator (bundled, over UDP on loopback) or udp://HOST:PORT"
 
 
 class SetupError(ValueError):
@@ -33,6 +36,7 @@ class SessionRequest:
     sensitivity: tuple[float, ...] = (1.0,) * N_FINGERS
     period_s: float = 0.010
     weights: Path | None = None
+    safe_policy: SafePolicy = SafePolicy.RESET
 
 
 def controller_config(
@@ -49,35 +53,90 @@ def intention_for(config: ControllerConfig) -> GraspRelease | ContinuousPassiveM
     return GraspRelease(config.exercise)
 
 
-def build_session(
-    req: SessionRequest, base: ControllerConfig | None = None
-) -> tuple[Session, Emulator]:
-    """A session on the in-process emulator (``--device sim``)."""
-    if req.device not in DEVICES_NOW:
-        raise SetupError(
-            f"device {req.device!r} is not available: this build supports --device sim "
-            "(the UDP link for 'emulator' and 'udp://HOST:PORT' is not built yet)"
-        )
-    patient = load(req.patient)
+def emulator_for(req: SessionRequest, base: ControllerConfig | None = None) -> Emulator:
+    """The emulated device and patient of a request (the same for sim and emulator)."""
     config = controller_config(req, base)
-    emulator = Emulator(
-        [patient],
+    return Emulator(
+        [load(req.patient)],
         intention_for(config),
         seed=req.seed,
         period_s=req.period_s,
         initial_position_mm=config.exercise.rom_min_mm,
     )
+
+
+class BundledEmulator(UdpDevice):
+    """``--device emulator``: an ``EmulatorServer`` in a background thread on a free
+    loopback port, spoken to over real UDP; stopped when the session closes."""
+
+    def __init__(self, server: EmulatorServer, config: LinkConfig | None = None) -> None:
+        host, port = server.address
+        super().__init__(host, port, server.period_s, config=config, url="emulator")
+        self.server = server.start()
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            self.server.stop()
+
+
+def device_for(req: SessionRequest, emulator: Emulator | None) -> Device:
+    """The device a URL names. ``emulator`` is used by sim and emulator."""
+    url = req.device
+    if url == "sim":
+        assert emulator is not None
+        return SimulatedDevice(emulator)
+    if url == "emulator":
+        assert emulator is not None
+        return BundledEmulator(EmulatorServer(emulator, ("127.0.0.1", 0)))
+    if url.startswith("udp://"):
+        try:
+            host, port = parse_udp_url(url)
+            return UdpDevice(host, port, req.period_s, url=url)
+        except LinkError as exc:
+            raise SetupError(str(exc)) from exc
+    raise SetupError(f"unknown device {url!r}: use {DEVICE_HELP}")
+
+
+def session_on(
+    device: Device,
+    req: SessionRequest,
+    base: ControllerConfig | None = None,
+    patient_name: str | None = None,
+) -> Session:
+    """A session of ``req`` on ``device`` (any device: tests wire proxies in here)."""
+    config = controller_config(req, base)
     info = SessionInfo(
-        patient=patient.name, seed=req.seed, controller=str(req.controller), device=req.device
+        patient=patient_name or req.patient,
+        seed=req.seed,
+        controller=str(req.controller),
+        device=device.url,
     )
     # Separate streams: the emulator's noise and the controller's initial weights.
     rng = np.random.default_rng([req.seed, 1])
-    session = Session(SimulatedDevice(emulator), config, req.duration_s, info, rng)
+    session = Session(device, config, req.duration_s, info, rng, req.safe_policy)
     if req.weights is not None:
         if session.controller.rlnn is None:
             raise SetupError("--weights needs --controller rlnn")
         session.controller.rlnn.load(req.weights)
-    return session, emulator
+    return session
+
+
+def build_session(
+    req: SessionRequest, base: ControllerConfig | None = None
+) -> tuple[Session, Emulator | None]:
+    """A session on the device ``req.device`` names, and the emulator behind it (None
+    for a device at a udp:// URL)."""
+    is_url = req.device.startswith("udp://")
+    emulator = None if is_url else emulator_for(req, base)
+    patient = req.patient if emulator is None else emulator.patient.params[0].name
+    device = device_for(req, emulator)
+    try:
+        return session_on(device, req, base, patient), emulator
+    except Exception:
+        device.close()
+        raise
 
 
 def build_batch(

@@ -6,6 +6,9 @@ from typing import Protocol
 
 from core.protocol import Command, State
 
+LinkEvent = tuple[float, str, str]
+"""(time since the first STATE in s, kind, detail): link_lost, link_recovered."""
+
 
 class Device(Protocol):
     """A device the engine drives: it is the clock (one STATE per period)."""
@@ -21,9 +24,18 @@ class Device(Protocol):
         ...
 
     def exchange(self, command: Command) -> State:
-        """Send the answer to the last STATE; return the next STATE (one period later)."""
+        """Send the answer to the last STATE; return the next STATE (a period later, or
+        more if STATEs were lost; never an older or repeated one)."""
         ...
 
     def close(self) -> None:
         """Leave the device in IDLE and release it."""
+        ...
+
+    def link_events(self) -> list[LinkEvent]:
+        """Everything the link has reported so far (empty for an in-process device)."""
+        ...
+
+    def link_stats(self) -> dict[str, object] | None:
+        """The link's statistics, or None for an in-process device."""
         ...

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
@@ -17,8 +18,9 @@ import numpy as np
 from core.controllers import Controller, ControllerConfig, Internals
 from core.device import Device
 from core.fastnp import count_nonzero as _count
+from core.link import LinkError
 from core.metrics import FingerSummary, Metrics, finger_dicts
-from core.protocol import N_FINGERS, Command, State
+from core.protocol import N_FINGERS, Command, State, seq_diff
 from core.safety import SafetyStage
 
 
@@ -49,8 +51,15 @@ class Summary:
     events: list[dict[str, object]] = field(default_factory=list)
     converged_s: list[float | None] = field(default_factory=list)
     safety: dict[str, int] = field(default_factory=dict)
+    link: dict[str, object] | None = None
+    """The UDP link's statistics (None for the in-process ``sim`` device)."""
+    ended: str | None = None
+    """Why the session ended before its duration (None: it ran its whole duration)."""
 
     def to_json(self) -> dict[str, object]:
+        extra: dict[str, object] = {} if self.link is None else {"link": self.link}
+        if self.ended is not None:
+            extra["ended"] = self.ended
         return {
             "duration_s": self.duration_s,
             "steps": self.steps,
@@ -61,6 +70,7 @@ class Summary:
             "events": self.events,
             "online_error_below_preset_s": self.converged_s,
             "safety": self.safety,
+            **extra,
         }
 
 
@@ -97,12 +107,13 @@ class Loop:
         self.convergence = ConvergenceWatch(n_sessions * N_FINGERS)
 
     def period(
-        self, t: float, position: np.ndarray, force: np.ndarray
+        self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
+        """``hold``: sessions whose device cannot take assistance now (IDLE commands)."""
         ctrl = self.controller
         proposal, internals = ctrl.step(t, position, force)
         safe = self.safety.apply(
-            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force
+            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
         )
         ctrl.commanded(safe[2])
         target, _ = ctrl.reference(t)  # computed along with the step (no cos/sin again)
@@ -140,8 +151,24 @@ class ConvergenceWatch:
         return [None if np.isnan(v) else round(float(v), 3) for v in s]
 
 
+class SafePolicy(StrEnum):
+    """What a session does when its device reports SAFE (its watchdog latched)."""
+
+    RESET = "reset"
+    """Answer every SAFE STATE with RESET: assistance resumes by itself (batch runs)."""
+    WAIT = "wait"
+    """Hold (IDLE commands) until the operator calls ``Session.reset()`` (the console)."""
+
+
 class Session:
-    """One session: a controller driving a device for a duration."""
+    """One session: a controller driving a device for a duration.
+
+    Time is the device's: ``t = (seq - first seq) * period``, so STATEs lost on the way
+    move the session's clock on as they move the device's. While the device is latched
+    (SAFE or STOPPED) the session holds: its commands are IDLE, and the PID starts
+    afresh when the latch clears. Only a RESET clears a latch: sent when the operator
+    calls ``reset()``, or, for SAFE, by the ``SafePolicy.RESET`` policy.
+    """
 
     def __init__(
         self,
@@ -150,6 +177,7 @@ class Session:
         duration_s: float,
         info: SessionInfo,
         rng: np.random.Generator,
+        safe_policy: SafePolicy = SafePolicy.RESET,
     ) -> None:
         if not duration_s > 0:
             raise ValueError("duration must be > 0 s")
@@ -163,8 +191,17 @@ class Session:
         self.controller = self.loop.controller
         self.safety = self.loop.safety
         self.metrics = self.loop.metrics
+        self.safe_policy = safe_policy
         self.steps_done = 0
+        self.periods_elapsed = 0
+        self.events: list[tuple[float, str, str]] = []
+        """Session events: (t, kind, detail), kinds device_safe, device_stopped,
+        reset_sent, resumed, link_lost, link_recovered, link_gave_up."""
+        self.ended: str | None = None
         self._reset_next = False
+        self._latched = False
+        self._hold = np.zeros(1, dtype=bool)
+        self._link_events_seen = 0
 
     def protective_stop(self) -> None:
         self.safety.protective_stop()
@@ -174,21 +211,52 @@ class Session:
         self.safety.reset()
         self._reset_next = True
 
+    def _watch_device(self, t: float, state: State) -> None:
+        """Latches, RESET policy and link events, before the period's command."""
+        for when, kind, detail in self.device.link_events()[self._link_events_seen :]:
+            self.events.append((when, kind, detail))
+            self._link_events_seen += 1
+        latched = state.safe or state.stopped
+        if latched and not self._latched:
+            self.events.append((t, "device_safe" if state.safe else "device_stopped", ""))
+        elif self._latched and not latched:
+            self.controller.pid.reset(np.ones(self.controller.n, dtype=bool))
+            self.events.append((t, "resumed", ""))
+        if state.safe and self.safe_policy == SafePolicy.RESET and not self._reset_next:
+            self._reset_next = True
+            if not self._latched:
+                self.events.append((t, "reset_sent", "policy: reset"))
+        self._latched = latched
+        self._hold[0] = latched
+
     def steps(self) -> Iterator[StepRecord]:
-        state = self.device.start()
+        device = self.device
+        state = device.start()
+        first = state.seq
         try:
-            for k in range(self.n_steps):
+            while True:
                 # The device is the clock, one STATE per period: time is k periods (the
                 # same arithmetic as run_batch, so a batch of one is this session).
+                k = seq_diff(state.seq, first)
+                if k >= self.n_steps:
+                    break
+                self.periods_elapsed = k + 1
                 t = k * self.period_s
-                safe, internals = self.loop.period(t, state.position, state.force)
+                self._watch_device(t, state)
+                hold = self._hold if self._latched else None
+                safe, internals = self.loop.period(t, state.position, state.force, hold)
                 command = self.safety.command(state.seq, *safe, reset=self._reset_next)
                 self._reset_next = False
                 self.steps_done += 1
                 yield StepRecord(t, state, command, internals)
-                state = self.device.exchange(command)
+                try:
+                    state = device.exchange(command)
+                except LinkError as exc:
+                    self.ended = str(exc)
+                    self.events.append((t, "link_gave_up", str(exc)))
+                    return
         finally:
-            self.device.close()
+            device.close()
 
     def run(self) -> Summary:
         for _ in self.steps():
@@ -197,18 +265,25 @@ class Session:
 
     def summary(self) -> Summary:
         c = self.safety.counts
+        events: list[dict[str, object]] = [
+            {"t_s": round(t, 3), "finger": i, "event": e} for t, i, e in self.controller.events
+        ]
+        events += [
+            {"t_s": round(t, 3), "finger": None, "event": e, "detail": d} for t, e, d in self.events
+        ]
+        events.sort(key=lambda e: e["t_s"])  # type: ignore[arg-type, return-value]
         return Summary(
-            duration_s=round(self.steps_done * self.period_s, 6),
+            duration_s=round(self.periods_elapsed * self.period_s, 6),
             steps=self.steps_done,
             controller=self.info.controller,
             patient=self.info.patient,
             seed=self.info.seed,
             fingers=self.metrics.fingers(0),
-            events=[
-                {"t_s": round(t, 3), "finger": i, "event": e} for t, i, e in self.controller.events
-            ],
+            events=events,
             converged_s=self.loop.convergence.times(0) if self.controller.rlnn is not None else [],
             safety=dict(vars(c)),
+            link=self.device.link_stats(),
+            ended=self.ended,
         )
 
 

@@ -12,7 +12,8 @@ Per finger, in this order:
 3. Slew limit on the commanded force.
 4. Range: position 0-100 mm, velocity 0-10 cm/s.
 5. Protective stop: once requested, every command is IDLE with STOP set, until an
-   explicit ``reset()``.
+   explicit ``reset()``. A session on ``hold`` (its device latched SAFE or STOPPED, or
+   its link lost) gets IDLE commands too, without STOP.
 
 The stage counts what it changed so the session summary can report it.
 """
@@ -31,6 +32,7 @@ from core.protocol import (
     Command,
     Flag,
     Mode,
+    next_seq,
 )
 
 
@@ -103,8 +105,11 @@ class SafetyStage:
         speed_cm_s: np.ndarray,
         position_mm: np.ndarray,
         force_n: np.ndarray,
+        hold: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Make a proposal safe. Returns (mode, flags, setpoint mm, speed cm/s)."""
+        """Make a proposal safe. Returns (mode, flags, setpoint mm, speed cm/s).
+
+        ``hold`` (per session, optional): sessions that must get IDLE commands now."""
         cfg = self.cfg
         c = self.counts
         pos_ok = np.isfinite(position_mm)
@@ -139,11 +144,12 @@ class SafetyStage:
         ranged = np.clip(target, cfg.position_min_mm, cfg.position_max_mm)
         speed_r = np.clip(speed, 0.0, cfg.max_velocity_cm_s)
         c.range_clamps += int(np.count_nonzero((ranged != target) | (speed_r != speed)))
-        # Protective stop.
-        stop_f = np.repeat(self.stop_latched, N_FINGERS)
+        # Protective stop, and hold.
+        idle = self.stop_latched if hold is None else self.stop_latched | hold
+        stop_f = np.repeat(idle, N_FINGERS)
         ranged = np.where(stop_f, np.clip(anchor, cfg.position_min_mm, cfg.position_max_mm), ranged)
         speed_r = np.where(stop_f, 0.0, speed_r)
-        mode_out = np.where(self.stop_latched, int(Mode.IDLE), np.asarray(mode, dtype=np.int64))
+        mode_out = np.where(idle, int(Mode.IDLE), np.asarray(mode, dtype=np.int64))
         mode_out = np.clip(mode_out, int(Mode.IDLE), int(Mode.ACTIVE))
         flags = np.where(self.stop_latched, int(Flag.STOP), 0)
         c.stopped_commands += int(self.stop_latched.sum())
@@ -162,7 +168,7 @@ class SafetyStage:
         """The COMMAND a single session sends, from what ``apply`` let through."""
         if self.n_sessions != 1:
             raise ValueError("command() is for a single session")
-        self._seq = (self._seq % 0xFFFFFFFF) + 1
+        self._seq = next_seq(self._seq)
         return Command(
             seq=self._seq,
             ack=ack,

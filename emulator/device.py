@@ -101,6 +101,11 @@ class Emulator:
         self.safe = np.zeros(self.n_sessions, dtype=bool)
         self.stopped = np.zeros(self.n_sessions, dtype=bool)
         self.commands_applied = np.zeros(self.n_sessions, dtype=np.int64)
+        self.applied_seq = np.zeros(self.n_sessions, dtype=np.int64)
+        """Per session: seq of the newest command applied (the STATE's ack)."""
+        self._pending_seq: np.ndarray | None = None
+        self.exercise_t0 = 0.0
+        """When the present session's exercise began (the patient follows it from there), s."""
         self._finger = np.zeros(n)
         self._active = np.zeros(n)
         self._resist = np.zeros(n)
@@ -111,12 +116,19 @@ class Emulator:
 
     # -- commands -------------------------------------------------------------
     def receive(
-        self, mode: np.ndarray, flags: np.ndarray, setpoint_mm: np.ndarray, speed_cm_s: np.ndarray
+        self,
+        mode: np.ndarray,
+        flags: np.ndarray,
+        setpoint_mm: np.ndarray,
+        speed_cm_s: np.ndarray,
+        seq: np.ndarray | None = None,
     ) -> None:
         """Take the commands answering this period's STATE; applied from the next period.
 
-        STOP and RESET act on the latches at once (a protective stop never waits).
+        STOP and RESET act on the latches at once (a protective stop never waits). A
+        newer command received before the period ends replaces a pending one.
         """
+        self._pending_seq = None if seq is None else np.asarray(seq, dtype=np.int64)
         flags = np.asarray(flags, dtype=np.int64)
         if _count(flags):
             reset = (flags & _RESET) != _NONE
@@ -129,6 +141,10 @@ class Emulator:
             np.asarray(speed_cm_s, dtype=float) * _TEN,
             flags,
         )
+
+    def begin_exercise(self) -> None:
+        """A new session begins: the patient starts the exercise from its beginning."""
+        self.exercise_t0 = self.t
 
     def trip_watchdog(self, sessions: np.ndarray) -> None:
         """Latch SAFE (the device watchdog: no valid command in time)."""
@@ -187,6 +203,8 @@ class Emulator:
                 self.ref = np.where(newly_on[self._session_of], self.x, self.ref)
             self.mode, self.setpoint, self.speed_mm_s = mode, setpoint, speed
             self.commands_applied += 1
+            if self._pending_seq is not None:
+                self.applied_seq = self._pending_seq
             self._pending = None
         self._measure_finger()
 
@@ -196,9 +214,9 @@ class Emulator:
         if self.n > _FEW_FINGERS and getattr(self.intention, "elementwise", False):
             # The same time gives the same target whatever finger asks (the exercises):
             # evaluated once per distinct reaction delay (for many fingers, it pays).
-            x_int, v_int, shape = pat.intention(self.intention, self.t)
+            x_int, v_int, shape = pat.intention(self.intention, self.t - self.exercise_t0)
             return pat.force_with(self.t, self.x, self.v, x_int, v_int, shape)
-        x_int, v_int = self.intention(self.t - pat.delay)
+        x_int, v_int = self.intention(self.t - self.exercise_t0 - pat.delay)
         return pat.force(self.t, self.x, self.v, x_int, v_int)
 
     def _measure_finger(self) -> None:
@@ -264,7 +282,7 @@ class SimulatedDevice:
         status = int(em.status()[0])
         return State(
             seq=self._seq,
-            ack=int(em.commands_applied[0]),
+            ack=int(em.applied_seq[0]),
             device_time_us=round(em.t * 1e6),
             status=status,
             mode=Mode(int(em.applied_mode[0])),
@@ -282,6 +300,7 @@ class SimulatedDevice:
             np.array([command.flags]),
             command.position_setpoint,
             command.velocity_setpoint,
+            np.array([command.seq]),
         )
         em.advance()
         return self._state()
@@ -290,6 +309,12 @@ class SimulatedDevice:
         em = self.emulator
         em.receive(np.array([int(Mode.IDLE)]), np.array([0]), em.x.copy(), np.zeros(em.n))
         em.advance()
+
+    def link_events(self) -> list[tuple[float, str, str]]:
+        return []
+
+    def link_stats(self) -> None:
+        return None
 
 
 class BatchSimulator:

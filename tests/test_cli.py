@@ -72,7 +72,10 @@ def test_run_prints_a_table_per_finger() -> None:
     [
         (["run", "--patient", "superman"], "unknown patient 'superman'"),
         (["run", "--patient", "missing.toml"], "cannot read patient file"),
-        (["run", "--device", "udp://127.0.0.1:47200"], "is not available"),
+        (["run", "--device", "robot"], "unknown device 'robot'"),
+        (["run", "--device", "udp://127.0.0.1"], "needs a port"),
+        (["emulator", "--bind", "localhost"], "--bind takes HOST:PORT"),
+        (["proxy", "--target", "127.0.0.1:http"], "--target takes HOST:PORT"),
         (["run", "--weights", "nowhere.npz"], "cannot read weights file"),
         (["run", "--sensitivity", "50,50"], "--sensitivity needs one or five"),
         (["run", "--sensitivity", "lots"], "--sensitivity takes percentages"),

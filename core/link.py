@@ -1,0 +1,360 @@
+"""The host side of protocol v1: a ``Device`` spoken to over UDP.
+
+``UdpDevice`` claims the device (an IDLE command every 100 ms until a STATE comes),
+then answers every STATE with one COMMAND. It accepts a STATE only from the device's
+address, only when it passes every rule of the contract, and only when its seq is
+newer than the newest accepted one: a duplicate or older STATE is counted and never
+handed to the engine. If STATEs pile up (the host was slow), the newest is answered
+and the others are counted as unanswered.
+
+The host watchdog: with no valid STATE for 100 ms the link is lost. The link raises the
+alarm (an event and ``lost``), sends IDLE commands every 100 ms until STATE resumes,
+and then hands the engine the device's STATE as it is (SAFE, if its own watchdog
+latched): clearing that takes a RESET, which the link sends only when the engine asks.
+A link lost for longer than ``give_up_s`` ends the session with ``LinkError``.
+
+The socket is bound to the local address that routes to the device (loopback for a
+loopback device), never to every interface.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from core.device import LinkEvent
+from core.protocol import (
+    N_FINGERS,
+    Command,
+    Mode,
+    Reject,
+    SeqFilter,
+    State,
+    decode_state,
+    encode_command,
+    local_address_for,
+    next_seq,
+    seq_diff,
+    seq_newer,
+)
+
+_RECV_BYTES = 2048
+_SAMPLES = 1 << 16
+
+
+class LinkError(RuntimeError):
+    """The link cannot go on (no device answering, lost for too long, bad URL)."""
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    lost_after_s: float = 0.100
+    """Host watchdog: the link is lost after this long without a valid STATE, s."""
+    claim_interval_s: float = 0.100
+    """IDLE commands while claiming or while the link is lost, one per this, s."""
+    connect_timeout_s: float = 5.0
+    """How long to wait for the first STATE, s."""
+    give_up_s: float = 10.0
+    """A link lost for this long ends the session, s."""
+
+
+def parse_udp_url(url: str) -> tuple[str, int]:
+    """``udp://HOST:PORT`` to (host, port), or a one-line ``LinkError``."""
+    parts = urlsplit(url)
+    if parts.scheme != "udp" or not parts.hostname or parts.path not in ("", "/"):
+        raise LinkError(f"device URL {url!r} is not of the form udp://HOST:PORT")
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if port is None:
+        raise LinkError(f"device URL {url!r} needs a port, e.g. udp://127.0.0.1:47200")
+    return parts.hostname, port
+
+
+class _Ring:
+    """The newest samples of a measure, for percentiles."""
+
+    def __init__(self) -> None:
+        self.values = np.full(_SAMPLES, np.nan)
+        self.count = 0
+
+    def add(self, value: float) -> None:
+        self.values[self.count % _SAMPLES] = value
+        self.count += 1
+
+    def percentiles_ms(self) -> dict[str, float | None]:
+        v = self.values[np.isfinite(self.values)]
+        if v.size == 0:
+            return {"p50": None, "p99": None}
+        p50, p99 = np.percentile(v, [50, 99])
+        return {"p50": round(float(p50) * 1e3, 3), "p99": round(float(p99) * 1e3, 3)}
+
+
+class UdpDevice:
+    """A protocol-v1 device at ``host:port``, behind the engine's ``Device`` interface."""
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        period_s: float,
+        *,
+        config: LinkConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        url: str | None = None,
+    ) -> None:
+        self.config = config or LinkConfig()
+        self._period_s = period_s
+        self._url = url or f"udp://{host}:{port}"
+        self.clock = clock
+        try:
+            self.device_address = (socket.gethostbyname(host), port)
+        except OSError as exc:
+            raise LinkError(f"cannot resolve {host!r}: {exc.strerror or exc}") from exc
+        try:
+            local = local_address_for(*self.device_address)
+        except OSError as exc:
+            raise LinkError(f"cannot reach {self._url}: {exc.strerror or exc}") from exc
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((local, 0))
+        self.sock.setblocking(False)
+        self.seq = 0
+        self._filter = SeqFilter()
+        self.events: list[LinkEvent] = []
+        self.lost = False
+        self._t0 = clock()
+        """When the first STATE came (the session's time 0; until then, construction)."""
+        self._last_state_at = self._t0
+        self._last_state_time_us: int | None = None
+        self._last_state_recv = self._t0
+        self._first_seq: int | None = None
+        self._newest_ack = 0
+        self._sent_at: dict[int, float] = {}
+        self._last_idle_at = -np.inf
+        self._position = np.zeros(N_FINGERS)
+        self.counts: Counter[str] = Counter()
+        self.rejects: Counter[str] = Counter()
+        self.reaction = _Ring()
+        self.round_trip = _Ring()
+        self._closed = False
+
+    # -- the Device interface ---------------------------------------------------------
+    def link_events(self) -> list[LinkEvent]:
+        return self.events
+
+    def link_stats(self) -> dict[str, object]:
+        return self.stats()
+
+    @property
+    def period_s(self) -> float:
+        return self._period_s
+
+    @property
+    def url(self) -> str:
+        return self._url
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    def start(self) -> State:
+        """Claim the device: IDLE every 100 ms until its first STATE."""
+        deadline = self.clock() + self.config.connect_timeout_s
+        while True:
+            now = self.clock()
+            if now - self._last_idle_at >= self.config.claim_interval_s:
+                self._send_idle(now)
+            if now >= deadline:
+                self.close()
+                raise LinkError(
+                    f"no STATE from {self._url} within {self.config.connect_timeout_s:g} s: "
+                    "is the device (or 'amadeo emulator') running there?"
+                )
+            state = self._receive(min(deadline, self._last_idle_at + self.config.claim_interval_s))
+            if state is not None:
+                self._last_state_at = self._t0 = self._last_state_recv
+                return state
+
+    def exchange(self, command: Command) -> State:
+        """Answer the newest STATE with ``command``; return the next STATE."""
+        self._send(command, answering=True)
+        return self._await_state()
+
+    def close(self) -> None:
+        """Leave the device IDLE (waits up to 0.2 s for it to say so) and release it."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            end = self.clock() + 0.2
+            self._send_idle(self.clock())
+            while self.clock() < end:
+                state = self._receive(end)
+                if state is not None:
+                    if state.mode == Mode.IDLE and seq_diff(state.ack, self.seq) >= 0:
+                        break
+                    self._send_idle(self.clock())
+        except OSError:
+            pass
+        finally:
+            self.sock.close()
+
+    # -- sending ----------------------------------------------------------------------
+    def _send(self, command: Command, answering: bool = False) -> None:
+        self.seq = next_seq(self.seq)
+        ack = self._filter.newest or 0
+        wire = replace(command, seq=self.seq, ack=ack)
+        now = self.clock()
+        try:
+            self.sock.sendto(encode_command(wire), self.device_address)
+        except OSError:
+            self.counts["send_errors"] += 1
+            return
+        self.counts["commands_sent"] += 1
+        self._sent_at[self.seq] = now
+        if len(self._sent_at) > 256:
+            for seq in sorted(self._sent_at, key=self._sent_at.__getitem__)[:128]:
+                del self._sent_at[seq]
+        if answering:
+            self.reaction.add(now - self._last_state_recv)
+
+    def _send_idle(self, now: float) -> None:
+        self._last_idle_at = now
+        idle = Command(
+            seq=0,
+            ack=0,
+            mode=Mode.IDLE,
+            flags=0,
+            position_setpoint=np.clip(self._position, 0.0, 100.0),
+            velocity_setpoint=np.zeros(N_FINGERS),
+        )
+        self._send(idle)
+        self.counts["idle_commands"] += 1
+
+    # -- receiving --------------------------------------------------------------------
+    def _await_state(self) -> State:
+        cfg = self.config
+        while True:
+            now = self.clock()
+            quiet = now - self._last_state_at
+            if not self.lost and quiet >= cfg.lost_after_s:
+                self.lost = True
+                self.counts["losses"] += 1
+                self._event(now, "link_lost", f"no valid STATE for {quiet * 1e3:.0f} ms")
+            if self.lost:
+                if quiet >= cfg.give_up_s:
+                    raise LinkError(
+                        f"link to {self._url} lost for {quiet:.1f} s: gave up (device IDLE)"
+                    )
+                if now - self._last_idle_at >= cfg.claim_interval_s:
+                    self._send_idle(now)
+                wake = min(self._last_idle_at + cfg.claim_interval_s, now + 0.1)
+            else:
+                wake = self._last_state_at + cfg.lost_after_s
+            state = self._receive(wake)
+            if state is None:
+                continue
+            if self.lost:
+                self.lost = False
+                gap = self._last_state_recv - self._last_state_at
+                self._event(self._last_state_recv, "link_recovered", f"after {gap * 1e3:.0f} ms")
+            self._last_state_at = self._last_state_recv
+            return state
+
+    def _receive(self, until: float) -> State | None:
+        """The newest valid STATE that arrives before ``until`` (all waiting ones are
+        read: the older of them are counted as unanswered), or None."""
+        timeout = max(0.0, until - self.clock())
+        # select() waits to the microsecond (epoll rounds its timeout up to 1 ms).
+        if not select.select([self.sock], [], [], timeout)[0]:
+            return None
+        newest: State | None = None
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue  # ICMP port unreachable: the device is not there (yet)
+            state = self._accept(data, addr)
+            if state is not None:
+                if newest is not None:
+                    self.counts["unanswered"] += 1
+                newest = state
+        if newest is not None:
+            self._last_state_recv = self.clock()
+            self._position = newest.position
+        return newest
+
+    def _accept(self, data: bytes, addr: tuple[str, int]) -> State | None:
+        self.counts["datagrams"] += 1
+        if addr != self.device_address:
+            self.rejects[Reject.FOREIGN] += 1
+            return None
+        state = decode_state(data)
+        if isinstance(state, Reject):
+            self.rejects[state] += 1
+            return None
+        why = self._filter.check(state.seq)
+        if why is not None:
+            self.counts[why] += 1
+            return None
+        self.counts["states_received"] += 1
+        if self._first_seq is None:
+            self._first_seq = state.seq
+        self._check_period(state)
+        if seq_newer(state.ack, self._newest_ack):
+            self._newest_ack = state.ack
+            sent = self._sent_at.pop(state.ack, None)
+            if sent is not None:
+                self.round_trip.add(self.clock() - sent)
+        return state
+
+    def _check_period(self, state: State) -> None:
+        """The device is the clock: its period must be the session's."""
+        prev = self._last_state_time_us
+        self._last_state_time_us = state.device_time_us
+        if prev is None or self.counts["states_received"] != 2:
+            return
+        dt = (state.device_time_us - prev) * 1e-6 / max(1, seq_diff(state.seq, self._first_seq))
+        if abs(dt - self._period_s) > 0.25 * self._period_s:
+            raise LinkError(
+                f"the device's period is {dt * 1e3:.3g} ms but the session's is "
+                f"{self._period_s * 1e3:.3g} ms: pass --period-ms {dt * 1e3:.3g}"
+            )
+
+    def _event(self, now: float, kind: str, detail: str) -> None:
+        self.events.append((round(now - self._t0, 4), kind, detail))
+
+    # -- statistics -------------------------------------------------------------------
+    def stats(self) -> dict[str, object]:
+        c = self.counts
+        received = c["states_received"]
+        span = 0 if self._first_seq is None else seq_diff(self._filter.newest, self._first_seq) + 1
+        # Distinct STATEs seen, late ones included: the rest of the span never came.
+        distinct = received + c[Reject.LATE]
+        loss = 100.0 * max(0, span - distinct) / span if span else 0.0
+        return {
+            "states_received": received,
+            "commands_sent": c["commands_sent"],
+            "idle_commands": c["idle_commands"],
+            "rejects": {str(k): v for k, v in sorted(self.rejects.items())},
+            "duplicates": c[Reject.DUPLICATE],
+            "late": c[Reject.LATE],
+            "unanswered": c["unanswered"],
+            "loss_pct": round(loss, 3),
+            "duplicate_pct": round(100.0 * c[Reject.DUPLICATE] / distinct, 3) if distinct else 0.0,
+            "late_pct": round(100.0 * c[Reject.LATE] / distinct, 3) if distinct else 0.0,
+            "round_trip_ms": self.round_trip.percentiles_ms(),
+            "reaction_ms": self.reaction.percentiles_ms(),
+            "losses": c["losses"],
+            "events": [{"t_s": t, "event": k, "detail": d} for t, k, d in self.events],
+        }

@@ -1,0 +1,276 @@
+"""The emulator as a UDP device: the device side of protocol v1, in real time.
+
+One ``EmulatorServer`` serves one emulated Amadeo (``Emulator`` with one session) on a
+UDP socket, as ``../shared/protocol.md`` says the robot's research interface does:
+
+* the first host whose valid COMMAND reaches it while it has no owner becomes the
+  owner; commands from any other address are dropped and counted (``foreign``);
+  ownership lapses after 1 s without a valid command from the owner;
+* it is the clock: while it has an owner it sends one STATE per period, on absolute
+  deadlines (``start + k * period``: no drift from repeated sleeps);
+* a command answering the STATE of period k is applied from period k+1 (the same
+  one-period latency as ``SimulatedDevice``), so a session over UDP whose every
+  command arrives in time sees exactly the physics of the in-process ``sim``;
+* the device watchdog latches SAFE when no valid command has come for 50 ms; a command
+  with STOP latches STOPPED; only a command with RESET clears either;
+* every datagram that breaks a rule of the contract is counted by reason and changes
+  nothing; a duplicate or older command is counted and never applied.
+
+The physics starts at the first claim (the device "powers up" when a host first talks
+to it) and then runs on, owned or not. Each new owner starts the patient's exercise
+from its beginning (``Emulator.begin_exercise``).
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.protocol import (
+    Command,
+    Mode,
+    Reject,
+    SeqFilter,
+    State,
+    decode_command,
+    encode_state,
+    next_seq,
+)
+from emulator.device import Emulator
+
+DEFAULT_PORT = 47200
+WATCHDOG_S = 0.050
+"""The device watchdog: SAFE after this long without a valid command from the owner."""
+OWNERSHIP_LAPSE_S = 1.0
+_RECV_BYTES = 2048
+_JITTER_SAMPLES = 1 << 16
+
+
+@dataclass
+class ServerStats:
+    """What the device counted (read them while it runs: plain ints and a ring)."""
+
+    states_sent: int = 0
+    commands_accepted: int = 0
+    answered_in_time: int = 0
+    """STATEs whose COMMAND (ack = that STATE's seq) arrived before the next STATE."""
+    rejects: Counter[str] = field(default_factory=Counter)
+    missed_ticks: int = 0
+    """Whole periods the server was too late for (the machine was too busy)."""
+    safe_latches: list[float] = field(default_factory=list)
+    """For each SAFE latch: time from the last valid command to the latch, s."""
+    claims: list[str] = field(default_factory=list)
+    jitter_s: np.ndarray = field(default_factory=lambda: np.full(_JITTER_SAMPLES, np.nan))
+    """Lateness of each tick after its deadline, s (a ring of the newest ticks)."""
+    ticks: int = 0
+
+    def jitter_percentiles_us(self) -> tuple[float, float]:
+        j = self.jitter_s[np.isfinite(self.jitter_s)]
+        if j.size == 0:
+            return float("nan"), float("nan")
+        p50, p99 = np.percentile(j, [50, 99])
+        return float(p50 * 1e6), float(p99 * 1e6)
+
+
+class EmulatorServer:
+    """One emulated Amadeo on a UDP socket. ``serve`` runs it until ``stop()``."""
+
+    def __init__(
+        self,
+        emulator: Emulator,
+        bind: tuple[str, int] = ("127.0.0.1", DEFAULT_PORT),
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        watchdog_s: float = WATCHDOG_S,
+        lapse_s: float = OWNERSHIP_LAPSE_S,
+    ) -> None:
+        if emulator.n_sessions != 1:
+            raise ValueError("an EmulatorServer serves exactly one emulated device")
+        self.emulator = emulator
+        self.period_s = emulator.period_s
+        # At long periods a host answering once per period would trip 50 ms: the
+        # watchdog waits at least two periods.
+        self.watchdog_s = max(watchdog_s, 2.0 * self.period_s)
+        self.lapse_s = lapse_s
+        self.clock = clock
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(bind)
+        except OSError as exc:
+            self.sock.close()
+            raise OSError(f"cannot listen on {bind[0]}:{bind[1]}: {exc.strerror or exc}") from exc
+        self.sock.setblocking(False)
+        self.address: tuple[str, int] = self.sock.getsockname()
+        self.stats = ServerStats()
+        self.owner: tuple[str, int] | None = None
+        self.seq = 0
+        """seq of the newest STATE sent."""
+        self._filter = SeqFilter()
+        self._last_command_at = 0.0
+        self._answered = False
+        self._start: float | None = None
+        self._tick_index = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- running ------------------------------------------------------------------
+    def start(self) -> EmulatorServer:
+        """Serve in a background thread."""
+        self._thread = threading.Thread(target=self.serve, name="amadeo-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self.sock.close()
+
+    def serve(self) -> None:
+        """The device loop: datagrams as they come, a tick at each deadline."""
+        # select() waits to the microsecond (epoll rounds its timeout up to 1 ms).
+        while not self._stop.is_set():
+            now = self.clock()
+            wake = self._next_wake(now)
+            readable, _, _ = select.select([self.sock], [], [], min(0.1, max(0.0, wake - now)))
+            if readable:
+                self._drain()
+            now = self.clock()
+            self._watchdog(now)
+            deadline = self._deadline()
+            if deadline is not None and now >= deadline:
+                self._tick(now, deadline)
+
+    def _deadline(self) -> float | None:
+        if self._start is None:
+            return None
+        return self._start + self._tick_index * self.period_s
+
+    def _next_wake(self, now: float) -> float:
+        wake = now + 0.1
+        deadline = self._deadline()
+        if deadline is not None:
+            wake = min(wake, deadline)
+        if self.owner is not None and not self.emulator.safe[0]:
+            wake = min(wake, self._last_command_at + self.watchdog_s)
+        return wake
+
+    # -- datagrams ------------------------------------------------------------------
+    def _drain(self) -> None:
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                # ICMP port unreachable from an earlier send to a host that left.
+                continue
+            self.handle(data, addr, self.clock())
+
+    def handle(self, data: bytes, addr: tuple[str, int], now: float) -> None:
+        """One datagram from ``addr`` at ``now``."""
+        stats = self.stats
+        if self.owner is not None and addr != self.owner:
+            stats.rejects[Reject.FOREIGN] += 1
+            return
+        command = decode_command(data)
+        if isinstance(command, Reject):
+            stats.rejects[command] += 1
+            return
+        if self.owner is None:
+            self._claim(addr, now)
+        why = self._filter.check(command.seq)
+        if why is not None:
+            stats.rejects[why] += 1
+            return
+        stats.commands_accepted += 1
+        self._last_command_at = now
+        if command.ack == self.seq and not self._answered and self.seq:
+            self._answered = True
+            stats.answered_in_time += 1
+        self._apply(command)
+
+    def _claim(self, addr: tuple[str, int], now: float) -> None:
+        self.owner = addr
+        self._filter = SeqFilter()
+        self.stats.claims.append(f"{addr[0]}:{addr[1]}")
+        if self._start is None:
+            # The device powers up: the first tick (STATE 1, no physics yet) is now.
+            self._start = now
+            self._tick_index = 0
+        else:
+            self.emulator.begin_exercise()
+
+    def _apply(self, command: Command) -> None:
+        self.emulator.receive(
+            np.array([int(command.mode)]),
+            np.array([command.flags]),
+            command.position_setpoint,
+            command.velocity_setpoint,
+            np.array([command.seq]),
+        )
+
+    # -- time -----------------------------------------------------------------------
+    def _watchdog(self, now: float) -> None:
+        em = self.emulator
+        if self.owner is None:
+            return
+        quiet = now - self._last_command_at
+        if not em.safe[0] and quiet >= self.watchdog_s:
+            em.trip_watchdog(np.array([True]))
+            self.stats.safe_latches.append(quiet)
+        if quiet >= self.lapse_s:
+            self.owner = None
+
+    def _tick(self, now: float, deadline: float) -> None:
+        stats = self.stats
+        late = now - deadline
+        stats.jitter_s[stats.ticks % _JITTER_SAMPLES] = late
+        stats.ticks += 1
+        if self._tick_index:
+            self.emulator.advance()
+        skipped = int(late // self.period_s)
+        stats.missed_ticks += skipped
+        self._tick_index += 1 + skipped
+        if self.owner is None:
+            return
+        self.seq = next_seq(self.seq)
+        self._answered = False
+        try:
+            self.sock.sendto(encode_state(self.state()), self.owner)
+        except OSError:
+            return  # the owner's port is gone; its ownership will lapse
+        stats.states_sent += 1
+
+    def state(self) -> State:
+        em = self.emulator
+        pos, force = em.measured()
+        return State(
+            seq=self.seq,
+            ack=int(em.applied_seq[0]),
+            device_time_us=round(em.t * 1e6),
+            status=int(em.status()[0]),
+            mode=Mode(int(em.applied_mode[0])),
+            position=pos,
+            force=force,
+        )
+
+    def status_line(self) -> str:
+        """One line for the terminal: owner, clock, latches, counts."""
+        em, s = self.emulator, self.stats
+        owner = f"{self.owner[0]}:{self.owner[1]}" if self.owner else "none"
+        latch = "SAFE" if em.safe[0] else ("STOPPED" if em.stopped[0] else "ok")
+        p50, p99 = s.jitter_percentiles_us()
+        rejects = sum(s.rejects.values())
+        return (
+            f"t {em.t:8.2f} s  owner {owner}  mode {Mode(int(em.applied_mode[0])).name}  "
+            f"{latch}  states {s.states_sent}  rejects {rejects}  "
+            f"jitter p50 {p50:.0f} us p99 {p99:.0f} us"
+        )
