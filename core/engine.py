@@ -18,7 +18,7 @@ import numpy as np
 from core.controllers import Controller, ControllerConfig, Internals
 from core.device import Device
 from core.fastnp import count_nonzero as _count
-from core.link import LinkError
+from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import N_FINGERS, Command, State, seq_diff
 from core.safety import SafetyStage
@@ -251,7 +251,7 @@ class Session:
                 yield StepRecord(t, state, command, internals)
                 try:
                     state = device.exchange(command)
-                except LinkError as exc:
+                except LinkLost as exc:
                     self.ended = str(exc)
                     self.events.append((t, "link_gave_up", str(exc)))
                     return

@@ -11,7 +11,7 @@ The host watchdog: with no valid STATE for 100 ms the link is lost. The link rai
 alarm (an event and ``lost``), sends IDLE commands every 100 ms until STATE resumes,
 and then hands the engine the device's STATE as it is (SAFE, if its own watchdog
 latched): clearing that takes a RESET, which the link sends only when the engine asks.
-A link lost for longer than ``give_up_s`` ends the session with ``LinkError``.
+A link lost for longer than ``give_up_s`` ends the session with ``LinkLost``.
 
 The socket is bound to the local address that routes to the device (loopback for a
 loopback device), never to every interface.
@@ -46,11 +46,16 @@ from core.protocol import (
 )
 
 _RECV_BYTES = 2048
+RECEIVE_BUFFER_BYTES = 1 << 20
 _SAMPLES = 1 << 16
 
 
 class LinkError(RuntimeError):
-    """The link cannot go on (no device answering, lost for too long, bad URL)."""
+    """The link cannot be set up (no device answering, wrong period, bad URL)."""
+
+
+class LinkLost(LinkError):
+    """The link was lost for longer than ``give_up_s``: the session cannot go on."""
 
 
 @dataclass(frozen=True)
@@ -125,7 +130,11 @@ class UdpDevice:
             raise LinkError(f"cannot reach {self._url}: {exc.strerror or exc}") from exc
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((local, 0))
+        # Room for a burst (a slow period, a flood of junk) so nothing valid is dropped.
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self.sock.setblocking(False)
+        self.address: tuple[str, int] = self.sock.getsockname()
+        """The host's own address: what the device sees as its owner."""
         self.seq = 0
         self._filter = SeqFilter()
         self.events: list[LinkEvent] = []
@@ -142,6 +151,8 @@ class UdpDevice:
         self._position = np.zeros(N_FINGERS)
         self.counts: Counter[str] = Counter()
         self.rejects: Counter[str] = Counter()
+        self.lost_detected_s: list[float] = []
+        """For each loss: time from the last valid STATE to declaring the link lost, s."""
         self.reaction = _Ring()
         self.round_trip = _Ring()
         self._closed = False
@@ -160,10 +171,6 @@ class UdpDevice:
     @property
     def url(self) -> str:
         return self._url
-
-    @property
-    def address(self) -> tuple[str, int]:
-        return self.sock.getsockname()
 
     def start(self) -> State:
         """Claim the device: IDLE every 100 ms until its first STATE."""
@@ -248,12 +255,11 @@ class UdpDevice:
             if not self.lost and quiet >= cfg.lost_after_s:
                 self.lost = True
                 self.counts["losses"] += 1
+                self.lost_detected_s.append(quiet)
                 self._event(now, "link_lost", f"no valid STATE for {quiet * 1e3:.0f} ms")
             if self.lost:
                 if quiet >= cfg.give_up_s:
-                    raise LinkError(
-                        f"link to {self._url} lost for {quiet:.1f} s: gave up (device IDLE)"
-                    )
+                    raise LinkLost(f"link to {self._url} lost for {quiet:.1f} s: gave up")
                 if now - self._last_idle_at >= cfg.claim_interval_s:
                     self._send_idle(now)
                 wake = min(self._last_idle_at + cfg.claim_interval_s, now + 0.1)
@@ -356,5 +362,6 @@ class UdpDevice:
             "round_trip_ms": self.round_trip.percentiles_ms(),
             "reaction_ms": self.reaction.percentiles_ms(),
             "losses": c["losses"],
+            "lost_detected_ms": [round(q * 1e3, 2) for q in self.lost_detected_s],
             "events": [{"t_s": t, "event": k, "detail": d} for t, k, d in self.events],
         }

@@ -86,6 +86,8 @@ class Command:
             raise ValueError("velocity setpoint not finite or outside 0..10 cm/s")
         if self.flags & ~(Flag.STOP | Flag.RESET):
             raise ValueError("undefined flag bits set")
+        if not Mode.IDLE <= self.mode <= Mode.ACTIVE:
+            raise ValueError("mode must be 0 IDLE, 1 PASSIVE or 2 ACTIVE")
 
     @property
     def stop(self) -> bool:

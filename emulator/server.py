@@ -50,6 +50,8 @@ WATCHDOG_S = 0.050
 """The device watchdog: SAFE after this long without a valid command from the owner."""
 OWNERSHIP_LAPSE_S = 1.0
 _RECV_BYTES = 2048
+RECEIVE_BUFFER_BYTES = 1 << 20
+"""Room for a burst of datagrams (a flood of junk) so nothing valid is dropped."""
 _JITTER_SAMPLES = 1 << 16
 
 
@@ -106,6 +108,7 @@ class EmulatorServer:
         except OSError as exc:
             self.sock.close()
             raise OSError(f"cannot listen on {bind[0]}:{bind[1]}: {exc.strerror or exc}") from exc
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self.sock.setblocking(False)
         self.address: tuple[str, int] = self.sock.getsockname()
         self.stats = ServerStats()

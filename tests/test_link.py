@@ -1,0 +1,457 @@
+"""The UDP link end to end: the host (core.link) and the emulator as a UDP device
+(emulator.server), with and without the impairment proxy. These run in real time."""
+
+from __future__ import annotations
+
+import random
+import socket
+import struct
+import threading
+import time
+import zlib
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from amadeo_tui.sessions import SessionRequest, build_session, emulator_for, session_on
+from core.engine import SafePolicy, Session, StepRecord, Summary
+from core.link import LinkConfig, LinkError, UdpDevice
+from core.protocol import (
+    COMMAND_STRUCT,
+    STATE_STRUCT,
+    Command,
+    Mode,
+    Reject,
+    State,
+    encode_command,
+    encode_state,
+    seq_newer,
+)
+from emulator.proxy import Impairment, ImpairmentProxy
+from emulator.server import EmulatorServer
+
+FINGER_FIELDS = ("tracking_rms_mm", "mean_assist_n", "participation", "peak_force_n")
+
+
+@dataclass
+class Rig:
+    server: EmulatorServer
+    device: UdpDevice
+    session: Session
+    proxy: ImpairmentProxy | None
+
+
+@pytest.fixture
+def rig() -> Iterator[callable]:  # type: ignore[valid-type]
+    made: list[Rig] = []
+
+    def make(
+        req: SessionRequest,
+        impairment: Impairment | None = None,
+        proxied: bool = False,
+        link: LinkConfig | None = None,
+    ) -> Rig:
+        server = EmulatorServer(emulator_for(req), ("127.0.0.1", 0)).start()
+        proxy = None
+        target = server.address
+        if proxied or impairment is not None:
+            proxy = ImpairmentProxy(server.address, impairment, seed=req.seed).start()
+            target = proxy.address
+        device = UdpDevice(*target, req.period_s, config=link)
+        r = Rig(server, device, session_on(device, req, patient_name=req.patient), proxy)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.device.close()
+        if r.proxy is not None:
+            r.proxy.stop()
+        r.server.stop()
+
+
+def sim_summary(req: SessionRequest) -> Summary:
+    session, _ = build_session(replace(req, device="sim"))
+    return session.run()
+
+
+def assert_fingers_close(a: Summary, b: Summary, rel: float) -> None:
+    for fa, fb in zip(a.fingers, b.fingers, strict=True):
+        for name in FINGER_FIELDS:
+            x, y = getattr(fa, name), getattr(fb, name)
+            assert x == pytest.approx(y, rel=rel), (fa.name, name, x, y)
+
+
+def assert_never_older(records: list[StepRecord]) -> None:
+    """No STATE handed to the engine repeats or precedes the one before it."""
+    seqs = [r.state.seq for r in records]
+    assert all(seq_newer(b, a) for a, b in zip(seqs, seqs[1:], strict=False))
+
+
+def test_a_session_over_the_emulator_device_matches_sim() -> None:
+    req = SessionRequest(device="emulator", patient="moderate", duration_s=15.0, seed=3)
+    session, _ = build_session(req)
+    over_udp = session.run()
+    assert over_udp.link is not None and over_udp.link["states_received"] >= 1500
+    assert over_udp.steps == 1500
+    # Every command in time gives the sim's physics exactly; 5 % is the issue's bound.
+    assert_fingers_close(over_udp, sim_summary(req), rel=0.05)
+
+
+@pytest.mark.slow
+def test_a_session_survives_an_impaired_link(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="moderate", duration_s=60.0, seed=1)
+    imp = Impairment(loss=0.10, duplicate=0.05, reorder=0.05, delay_ms=2.0, jitter_ms=2.0)
+    r = rig(req, imp)
+    records = list(r.session.steps())
+    summary = r.session.summary()
+    assert summary.duration_s == pytest.approx(60.0, abs=0.05)
+    assert_never_older(records)
+    acks = [rec.state.ack for rec in records if rec.state.ack]
+    assert all(not seq_newer(a, b) for a, b in zip(acks, acks[1:], strict=False))
+    clean = sim_summary(req)
+    for f, c in zip(summary.fingers, clean.fingers, strict=True):
+        assert f.tracking_rms_mm == pytest.approx(c.tracking_rms_mm, rel=0.20)
+    link = summary.link
+    assert link is not None
+    assert link["loss_pct"] == pytest.approx(10.0, abs=2.0)
+    assert link["duplicate_pct"] == pytest.approx(5.0, abs=2.0)
+    assert link["late_pct"] == pytest.approx(5.0, abs=2.0)
+    # The device counted the uplink's duplicates and reorderings and applied none.
+    up = r.proxy.stats["to_device"]
+    rejected = r.server.stats.rejects
+    assert rejected[Reject.DUPLICATE] + rejected[Reject.LATE] >= 0.8 * (
+        up["duplicated"] + up["reordered"]
+    )
+
+
+def test_a_cut_makes_the_device_safe_and_only_reset_resumes(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="moderate", duration_s=6.0, seed=2, safe_policy=SafePolicy.WAIT)
+    r = rig(req, proxied=True)
+    cut_done = reset_done = False
+    after_cut: list[StepRecord] = []
+    for rec in r.session.steps():
+        if rec.t >= 2.0 and not cut_done:
+            r.proxy.cut(0.2)
+            cut_done = True
+        elif cut_done:
+            after_cut.append(rec)
+        if rec.t >= 4.0 and not reset_done:
+            r.session.reset()  # the operator: RESET goes with the next command
+            reset_done = True
+    summary = r.session.summary()
+    assert summary.duration_s == pytest.approx(6.0, abs=0.02) and summary.ended is None
+    # The device latched SAFE 50 ms after the last command it got (at most 60).
+    assert len(r.server.stats.safe_latches) == 1
+    assert 0.050 <= r.server.stats.safe_latches[0] <= 0.060
+    # The host declared the link lost within 110 ms of the last STATE.
+    assert summary.link is not None and summary.link["losses"] == 1
+    (detected,) = summary.link["lost_detected_ms"]
+    assert 100.0 <= detected <= 110.0
+    kinds = [e["event"] for e in summary.events]
+    for kind in ("link_lost", "link_recovered", "device_safe", "resumed"):
+        assert kinds.count(kind) == 1, (kind, kinds)
+    # After the link came back the device stayed SAFE, and got IDLE, until the reset.
+    back = [rec for rec in after_cut if rec.state.safe]
+    assert back and all(rec.command.mode == Mode.IDLE for rec in back)
+    assert back[-1].t == pytest.approx(4.01, abs=0.015)
+    assert back[-1].command.reset and not any(rec.command.reset for rec in back[:-1])
+    resumed = [rec for rec in after_cut if rec.t > back[-1].t]
+    assert resumed and not any(rec.state.safe for rec in resumed)
+    assert resumed[0].command.mode == Mode.ACTIVE
+    assert r.session.steps_done < 600  # the periods lost in the cut were not stepped
+
+
+def junk_commands(n: int, rng: random.Random) -> tuple[list[bytes], Counter[str]]:
+    """n bad COMMAND datagrams of known reasons (valid CRC where the fault is past it)."""
+    p = [50.0] * 5
+    v = [5.0] * 5
+
+    def body(mode: int = 2, flags: int = 0, reserved: int = 0, pos=p, vel=v, seq=None) -> bytes:  # type: ignore[no-untyped-def]
+        seq = rng.randrange(1 << 32) if seq is None else seq
+        packed = COMMAND_STRUCT.pack(b"AMC1", seq, 0, mode, flags, reserved, *pos, *vel, 0)
+        return packed[:96] + struct.pack(">I", zlib.crc32(packed[:96]))
+
+    def with_value(kind: str) -> bytes:
+        slot = rng.randrange(10)
+        values = p + v
+        values[slot] = {
+            "nan": float("nan"),
+            "inf": rng.choice([float("inf"), -float("inf")]),
+            "range": rng.choice([-0.5, 100.5]) if slot < 5 else rng.choice([-0.5, 10.5]),
+        }[kind]
+        return body(pos=values[:5], vel=values[5:])
+
+    makers = {
+        Reject.LENGTH: lambda: truncate_or_extend(body(), rng),
+        Reject.MAGIC: lambda: rng.choice([b"AMS1", b"AMC2", b"XXXX"]) + body()[4:],
+        Reject.CRC: lambda: flip(body(), rng, first=4),
+        Reject.RESERVED: lambda: rng.choice(
+            [body(reserved=rng.randrange(1, 1 << 16)), body(flags=rng.randrange(4, 256))]
+        ),
+        Reject.MODE: lambda: body(mode=rng.randrange(3, 256)),
+        Reject.NOT_FINITE: lambda: with_value(rng.choice(["nan", "inf"])),
+        Reject.RANGE: lambda: with_value("range"),
+        # Valid but 2**30 behind any seq this session uses: older, never applied.
+        Reject.LATE: lambda: body(seq=(1 << 32) - (1 << 30) + rng.randrange(1000), flags=1),
+    }
+    return build_junk(n, rng, makers)
+
+
+def junk_states(n: int, rng: random.Random) -> tuple[list[bytes], Counter[str]]:
+    """n bad STATE datagrams of known reasons (valid CRC where the fault is past it)."""
+    x = [20.0] * 5
+    f = [1.0] * 5
+
+    def body(mode: int = 2, status: int = 0, reserved: int = 0, pos=x, frc=f, seq=None) -> bytes:  # type: ignore[no-untyped-def]
+        seq = rng.randrange(1 << 32) if seq is None else seq
+        packed = STATE_STRUCT.pack(b"AMS1", seq, 0, 0, status, mode, reserved, *pos, *frc, 0)
+        return packed[:104] + struct.pack(">I", zlib.crc32(packed[:104]))
+
+    def with_value(kind: str) -> bytes:
+        slot = rng.randrange(10)
+        values = x + f
+        values[slot] = {
+            "nan": float("nan"),
+            "inf": rng.choice([float("inf"), -float("inf")]),
+            "range": rng.choice([-5.5, 105.5]) if slot < 5 else rng.choice([-40.5, 40.5]),
+        }[kind]
+        return body(pos=values[:5], frc=values[5:])
+
+    makers = {
+        Reject.LENGTH: lambda: truncate_or_extend(body(), rng),
+        Reject.MAGIC: lambda: rng.choice([b"AMC1", b"AMS2", b"\0\0\0\0"]) + body()[4:],
+        Reject.CRC: lambda: flip(body(), rng, first=4),
+        Reject.RESERVED: lambda: rng.choice(
+            [body(reserved=rng.randrange(1, 256)), body(status=rng.randrange(1, 256) << 8)]
+        ),
+        Reject.MODE: lambda: body(mode=rng.randrange(3, 256)),
+        Reject.NOT_FINITE: lambda: with_value(rng.choice(["nan", "inf"])),
+        Reject.RANGE: lambda: with_value("range"),
+        Reject.LATE: lambda: body(seq=(1 << 32) - (1 << 30) + rng.randrange(1000), status=2),
+    }
+    return build_junk(n, rng, makers)
+
+
+def truncate_or_extend(data: bytes, rng: random.Random) -> bytes:
+    """Any shorter length (empty included) or one byte too many."""
+    return data[: rng.randrange(len(data))] if rng.random() < 0.9 else data + b"\0"
+
+
+def flip(data: bytes, rng: random.Random, first: int) -> bytes:
+    """One bit flipped at or after byte ``first`` (past the magic: a CRC mismatch)."""
+    i = rng.randrange(first * 8, len(data) * 8)
+    out = bytearray(data)
+    out[i // 8] ^= 1 << (i % 8)
+    return bytes(out)
+
+
+def build_junk(n: int, rng: random.Random, makers) -> tuple[list[bytes], Counter[str]]:  # type: ignore[no-untyped-def]
+    reasons = list(makers)
+    out, expected = [], Counter[str]()
+    for _ in range(n):
+        reason = rng.choice(reasons)
+        out.append(makers[reason]())
+        expected[reason] += 1
+    return out, expected
+
+
+def test_a_flood_of_bad_datagrams_changes_nothing(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="moderate", duration_s=25.0, seed=4)
+    r = rig(req, proxied=True)
+    rng = random.Random(4)
+    n = 100_000
+    to_device, expect_device = junk_commands(n, rng)
+    to_host, expect_host = junk_states(n, rng)
+    done = threading.Event()
+
+    def fire() -> None:
+        # Both floods over 20 s, in bursts of 50 each way every 10 ms.
+        for i in range(0, n, 50):
+            for a, b in zip(to_device[i : i + 50], to_host[i : i + 50], strict=True):
+                r.proxy.inject_to_device(a)
+                r.proxy.inject_to_host(b)
+            time.sleep(0.009)
+        done.set()
+
+    records: list[StepRecord] = []
+    firing = threading.Thread(target=fire)
+    for rec in r.session.steps():
+        if rec.t == pytest.approx(0.5):
+            firing.start()
+        records.append(rec)
+    firing.join()
+    assert done.is_set()
+    summary = r.session.summary()
+    assert_never_older(records)
+    got_device = r.server.stats.rejects
+    for reason, count in expect_device.items():
+        assert got_device[reason] == count, (reason, got_device, expect_device)
+    link = summary.link
+    assert link is not None
+    for reason, count in expect_host.items():
+        got = link["late"] if reason == Reject.LATE else link["rejects"].get(str(reason), 0)
+        assert got == count, (reason, link, expect_host)
+    # No stray STOP got through, nothing latched, and the session is the clean one.
+    assert not any(rec.state.stopped or rec.state.safe for rec in records)
+    assert not [e for e in summary.events if e["event"].startswith(("device_", "link_"))]
+    assert_fingers_close(summary, sim_summary(req), rel=0.05)
+
+
+def test_a_second_host_cannot_command_an_owned_device(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="mild", duration_s=3.0, seed=5)
+    r = rig(req)
+    owner = r.device.address
+    intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    intruder.bind(("127.0.0.1", 0))
+    sent = 0
+    records = []
+    try:
+        for rec in r.session.steps():
+            records.append(rec)
+            if rec.t >= 0.5 and sent < 100:
+                # Valid, newer, and asking for a protective stop: must be ignored.
+                stop = Command(
+                    seq=10_000 + sent,
+                    ack=rec.state.seq,
+                    mode=Mode.IDLE,
+                    flags=1,
+                    position_setpoint=np.full(5, 0.0),
+                    velocity_setpoint=np.zeros(5),
+                )
+                intruder.sendto(encode_command(stop), r.server.address)
+                sent += 1
+    finally:
+        intruder.close()
+    assert sent == 100
+    assert r.server.stats.rejects[Reject.FOREIGN] == 100
+    assert not any(rec.state.stopped for rec in records)
+    assert r.server.owner == owner
+
+
+def test_the_protective_stop_latches_at_the_device_and_needs_reset(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="moderate", duration_s=2.0, seed=6)
+    r = rig(req)
+    stop_t = reset_t = None
+    stopped_seen: list[float] = []
+    for rec in r.session.steps():
+        if rec.state.stopped:
+            stopped_seen.append(rec.t)
+        if stop_t is None and rec.t >= 0.5:
+            r.session.protective_stop()
+            stop_t = rec.t
+        elif reset_t is None and rec.t >= 1.0:
+            r.session.reset()
+            reset_t = rec.t
+    assert stop_t is not None and reset_t is not None
+    # STOP goes with the next command and latches at once: the STATE after it (one
+    # period later) says STOPPED, and so does every one until the RESET has gone.
+    assert stopped_seen[0] == pytest.approx(stop_t + 0.02, abs=1e-9)
+    assert stopped_seen[-1] == pytest.approx(reset_t + 0.01, abs=1e-9)
+    assert len(stopped_seen) == round((reset_t - stop_t) / 0.01)
+
+
+def test_a_device_that_never_answers_is_a_one_line_error() -> None:
+    quiet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    quiet.bind(("127.0.0.1", 0))
+    try:
+        device = UdpDevice(*quiet.getsockname(), 0.01, config=LinkConfig(connect_timeout_s=0.3))
+        t0 = time.monotonic()
+        with pytest.raises(LinkError, match="no STATE from udp://127.0.0.1:.* within 0.3 s"):
+            device.start()
+        assert time.monotonic() - t0 < 1.0
+        # It did claim: IDLE commands, one per 100 ms.
+        claims = 0
+        quiet.setblocking(False)
+        while True:
+            try:
+                data, _ = quiet.recvfrom(200)
+            except BlockingIOError:
+                break
+            claims += 1
+            assert data[:4] == b"AMC1" and data[12] == 0
+        assert 3 <= claims <= 5
+    finally:
+        quiet.close()
+
+
+def test_a_period_mismatch_is_named(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="moderate", duration_s=1.0, period_s=0.02)
+    server = EmulatorServer(emulator_for(req), ("127.0.0.1", 0)).start()
+    try:
+        session = session_on(UdpDevice(*server.address, 0.01), replace(req, period_s=0.01))
+        with pytest.raises(LinkError, match="device's period is 20 ms .* --period-ms 20"):
+            session.run()
+    finally:
+        server.stop()
+
+
+def test_nothing_listens_beyond_loopback(rig) -> None:  # type: ignore[no-untyped-def]
+    r = rig(SessionRequest(duration_s=0.1), proxied=True)
+    for sock in (r.server.sock, r.device.sock, r.proxy.host_sock, r.proxy.device_sock):
+        assert sock.getsockname()[0] == "127.0.0.1"
+    r.session.run()
+    bundled, _ = build_session(SessionRequest(device="emulator", duration_s=0.1))
+    assert bundled.device.server.address[0] == "127.0.0.1"  # type: ignore[attr-defined]
+    assert bundled.device.address[0] == "127.0.0.1"  # type: ignore[attr-defined]
+    bundled.run()
+
+
+def test_ownership_lapses_and_a_new_host_must_reset(rig) -> None:  # type: ignore[no-untyped-def]
+    req = SessionRequest(patient="healthy", duration_s=0.3, seed=7, safe_policy=SafePolicy.WAIT)
+    r = rig(req)
+    first_owner = r.device.address
+    r.session.run()
+    time.sleep(1.15)  # SAFE at 50 ms, ownership gone after 1 s
+    assert r.server.owner is None and r.server.emulator.safe[0]
+    second = UdpDevice(*r.server.address, req.period_s)
+    session = session_on(second, replace(req, duration_s=0.5))
+    records = list(session.steps())
+    assert second.address != first_owner
+    assert all(rec.state.safe for rec in records)  # WAIT: nobody sent RESET
+    assert all(rec.command.mode == Mode.IDLE for rec in records)
+    assert r.server.stats.claims == [f"{a}:{p}" for a, p in (first_owner, second.address)]
+
+
+def test_run_over_the_emulator_reports_the_link() -> None:
+    from tests.test_cli import amadeo
+
+    res = amadeo("run", "--device", "emulator", "--duration", "1", "--json")
+    assert res.returncode == 0, res.stderr
+    import json
+
+    link = json.loads(res.stdout)["link"]
+    assert link["states_received"] >= 100 and link["loss_pct"] == 0.0
+    assert set(link) >= {
+        "commands_sent",
+        "rejects",
+        "duplicates",
+        "late",
+        "loss_pct",
+        "round_trip_ms",
+        "reaction_ms",
+    }
+
+
+def test_states_are_encoded_on_the_wire_from_the_emulator(rig) -> None:  # type: ignore[no-untyped-def]
+    """A plain socket can be a host: the device speaks the contract's bytes."""
+    req = SessionRequest(duration_s=0.1)
+    server = EmulatorServer(emulator_for(req), ("127.0.0.1", 0)).start()
+    host = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    host.bind(("127.0.0.1", 0))
+    host.settimeout(1.0)
+    try:
+        claim = Command(1, 0, Mode.IDLE, 0, np.zeros(5), np.zeros(5))
+        host.sendto(encode_command(claim), server.address)
+        data, addr = host.recvfrom(200)
+        assert addr == server.address and len(data) == 108
+        fields = STATE_STRUCT.unpack(data)
+        assert fields[0] == b"AMS1" and fields[1] == 1 and fields[-1] == zlib.crc32(data[:104])
+        state = State(1, 0, 0, 0, Mode.IDLE, np.zeros(5), np.zeros(5))
+        assert len(encode_state(state)) == 108
+    finally:
+        host.close()
+        server.stop()
