@@ -143,6 +143,12 @@ def run(
     save_weights: Annotated[
         Path | None, typer.Option(help="Save the RLNN's weights at the end (.npz).")
     ] = None,
+    reset: Annotated[
+        bool,
+        typer.Option(
+            "--reset", help="Clear a SAFE or STOPPED latch left at the device, with RESET."
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run one rehabilitation session and print its summary per finger."""
@@ -158,6 +164,8 @@ def run(
         weights=weights,
     )
     session, _ = build_session(req)
+    if reset:
+        session.reset()
     with progress_bar("session") as bar:
         task = bar.add_task("run", total=session.n_steps)
         every = max(1, session.n_steps // 200)
@@ -173,6 +181,14 @@ def run(
         print(json.dumps(summary.to_json()))
     else:
         print_summary(summary)
+    if not reset and any(e["event"] == "device_stopped" and e["t_s"] == 0 for e in summary.events):
+        err.print(
+            "warning: the device was STOPPED (a protective stop latched before this session) "
+            "and got only IDLE commands: run again with --reset to clear it",
+            highlight=False,
+            markup=False,
+            soft_wrap=True,
+        )
     if summary.ended is not None:
         err.print(f"error: session ended early: {summary.ended}", highlight=False, markup=False)
         raise typer.Exit(1)

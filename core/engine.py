@@ -218,11 +218,13 @@ class Session:
             self._link_events_seen += 1
         latched = state.safe or state.stopped
         if latched and not self._latched:
-            self.events.append((t, "device_safe" if state.safe else "device_stopped", ""))
+            self.events.append((t, "device_stopped" if state.stopped else "device_safe", ""))
         elif self._latched and not latched:
             self.controller.pid.reset(np.ones(self.controller.n, dtype=bool))
             self.events.append((t, "resumed", ""))
-        if state.safe and self.safe_policy == SafePolicy.RESET and not self._reset_next:
+        # RESET clears both latches: the policy never sends it over a protective stop.
+        auto = state.safe and not state.stopped and self.safe_policy == SafePolicy.RESET
+        if auto and not self._reset_next:
             self._reset_next = True
             if not self._latched:
                 self.events.append((t, "reset_sent", "policy: reset"))

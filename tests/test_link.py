@@ -5,22 +5,20 @@ from __future__ import annotations
 
 import random
 import socket
-import struct
 import threading
 import time
 import zlib
-from collections import Counter
-from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Iterator
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from amadeo_tui.linkrig import LinkRig, open_rig
 from amadeo_tui.sessions import SessionRequest, build_session, emulator_for, session_on
-from core.engine import SafePolicy, Session, StepRecord, Summary
+from core.engine import SafePolicy, StepRecord, Summary
 from core.link import LinkConfig, LinkError, UdpDevice
 from core.protocol import (
-    COMMAND_STRUCT,
     STATE_STRUCT,
     Command,
     Mode,
@@ -30,47 +28,25 @@ from core.protocol import (
     encode_state,
     seq_newer,
 )
-from emulator.proxy import Impairment, ImpairmentProxy
+from emulator.junk import junk_commands, junk_states
+from emulator.proxy import Impairment
 from emulator.server import EmulatorServer
 
 FINGER_FIELDS = ("tracking_rms_mm", "mean_assist_n", "participation", "peak_force_n")
 
 
-@dataclass
-class Rig:
-    server: EmulatorServer
-    device: UdpDevice
-    session: Session
-    proxy: ImpairmentProxy | None
-
-
 @pytest.fixture
-def rig() -> Iterator[callable]:  # type: ignore[valid-type]
-    made: list[Rig] = []
+def rig() -> Iterator[Callable[..., LinkRig]]:
+    made: list[LinkRig] = []
 
-    def make(
-        req: SessionRequest,
-        impairment: Impairment | None = None,
-        proxied: bool = False,
-        link: LinkConfig | None = None,
-    ) -> Rig:
-        server = EmulatorServer(emulator_for(req), ("127.0.0.1", 0)).start()
-        proxy = None
-        target = server.address
-        if proxied or impairment is not None:
-            proxy = ImpairmentProxy(server.address, impairment, seed=req.seed).start()
-            target = proxy.address
-        device = UdpDevice(*target, req.period_s, config=link)
-        r = Rig(server, device, session_on(device, req, patient_name=req.patient), proxy)
+    def make(*args: object, **kwargs: object) -> LinkRig:
+        r = open_rig(*args, **kwargs)  # type: ignore[arg-type]
         made.append(r)
         return r
 
     yield make
     for r in made:
-        r.device.close()
-        if r.proxy is not None:
-            r.proxy.stop()
-        r.server.stop()
+        r.close()
 
 
 def sim_summary(req: SessionRequest) -> Summary:
@@ -102,7 +78,7 @@ def test_a_session_over_the_emulator_device_matches_sim() -> None:
 
 
 @pytest.mark.slow
-def test_a_session_survives_an_impaired_link(rig) -> None:  # type: ignore[no-untyped-def]
+def test_a_session_survives_an_impaired_link(rig: Callable[..., LinkRig]) -> None:
     req = SessionRequest(patient="moderate", duration_s=60.0, seed=1)
     imp = Impairment(loss=0.10, duplicate=0.05, reorder=0.05, delay_ms=2.0, jitter_ms=2.0)
     r = rig(req, imp)
@@ -128,7 +104,7 @@ def test_a_session_survives_an_impaired_link(rig) -> None:  # type: ignore[no-un
     )
 
 
-def test_a_cut_makes_the_device_safe_and_only_reset_resumes(rig) -> None:  # type: ignore[no-untyped-def]
+def test_a_cut_makes_the_device_safe_and_only_reset_resumes(rig: Callable[..., LinkRig]) -> None:
     req = SessionRequest(patient="moderate", duration_s=6.0, seed=2, safe_policy=SafePolicy.WAIT)
     r = rig(req, proxied=True)
     cut_done = reset_done = False
@@ -165,101 +141,7 @@ def test_a_cut_makes_the_device_safe_and_only_reset_resumes(rig) -> None:  # typ
     assert r.session.steps_done < 600  # the periods lost in the cut were not stepped
 
 
-def junk_commands(n: int, rng: random.Random) -> tuple[list[bytes], Counter[str]]:
-    """n bad COMMAND datagrams of known reasons (valid CRC where the fault is past it)."""
-    p = [50.0] * 5
-    v = [5.0] * 5
-
-    def body(mode: int = 2, flags: int = 0, reserved: int = 0, pos=p, vel=v, seq=None) -> bytes:  # type: ignore[no-untyped-def]
-        seq = rng.randrange(1 << 32) if seq is None else seq
-        packed = COMMAND_STRUCT.pack(b"AMC1", seq, 0, mode, flags, reserved, *pos, *vel, 0)
-        return packed[:96] + struct.pack(">I", zlib.crc32(packed[:96]))
-
-    def with_value(kind: str) -> bytes:
-        slot = rng.randrange(10)
-        values = p + v
-        values[slot] = {
-            "nan": float("nan"),
-            "inf": rng.choice([float("inf"), -float("inf")]),
-            "range": rng.choice([-0.5, 100.5]) if slot < 5 else rng.choice([-0.5, 10.5]),
-        }[kind]
-        return body(pos=values[:5], vel=values[5:])
-
-    makers = {
-        Reject.LENGTH: lambda: truncate_or_extend(body(), rng),
-        Reject.MAGIC: lambda: rng.choice([b"AMS1", b"AMC2", b"XXXX"]) + body()[4:],
-        Reject.CRC: lambda: flip(body(), rng, first=4),
-        Reject.RESERVED: lambda: rng.choice(
-            [body(reserved=rng.randrange(1, 1 << 16)), body(flags=rng.randrange(4, 256))]
-        ),
-        Reject.MODE: lambda: body(mode=rng.randrange(3, 256)),
-        Reject.NOT_FINITE: lambda: with_value(rng.choice(["nan", "inf"])),
-        Reject.RANGE: lambda: with_value("range"),
-        # Valid but 2**30 behind any seq this session uses: older, never applied.
-        Reject.LATE: lambda: body(seq=(1 << 32) - (1 << 30) + rng.randrange(1000), flags=1),
-    }
-    return build_junk(n, rng, makers)
-
-
-def junk_states(n: int, rng: random.Random) -> tuple[list[bytes], Counter[str]]:
-    """n bad STATE datagrams of known reasons (valid CRC where the fault is past it)."""
-    x = [20.0] * 5
-    f = [1.0] * 5
-
-    def body(mode: int = 2, status: int = 0, reserved: int = 0, pos=x, frc=f, seq=None) -> bytes:  # type: ignore[no-untyped-def]
-        seq = rng.randrange(1 << 32) if seq is None else seq
-        packed = STATE_STRUCT.pack(b"AMS1", seq, 0, 0, status, mode, reserved, *pos, *frc, 0)
-        return packed[:104] + struct.pack(">I", zlib.crc32(packed[:104]))
-
-    def with_value(kind: str) -> bytes:
-        slot = rng.randrange(10)
-        values = x + f
-        values[slot] = {
-            "nan": float("nan"),
-            "inf": rng.choice([float("inf"), -float("inf")]),
-            "range": rng.choice([-5.5, 105.5]) if slot < 5 else rng.choice([-40.5, 40.5]),
-        }[kind]
-        return body(pos=values[:5], frc=values[5:])
-
-    makers = {
-        Reject.LENGTH: lambda: truncate_or_extend(body(), rng),
-        Reject.MAGIC: lambda: rng.choice([b"AMC1", b"AMS2", b"\0\0\0\0"]) + body()[4:],
-        Reject.CRC: lambda: flip(body(), rng, first=4),
-        Reject.RESERVED: lambda: rng.choice(
-            [body(reserved=rng.randrange(1, 256)), body(status=rng.randrange(1, 256) << 8)]
-        ),
-        Reject.MODE: lambda: body(mode=rng.randrange(3, 256)),
-        Reject.NOT_FINITE: lambda: with_value(rng.choice(["nan", "inf"])),
-        Reject.RANGE: lambda: with_value("range"),
-        Reject.LATE: lambda: body(seq=(1 << 32) - (1 << 30) + rng.randrange(1000), status=2),
-    }
-    return build_junk(n, rng, makers)
-
-
-def truncate_or_extend(data: bytes, rng: random.Random) -> bytes:
-    """Any shorter length (empty included) or one byte too many."""
-    return data[: rng.randrange(len(data))] if rng.random() < 0.9 else data + b"\0"
-
-
-def flip(data: bytes, rng: random.Random, first: int) -> bytes:
-    """One bit flipped at or after byte ``first`` (past the magic: a CRC mismatch)."""
-    i = rng.randrange(first * 8, len(data) * 8)
-    out = bytearray(data)
-    out[i // 8] ^= 1 << (i % 8)
-    return bytes(out)
-
-
-def build_junk(n: int, rng: random.Random, makers) -> tuple[list[bytes], Counter[str]]:  # type: ignore[no-untyped-def]
-    reasons = list(makers)
-    out, expected = [], Counter[str]()
-    for _ in range(n):
-        reason = rng.choice(reasons)
-        out.append(makers[reason]())
-        expected[reason] += 1
-    return out, expected
-
-
-def test_a_flood_of_bad_datagrams_changes_nothing(rig) -> None:  # type: ignore[no-untyped-def]
+def test_a_flood_of_bad_datagrams_changes_nothing(rig: Callable[..., LinkRig]) -> None:
     req = SessionRequest(patient="moderate", duration_s=25.0, seed=4)
     r = rig(req, proxied=True)
     rng = random.Random(4)
@@ -301,7 +183,7 @@ def test_a_flood_of_bad_datagrams_changes_nothing(rig) -> None:  # type: ignore[
     assert_fingers_close(summary, sim_summary(req), rel=0.05)
 
 
-def test_a_second_host_cannot_command_an_owned_device(rig) -> None:  # type: ignore[no-untyped-def]
+def test_a_second_host_cannot_command_an_owned_device(rig: Callable[..., LinkRig]) -> None:
     req = SessionRequest(patient="mild", duration_s=3.0, seed=5)
     r = rig(req)
     owner = r.device.address
@@ -332,7 +214,9 @@ def test_a_second_host_cannot_command_an_owned_device(rig) -> None:  # type: ign
     assert r.server.owner == owner
 
 
-def test_the_protective_stop_latches_at_the_device_and_needs_reset(rig) -> None:  # type: ignore[no-untyped-def]
+def test_the_protective_stop_latches_at_the_device_and_needs_reset(
+    rig: Callable[..., LinkRig],
+) -> None:
     req = SessionRequest(patient="moderate", duration_s=2.0, seed=6)
     r = rig(req)
     stop_t = reset_t = None
@@ -378,7 +262,7 @@ def test_a_device_that_never_answers_is_a_one_line_error() -> None:
         quiet.close()
 
 
-def test_a_period_mismatch_is_named(rig) -> None:  # type: ignore[no-untyped-def]
+def test_a_period_mismatch_is_named(rig: Callable[..., LinkRig]) -> None:
     req = SessionRequest(patient="moderate", duration_s=1.0, period_s=0.02)
     server = EmulatorServer(emulator_for(req), ("127.0.0.1", 0)).start()
     try:
@@ -389,7 +273,7 @@ def test_a_period_mismatch_is_named(rig) -> None:  # type: ignore[no-untyped-def
         server.stop()
 
 
-def test_nothing_listens_beyond_loopback(rig) -> None:  # type: ignore[no-untyped-def]
+def test_nothing_listens_beyond_loopback(rig: Callable[..., LinkRig]) -> None:
     r = rig(SessionRequest(duration_s=0.1), proxied=True)
     for sock in (r.server.sock, r.device.sock, r.proxy.host_sock, r.proxy.device_sock):
         assert sock.getsockname()[0] == "127.0.0.1"
@@ -400,7 +284,7 @@ def test_nothing_listens_beyond_loopback(rig) -> None:  # type: ignore[no-untype
     bundled.run()
 
 
-def test_ownership_lapses_and_a_new_host_must_reset(rig) -> None:  # type: ignore[no-untyped-def]
+def test_ownership_lapses_and_a_new_host_must_reset(rig: Callable[..., LinkRig]) -> None:
     req = SessionRequest(patient="healthy", duration_s=0.3, seed=7, safe_policy=SafePolicy.WAIT)
     r = rig(req)
     first_owner = r.device.address
@@ -436,7 +320,7 @@ def test_run_over_the_emulator_reports_the_link() -> None:
     }
 
 
-def test_states_are_encoded_on_the_wire_from_the_emulator(rig) -> None:  # type: ignore[no-untyped-def]
+def test_states_are_encoded_on_the_wire_from_the_emulator(rig: Callable[..., LinkRig]) -> None:
     """A plain socket can be a host: the device speaks the contract's bytes."""
     req = SessionRequest(duration_s=0.1)
     server = EmulatorServer(emulator_for(req), ("127.0.0.1", 0)).start()
@@ -455,3 +339,25 @@ def test_states_are_encoded_on_the_wire_from_the_emulator(rig) -> None:  # type:
     finally:
         host.close()
         server.stop()
+
+
+def test_run_warns_of_a_stopped_device_and_reset_clears_it(
+    rig: Callable[..., LinkRig],
+) -> None:
+    from tests.test_cli import amadeo
+
+    r = rig(SessionRequest(patient="mild", duration_s=0.3, seed=8))
+    for rec in r.session.steps():
+        if rec.t >= 0.1:
+            r.session.protective_stop()  # and the session ends without a reset
+    assert r.server.emulator.stopped[0]
+    url = f"udp://127.0.0.1:{r.server.address[1]}"
+    time.sleep(1.1)  # the first host's ownership lapses
+    held = amadeo("run", "--device", url, "--duration", "0.5", "--json")
+    assert held.returncode == 0, held.stderr
+    assert "was STOPPED" in held.stderr and "--reset" in held.stderr
+    assert r.server.emulator.stopped[0]
+    time.sleep(1.1)
+    cleared = amadeo("run", "--device", url, "--duration", "0.5", "--reset", "--json")
+    assert cleared.returncode == 0 and "STOPPED" not in cleared.stderr
+    assert not r.server.emulator.stopped[0]
