@@ -477,6 +477,15 @@ def emulator_cmd(
     duration: Annotated[
         float | None, typer.Option(help="Stop after this many seconds (default: Ctrl+C).", min=0.1)
     ] = None,
+    spin_us: Annotated[
+        float,
+        typer.Option(
+            help="Poll rather than sleep this long before each deadline, us (less jitter, "
+            "more CPU).",
+            min=0,
+            max=5000,
+        ),
+    ] = 200.0,
 ) -> None:
     """The bundled emulator as a UDP device (protocol v1), in real time."""
     from emulator.server import EmulatorServer
@@ -488,7 +497,7 @@ def emulator_cmd(
         period_s=period_ms / 1000.0,
         mode=Mode.PASSIVE if mode == ModeName.passive else Mode.ACTIVE,
     )
-    server = EmulatorServer(emulator_for(req), (host, port))
+    server = EmulatorServer(emulator_for(req), (host, port), spin_s=spin_us * 1e-6)
     warn_if_exposed(host)
     name = server.emulator.patient.params[0].name
     err.print(

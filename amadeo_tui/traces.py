@@ -7,8 +7,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from amadeo_tui.sessions import SessionRequest, build_session
+from amadeo_tui.sessions import SessionRequest, emulator_for, session_on
 from core.engine import Summary
+from emulator.device import SimulatedDevice
 
 
 @dataclass
@@ -28,10 +29,13 @@ class Trace:
 
 
 def run_traced(req: SessionRequest) -> tuple[Trace, Summary]:
-    session, emulator = build_session(req)
+    """A ``sim`` session of ``req``, with the emulator's truth at each STATE."""
+    device = SimulatedDevice(emulator_for(req), keep_truth=True)
+    session = session_on(device, req, patient_name=device.emulator.patient.params[0].name)
     rows: dict[str, list[np.ndarray]] = {f.name: [] for f in fields(Trace)}
     for rec in session.steps():
-        truth = emulator.truth()
+        truth = device.truth
+        assert truth is not None
         rows["t"].append(np.array(rec.t))
         rows["position"].append(rec.state.position)
         rows["force"].append(rec.state.force)

@@ -69,7 +69,7 @@ def time_closed_loop(part: str, kind: ControllerKind, calls: int, warmup: int) -
 
     * ``controller``: step + safety + commanded (what Loop.period does for control);
     * ``period``: the engine's whole Loop.period (controller, safety, metrics);
-    * ``device``: one SimulatedDevice.exchange (Emulator.receive + advance + STATE).
+    * ``device``: one SimulatedDevice send + receive (Emulator.receive + advance + STATE).
     """
     session = closed_loop_session(kind, (calls + warmup + 10) * 0.01)
     loop, device = session.loop, session.device
@@ -97,10 +97,12 @@ def time_closed_loop(part: str, kind: ControllerKind, calls: int, warmup: int) -
         command = safety.command(state.seq, *safe)
         if part == "device":
             start = clock()
-            state = device.exchange(command)
+            device.send(command)
+            state = device.receive()
             stop = clock()
         else:
-            state = device.exchange(command)
+            device.send(command)
+            state = device.receive()
         if k >= warmup:
             out[k - warmup] = stop - start
     return out

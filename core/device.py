@@ -23,9 +23,14 @@ class Device(Protocol):
         """Claim the device and return its first STATE."""
         ...
 
-    def exchange(self, command: Command) -> State:
-        """Send the answer to the last STATE; return the next STATE (a period later, or
-        more if STATEs were lost; never an older or repeated one)."""
+    def send(self, command: Command) -> None:
+        """Send the answer to the last STATE (at once: the engine does its bookkeeping
+        after this, while the device's period runs)."""
+        ...
+
+    def receive(self) -> State:
+        """The next STATE (a period after the last, or more if STATEs were lost; never an
+        older or repeated one)."""
         ...
 
     def close(self) -> None:

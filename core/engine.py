@@ -110,19 +110,33 @@ class Loop:
         self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
         """``hold``: sessions whose device cannot take assistance now (IDLE commands)."""
+        safe, internals = self.command(t, position, force, hold)
+        self.account(t, position, force, internals)
+        return safe, internals
+
+    def command(
+        self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
+        """The period's first half: controller and safety stage, what the device needs."""
         ctrl = self.controller
         proposal, internals = ctrl.step(t, position, force)
         safe = self.safety.apply(
             proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
         )
         ctrl.commanded(safe[2])
+        return safe, internals
+
+    def account(
+        self, t: float, position: np.ndarray, force: np.ndarray, internals: Internals
+    ) -> None:
+        """The period's second half, once the command has gone: the measures."""
+        ctrl = self.controller
         target, _ = ctrl.reference(t)  # computed along with the step (no cos/sin again)
         self.metrics.update(
             position, target, internals.velocity_mm_s, force, internals.robot_force_n
         )
         if ctrl.rlnn is not None:
             self.convergence.update(t, ctrl.rlnn.error, ctrl.rlnn.cfg.preset_error)
-        return safe, internals
 
 
 class ConvergenceWatch:
@@ -246,13 +260,17 @@ class Session:
                 t = k * self.period_s
                 self._watch_device(t, state)
                 hold = self._hold if self._latched else None
-                safe, internals = self.loop.period(t, state.position, state.force, hold)
+                safe, internals = self.loop.command(t, state.position, state.force, hold)
                 command = self.safety.command(state.seq, *safe, reset=self._reset_next)
                 self._reset_next = False
+                # The command goes first: the measures, and whoever reads the record, come
+                # after it, while the device's period runs.
+                device.send(command)
+                self.loop.account(t, state.position, state.force, internals)
                 self.steps_done += 1
                 yield StepRecord(t, state, command, internals)
                 try:
-                    state = device.exchange(command)
+                    state = device.receive()
                 except LinkLost as exc:
                     self.ended = str(exc)
                     self.events.append((t, "link_gave_up", str(exc)))

@@ -136,6 +136,9 @@ class UdpDevice:
         self.address: tuple[str, int] = self.sock.getsockname()
         """The host's own address: what the device sees as its owner."""
         self.seq = 0
+        """seq of the newest COMMAND sent."""
+        self.answered_seq = 0
+        """seq of the newest STATE answered by the engine."""
         self._filter = SeqFilter()
         self.events: list[LinkEvent] = []
         self.lost = False
@@ -190,9 +193,13 @@ class UdpDevice:
                 self._last_state_at = self._t0 = self._last_state_recv
                 return state
 
-    def exchange(self, command: Command) -> State:
-        """Answer the newest STATE with ``command``; return the next STATE."""
+    def send(self, command: Command) -> None:
+        """Answer the newest STATE with ``command``."""
         self._send(command, answering=True)
+        self.answered_seq = self._filter.newest or 0
+
+    def receive(self) -> State:
+        """The next valid, newer STATE (the host watchdog runs while it waits)."""
         return self._await_state()
 
     def close(self) -> None:
@@ -203,12 +210,13 @@ class UdpDevice:
         try:
             end = self.clock() + 0.2
             self._send_idle(self.clock())
+            first_idle = self.seq
             while self.clock() < end:
                 state = self._receive(end)
                 if state is not None:
-                    if state.mode == Mode.IDLE and seq_diff(state.ack, self.seq) >= 0:
+                    if state.mode == Mode.IDLE and seq_diff(state.ack, first_idle) >= 0:
                         break
-                    self._send_idle(self.clock())
+                    self._send_idle(self.clock())  # answer it, with IDLE again
         except OSError:
             pass
         finally:

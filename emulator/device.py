@@ -112,6 +112,7 @@ class Emulator:
         self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
         self._stop_weights = 1 << (3 + np.arange(N_FINGERS))
         self._resolutions_of: SlideParams | None = None
+        self._powered = self.powered
         self._measure_finger()
 
     # -- commands -------------------------------------------------------------
@@ -164,9 +165,19 @@ class Emulator:
     # -- time -----------------------------------------------------------------
     def advance(self) -> None:
         """Integrate one period with the applied command, then apply the pending one."""
+        self.integrate()
+        self.apply_pending()
+
+    def integrate(self) -> None:
+        """One period of physics under the command (and latches) applied at its start.
+
+        A latch that changes during the period (STOP, RESET, the watchdog) shows in the
+        next STATE's status at once and frees or drives the motors from the next period
+        on, as for a command: the UDP server integrates each period ahead, right after
+        sending the STATE that starts it, and ``sim`` must see the same physics."""
         p = self.slide
         integ = self.integrator
-        powered = self.powered
+        powered = self._powered
         n_on = _count(powered)
         pat = self.patient
         motor_sum = np.zeros(self.n)
@@ -196,6 +207,10 @@ class Emulator:
             motor_sum += motor
             self.t += integ.h
         self.motor = motor_sum / p.substeps
+        self._measure_finger()
+
+    def apply_pending(self) -> None:
+        """At a period boundary: apply the newest command received, and the latches."""
         if self._pending is not None:
             mode, setpoint, speed, _ = self._pending
             newly_on = (mode != _IDLE) & (self.mode == _IDLE)
@@ -206,7 +221,7 @@ class Emulator:
             if self._pending_seq is not None:
                 self.applied_seq = self._pending_seq
             self._pending = None
-        self._measure_finger()
+        self._powered = self.powered
 
     def _patient_force(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The patient's force in the present state: (total, active, passive part)."""
@@ -261,10 +276,14 @@ class Emulator:
 class SimulatedDevice:
     """One emulated Amadeo stepped synchronously: the ``sim`` device URL."""
 
-    def __init__(self, emulator: Emulator) -> None:
+    def __init__(self, emulator: Emulator, keep_truth: bool = False) -> None:
+        """``keep_truth``: keep the emulator's ``Truth`` at each STATE in ``truth`` (the
+        emulator itself has moved on by the time the engine hands out the record)."""
         if emulator.n_sessions != 1:
             raise ValueError("SimulatedDevice drives exactly one emulated device")
         self.emulator = emulator
+        self.keep_truth = keep_truth
+        self.truth: Truth | None = None
         self._seq = 0
 
     @property
@@ -278,6 +297,8 @@ class SimulatedDevice:
     def _state(self) -> State:
         self._seq += 1
         em = self.emulator
+        if self.keep_truth:
+            self.truth = em.truth()
         pos, force = em.measured()
         status = int(em.status()[0])
         return State(
@@ -293,7 +314,7 @@ class SimulatedDevice:
     def start(self) -> State:
         return self._state()
 
-    def exchange(self, command: Command) -> State:
+    def send(self, command: Command) -> None:
         em = self.emulator
         em.receive(
             np.array([int(command.mode)]),
@@ -303,6 +324,8 @@ class SimulatedDevice:
             np.array([command.seq]),
         )
         em.advance()
+
+    def receive(self) -> State:
         return self._state()
 
     def close(self) -> None:

@@ -8,9 +8,11 @@ UDP socket, as ``../shared/protocol.md`` says the robot's research interface doe
   ownership lapses after 1 s without a valid command from the owner;
 * it is the clock: while it has an owner it sends one STATE per period, on absolute
   deadlines (``start + k * period``: no drift from repeated sleeps);
-* a command answering the STATE of period k is applied from period k+1 (the same
-  one-period latency as ``SimulatedDevice``), so a session over UDP whose every
-  command arrives in time sees exactly the physics of the in-process ``sim``;
+* at each deadline it applies the newest command received, sends the STATE at once,
+  and then integrates the coming period ahead; so a command answering the STATE of period k
+  is applied from period k+1 (the same one-period latency as ``SimulatedDevice``), and
+  a session over UDP whose every command arrives in time sees exactly the physics of
+  the in-process ``sim``;
 * the device watchdog latches SAFE when no valid command has come for 50 ms; a command
   with STOP latches STOPPED; only a command with RESET clears either;
 * every datagram that breaks a rule of the contract is counted by reason and changes
@@ -49,6 +51,9 @@ DEFAULT_PORT = 47200
 WATCHDOG_S = 0.050
 """The device watchdog: SAFE after this long without a valid command from the owner."""
 OWNERSHIP_LAPSE_S = 1.0
+STANDALONE_SPIN_S = 0.0002
+"""How long a server in a process of its own (``amadeo emulator``) polls before each
+deadline rather than sleep through it, s."""
 _RECV_BYTES = 2048
 RECEIVE_BUFFER_BYTES = 1 << 20
 """Room for a burst of datagrams (a flood of junk) so nothing valid is dropped."""
@@ -62,7 +67,8 @@ class ServerStats:
     states_sent: int = 0
     commands_accepted: int = 0
     answered_in_time: int = 0
-    """STATEs whose COMMAND (ack = that STATE's seq) arrived before the next STATE."""
+    """STATEs whose COMMAND (ack = that STATE's seq) was read before the next deadline
+    (read, not arrived: a late-waking server counts against itself)."""
     rejects: Counter[str] = field(default_factory=Counter)
     missed_ticks: int = 0
     """Whole periods the server was too late for (the machine was too busy)."""
@@ -70,7 +76,7 @@ class ServerStats:
     """For each SAFE latch: time from the last valid command to the latch, s."""
     claims: list[str] = field(default_factory=list)
     jitter_s: np.ndarray = field(default_factory=lambda: np.full(_JITTER_SAMPLES, np.nan))
-    """Lateness of each tick after its deadline, s (a ring of the newest ticks)."""
+    """How late each STATE left after its deadline, s (a ring of the newest ticks)."""
     ticks: int = 0
 
     def jitter_percentiles_us(self) -> tuple[float, float]:
@@ -92,7 +98,10 @@ class EmulatorServer:
         clock: Callable[[], float] = time.monotonic,
         watchdog_s: float = WATCHDOG_S,
         lapse_s: float = OWNERSHIP_LAPSE_S,
+        spin_s: float = 0.0,
     ) -> None:
+        """``spin_s``: poll, not sleep, this long before each deadline (costs CPU: for a
+        server in a process of its own, not in a thread beside the host's loop)."""
         if emulator.n_sessions != 1:
             raise ValueError("an EmulatorServer serves exactly one emulated device")
         self.emulator = emulator
@@ -101,6 +110,7 @@ class EmulatorServer:
         # watchdog waits at least two periods.
         self.watchdog_s = max(watchdog_s, 2.0 * self.period_s)
         self.lapse_s = lapse_s
+        self.spin_s = spin_s
         self.clock = clock
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -138,11 +148,14 @@ class EmulatorServer:
 
     def serve(self) -> None:
         """The device loop: datagrams as they come, a tick at each deadline."""
-        # select() waits to the microsecond (epoll rounds its timeout up to 1 ms).
+        # select() waits to the microsecond (epoll rounds its timeout up to 1 ms). The
+        # last ``spin_s`` before a deadline it polls instead of sleeping: a sleeping
+        # thread wakes some 100 us late.
         while not self._stop.is_set():
             now = self.clock()
-            wake = self._next_wake(now)
-            readable, _, _ = select.select([self.sock], [], [], min(0.1, max(0.0, wake - now)))
+            wait = self._next_wake(now) - now
+            timeout = min(0.1, wait - self.spin_s) if wait > self.spin_s else 0.0
+            readable, _, _ = select.select([self.sock], [], [], timeout)
             if readable:
                 self._drain()
             now = self.clock()
@@ -195,7 +208,9 @@ class EmulatorServer:
             return
         stats.commands_accepted += 1
         self._last_command_at = now
-        if command.ack == self.seq and not self._answered and self.seq:
+        deadline = self._deadline()
+        in_time = deadline is not None and now <= deadline
+        if command.ack == self.seq and self.seq and in_time and not self._answered:
             self._answered = True
             stats.answered_in_time += 1
         self._apply(command)
@@ -233,24 +248,33 @@ class EmulatorServer:
             self.owner = None
 
     def _tick(self, now: float, deadline: float) -> None:
+        """The period boundary: apply the newest command read, send the STATE (before the
+        physics, so it leaves on time), then integrate the coming period ahead."""
         stats = self.stats
-        late = now - deadline
-        stats.jitter_s[stats.ticks % _JITTER_SAMPLES] = late
+        # Deadlines the server was too late for pass silently (seq and physics move on,
+        # so the host sees lost STATEs), and the latest one is served now.
+        em = self.emulator
+        behind = int((now - deadline) // self.period_s)
+        for _ in range(behind):
+            self.seq = next_seq(self.seq)
+            em.apply_pending()
+            em.integrate()
+        stats.missed_ticks += behind
+        self._tick_index += behind + 1
+        deadline += behind * self.period_s
+        # The command read in the period just ended applies from now: the STATE says so.
+        em.apply_pending()
+        if self.owner is not None:
+            self.seq = next_seq(self.seq)
+            self._answered = False
+            try:
+                self.sock.sendto(encode_state(self.state()), self.owner)
+                stats.states_sent += 1
+            except OSError:
+                pass  # the owner's port is gone; its ownership will lapse
+        stats.jitter_s[stats.ticks % _JITTER_SAMPLES] = self.clock() - deadline
         stats.ticks += 1
-        if self._tick_index:
-            self.emulator.advance()
-        skipped = int(late // self.period_s)
-        stats.missed_ticks += skipped
-        self._tick_index += 1 + skipped
-        if self.owner is None:
-            return
-        self.seq = next_seq(self.seq)
-        self._answered = False
-        try:
-            self.sock.sendto(encode_state(self.state()), self.owner)
-        except OSError:
-            return  # the owner's port is gone; its ownership will lapse
-        stats.states_sent += 1
+        em.integrate()
 
     def state(self) -> State:
         em = self.emulator
