@@ -140,7 +140,7 @@ def cut() -> None:
     print(
         f"| {', '.join(f'{x * 1e3:.1f}' for x in latch)} | "
         f"{', '.join(str(x) for x in link['lost_detected_ms'])} | {safe_after_recovery} | "
-        f"{first_active_after_reset} | {s.duration_s:.2f} |\n"
+        f"{first_active_after_reset:.2f} | {s.duration_s:.2f} |\n"
     )
     print("events: " + "; ".join(f"{e['t_s']} s {e['event']}" for e in s.events) + "\n")
 

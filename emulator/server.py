@@ -240,11 +240,12 @@ class EmulatorServer:
         em = self.emulator
         if self.owner is None:
             return
-        quiet = now - self._last_command_at
-        if not em.safe[0] and quiet >= self.watchdog_s:
+        last = self._last_command_at
+        # The same sums as _next_wake, so the loop wakes exactly when this trips.
+        if not em.safe[0] and now >= last + self.watchdog_s:
             em.trip_watchdog(np.array([True]))
-            self.stats.safe_latches.append(quiet)
-        if quiet >= self.lapse_s:
+            self.stats.safe_latches.append(now - last)
+        if now >= last + self.lapse_s:
             self.owner = None
 
     def _tick(self, now: float, deadline: float) -> None:

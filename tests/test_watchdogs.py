@@ -1,0 +1,161 @@
+"""The protocol's deadlines, on injected clocks: the device watchdog (SAFE 50 ms after
+the last valid command), ownership (1 s), the host watchdog (link lost after 100 ms),
+the claim and loss IDLE cadence (100 ms) and giving up. No wall-clock time here: the
+real-time link tests check the same behaviour end to end."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from amadeo_tui.sessions import SessionRequest, emulator_for
+from core.link import LinkConfig, LinkError, LinkLost, UdpDevice
+from core.protocol import Command, Mode, State, decode_command, encode_command
+from emulator.server import EmulatorServer
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def command(seq: int, ack: int = 0, flags: int = 0) -> bytes:
+    return encode_command(Command(seq, ack, Mode.ACTIVE, flags, np.full(5, 20.0), np.ones(5)))
+
+
+@pytest.fixture
+def sink() -> Iterator[socket.socket]:
+    """Where the code under test sends: a socket nobody answers from."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
+    yield s
+    s.close()
+
+
+def drain(sock: socket.socket) -> list[bytes]:
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(200))
+        except BlockingIOError:
+            return out
+
+
+@pytest.fixture
+def server() -> Iterator[tuple[EmulatorServer, FakeClock]]:
+    clock = FakeClock()
+    # A 7 ms period: the watchdog's 50 ms falls between two ticks (49 and 56 ms).
+    s = EmulatorServer(emulator_for(SessionRequest(period_s=0.007)), ("127.0.0.1", 0), clock=clock)
+    yield s, clock
+    s.stop()
+
+
+def test_the_device_latches_safe_50_ms_after_the_last_valid_command(
+    server: tuple[EmulatorServer, FakeClock], sink: socket.socket
+) -> None:
+    s, clock = server
+    owner = sink.getsockname()
+    t0 = clock.now
+    s.handle(command(1), owner, t0)
+    assert s.owner == owner
+    s._tick(t0, t0)  # STATE 1
+    s.handle(command(2, ack=1), owner, t0 + 0.001)  # the last command it gets
+    last = t0 + 0.001
+    # The loop wakes for the watchdog, not only for ticks: at exactly 50 ms.
+    clock.now = last + 0.040
+    assert s._next_wake(clock.now) == pytest.approx(t0 + 0.007)  # the next tick first
+    for k in range(1, 8):
+        s._tick(t0 + k * 0.007, t0 + k * 0.007)
+    assert s._next_wake(t0 + 0.0495) == pytest.approx(last + 0.050)
+    s._watchdog(last + 0.0499)
+    assert not s.emulator.safe[0]
+    s._watchdog(last + 0.050)
+    assert s.emulator.safe[0]
+    assert s.stats.safe_latches == [pytest.approx(0.050)]
+    # Latched: commands are taken (they feed the watchdog) but only RESET clears it.
+    s.handle(command(3), owner, last + 0.06)
+    assert s.emulator.safe[0]
+    s.handle(command(4, flags=2), owner, last + 0.07)
+    assert not s.emulator.safe[0]
+
+
+def test_a_stop_latches_at_once_and_only_reset_clears_it(
+    server: tuple[EmulatorServer, FakeClock], sink: socket.socket
+) -> None:
+    s, clock = server
+    owner = sink.getsockname()
+    s.handle(command(1), owner, clock.now)
+    s.handle(command(2, flags=1), owner, clock.now)
+    assert s.emulator.stopped[0] and s.state().stopped
+    s.handle(command(3), owner, clock.now)
+    assert s.emulator.stopped[0]
+    s.handle(command(4, flags=3), owner, clock.now)  # STOP and RESET: STOP wins
+    assert s.emulator.stopped[0]
+    s.handle(command(5, flags=2), owner, clock.now)
+    assert not s.emulator.stopped[0]
+
+
+def test_ownership_lapses_after_1_s_and_not_before(
+    server: tuple[EmulatorServer, FakeClock], sink: socket.socket
+) -> None:
+    s, clock = server
+    owner, other = sink.getsockname(), ("127.0.0.1", 9)
+    t0 = clock.now
+    s.handle(command(1), owner, t0)
+    s._watchdog(t0 + 0.999)
+    s.handle(command(1), other, t0 + 0.999)
+    assert s.owner == owner and s.stats.rejects["foreign"] == 1
+    s._watchdog(t0 + 1.0)
+    assert s.owner is None
+    s.handle(command(1), other, t0 + 1.001)  # a new owner, whose seq starts anew
+    assert s.owner == other and s.stats.commands_accepted == 2
+
+
+class QuietLink(UdpDevice):
+    """A host link on a fake clock where no datagram ever arrives: waiting moves the
+    clock to the end of the wait."""
+
+    def __init__(self, device: tuple[str, int], clock: FakeClock, **config: float) -> None:
+        super().__init__(*device, 0.01, config=LinkConfig(**config), clock=clock)
+        self.fake = clock
+
+    def _receive(self, until: float) -> State | None:
+        self.fake.now = max(self.fake.now, until)
+        return None
+
+
+def test_the_host_declares_the_link_lost_after_100_ms_and_keeps_claiming(
+    sink: socket.socket,
+) -> None:
+    clock = FakeClock()
+    link = QuietLink(sink.getsockname(), clock, give_up_s=1.0)
+    t0 = clock.now  # the last valid STATE, as far as the link knows
+    with pytest.raises(LinkLost, match="lost for 1.0 s: gave up"):
+        link.receive()
+    assert link.lost_detected_s == [pytest.approx(0.100)]
+    assert link.events[0][1] == "link_lost" and link.events[0][0] == pytest.approx(0.100)
+    # IDLE every 100 ms while lost: at 0.1, 0.2, ... 0.9 s (then it gave up at 1 s).
+    idle = [decode_command(d) for d in drain(sink)]
+    assert len(idle) == 9
+    assert all(c.mode == Mode.IDLE and c.flags == 0 for c in idle)  # type: ignore[union-attr]
+    assert clock.now == pytest.approx(t0 + 1.0)
+    link.close()
+
+
+def test_claiming_sends_idle_every_100_ms_until_the_timeout(sink: socket.socket) -> None:
+    clock = FakeClock()
+    link = QuietLink(sink.getsockname(), clock, connect_timeout_s=0.35)
+    with pytest.raises(LinkError, match=r"no STATE from udp://127\.0\.0\.1:\d+ within 0\.35 s"):
+        link.start()
+    claims = [decode_command(d) for d in drain(sink)]
+    # At 0, 0.1, 0.2 and 0.3 s; then one IDLE from close (leaving the device IDLE).
+    assert len(claims) == 5
+    assert [c.seq for c in claims] == [1, 2, 3, 4, 5]  # type: ignore[union-attr]
+    assert all(c.mode == Mode.IDLE and c.ack == 0 for c in claims)  # type: ignore[union-attr]
