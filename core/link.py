@@ -118,6 +118,9 @@ class UdpDevice:
     ) -> None:
         self.config = config or LinkConfig()
         self._period_s = period_s
+        # At periods above 33 ms, 100 ms is less than three periods: one lost STATE
+        # would be a lost link. The watchdog then waits three periods.
+        self.lost_after_s = max(self.config.lost_after_s, 3.0 * period_s)
         self._url = url or f"udp://{host}:{port}"
         self.clock = clock
         try:
@@ -260,7 +263,7 @@ class UdpDevice:
         while True:
             now = self.clock()
             quiet = now - self._last_state_at
-            if not self.lost and quiet >= cfg.lost_after_s:
+            if not self.lost and quiet >= self.lost_after_s:
                 self.lost = True
                 self.counts["losses"] += 1
                 self.lost_detected_s.append(quiet)
@@ -272,7 +275,7 @@ class UdpDevice:
                     self._send_idle(now)
                 wake = min(self._last_idle_at + cfg.claim_interval_s, now + 0.1)
             else:
-                wake = self._last_state_at + cfg.lost_after_s
+                wake = self._last_state_at + self.lost_after_s
             state = self._receive(wake)
             if state is None:
                 continue

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +158,59 @@ def test_batch_runs_sessions_vectorised() -> None:
     assert res.returncode == 0, res.stderr
     docs = json.loads(res.stdout)
     assert [d["patient"] for d in docs] == ["healthy", "healthy", "flaccid", "flaccid"]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_emulator_and_proxy_commands_serve_a_session(tmp_path: Path) -> None:
+    device, relay = free_udp_port(), free_udp_port()
+    cli = [sys.executable, "-m", "amadeo_tui.cli"]
+    emulator = subprocess.Popen(
+        [*cli, "emulator", "--bind", f"127.0.0.1:{device}", "--patient", "mild", "--duration", "8"],
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    proxy = subprocess.Popen(
+        [
+            *cli,
+            "proxy",
+            "--listen",
+            f"127.0.0.1:{relay}",
+            "--target",
+            f"127.0.0.1:{device}",
+            "--loss",
+            "20",
+            "--duration",
+            "8",
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        time.sleep(1.5)  # both up (interpreter start)
+        res = amadeo(
+            "run",
+            "--device",
+            f"udp://127.0.0.1:{relay}",
+            "--patient",
+            "mild",
+            "--duration",
+            "2",
+            "--json",
+        )
+        assert res.returncode == 0, res.stderr
+        link = json.loads(res.stdout)["link"]
+        assert 10.0 < link["loss_pct"] < 30.0
+    finally:
+        _, emulator_err = emulator.communicate(timeout=20)
+        _, proxy_err = proxy.communicate(timeout=20)
+    assert emulator.returncode == 0 and proxy.returncode == 0
+    assert f"listening on 127.0.0.1:{device}" in emulator_err
+    assert "mild" in emulator_err and "owner" in emulator_err.splitlines()[-1]
+    assert "loss 20 %" in proxy_err and "dropped" in proxy_err.splitlines()[-1]
