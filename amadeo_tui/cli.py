@@ -21,6 +21,7 @@ from amadeo_tui.sessions import (
     DEVICE_HELP,
     SessionRequest,
     SetupError,
+    attach_recorder,
     build_session,
     emulator_for,
     run_many,
@@ -29,7 +30,9 @@ from amadeo_tui.termplot import line_plot
 from core.controllers import ControllerConfig, ControllerKind
 from core.engine import SessionInfo, Summary
 from core.link import LinkError
-from core.protocol import N_FINGERS, Mode
+from core.protocol import FINGERS, N_FINGERS, Mode
+from core.recording import Recording, RecordingError, read_recording, recover
+from core.report import SessionReport, report, series, write_csv
 from core.rlnn import RLNN, RLNNConfig, WeightsFileError
 from emulator.patient import PatientFileError, load
 
@@ -149,6 +152,15 @@ def run(
             "--reset", help="Clear a SAFE or STOPPED latch left at the device, with RESET."
         ),
     ] = False,
+    out_dir: Annotated[
+        Path, typer.Option("--out", help="Folder for the session's recording (.mcap).")
+    ] = Path("sessions"),
+    record: Annotated[
+        bool, typer.Option("--record/--no-record", help="Record the session to MCAP.")
+    ] = True,
+    patient_id: Annotated[
+        str, typer.Option(help="Pseudonymous patient id stored in the recording.")
+    ] = "unassigned",
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run one rehabilitation session and print its summary per finger."""
@@ -164,6 +176,12 @@ def run(
         weights=weights,
     )
     session, _ = build_session(req)
+    if record:
+        try:
+            attach_recorder(session, req, out_dir, patient_id)
+        except SetupError:
+            session.device.close()
+            raise
     if reset:
         session.reset()
     with progress_bar("session") as bar:
@@ -204,6 +222,15 @@ def print_summary(summary: Summary) -> None:
         out.print(f"events: {len(summary.events)} (first: {summary.events[0]})")
     if summary.link is not None:
         out.print(link_line(summary.link), highlight=False)
+    rec = summary.recording
+    if rec is not None:
+        counts = rec["messages"]
+        assert isinstance(counts, dict)
+        line = f"recording: {rec['path']} ({sum(counts.values())} messages, {rec['bytes']} bytes"
+        line += f", {rec['dropped']} dropped)" if rec["dropped"] else ")"
+        out.print(line, highlight=False, markup=False, soft_wrap=True)
+        if rec["error"]:
+            err.print(f"alarm: {rec['error']}", highlight=False, markup=False, soft_wrap=True)
 
 
 def link_line(link: dict[str, object]) -> str:
@@ -565,11 +592,134 @@ def proxy_cmd(
         proxy.stop()
 
 
+def report_table(rep: SessionReport) -> Table:
+    state = "" if rep.complete else " (torn file: read to its last whole chunk)"
+    table = Table(
+        title=f"{Path(rep.file).name}: {rep.patient}, {rep.controller}, {rep.duration_s:g} s, "
+        f"{len(rep.alarms)} alarms{state}"
+    )
+    table.caption = (
+        "ROM: active range of motion; grasp, ext.: peak grasp and extension force; "
+        "assist: mean |robot force|; part.: active participation; reps: grasp/release "
+        "repetitions, at their peak frequency; RMS: tracking error"
+    )
+    for col in (
+        "finger",
+        "ROM mm",
+        "grasp N",
+        "ext. N",
+        "assist N",
+        "part.",
+        "reps",
+        "freq Hz",
+        "RMS mm",
+    ):
+        table.add_column(col, justify="left" if col == "finger" else "right")
+    for f in rep.fingers:
+        table.add_row(
+            f.name,
+            f"{f.active_rom_mm:.1f}",
+            f"{f.peak_grasp_force_n:.2f}",
+            f"{f.peak_extension_force_n:.2f}",
+            f"{f.mean_assist_n:.2f}",
+            f"{f.participation * 100:.1f} %",
+            str(f.repetitions),
+            f"{f.repetition_frequency_hz:.3f}",
+            f"{f.tracking_rms_mm:.2f}",
+        )
+    return table
+
+
+def read_report(path: Path) -> tuple[Recording, SessionReport]:
+    rec = read_recording(path)
+    return rec, report(rec)
+
+
+@app.command("report")
+def report_cmd(
+    files: Annotated[list[Path], typer.Argument(help="Recordings (.mcap).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the reports as JSON.")] = False,
+    csv_dir: Annotated[
+        Path | None, typer.Option("--csv", help="Write each session's time series here.")
+    ] = None,
+) -> None:
+    """The clinical report of recorded sessions: per finger ROM, forces, assistance,
+    participation, repetitions and tracking; duration and alarms."""
+    reports = []
+    for path in files:
+        rec, rep = read_report(path)
+        reports.append(rep)
+        if csv_dir is not None:
+            try:
+                csv_dir.mkdir(parents=True, exist_ok=True)
+                written = write_csv(rec, csv_dir)
+            except OSError as exc:
+                fail(f"cannot write the time series to {csv_dir}: {exc.strerror or exc}")
+            err.print(f"wrote {written}", highlight=False, markup=False)
+    if as_json:
+        print(json.dumps([r.to_json() for r in reports]))
+        return
+    for rep in reports:
+        out.print(report_table(rep))
+        for alarm in rep.alarms[:10]:
+            out.print(f"  alarm: {alarm}", highlight=False, markup=False)
+        if len(rep.alarms) > 10:
+            out.print(f"  ... and {len(rep.alarms) - 10} more alarms", highlight=False)
+
+
+@app.command("recover")
+def recover_cmd(
+    source: Annotated[Path, typer.Argument(help="A torn or whole recording.")],
+    target: Annotated[Path, typer.Argument(help="Where to write the complete file (new).")],
+) -> None:
+    """Rewrite a recording cut short (a crash, a full disk) into a complete, indexed file."""
+    kept, was_complete = recover(source, target)
+    note = "the source was already complete" if was_complete else "torn tail dropped"
+    out.print(f"wrote {target}: {kept} messages ({note})", highlight=False, markup=False)
+
+
+@app.command("replay")
+def replay_cmd(
+    file: Annotated[Path, typer.Argument(help="A recording (.mcap).")],
+    finger: Annotated[
+        int, typer.Option(help="Finger to plot, 1 (thumb) - 5 (little).", min=1, max=5)
+    ] = 3,
+) -> None:
+    """A recorded session: its report and a plot of one finger's position and force."""
+    rec, rep = read_report(file)
+    out.print(report_table(rep))
+    s = series(rec)
+    i = finger - 1
+    name = FINGERS[i]
+    for label, values, unit in (
+        ("position", s.position, "mm"),
+        ("force", s.force, "N"),
+    ):
+        out.print(
+            line_plot(
+                {f"{name} {label}": (s.t, values[:, i]) if len(s.t) else ([], [])},
+                x_label="time (s)",
+                y_label=f"{label} ({unit})",
+                width=plot_width(),
+            ),
+            highlight=False,
+            markup=False,
+        )
+
+
 def main() -> None:
     """Entry point: every known error is one line on stderr and exit code 2."""
     try:
         app()
-    except (SetupError, PatientFileError, WeightsFileError, ValueError, LinkError, OSError) as exc:
+    except (
+        SetupError,
+        PatientFileError,
+        WeightsFileError,
+        RecordingError,
+        ValueError,
+        LinkError,
+        OSError,
+    ) as exc:
         err.print(f"error: {exc}", highlight=False, markup=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:

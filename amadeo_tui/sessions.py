@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
+import importlib.metadata
+import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -14,6 +19,7 @@ from core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
 from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from core.protocol import N_FINGERS, Mode
+from core.recording import Recorder, RecordingError, new_recording_path
 from emulator.device import BatchSimulator, Emulator, SimulatedDevice
 from emulator.patient import PatientParams, load
 from emulator.server import EmulatorServer
@@ -162,3 +168,52 @@ def run_many(
     """Many sim sessions at once, vectorised over sessions and fingers."""
     device = build_batch(patients, config, seed)
     return run_batch(device, config, duration_s, np.random.default_rng([seed, 1]), progress)
+
+
+def software_version() -> str:
+    try:
+        return importlib.metadata.version("amadeo-console")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def session_metadata(
+    req: SessionRequest, session: Session, patient_id: str, start: float
+) -> dict[str, str]:
+    """The MCAP ``session`` metadata: who (pseudonymously), what, how, when."""
+    config = session.config
+    return {
+        "patient_id": patient_id,
+        "patient": session.info.patient,
+        "patient_source": req.patient,
+        "controller": str(req.controller),
+        "controller_config": json.dumps(dataclasses.asdict(config), default=str),
+        "mode": config.mode.name,
+        "sensitivity": json.dumps(list(config.sensitivity)),
+        "seed": str(req.seed),
+        "device": session.device.url,
+        "period_s": str(session.period_s),
+        "duration_s": str(req.duration_s),
+        "weights": str(req.weights) if req.weights else "",
+        "software_version": software_version(),
+        "start_time": datetime.datetime.fromtimestamp(start, datetime.UTC).isoformat(),
+    }
+
+
+def attach_recorder(
+    session: Session, req: SessionRequest, folder: Path, patient_id: str
+) -> Recorder:
+    """Record ``session`` into ``folder/<UTC time>_<patient>.mcap`` (created 0640, never
+    over an existing file). A folder that cannot be made or written is a SetupError."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SetupError(f"cannot create the recordings folder {folder}: {exc.strerror}") from exc
+    start = time.time()
+    path = new_recording_path(folder, session.info.patient, start)
+    try:
+        recorder = Recorder(path, session_metadata(req, session, patient_id, start))
+    except RecordingError as exc:
+        raise SetupError(str(exc)) from exc
+    session.recorder = recorder
+    return recorder

@@ -20,7 +20,8 @@ from core.device import Device
 from core.fastnp import count_nonzero as _count
 from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
-from core.protocol import N_FINGERS, Command, State, seq_diff
+from core.protocol import FINGERS, N_FINGERS, Command, Mode, State, seq_diff
+from core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
 from core.safety import SafetyStage
 
 
@@ -30,6 +31,8 @@ class StepRecord:
     state: State
     command: Command
     internals: Internals
+    target_mm: np.ndarray
+    """The exercise target at ``t`` (what tracking is measured against), mm."""
 
 
 @dataclass(frozen=True)
@@ -55,11 +58,15 @@ class Summary:
     """The UDP link's statistics (None for the in-process ``sim`` device)."""
     ended: str | None = None
     """Why the session ended before its duration (None: it ran its whole duration)."""
+    recording: dict[str, object] | None = None
+    """The recording's file, message counts, drops and error (None: not recorded)."""
 
     def to_json(self) -> dict[str, object]:
         extra: dict[str, object] = {} if self.link is None else {"link": self.link}
         if self.ended is not None:
             extra["ended"] = self.ended
+        if self.recording is not None:
+            extra["recording"] = self.recording
         return {
             "duration_s": self.duration_s,
             "steps": self.steps,
@@ -128,8 +135,9 @@ class Loop:
 
     def account(
         self, t: float, position: np.ndarray, force: np.ndarray, internals: Internals
-    ) -> None:
-        """The period's second half, once the command has gone: the measures."""
+    ) -> np.ndarray:
+        """The period's second half, once the command has gone: the measures. Returns
+        the exercise target at ``t``."""
         ctrl = self.controller
         target, _ = ctrl.reference(t)  # computed along with the step (no cos/sin again)
         self.metrics.update(
@@ -137,6 +145,7 @@ class Loop:
         )
         if ctrl.rlnn is not None:
             self.convergence.update(t, ctrl.rlnn.error, ctrl.rlnn.cfg.preset_error)
+        return target
 
 
 class ConvergenceWatch:
@@ -212,43 +221,73 @@ class Session:
         """Session events: (t, kind, detail), kinds device_safe, device_stopped,
         reset_sent, resumed, link_lost, link_recovered, link_gave_up."""
         self.ended: str | None = None
+        self.recorder: Recorder | None = None
+        """Set before ``steps()`` to record the session (``core.recording``)."""
+        self.t = 0.0
+        """Session time of the newest STATE, s."""
         self._reset_next = False
         self._latched = False
         self._hold = np.zeros(1, dtype=bool)
         self._link_events_seen = 0
+        self._nan_events_seen = 0
+        self._recording_alarms: list[str] = []
 
+    # -- the operator ------------------------------------------------------------------
     def protective_stop(self) -> None:
         self.safety.protective_stop()
+        self._event(self.t, "protective_stop", "operator")
 
     def reset(self) -> None:
         """Clear the protective stop here and, with the next command, at the device."""
         self.safety.reset()
         self._reset_next = True
+        self._event(self.t, "reset_requested", "operator")
+
+    def set_sensitivity(self, finger: int, value: float) -> None:
+        """One finger's knob, 0-1: the controller has it from the next period."""
+        self.controller.set_sensitivity(finger, value)
+        self._event(self.t, "sensitivity", f"{FINGERS[finger]} {value * 100:.0f} %")
+
+    def set_mode(self, mode: Mode) -> None:
+        self.controller.set_mode(mode)
+        self._event(self.t, "mode", mode.name)
+
+    def _event(self, t: float, kind: str, detail: str) -> None:
+        self.events.append((t, kind, detail))
+        if self.recorder is not None:
+            text = f"{kind}: {detail}" if detail else kind
+            self.recorder.event(t, EVENT_LEVELS.get(kind, INFO), text)
 
     def _watch_device(self, t: float, state: State) -> None:
         """Latches, RESET policy and link events, before the period's command."""
         for when, kind, detail in self.device.link_events()[self._link_events_seen :]:
-            self.events.append((when, kind, detail))
+            self._event(when, kind, detail)
             self._link_events_seen += 1
+        while self._recording_alarms:
+            self._event(t, "recording_failed", self._recording_alarms.pop(0))
         latched = state.safe or state.stopped
         if latched and not self._latched:
-            self.events.append((t, "device_stopped" if state.stopped else "device_safe", ""))
+            self._event(t, "device_stopped" if state.stopped else "device_safe", "")
         elif self._latched and not latched:
             self.controller.pid.reset(np.ones(self.controller.n, dtype=bool))
-            self.events.append((t, "resumed", ""))
+            self._event(t, "resumed", "")
         # RESET clears both latches: the policy never sends it over a protective stop.
         auto = state.safe and not state.stopped and self.safe_policy == SafePolicy.RESET
         if auto and not self._reset_next:
             self._reset_next = True
             if not self._latched:
-                self.events.append((t, "reset_sent", "policy: reset"))
+                self._event(t, "reset_sent", "policy: reset")
         self._latched = latched
         self._hold[0] = latched
 
     def steps(self) -> Iterator[StepRecord]:
         device = self.device
+        recorder = self.recorder
         state = device.start()
         first = state.seq
+        if recorder is not None:
+            recorder.alarm = self._recording_alarms.append  # from the writer thread
+            recorder.start(self._weights("rlnn_weights_start.npz"))
         try:
             while True:
                 # The device is the clock, one STATE per period: time is k periods (the
@@ -257,7 +296,7 @@ class Session:
                 if k >= self.n_steps:
                     break
                 self.periods_elapsed = k + 1
-                t = k * self.period_s
+                t = self.t = k * self.period_s
                 self._watch_device(t, state)
                 hold = self._hold if self._latched else None
                 safe, internals = self.loop.command(t, state.position, state.force, hold)
@@ -266,17 +305,42 @@ class Session:
                 # The command goes first: the measures, and whoever reads the record, come
                 # after it, while the device's period runs.
                 device.send(command)
-                self.loop.account(t, state.position, state.force, internals)
+                target = self.loop.account(t, state.position, state.force, internals)
                 self.steps_done += 1
-                yield StepRecord(t, state, command, internals)
+                record = StepRecord(t, state, command, internals, target)
+                if recorder is not None:
+                    self._record(recorder, record)
+                yield record
                 try:
                     state = device.receive()
                 except LinkLost as exc:
                     self.ended = str(exc)
-                    self.events.append((t, "link_gave_up", str(exc)))
+                    self._event(t, "link_gave_up", str(exc))
                     return
         finally:
             device.close()
+            if recorder is not None:
+                self._finish_recording(recorder)
+
+    def _record(self, recorder: Recorder, record: StepRecord) -> None:
+        events = self.controller.events
+        for t, finger, kind in events[self._nan_events_seen :]:  # already in the summary
+            recorder.event(t, EVENT_LEVELS.get(kind, INFO), f"{kind}: {FINGERS[finger]}")
+        self._nan_events_seen = len(events)
+        if not recorder.step(record) and recorder.stats.dropped == 1:
+            self._event(record.t, "recording_dropped", "the recording queue was full")
+
+    def _finish_recording(self, recorder: Recorder) -> None:
+        dropped = recorder.stats.dropped
+        if dropped:
+            recorder.event(self.t, ERROR, f"recording_dropped: {dropped} periods not recorded")
+        recorder.close(self._weights("rlnn_weights_end.npz"), wait=True)
+        while self._recording_alarms:
+            self._event(self.t, "recording_failed", self._recording_alarms.pop(0))
+
+    def _weights(self, name: str) -> list[tuple[str, bytes]]:
+        rl = self.controller.rlnn
+        return [] if rl is None else [(name, rl.to_bytes({"patient": self.info.patient}))]
 
     def run(self) -> Summary:
         for _ in self.steps():
@@ -304,6 +368,7 @@ class Session:
             safety=dict(vars(c)),
             link=self.device.link_stats(),
             ended=self.ended,
+            recording=None if self.recorder is None else self.recorder.summary(),
         )
 
 

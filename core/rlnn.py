@@ -33,6 +33,7 @@ networks produce a NaN or infinity is restored from them.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -382,6 +383,12 @@ class RLNN:
             **arrays,
             **extra,
         )
+
+    def to_bytes(self, meta: dict[str, str] | None = None) -> bytes:
+        """The ``.npz`` file ``save`` writes, as bytes (for a recording's attachment)."""
+        buffer = io.BytesIO()
+        self.save(buffer, meta)  # type: ignore[arg-type]
+        return buffer.getvalue()
 
     def set_weights(self, weights: dict[str, np.ndarray]) -> None:
         """Use these weights (five fingers, repeated over a batch, or all ``n``)."""

@@ -7,6 +7,7 @@ import json
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,7 +27,13 @@ FINGER_KEYS = {
 }
 
 
+RECORDINGS = Path(tempfile.mkdtemp(prefix="amadeo-test-recordings-"))
+"""Where the tests' ``amadeo run`` sessions record (never the repository's sessions/)."""
+
+
 def amadeo(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    if args and args[0] == "run" and not {"--out", "--no-record", "--record"} & set(args):
+        args = (*args, "--out", str(RECORDINGS))
     return subprocess.run(
         [sys.executable, "-m", "amadeo_tui.cli", *args],
         capture_output=True,

@@ -1,0 +1,533 @@
+"""Session recording to MCAP: JSON messages with JSON Schemas, written off the control
+thread, crash-safe.
+
+The engine hands each period's ``StepRecord`` (and each event) to ``Recorder``, which
+only puts it on a bounded queue: the control loop never waits on the disk. A writer
+thread turns them into JSON messages on four topics and writes them with the ``mcap``
+package in zstd chunks, completing a chunk at least every ``flush_s`` (default 0.5 s):
+after a SIGKILL at any moment, at most the last second is lost, and
+``read_recording`` (the one reader of the project) reads such a torn file up to its
+last whole chunk. If the queue is ever full, the record is dropped and counted (the
+session raises an alarm); if the disk fails, the writer stops writing, keeps draining,
+and reports the error, while the session goes on controlling.
+
+Topics (one message per control period, but for events):
+
+* ``/amadeo/state``: ``t``, ``device_time_us``, ``seq``, ``ack``, ``status``, ``mode``,
+  ``position`` [5] (mm), ``force`` [5] (N);
+* ``/amadeo/command``: ``t``, ``seq``, ``ack``, ``mode``, ``flags``,
+  ``position_setpoint`` [5] (mm), ``velocity_setpoint`` [5] (cm/s);
+* ``/amadeo/controller``: per finger the desired assist force, AAN case, PID output,
+  RLNN force estimate, critic J, TD error, learning rate, online error, the exercise
+  target now and where the controller aims (one latency ahead), velocity and the
+  estimated robot force;
+* ``/amadeo/events``: ``foxglove.Log``-shaped (timestamp, level, message, name, file,
+  line).
+
+``log_time`` is the session's start (wall clock) plus the session time ``t``, so a
+sim session faster than real time still plots on its own time axis; ``publish_time``
+is the wall-clock time the period was computed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import struct
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+from mcap.exceptions import McapError
+from mcap.reader import StreamReader
+from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+if TYPE_CHECKING:
+    from core.engine import StepRecord
+
+STATE = "/amadeo/state"
+COMMAND = "/amadeo/command"
+CONTROLLER = "/amadeo/controller"
+EVENTS = "/amadeo/events"
+PERIODIC = (STATE, COMMAND, CONTROLLER)
+TOPICS = (*PERIODIC, EVENTS)
+PROFILE = "amadeo"
+FILE_MODE = 0o640
+
+DEBUG, INFO, WARNING, ERROR, FATAL = 1, 2, 3, 4, 5
+"""``foxglove.Log`` levels."""
+EVENT_LEVELS = {
+    "device_safe": WARNING,
+    "device_stopped": WARNING,
+    "protective_stop": WARNING,
+    "nan_recovery": WARNING,
+    "link_lost": ERROR,
+    "link_gave_up": FATAL,
+    "recording_dropped": ERROR,
+    "recording_failed": ERROR,
+}
+"""The level of each session event kind (INFO for the others)."""
+
+CONTROLLER_FIELDS = (
+    ("desired_assist_n", "desired_assist_n", "robot force the AAN asks for, N"),
+    ("aan_case", "aan_case", "AAN case: 0 TRACK, 1 SUPPLY, 2 FRICTION, 3 ADEQUATE"),
+    ("pid_output_mm", "pid_output_mm", "admittance PID output (setpoint offset), mm"),
+    ("rlnn_force_n", "rlnn_force_n", "RLNN estimate of the coming finger force, N"),
+    ("critic_j", "critic_j", "critic's cost-to-go estimate J"),
+    ("td_error", "td_error", "actor's temporal-difference error"),
+    ("learning_rate", "learning_rate", "learning rate in use"),
+    ("online_error", "online_error", "online error (running mean square)"),
+    ("aim_mm", "target_mm", "where the controller aims: the target one latency ahead, mm"),
+    ("velocity_mm_s", "velocity_mm_s", "filtered slide velocity, mm/s"),
+    ("robot_force_n", "robot_force_n", "estimated robot force on the slide, N"),
+)
+
+
+def _five(description: str, kind: str = "number") -> dict[str, object]:
+    return {
+        "type": "array",
+        "items": {"type": kind},
+        "minItems": 5,
+        "maxItems": 5,
+        "description": description + " (thumb, index, middle, ring, little)",
+    }
+
+
+def _schema(title: str, properties: dict[str, dict[str, object]]) -> dict[str, object]:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+    }
+
+
+_T = {"type": "number", "description": "session time, s"}
+SCHEMAS: dict[str, tuple[str, dict[str, object]]] = {
+    STATE: (
+        "amadeo.State",
+        _schema(
+            "amadeo.State",
+            {
+                "t": _T,
+                "device_time_us": {"type": "integer"},
+                "seq": {"type": "integer"},
+                "ack": {"type": "integer"},
+                "status": {"type": "integer", "description": "bit 0 SAFE, 1 STOPPED, 2 FAULT"},
+                "mode": {"type": "integer", "description": "0 IDLE, 1 PASSIVE, 2 ACTIVE"},
+                "position": _five("measured position, mm"),
+                "force": _five("measured force, N, + grasping"),
+            },
+        ),
+    ),
+    COMMAND: (
+        "amadeo.Command",
+        _schema(
+            "amadeo.Command",
+            {
+                "t": _T,
+                "seq": {"type": "integer"},
+                "ack": {"type": "integer"},
+                "mode": {"type": "integer", "description": "0 IDLE, 1 PASSIVE, 2 ACTIVE"},
+                "flags": {"type": "integer", "description": "bit 0 STOP, bit 1 RESET"},
+                "position_setpoint": _five("position setpoint, mm"),
+                "velocity_setpoint": _five("velocity setpoint, cm/s"),
+            },
+        ),
+    ),
+    CONTROLLER: (
+        "amadeo.Controller",
+        _schema(
+            "amadeo.Controller",
+            {
+                "t": _T,
+                "target_mm": _five("exercise target position now, mm"),
+                **{key: _five(doc) for key, _, doc in CONTROLLER_FIELDS},
+            },
+        ),
+    ),
+    EVENTS: (
+        "foxglove.Log",
+        _schema(
+            "foxglove.Log",
+            {
+                "timestamp": {
+                    "type": "object",
+                    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+                },
+                "level": {"type": "integer", "description": "1 DEBUG .. 5 FATAL"},
+                "message": {"type": "string"},
+                "name": {"type": "string"},
+                "file": {"type": "string"},
+                "line": {"type": "integer"},
+            },
+        ),
+    ),
+}
+
+
+class RecordingError(OSError):
+    """A recording that cannot be made or read (one line: the path and why)."""
+
+
+@dataclass(frozen=True)
+class Event:
+    t: float
+    level: int
+    message: str
+
+
+@dataclass
+class RecordingStats:
+    messages: Counter[str] = field(default_factory=Counter)
+    dropped: int = 0
+    error: str | None = None
+    bytes: int = 0
+
+
+def create_exclusive(path: Path) -> IO[bytes]:
+    """Open a new file for writing with mode 0640; never one that exists."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, FILE_MODE)
+    except FileExistsError as exc:
+        raise RecordingError(f"{path} exists: a recording is never overwritten") from exc
+    except OSError as exc:
+        raise RecordingError(f"cannot create {path}: {exc.strerror or exc}") from exc
+    os.fchmod(fd, FILE_MODE)  # whatever the umask
+    return os.fdopen(fd, "wb")
+
+
+def new_recording_path(folder: Path, patient: str, now: float) -> Path:
+    """``folder/<UTC time>_<patient>.mcap``; a suffix if that name is taken."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(now))
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in patient)[:40] or "patient"
+    path = folder / f"{stamp}_{safe}.mcap"
+    k = 1
+    while path.exists():
+        k += 1
+        path = folder / f"{stamp}_{safe}_{k}.mcap"
+    return path
+
+
+class Recorder:
+    """Records one session to ``path``. ``step`` and ``event`` are for the control
+    thread (they only enqueue); everything else happens in the writer thread."""
+
+    def __init__(
+        self,
+        path: Path,
+        metadata: dict[str, str],
+        *,
+        queue_size: int = 4096,
+        flush_s: float = 0.5,
+        wall_clock: Callable[[], float] = time.time,
+        open_file: Callable[[Path], IO[bytes]] = create_exclusive,
+    ) -> None:
+        self.path = path
+        self.metadata = metadata
+        self.flush_s = flush_s
+        self.wall_clock = wall_clock
+        self.stats = RecordingStats()
+        self._queue: queue.Queue[tuple[str, Any, float]] = queue.Queue(maxsize=queue_size)
+        self._file = open_file(path)  # errors here are the caller's: before any control
+        self._start_ns = int(wall_clock() * 1e9)
+        self._thread: threading.Thread | None = None
+        self._attachments: list[tuple[str, bytes]] = []
+        self.alarm: Callable[[str], None] | None = None
+        """Called (from the writer thread) once when writing fails."""
+
+    # -- the control thread -------------------------------------------------------------
+    def start(self, attachments: list[tuple[str, bytes]] | None = None) -> Recorder:
+        """Start the writer; ``attachments`` (name, bytes) go in first (weights at start)."""
+        self._attachments = list(attachments or [])
+        self._thread = threading.Thread(target=self._write_all, name="amadeo-recorder", daemon=True)
+        self._thread.start()
+        return self
+
+    def step(self, record: StepRecord) -> bool:
+        """Enqueue one period (never blocks). False if it was dropped (queue full)."""
+        return self._put(("step", record, self.wall_clock()))
+
+    def event(self, t: float, level: int, message: str) -> bool:
+        return self._put(("event", Event(t, level, message), self.wall_clock()))
+
+    def _put(self, item: tuple[str, Any, float]) -> bool:
+        try:
+            self._queue.put_nowait(item)
+            return True
+        except queue.Full:
+            self.stats.dropped += 1
+            return False
+
+    def close(
+        self, attachments: list[tuple[str, bytes]] | None = None, wait: bool = True
+    ) -> RecordingStats:
+        """Finish: write what is queued, the final attachments and the index."""
+        if self._thread is not None:
+            self._queue.put(("close", list(attachments or []), self.wall_clock()))
+            if wait:
+                self._thread.join()
+                self._thread = None
+        return self.stats
+
+    def summary(self) -> dict[str, object]:
+        s = self.stats
+        return {
+            "path": str(self.path),
+            "messages": {t: s.messages[t] for t in TOPICS},
+            "dropped": s.dropped,
+            "bytes": s.bytes,
+            "error": s.error,
+        }
+
+    # -- the writer thread --------------------------------------------------------------
+    def _write_all(self) -> None:
+        writer: Writer | None = None
+        try:
+            writer = Writer(self._file, compression=CompressionType.ZSTD)
+            writer.start(profile=PROFILE, library="amadeo-console")
+            channels = {}
+            for topic in TOPICS:
+                name, schema = SCHEMAS[topic]
+                sid = writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+                channels[topic] = writer.register_channel(topic, "json", sid)
+            writer.add_metadata("session", self.metadata)
+            for name, data in self._attachments:
+                self._attach(writer, name, data)
+            writer.flush()
+        except (OSError, ValueError) as exc:
+            self._fail(exc)
+            writer = None
+        last_flush = time.monotonic()
+        while True:
+            try:
+                kind, item, wall = self._queue.get(timeout=self.flush_s)
+            except queue.Empty:
+                kind = "idle"
+            if writer is not None:
+                try:
+                    if kind == "step":
+                        self._write_step(writer, channels, item, wall)
+                    elif kind == "event":
+                        self._write_event(writer, channels, item, wall)
+                    elif kind == "close":
+                        for name, data in item:
+                            self._attach(writer, name, data)
+                        writer.finish()
+                    if time.monotonic() - last_flush >= self.flush_s and kind != "close":
+                        writer.flush()
+                        last_flush = time.monotonic()
+                except (OSError, ValueError) as exc:
+                    self._fail(exc)
+                    writer = None
+            if kind == "close":
+                break
+            # Let the control thread have the interpreter between messages.
+            time.sleep(0)
+        try:
+            self.stats.bytes = self._file.tell() if not self._file.closed else self.stats.bytes
+            self._file.close()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        if self.stats.error is None:
+            why = getattr(exc, "strerror", None) or str(exc)
+            self.stats.error = f"recording to {self.path} failed: {why}"
+            if self.alarm is not None:
+                self.alarm(self.stats.error)
+
+    def _times(self, t: float, wall: float) -> tuple[int, int]:
+        return self._start_ns + round(t * 1e9), int(wall * 1e9)
+
+    def _add(
+        self, writer: Writer, channel: int, topic: str, msg: dict[str, Any], t: float, wall: float
+    ) -> None:
+        log, publish = self._times(t, wall)
+        n = self.stats.messages[topic]
+        writer.add_message(channel, log, json.dumps(msg).encode(), publish, sequence=n)
+        self.stats.messages[topic] = n + 1
+
+    def _write_step(self, writer: Writer, ch: dict[str, int], rec: StepRecord, wall: float) -> None:
+        s, c, i = rec.state, rec.command, rec.internals
+        t = rec.t
+        self._add(
+            writer,
+            ch[STATE],
+            STATE,
+            {
+                "t": t,
+                "device_time_us": s.device_time_us,
+                "seq": s.seq,
+                "ack": s.ack,
+                "status": s.status,
+                "mode": int(s.mode),
+                "position": s.position.tolist(),
+                "force": s.force.tolist(),
+            },
+            t,
+            wall,
+        )
+        self._add(
+            writer,
+            ch[COMMAND],
+            COMMAND,
+            {
+                "t": t,
+                "seq": c.seq,
+                "ack": c.ack,
+                "mode": int(c.mode),
+                "flags": c.flags,
+                "position_setpoint": c.position_setpoint.tolist(),
+                "velocity_setpoint": c.velocity_setpoint.tolist(),
+            },
+            t,
+            wall,
+        )
+        ctrl: dict[str, object] = {"t": t, "target_mm": rec.target_mm.tolist()}
+        for key, attr, _ in CONTROLLER_FIELDS:
+            ctrl[key] = getattr(i, attr).tolist()
+        self._add(writer, ch[CONTROLLER], CONTROLLER, ctrl, t, wall)
+
+    def _write_event(self, writer: Writer, ch: dict[str, int], ev: Event, wall: float) -> None:
+        log, _ = self._times(ev.t, wall)
+        msg = {
+            "timestamp": {"sec": log // 1_000_000_000, "nsec": log % 1_000_000_000},
+            "level": ev.level,
+            "message": ev.message,
+            "name": "amadeo",
+            "file": "",
+            "line": 0,
+        }
+        self._add(writer, ch[EVENTS], EVENTS, msg, ev.t, wall)
+
+    def _attach(self, writer: Writer, name: str, data: bytes) -> None:
+        now = int(self.wall_clock() * 1e9)
+        writer.add_attachment(now, now, name, "application/x-npz", data)
+
+
+# -- reading ---------------------------------------------------------------------------
+
+
+@dataclass
+class Recording:
+    """What a recording holds, read to its end or to its last whole chunk."""
+
+    path: Path
+    messages: dict[str, list[dict[str, Any]]]
+    publish_ns: dict[str, list[int]]
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+    complete: bool
+    """The file ended properly (footer read); False for a torn file."""
+    problem: str | None = None
+    """Why reading stopped early, for a torn file."""
+
+
+_CORRUPT = (McapError, EOFError, ValueError, KeyError, IndexError, TypeError, struct.error, OSError)
+"""What a corrupt or torn file raises while being read (json errors are ValueErrors)."""
+
+
+def _records(path: Path) -> Iterator[object]:
+    with path.open("rb") as fh:
+        yield from StreamReader(fh, skip_magic=False).records
+
+
+def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
+    """Read every message of ``topics`` in file order. A torn file (a crash, a full disk)
+    is read up to its last whole record; a file that is not an MCAP recording at all is
+    a one-line ``RecordingError``."""
+    messages: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}
+    publish: dict[str, list[int]] = {t: [] for t in topics}
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, bytes] = {}
+    channels: dict[int, str] = {}
+    complete, problem, seen = False, None, 0
+    try:
+        for record in _records(path):
+            seen += 1
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message):
+                topic = channels.get(record.channel_id)
+                if topic in messages:
+                    messages[topic].append(json.loads(record.data))
+                    publish[topic].append(record.publish_time)
+            elif isinstance(record, Metadata):
+                metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Attachment):
+                attachments[record.name] = bytes(record.data)
+            elif isinstance(record, Footer):
+                complete = True
+    except FileNotFoundError as exc:
+        raise RecordingError(f"cannot read {path}: no such file") from exc
+    except IsADirectoryError as exc:
+        raise RecordingError(f"cannot read {path}: it is a folder") from exc
+    except PermissionError as exc:
+        raise RecordingError(f"cannot read {path}: permission denied") from exc
+    except _CORRUPT as exc:
+        if seen == 0:
+            raise RecordingError(f"{path} is not an MCAP recording ({exc})") from exc
+        problem = f"stopped at a torn record after {seen} records ({type(exc).__name__})"
+    if not channels:
+        raise RecordingError(f"{path} holds no amadeo channels: not a session recording")
+    return Recording(path, messages, publish, metadata, attachments, complete, problem)
+
+
+def recover(source: Path, target: Path) -> tuple[int, bool]:
+    """Rewrite ``source`` (a torn or whole recording) into a complete, indexed file at
+    ``target`` (never overwritten). Returns (messages kept, whether the source was
+    already complete)."""
+    kept: list[object] = []
+    complete = False
+    try:
+        for record in _records(source):
+            if isinstance(record, Footer):
+                complete = True
+            elif isinstance(record, Schema | Channel | Message | Metadata | Attachment):
+                kept.append(record)
+    except FileNotFoundError as exc:
+        raise RecordingError(f"cannot read {source}: no such file") from exc
+    except PermissionError as exc:
+        raise RecordingError(f"cannot read {source}: permission denied") from exc
+    except _CORRUPT as exc:
+        if not kept:
+            raise RecordingError(f"{source} is not an MCAP recording ({exc})") from exc
+    if not any(isinstance(r, Channel) for r in kept):
+        raise RecordingError(f"{source} holds no channels: nothing to recover")
+    out = create_exclusive(target)
+    messages = 0
+    try:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library="amadeo-console recover")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for r in kept:
+            if isinstance(r, Schema):
+                schema_ids[r.id] = writer.register_schema(r.name, r.encoding, r.data)
+            elif isinstance(r, Channel):
+                channel_ids[r.id] = writer.register_channel(
+                    r.topic, r.message_encoding, schema_ids.get(r.schema_id, 0), dict(r.metadata)
+                )
+            elif isinstance(r, Message) and r.channel_id in channel_ids:
+                writer.add_message(
+                    channel_ids[r.channel_id], r.log_time, r.data, r.publish_time, r.sequence
+                )
+                messages += 1
+            elif isinstance(r, Metadata):
+                writer.add_metadata(r.name, dict(r.metadata))
+            elif isinstance(r, Attachment):
+                writer.add_attachment(r.create_time, r.log_time, r.name, r.media_type, r.data)
+        writer.finish()
+    except OSError as exc:
+        raise RecordingError(f"cannot write {target}: {exc.strerror or exc}") from exc
+    finally:
+        out.close()
+    return messages, complete
