@@ -188,6 +188,8 @@ class Event:
 class RecordingStats:
     messages: Counter[str] = field(default_factory=Counter)
     dropped: int = 0
+    """Periods not recorded because the queue was full."""
+    dropped_events: int = 0
     error: str | None = None
     bytes: int = 0
 
@@ -263,7 +265,10 @@ class Recorder:
             self._queue.put_nowait(item)
             return True
         except queue.Full:
-            self.stats.dropped += 1
+            if item[0] == "step":
+                self.stats.dropped += 1
+            else:
+                self.stats.dropped_events += 1
             return False
 
     def close(
@@ -283,6 +288,7 @@ class Recorder:
             "path": str(self.path),
             "messages": {t: s.messages[t] for t in TOPICS},
             "dropped": s.dropped,
+            "dropped_events": s.dropped_events,
             "bytes": s.bytes,
             "error": s.error,
         }

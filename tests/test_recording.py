@@ -1,0 +1,349 @@
+"""Recording sessions to MCAP: complete, readable by the mcap package, crash-safe, never
+in the control loop's way, and reported the same every time."""
+
+from __future__ import annotations
+
+import errno
+import io
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from amadeo_tui.sessions import SessionRequest, attach_recorder, build_session
+from core.engine import Session, Summary
+from core.recording import (
+    COMMAND,
+    CONTROLLER,
+    EVENTS,
+    PERIODIC,
+    SCHEMAS,
+    STATE,
+    TOPICS,
+    WARNING,
+    Recorder,
+    RecordingError,
+    create_exclusive,
+    new_recording_path,
+    read_recording,
+    recover,
+)
+from core.report import report
+from core.rlnn import RLNN
+from tests.conftest import ROOT
+from tests.test_cli import amadeo
+
+
+def counts_by_topic(path: Path) -> dict[str, int]:
+    """Per-topic message counts with the mcap package's own (seeking) reader."""
+    counts = {t: 0 for t in TOPICS}
+    with path.open("rb") as fh:
+        for _, channel, _ in make_reader(fh).iter_messages():
+            counts[channel.topic] += 1
+    return counts
+
+
+def recorded_session(req: SessionRequest, folder: Path) -> tuple[Session, Summary, Path]:
+    session, _ = build_session(req)
+    recorder = attach_recorder(session, req, folder, "P-0001")
+    summary = session.run()
+    return session, summary, recorder.path
+
+
+@pytest.mark.slow
+def test_a_60_s_emulator_session_is_recorded_whole_and_matches_sim(tmp_path: Path) -> None:
+    req = SessionRequest(device="emulator", patient="moderate", duration_s=60.0, seed=1)
+    _, over_udp, udp_path = recorded_session(req, tmp_path / "udp")
+    _, on_sim, sim_path = recorded_session(replace(req, device="sim"), tmp_path / "sim")
+    for summary, path in ((over_udp, udp_path), (on_sim, sim_path)):
+        assert summary.steps == 6000
+        counts = counts_by_topic(path)
+        assert all(counts[t] == summary.steps for t in PERIODIC), counts
+        assert summary.recording is not None and summary.recording["dropped"] == 0
+        assert summary.recording["messages"] == counts
+    # The same session over UDP (issue 3's bound is 5 %; every command came in time).
+    for a, b in zip(over_udp.fingers, on_sim.fingers, strict=True):
+        assert a.tracking_rms_mm == pytest.approx(b.tracking_rms_mm, rel=0.05)
+        assert a.participation == pytest.approx(b.participation, rel=0.05)
+    meta = read_recording(udp_path).metadata["session"]
+    assert meta["device"] == "emulator" and meta["patient_id"] == "P-0001"
+
+
+def test_a_recording_holds_the_session(tmp_path: Path) -> None:
+    req = SessionRequest(patient="mild", duration_s=4.0, seed=2)
+    session, _ = build_session(req)
+    recorder = attach_recorder(session, req, tmp_path, "P-0042")
+    for rec in session.steps():
+        if rec.t == pytest.approx(1.0):
+            session.set_sensitivity(1, 0.4)
+        if rec.t == pytest.approx(2.0):
+            session.protective_stop()
+        if rec.t == pytest.approx(3.0):
+            session.reset()
+    summary = session.summary()
+    rec = read_recording(recorder.path)
+    assert rec.complete and rec.problem is None
+    assert oct(os.stat(recorder.path).st_mode & 0o777) == "0o640"
+    assert recorder.path.name.endswith("_mild.mcap")
+    # One message per period on each periodic topic, in order, with the contract's fields.
+    for topic in PERIODIC:
+        assert len(rec.messages[topic]) == summary.steps == 400
+        assert [m["t"] for m in rec.messages[topic]] == pytest.approx(
+            [k * 0.01 for k in range(400)]
+        )
+        required = SCHEMAS[topic][1]["required"]
+        assert all(set(required) <= set(m) for m in rec.messages[topic])
+    assert len(rec.messages[STATE][0]["position"]) == 5
+    assert rec.messages[COMMAND][250]["flags"] & 1  # STOP went out after 2 s
+    assert len(rec.messages[CONTROLLER][0]["aan_case"]) == 5
+    # Events, in the shape of foxglove.Log, with levels.
+    events = rec.messages[EVENTS]
+    texts = [e["message"] for e in events]
+    assert "sensitivity: index 40 %" in texts
+    assert "protective_stop: operator" in texts and "reset_requested: operator" in texts
+    stop = events[texts.index("protective_stop: operator")]
+    assert stop["level"] == WARNING and set(stop["timestamp"]) == {"sec", "nsec"}
+    assert any(e.startswith("device_stopped") for e in texts)
+    # Metadata and the RLNN's weights at start and at end, loadable.
+    meta = rec.metadata["session"]
+    assert meta["patient_id"] == "P-0042" and meta["seed"] == "2" and meta["device"] == "sim"
+    assert meta["controller"] == "rlnn" and json.loads(meta["controller_config"])["kind"]
+    assert meta["software_version"] and meta["start_time"].endswith("+00:00")
+    start, end = rec.attachments["rlnn_weights_start.npz"], rec.attachments["rlnn_weights_end.npz"]
+    holder = RLNN(session.config.rlnn, 5, 0.01, np.random.default_rng(0))
+    holder.load(io.BytesIO(end))  # type: ignore[arg-type]
+    learned = session.controller.rlnn.weights()  # type: ignore[union-attr]
+    assert all(np.array_equal(holder.weights()[k], learned[k]) for k in learned)
+    assert start != end
+
+
+def test_the_report_of_a_recording_is_the_sessions_summary(tmp_path: Path) -> None:
+    _, summary, path = recorded_session(
+        SessionRequest(patient="moderate", duration_s=6.0), tmp_path
+    )
+    rep = report(read_recording(path))
+    assert rep.steps == summary.steps and rep.duration_s == pytest.approx(6.0)
+    for f, s in zip(rep.fingers, summary.fingers, strict=True):
+        assert f.tracking_rms_mm == pytest.approx(s.tracking_rms_mm, abs=1e-4)
+        assert f.mean_assist_n == pytest.approx(s.mean_assist_n, abs=1e-4)
+        assert f.participation == pytest.approx(s.participation, abs=1e-4)
+        assert max(f.peak_grasp_force_n, f.peak_extension_force_n) == pytest.approx(
+            s.peak_force_n, abs=1e-3
+        )
+
+
+def test_reports_are_repeatable_and_tell_patients_apart(tmp_path: Path) -> None:
+    paths = {}
+    for name in ("healthy", "severe"):
+        _, _, paths[name] = recorded_session(
+            SessionRequest(patient=name, duration_s=20.0, seed=3), tmp_path
+        )
+    first = amadeo("report", "--json", str(paths["healthy"]), str(paths["severe"]))
+    again = amadeo("report", "--json", str(paths["healthy"]), str(paths["severe"]))
+    assert first.returncode == 0, first.stderr
+    assert first.stdout == again.stdout
+    healthy, severe = json.loads(first.stdout)
+    for h, s in zip(healthy["fingers"], severe["fingers"], strict=True):
+        assert h["participation"] > s["participation"] + 0.3
+        assert h["active_rom_mm"] > 60.0
+        assert h["repetitions"] >= 3 and h["repetition_frequency_hz"] == pytest.approx(
+            0.2, abs=0.06
+        )
+    # A severe hand is moved through the range by the robot: the ROM is reached, but with
+    # far more assistance.
+    assert np.mean([f["mean_assist_n"] for f in severe["fingers"]]) > 5 * np.mean(
+        [f["mean_assist_n"] for f in healthy["fingers"]]
+    )
+    out = tmp_path / "csv"
+    res = amadeo("report", str(paths["healthy"]), "--csv", str(out))
+    assert res.returncode == 0 and "participation" not in res.stderr
+    (written,) = out.glob("*.csv")
+    lines = written.read_text().splitlines()
+    assert lines[0].startswith("t_s,mode,position_mm_thumb") and len(lines) == 2001
+
+
+class SlowFile(io.RawIOBase):
+    """A sink that takes 30 ms per write, and remembers which threads wrote."""
+
+    def __init__(self) -> None:
+        self.buffer = io.BytesIO()
+        self.writers: set[int] = set()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        self.writers.add(threading.get_ident())
+        time.sleep(0.03)
+        return self.buffer.write(data)
+
+    def tell(self) -> int:
+        return self.buffer.tell()
+
+
+def test_a_slow_sink_never_holds_up_the_loop_and_drops_are_counted(tmp_path: Path) -> None:
+    req = SessionRequest(patient="moderate", duration_s=5.0, seed=4)
+    plain, _ = build_session(req)
+    reference = plain.run()
+    session, _ = build_session(req)
+    sink = SlowFile()
+    recorder = Recorder(
+        tmp_path / "slow.mcap", {"patient": "moderate"}, queue_size=50, open_file=lambda _: sink
+    )
+    session.recorder = recorder
+    control = threading.get_ident()
+    summary = session.run()
+    # Every write happened off the control thread, and control was not changed by it.
+    assert sink.writers and control not in sink.writers
+    assert [f.tracking_rms_mm for f in summary.fingers] == [
+        f.tracking_rms_mm for f in reference.fingers
+    ]
+    rec = summary.recording
+    assert rec is not None and rec["dropped"] > 0
+    assert rec["messages"][STATE] + rec["dropped"] == summary.steps
+    alarms = [e for e in summary.events if e["event"] == "recording_dropped"]
+    assert len(alarms) == 1
+
+
+class FullDisk(io.RawIOBase):
+    """A sink that takes the first ``room`` bytes, then fails as a full disk does."""
+
+    def __init__(self, path: Path, room: int) -> None:
+        self.fh = path.open("wb")
+        self.room = room
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        if self.fh.tell() + len(data) > self.room:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        n = self.fh.write(data)
+        self.fh.flush()
+        return n
+
+    def tell(self) -> int:
+        return self.fh.tell()
+
+    def close(self) -> None:
+        self.fh.close()
+        super().close()
+
+
+def test_a_failing_disk_raises_an_alarm_keeps_control_and_loses_nothing_written(
+    tmp_path: Path,
+) -> None:
+    req = SessionRequest(patient="moderate", duration_s=20.0, seed=5)
+    plain, _ = build_session(req)
+    reference = plain.run()
+    session, _ = build_session(req)
+    path = tmp_path / "full.mcap"
+    session.recorder = Recorder(
+        path, {"patient": "moderate"}, flush_s=0.05, open_file=lambda p: FullDisk(p, 300_000)
+    )
+    summary = session.run()
+    assert [f.participation for f in summary.fingers] == [
+        f.participation for f in reference.fingers
+    ]
+    assert summary.recording is not None
+    assert "No space left on device" in str(summary.recording["error"])
+    assert [e["event"] for e in summary.events].count("recording_failed") == 1
+    # What was written before the disk filled is all there, up to the last whole chunk.
+    rec = read_recording(path)
+    assert not rec.complete and len(rec.messages[STATE]) > 100
+    assert [m["t"] for m in rec.messages[STATE]] == pytest.approx(
+        [k * 0.01 for k in range(len(rec.messages[STATE]))]
+    )
+
+
+def test_a_killed_session_loses_at_most_its_last_second(tmp_path: Path) -> None:
+    out = tmp_path / "rec"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amadeo_tui.cli", "run", "--duration", "3000", "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    delay = random.Random(6).uniform(2.5, 5.0)
+    time.sleep(delay)
+    killed_at = time.time()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    (path,) = out.glob("*.mcap")
+    rec = read_recording(path)
+    assert not rec.complete and rec.problem is not None
+    newest = max(rec.publish_ns[STATE]) / 1e9
+    assert newest >= killed_at - 1.0, (killed_at - newest, rec.problem)
+    with path.open("rb") as fh, pytest.raises(Exception):  # noqa: B017
+        make_reader(fh).get_summary()  # the seeking reader cannot open a torn file
+    fixed = tmp_path / "fixed.mcap"
+    res = amadeo("recover", str(path), str(fixed))
+    assert res.returncode == 0, res.stderr
+    counts = counts_by_topic(fixed)
+    assert counts[STATE] == len(rec.messages[STATE])
+    with fixed.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+        assert summary is not None and summary.statistics.message_count == sum(counts.values())
+    assert read_recording(fixed).complete
+
+
+def test_recordings_are_never_overwritten(tmp_path: Path) -> None:
+    first = new_recording_path(tmp_path, "mild", 0.0)
+    create_exclusive(first).close()
+    second = new_recording_path(tmp_path, "mild", 0.0)
+    assert second != first and second.name == "19700101T000000Z_mild_2.mcap"
+    with pytest.raises(RecordingError, match="never overwritten"):
+        create_exclusive(first)
+    _, _, whole = recorded_session(SessionRequest(duration_s=0.1), tmp_path)
+    with pytest.raises(RecordingError, match="never overwritten"):
+        recover(whole, whole)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"", "is not an MCAP recording"),
+        (b"not an mcap file at all, just words", "is not an MCAP recording"),
+        (b"\x89MCAP0\r\n" + b"\x01" * 50, "is not an MCAP recording"),
+    ],
+)
+def test_bad_recordings_are_one_line_errors(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    for command in (["report", str(path)], ["replay", str(path)], ["recover", str(path), "o"]):
+        res = amadeo(*command, cwd=tmp_path)
+        assert res.returncode == 2, (command, res.stderr)
+        assert message in res.stderr and "Traceback" not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("a file, not a folder")
+    res = amadeo("run", "--duration", "0.5", "--out", str(blocker / "sub"))
+    assert res.returncode == 2 and "cannot create the recordings folder" in res.stderr
+    assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_run_records_into_sessions_by_default_and_replay_plots_it(tmp_path: Path) -> None:
+    res = amadeo("run", "--duration", "1", "--patient", "healthy", "--record", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    (path,) = (tmp_path / "sessions").glob("*_healthy.mcap")
+    assert f"recording: sessions/{path.name}" in res.stdout
+    shown = amadeo("replay", str(path), cwd=tmp_path)
+    assert shown.returncode == 0, shown.stderr
+    assert "middle position" in shown.stdout and "middle force" in shown.stdout
+    assert "ROM mm" in shown.stdout
+    none = amadeo("run", "--duration", "0.5", "--no-record", cwd=tmp_path)
+    assert none.returncode == 0 and "recording:" not in none.stdout
+    assert len(list((tmp_path / "sessions").glob("*.mcap"))) == 1
