@@ -73,8 +73,19 @@ class ControllerConfig:
     velocity_filter: float = 0.5
     lead_periods: float = 1.5
     """How far ahead (in periods) setpoints aim: the command's latency."""
-    governor_n: float = 2.0
-    """rlnn: how far the force handed to the PID may lead the anticipated force, N."""
+    governor_n: float = 2.25
+    """rlnn: how far the force handed to the PID may lead the anticipated force, N.
+    While the governor limits the lead the PID's integral does not grow (conditional
+    integration: no windup to carry the force past the target)."""
+    hold_band_n: float = 0.25
+    """rlnn: a slide at rest whose measured force is within this of the desired force
+    stays at rest (the PID holds its offset and clears its integral), N. Against the
+    slides' stiction (2.4 N static, 2.0 N kinetic) a resting slide only moves in
+    stick-slip jumps, about 2 (2.4 - 2.0) k_f / (k_f + k_s) = 0.4 N on the isometric
+    2 N/mm finger plus what the servo adds during the slip (~0.5 N): a correction
+    smaller than half a jump cannot be made, only hunted for. 0: off."""
+    hold_velocity_mm_s: float = 1.0
+    """rlnn: below this speed a slide counts as at rest for ``hold_band_n``, mm/s."""
     slide_mass_kg: float = 0.25
     """Moving mass of a slide (the device's data), for the robot-force estimate, kg."""
     friction_velocity_mm_s: float = 3.0
@@ -85,6 +96,8 @@ class ControllerConfig:
             raise ValueError("sensitivity needs five values")
         if any(not 0.0 <= s <= 1.0 for s in self.sensitivity):
             raise ValueError("sensitivity values must be within 0-1 (0-100 %)")
+        if self.hold_band_n < 0 or self.hold_velocity_mm_s < 0:
+            raise ValueError("hold_band_n and hold_velocity_mm_s must be >= 0")
         if not 0.0 <= self.constant_assist_n <= self.safety.max_force_n:
             raise ValueError("constant_assist_n must be within 0 and the safety force limit")
 
@@ -185,6 +198,9 @@ class Controller:
         self._k_inv_fv = np.array(1.0 / cfg.friction_velocity_mm_s)
         self._k_governor = np.array(cfg.governor_n)
         self._k_neg_governor = np.array(-cfg.governor_n)
+        self._hold_on = cfg.hold_band_n > 0 and cfg.hold_velocity_mm_s > 0
+        self._k_hold = np.array(cfg.hold_band_n)
+        self._k_hold_velocity = np.array(cfg.hold_velocity_mm_s)
         self._k_max_force = np.array(cfg.safety.max_force_n)
         self._k_neg_max_force = np.array(-cfg.safety.max_force_n)
         self._k_constant_assist = np.array(cfg.constant_assist_n)
@@ -383,6 +399,8 @@ class Controller:
         # With a force target: force control on the force the finger receives (-force).
         robot_est = slide - patient_est if force_target is None else -patient_est
         reference = desired
+        hold: np.ndarray | None = None  # PID alone: neither
+        freeze: np.ndarray | None = None
         if rl is not None:
             # The RLNN regulates the desired force it hands the PID: never more than
             # ``governor_n`` ahead of the force it anticipates (no overshoot, slower).
@@ -397,7 +415,15 @@ class Controller:
                     reference = robot_est + lead
                 else:
                     reference = np.where(trusted, robot_est + lead, desired)
-        offset = self.pid.update(reference - robot_est, robot_est)
+                # Conditional integration: no integral while the governor limits.
+                freeze = trusted & (np.abs(lead) >= self._k_governor)
+                if self._hold_on:
+                    # A resting slide whose measured force is within the resolution
+                    # its stiction allows stays at rest: no stick-slip hunting.
+                    measured = robot_now if force_target is None else -f
+                    hold = trusted & (np.abs(desired - measured) < self._k_hold)
+                    hold &= np.abs(v) < self._k_hold_velocity
+        offset = self.pid.update(reference - robot_est, robot_est, hold, freeze)
         setpoint = x + v * self._k_lead + offset
         speed = self._max_speed.copy()
 

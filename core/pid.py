@@ -14,7 +14,9 @@ At another period the gains are rescaled so the continuous-time behaviour is the
 same. The derivative passes a first-order low-pass filter. Anti-windup: the offset is
 clamped to ``output_limit_mm``, the integral to ``integral_limit_mm``, and neither
 grows further into a clamped offset; the engine also hands back the offset the safety
-stage let through (``limit``).
+stage let through (``limit``). Two optional masks act on chosen loops for one sample:
+``hold`` rests them (their offset stays, their integral clears), ``freeze`` keeps their
+integral where it was (conditional integration).
 """
 
 from __future__ import annotations
@@ -80,8 +82,16 @@ class PID:
         self._k_ilim = np.array(cfg.integral_limit_mm)
         self._k_neg_ilim = np.array(-cfg.integral_limit_mm)
 
-    def update(self, error: np.ndarray, measured: np.ndarray) -> np.ndarray:
-        """One sample: returns the new setpoint offset in mm."""
+    def update(
+        self,
+        error: np.ndarray,
+        measured: np.ndarray,
+        hold: np.ndarray | None = None,
+        freeze: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """One sample: returns the new setpoint offset in mm. Where ``freeze`` (bool)
+        the integral keeps its value; where ``hold`` (bool) the offset stays and the
+        integral clears: the loop rests."""
         prev = self.prev_measured
         if not _finite(prev):
             prev = np.where(np.isnan(prev), measured, prev)
@@ -90,6 +100,7 @@ class PID:
         )
         self.prev_measured = measured
         at_limit = np.abs(self.offset) >= self._k_lim
+        prev_integral = self.integral
         grown = np.minimum(
             np.maximum(self.integral + self._k_i * error, self._k_neg_ilim), self._k_ilim
         )
@@ -98,7 +109,12 @@ class PID:
             self.integral = np.where(into_clamp, self.integral, grown)
         else:
             self.integral = grown
+        if freeze is not None and _count(freeze):
+            self.integral = np.where(freeze, prev_integral, self.integral)
         self.rate = self._k_p * error + self.integral + self._k_d * self.derivative
+        if hold is not None and _count(hold):
+            self.integral = np.where(hold, 0.0, self.integral)
+            self.rate = np.where(hold, 0.0, self.rate)
         self.offset = np.minimum(np.maximum(self.offset + self.rate, self._k_neg_lim), self._k_lim)
         return self.offset
 

@@ -37,8 +37,7 @@ def test_rlnn_removes_the_pids_overshoot() -> None:
     pid, rlnn = result.pid, result.rlnn
     print(f"\nPID alone: {pid}\nRLNN+PID:  {rlnn}")
     assert pid.overshoot_pct > 10.0  # PID alone overshoots, as in the paper
-    # Issue 2 asks for <= 1 %; measured 1.8 % (see README): assert what holds.
-    assert rlnn.overshoot_pct < 2.5
+    assert rlnn.overshoot_pct <= 1.0  # issue 2
     assert rlnn.overshoot_pct < pid.overshoot_pct / 10
     assert rlnn.rise_time_s <= 1.5 * pid.rise_time_s  # the stretch goal
     assert abs(rlnn.final_n - 10.0) < 0.2 and abs(pid.final_n - 10.0) < 0.2
