@@ -28,7 +28,7 @@ from amadeo_tui.sessions import (
 )
 from amadeo_tui.termplot import line_plot
 from core.controllers import ControllerConfig, ControllerKind
-from core.engine import SessionInfo, Summary
+from core.engine import SafePolicy, SessionInfo, Summary
 from core.link import LinkError
 from core.protocol import FINGERS, N_FINGERS, Mode
 from core.recording import Recording, RecordingError, read_recording, recover
@@ -161,6 +161,13 @@ def run(
     patient_id: Annotated[
         str, typer.Option(help="Pseudonymous patient id stored in the recording.")
     ] = "unassigned",
+    on_safe: Annotated[
+        SafePolicy,
+        typer.Option(
+            help="When the device latches SAFE (its watchdog): reset (send RESET, assistance "
+            "resumes) or wait (hold IDLE to the end)."
+        ),
+    ] = SafePolicy.RESET,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run one rehabilitation session and print its summary per finger."""
@@ -174,6 +181,7 @@ def run(
         sensitivity=parse_sensitivity(sensitivity),
         period_s=period_ms / 1000.0,
         weights=weights,
+        safe_policy=on_safe,
     )
     session, _ = build_session(req)
     if record:
@@ -465,7 +473,11 @@ def warn_if_exposed(host: str) -> None:
         )
 
 
-def serve_until_interrupted(status: Callable[[], str], duration: float | None) -> None:
+def serve_until_interrupted(
+    status: Callable[[], str],
+    duration: float | None,
+    failure: Callable[[], str | None] | None = None,
+) -> None:
     """A live one-line status on a terminal (a line every 10 s otherwise) until Ctrl+C
     or ``duration`` seconds."""
     end = None if duration is None else time.monotonic() + duration
@@ -473,6 +485,8 @@ def serve_until_interrupted(status: Callable[[], str], duration: float | None) -
     try:
         while end is None or time.monotonic() < end:
             time.sleep(0.25)
+            if failure is not None and failure() is not None:
+                break
             if err.is_terminal:
                 err.file.write("\r" + status()[: max(20, err.width - 1)].ljust(err.width - 1))
                 err.file.flush()
@@ -534,9 +548,11 @@ def emulator_cmd(
     )
     server.start()
     try:
-        serve_until_interrupted(server.status_line, duration)
+        serve_until_interrupted(server.status_line, duration, lambda: server.failure)
     finally:
         server.stop()
+    if server.failure is not None:
+        fail(server.failure)
 
 
 @app.command("proxy")

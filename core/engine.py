@@ -283,12 +283,12 @@ class Session:
     def steps(self) -> Iterator[StepRecord]:
         device = self.device
         recorder = self.recorder
-        state = device.start()
-        first = state.seq
-        if recorder is not None:
-            recorder.alarm = self._recording_alarms.append  # from the writer thread
-            recorder.start(self._weights("rlnn_weights_start.npz"))
         try:
+            state = device.start()
+            first = state.seq
+            if recorder is not None:
+                recorder.alarm = self._recording_alarms.append  # from the writer thread
+                recorder.start(self._weights("rlnn_weights_start.npz"))
             while True:
                 # The device is the clock, one STATE per period: time is k periods (the
                 # same arithmetic as run_batch, so a batch of one is this session).
@@ -319,8 +319,10 @@ class Session:
                     return
         finally:
             device.close()
-            if recorder is not None:
+            if recorder is not None and recorder.started:
                 self._finish_recording(recorder)
+            elif recorder is not None:
+                recorder.discard()
 
     def _record(self, recorder: Recorder, record: StepRecord) -> None:
         events = self.controller.events

@@ -214,8 +214,10 @@ class UdpDevice:
             end = self.clock() + 0.2
             self._send_idle(self.clock())
             first_idle = self.seq
-            while self.clock() < end:
-                state = self._receive(end)
+            for _ in range(20):  # and at most 20 waits of two periods, whatever the clock
+                if self.clock() >= end:
+                    break
+                state = self._receive(min(end, self.clock() + 2 * self._period_s))
                 if state is not None:
                     if state.mode == Mode.IDLE and seq_diff(state.ack, first_idle) >= 0:
                         break
@@ -260,7 +262,9 @@ class UdpDevice:
     # -- receiving --------------------------------------------------------------------
     def _await_state(self) -> State:
         cfg = self.config
-        while True:
+        # What is already waiting first: a host that was slow itself has not lost the link.
+        state = self._receive(self.clock())
+        while state is None:
             now = self.clock()
             quiet = now - self._last_state_at
             if not self.lost and quiet >= self.lost_after_s:
@@ -277,14 +281,12 @@ class UdpDevice:
             else:
                 wake = self._last_state_at + self.lost_after_s
             state = self._receive(wake)
-            if state is None:
-                continue
-            if self.lost:
-                self.lost = False
-                gap = self._last_state_recv - self._last_state_at
-                self._event(self._last_state_recv, "link_recovered", f"after {gap * 1e3:.0f} ms")
-            self._last_state_at = self._last_state_recv
-            return state
+        if self.lost:
+            self.lost = False
+            gap = self._last_state_recv - self._last_state_at
+            self._event(self._last_state_recv, "link_recovered", f"after {gap * 1e3:.0f} ms")
+        self._last_state_at = self._last_state_recv
+        return state
 
     def _receive(self, until: float) -> State | None:
         """The newest valid STATE that arrives before ``until`` (all waiting ones are

@@ -35,6 +35,7 @@ import json
 import os
 import queue
 import struct
+import sys
 import threading
 import time
 from collections import Counter
@@ -59,6 +60,8 @@ PERIODIC = (STATE, COMMAND, CONTROLLER)
 TOPICS = (*PERIODIC, EVENTS)
 PROFILE = "amadeo"
 FILE_MODE = 0o640
+SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's thread switch interval while a recording runs, s."""
 
 DEBUG, INFO, WARNING, ERROR, FATAL = 1, 2, 3, 4, 5
 """``foxglove.Log`` levels."""
@@ -249,9 +252,22 @@ class Recorder:
     def start(self, attachments: list[tuple[str, bytes]] | None = None) -> Recorder:
         """Start the writer; ``attachments`` (name, bytes) go in first (weights at start)."""
         self._attachments = list(attachments or [])
+        # The writer holds the interpreter while it encodes: a control thread woken by
+        # its socket must not wait the default 5 ms for it.
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._write_all, name="amadeo-recorder", daemon=True)
         self._thread.start()
         return self
+
+    @property
+    def started(self) -> bool:
+        return self._thread is not None
+
+    def discard(self) -> None:
+        """For a session that never started: close and remove the empty file."""
+        if self._thread is None and not self._file.closed:
+            self._file.close()
+            self.path.unlink(missing_ok=True)
 
     def step(self, record: StepRecord) -> bool:
         """Enqueue one period (never blocks). False if it was dropped (queue full)."""
@@ -335,8 +351,6 @@ class Recorder:
                     writer = None
             if kind == "close":
                 break
-            # Let the control thread have the interpreter between messages.
-            time.sleep(0)
         try:
             self.stats.bytes = self._file.tell() if not self._file.closed else self.stats.bytes
             self._file.close()

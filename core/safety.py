@@ -12,8 +12,8 @@ Per finger, in this order:
 3. Slew limit on the commanded force.
 4. Range: position 0-100 mm, velocity 0-10 cm/s.
 5. Protective stop: once requested, every command is IDLE with STOP set, until an
-   explicit ``reset()``. A session on ``hold`` (its device latched SAFE or STOPPED, or
-   its link lost) gets IDLE commands too, without STOP.
+   explicit ``reset()``. A session on ``hold`` (its device latched SAFE or STOPPED) gets
+   IDLE commands too, without STOP.
 
 The stage counts what it changed so the session summary can report it.
 """

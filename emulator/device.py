@@ -112,7 +112,6 @@ class Emulator:
         self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
         self._stop_weights = 1 << (3 + np.arange(N_FINGERS))
         self._resolutions_of: SlideParams | None = None
-        self._powered = self.powered
         self._measure_finger()
 
     # -- commands -------------------------------------------------------------
@@ -169,15 +168,13 @@ class Emulator:
         self.apply_pending()
 
     def integrate(self) -> None:
-        """One period of physics under the command (and latches) applied at its start.
-
-        A latch that changes during the period (STOP, RESET, the watchdog) shows in the
-        next STATE's status at once and frees or drives the motors from the next period
-        on, as for a command: the UDP server integrates each period ahead, right after
-        sending the STATE that starts it, and ``sim`` must see the same physics."""
+        """One period of physics under the command applied at its start and the latches
+        as they are now (a STOP received during the period frees the motors for all of
+        it: the UDP server, which integrates each period ahead, integrates it again
+        from a ``checkpoint`` when a latch changes)."""
         p = self.slide
         integ = self.integrator
-        powered = self._powered
+        powered = self.powered
         n_on = _count(powered)
         pat = self.patient
         motor_sum = np.zeros(self.n)
@@ -221,7 +218,37 @@ class Emulator:
             if self._pending_seq is not None:
                 self.applied_seq = self._pending_seq
             self._pending = None
-        self._powered = self.powered
+
+    def checkpoint(self) -> tuple[object, ...]:
+        """What ``integrate`` changes (it rebinds, never mutates, these arrays)."""
+        pat = self.patient
+        return (
+            self.x,
+            self.v,
+            self.ref,
+            self.ref_rate,
+            self.motor,
+            self.t,
+            pat.fatigue,
+            self._finger,
+            self._active,
+            self._resist,
+        )
+
+    def restore(self, checkpoint: tuple[object, ...]) -> None:
+        """Back to a ``checkpoint`` (to integrate the period again)."""
+        (
+            self.x,
+            self.v,
+            self.ref,
+            self.ref_rate,
+            self.motor,
+            self.t,
+            self.patient.fatigue,
+            self._finger,
+            self._active,
+            self._resist,
+        ) = checkpoint  # type: ignore[assignment]
 
     def _patient_force(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The patient's force in the present state: (total, active, passive part)."""

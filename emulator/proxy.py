@@ -69,14 +69,18 @@ class ImpairmentProxy:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.impairment = impairment or Impairment()
-        self.target = (socket.gethostbyname(target[0]), target[1])
+        try:
+            self.target = (socket.gethostbyname(target[0]), target[1])
+            local = local_address_for(*self.target)
+        except OSError as exc:
+            raise OSError(f"cannot reach {target[0]}:{target[1]}: {exc.strerror or exc}") from exc
         self.clock = clock
         self.rng = random.Random(seed)
         self.host_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.device_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.host_sock.bind(listen)
-            self.device_sock.bind((local_address_for(*self.target), 0))
+            self.device_sock.bind((local, 0))
         except OSError as exc:
             self._close_sockets()
             raise OSError(
@@ -206,6 +210,8 @@ class ImpairmentProxy:
                 self._sendto(self.device_sock, data, self.target)
             elif self.client is not None:
                 self._sendto(self.host_sock, data, self.client)
+            else:
+                continue
             self.stats[direction]["forwarded"] += 1
 
     @staticmethod

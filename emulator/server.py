@@ -126,6 +126,11 @@ class EmulatorServer:
         self.seq = 0
         """seq of the newest STATE sent."""
         self._filter = SeqFilter()
+        self._last_owner: tuple[str, int] | None = None
+        self._ahead: tuple[tuple[object, ...], np.ndarray] | None = None
+        """The checkpoint before the period integrated ahead, and the motors it had."""
+        self.failure: str | None = None
+        """Why the serving thread stopped, if it stopped by itself."""
         self._last_command_at = 0.0
         self._answered = False
         self._start: float | None = None
@@ -148,6 +153,13 @@ class EmulatorServer:
 
     def serve(self) -> None:
         """The device loop: datagrams as they come, a tick at each deadline."""
+        try:
+            self._serve()
+        except Exception as exc:  # noqa: BLE001 - reported, never silent
+            self.failure = f"the emulator stopped: {type(exc).__name__}: {exc}"
+            raise
+
+    def _serve(self) -> None:
         # select() waits to the microsecond (epoll rounds its timeout up to 1 ms). The
         # last ``spin_s`` before a deadline it polls instead of sleeping: a sleeping
         # thread wakes some 100 us late.
@@ -214,17 +226,36 @@ class EmulatorServer:
             self._answered = True
             stats.answered_in_time += 1
         self._apply(command)
+        if command.flags:
+            self._reintegrate()
 
     def _claim(self, addr: tuple[str, int], now: float) -> None:
         self.owner = addr
-        self._filter = SeqFilter()
         self.stats.claims.append(f"{addr[0]}:{addr[1]}")
+        if addr == self._last_owner:
+            return  # the same host back (its ownership lapsed): its seqs go on
+        self._last_owner = addr
+        self._filter = SeqFilter()
         if self._start is None:
             # The device powers up: the first tick (STATE 1, no physics yet) is now.
             self._start = now
             self._tick_index = 0
         else:
             self.emulator.begin_exercise()
+
+    def _reintegrate(self) -> None:
+        """A latch changed during the period integrated ahead: integrate it again from
+        its start with the motors as they are now (a STOP frees them for all of it)."""
+        em = self.emulator
+        if self._ahead is None:
+            return
+        checkpoint, motors = self._ahead
+        powered = em.powered
+        if np.array_equal(powered, motors):
+            return
+        em.restore(checkpoint)
+        em.integrate()
+        self._ahead = (checkpoint, powered)
 
     def _apply(self, command: Command) -> None:
         self.emulator.receive(
@@ -245,6 +276,7 @@ class EmulatorServer:
         if not em.safe[0] and now >= last + self.watchdog_s:
             em.trip_watchdog(np.array([True]))
             self.stats.safe_latches.append(now - last)
+            self._reintegrate()
         if now >= last + self.lapse_s:
             self.owner = None
 
@@ -265,9 +297,9 @@ class EmulatorServer:
         deadline += behind * self.period_s
         # The command read in the period just ended applies from now: the STATE says so.
         em.apply_pending()
+        self.seq = next_seq(self.seq)  # +1 per period, owned or not
+        self._answered = False
         if self.owner is not None:
-            self.seq = next_seq(self.seq)
-            self._answered = False
             try:
                 self.sock.sendto(encode_state(self.state()), self.owner)
                 stats.states_sent += 1
@@ -275,6 +307,7 @@ class EmulatorServer:
                 pass  # the owner's port is gone; its ownership will lapse
         stats.jitter_s[stats.ticks % _JITTER_SAMPLES] = self.clock() - deadline
         stats.ticks += 1
+        self._ahead = (em.checkpoint(), em.powered)
         em.integrate()
 
     def state(self) -> State:
@@ -293,7 +326,8 @@ class EmulatorServer:
     def status_line(self) -> str:
         """One line for the terminal: owner, clock, latches, counts."""
         em, s = self.emulator, self.stats
-        owner = f"{self.owner[0]}:{self.owner[1]}" if self.owner else "none"
+        who = self.owner  # read once: the serving thread may let it lapse meanwhile
+        owner = f"{who[0]}:{who[1]}" if who else "none"
         latch = "SAFE" if em.safe[0] else ("STOPPED" if em.stopped[0] else "ok")
         p50, p99 = s.jitter_percentiles_us()
         rejects = sum(s.rejects.values())

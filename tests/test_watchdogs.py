@@ -6,6 +6,7 @@ real-time link tests check the same behaviour end to end."""
 from __future__ import annotations
 
 import socket
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 
 from amadeo_tui.sessions import SessionRequest, emulator_for
 from core.link import LinkConfig, LinkError, LinkLost, UdpDevice
-from core.protocol import Command, Mode, State, decode_command, encode_command
+from core.protocol import Command, Mode, State, decode_command, encode_command, encode_state
 from emulator.server import EmulatorServer
 
 
@@ -159,3 +160,50 @@ def test_claiming_sends_idle_every_100_ms_until_the_timeout(sink: socket.socket)
     assert len(claims) == 5
     assert [c.seq for c in claims] == [1, 2, 3, 4, 5]  # type: ignore[union-attr]
     assert all(c.mode == Mode.IDLE and c.ack == 0 for c in claims)  # type: ignore[union-attr]
+
+
+def test_a_stop_frees_the_motors_for_the_whole_period_it_arrives_in(
+    server: tuple[EmulatorServer, FakeClock], sink: socket.socket
+) -> None:
+    s, clock = server
+    owner = sink.getsockname()
+    t0 = clock.now
+    s.handle(command(1), owner, t0)
+    s._tick(t0, t0)
+    s.handle(command(2, ack=1), owner, t0 + 0.001)
+    s._tick(t0 + 0.007, t0 + 0.007)  # ACTIVE from here; this period integrated ahead
+    assert np.any(s.emulator.truth().motor_force_n != 0.0)
+    s.handle(command(3, ack=2, flags=1), owner, t0 + 0.008)  # STOP, mid-period
+    # The period the STOP arrived in is integrated again with the motors free.
+    assert np.all(s.emulator.truth().motor_force_n == 0.0)
+    assert s.state().stopped
+
+
+def test_a_host_back_after_its_ownership_lapsed_keeps_its_sequence(
+    server: tuple[EmulatorServer, FakeClock], sink: socket.socket
+) -> None:
+    s, clock = server
+    owner = sink.getsockname()
+    t0 = clock.now
+    s.handle(command(1), owner, t0)
+    s.handle(command(50), owner, t0 + 0.01)
+    s._watchdog(t0 + 1.01)  # SAFE, and the ownership lapses
+    assert s.owner is None and s.emulator.safe[0]
+    s.handle(command(50, flags=2), owner, t0 + 1.02)  # a stale duplicate asking RESET
+    assert s.owner == owner and s.emulator.safe[0]
+    assert s.stats.rejects["duplicate"] == 1
+    s.handle(command(51, flags=2), owner, t0 + 1.03)  # newer: applied
+    assert not s.emulator.safe[0]
+
+
+def test_a_slow_host_has_not_lost_the_link(sink: socket.socket) -> None:
+    """A STATE waiting in the socket while the host was busy for 130 ms is taken."""
+    clock = FakeClock()
+    link = UdpDevice(*sink.getsockname(), 0.01, clock=clock)
+    state = State(7, 0, 0, 0, Mode.IDLE, np.zeros(5), np.zeros(5))
+    sink.sendto(encode_state(state), link.address)
+    time.sleep(0.05)  # the datagram is in the link's socket (no clock involved)
+    clock.now += 0.130
+    got = link.receive()
+    assert got.seq == 7 and not link.lost and link.events == []
+    link.close()
