@@ -1,8 +1,9 @@
 """The clinical report of a recorded session: the measures the paper names as its next
 step, per finger, from a recording alone (vectorised over the whole session).
 
-* active ROM: the range the finger moved through in ACTIVE mode, 2nd to 98th
-  percentile of its position (robust to a single spike), mm;
+* active ROM: the range the finger moved through by itself: the 2nd to 98th percentile
+  of its position over the moving periods (over 2 mm/s) of ACTIVE mode in which the
+  patient did positive work on the slide, at least as much as the robot, mm;
 * peak grasp and peak extension force: the largest measured force each way, N;
 * mean assistance: mean |estimated robot force|, N;
 * active participation: patient's positive work / (patient's + robot's), 0-1;
@@ -103,6 +104,18 @@ def _repetitions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rises, lo, hi
 
 
+def _own_range(x: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per finger, 2nd and 98th percentile of the positions where ``own`` (0 if none)."""
+    masked = np.where(own, x, np.nan)
+    has = own.any(axis=0)
+    lo = np.zeros(x.shape[1] if x.ndim == 2 else 5)
+    hi = lo.copy()
+    if has.any():
+        lo[has] = np.nanpercentile(masked[:, has], 2, axis=0)
+        hi[has] = np.nanpercentile(masked[:, has], 98, axis=0)
+    return lo, hi
+
+
 def _peak_frequency(x: np.ndarray, dt: float) -> np.ndarray:
     if len(x) < 4:
         return np.zeros(x.shape[1] if x.ndim == 2 else 5)
@@ -119,10 +132,15 @@ def report(rec: Recording) -> SessionReport:
     meta = rec.metadata.get("session", {})
     active = s.mode == Mode.ACTIVE
     x_active = s.position[active] if active.any() else s.position
-    reps, lo, hi = _repetitions(x_active)
+    reps, _, _ = _repetitions(x_active)
     freq = _peak_frequency(x_active, dt)
-    robot_work = (np.maximum(0.0, s.robot_force * s.velocity) * dt * 1e-3).sum(axis=0)
-    patient_work = (np.maximum(0.0, s.force * s.velocity) * dt * 1e-3).sum(axis=0)
+    robot_power = s.robot_force * s.velocity
+    patient_power = s.force * s.velocity
+    moving = active[:, None] & (np.abs(s.velocity) > 2.0)
+    own = moving & (patient_power > 0.0) & (patient_power >= robot_power)
+    lo, hi = _own_range(s.position, own)
+    robot_work = (np.maximum(0.0, robot_power) * dt * 1e-3).sum(axis=0)
+    patient_work = (np.maximum(0.0, patient_power) * dt * 1e-3).sum(axis=0)
     total = robot_work + patient_work
     part = np.divide(patient_work, total, out=np.zeros(5), where=total > 0)
     rms = np.sqrt(((s.position - s.target) ** 2).mean(axis=0)) if n else np.zeros(5)

@@ -153,6 +153,11 @@ def test_reports_are_repeatable_and_tell_patients_apart(tmp_path: Path) -> None:
     assert first.returncode == 0, first.stderr
     assert first.stdout == again.stdout
     healthy, severe = json.loads(first.stdout)
+    rom = {
+        r["patient"]: np.mean([f["active_rom_mm"] for f in r["fingers"]]) for r in (healthy, severe)
+    }
+    print(rom)
+    assert rom["healthy"] > rom["severe"] + 1.0  # a small difference: see the README
     for h, s in zip(healthy["fingers"], severe["fingers"], strict=True):
         assert h["participation"] > s["participation"] + 0.3
         assert h["active_rom_mm"] > 60.0
