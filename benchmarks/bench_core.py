@@ -22,9 +22,6 @@ Benchmarks are never run by the tests.
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -34,27 +31,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from amadeo_tui.sessions import SessionRequest, build_session, run_many  # noqa: E402
+from benchmarks.machine import machine  # noqa: E402
 from core.controllers import ControllerConfig, ControllerKind  # noqa: E402
 from core.engine import Session  # noqa: E402
 from emulator.patient import PRESETS, preset  # noqa: E402
-
-
-def machine() -> list[str]:
-    """Lines describing where the benchmark ran."""
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            names = [ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return [
-        f"date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"machine: {cpu or platform.machine()}, {cores} cores (nproc), {platform.system()} "
-        f"{platform.release()}",
-        f"python {platform.python_version()}, numpy {np.__version__}",
-    ]
 
 
 def closed_loop_session(kind: ControllerKind, duration_s: float) -> Session:

@@ -39,45 +39,24 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
 import multiprocessing as mp
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from amadeo_tui.sessions import SessionRequest, emulator_for, session_on  # noqa: E402
+from benchmarks.machine import machine  # noqa: E402
 from core.link import UdpDevice  # noqa: E402
 from emulator.server import STANDALONE_SPIN_S, EmulatorServer  # noqa: E402
 
 RATES = ((100, 0.010, 99.9), (1000, 0.001, 99.0))
 """(rate Hz, period s, target cycle success %)."""
 PIPE_TIMEOUT_S = 30.0
-
-
-def machine() -> list[str]:
-    """Lines describing where the benchmark ran."""
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            names = [ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return [
-        f"date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"machine: {cpu or platform.machine()}, {cores} cores (nproc), {platform.system()} "
-        f"{platform.release()}",
-        f"python {platform.python_version()}, numpy {np.__version__}",
-    ]
 
 
 def serve_emulator(req: SessionRequest, spin_s: float, conn: Connection) -> None:

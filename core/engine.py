@@ -336,7 +336,7 @@ class Session:
         dropped = recorder.stats.dropped
         if dropped:
             recorder.event(self.t, ERROR, f"recording_dropped: {dropped} periods not recorded")
-        recorder.close(self._weights("rlnn_weights_end.npz"), wait=True)
+        recorder.close(self._weights("rlnn_weights_end.npz"))
         while self._recording_alarms:
             self._event(self.t, "recording_failed", self._recording_alarms.pop(0))
 

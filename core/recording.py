@@ -2,7 +2,7 @@
 thread, crash-safe.
 
 The engine hands each period's ``StepRecord`` (and each event) to ``Recorder``, which
-only puts it on a bounded queue: the control loop never waits on the disk. A writer
+only appends it to a bounded deque: the control loop never waits on the disk. A writer
 thread turns them into JSON messages on four topics and writes them with the ``mcap``
 package in zstd chunks, completing a chunk at least every ``flush_s`` (default 0.5 s):
 after a SIGKILL at any moment, at most the last second is lost, and
@@ -33,12 +33,11 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import struct
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -232,19 +231,26 @@ class Recorder:
         *,
         queue_size: int = 4096,
         flush_s: float = 0.5,
+        poll_s: float = 0.005,
         wall_clock: Callable[[], float] = time.time,
         open_file: Callable[[Path], IO[bytes]] = create_exclusive,
     ) -> None:
         self.path = path
         self.metadata = metadata
         self.flush_s = flush_s
+        self.poll_s = poll_s
         self.wall_clock = wall_clock
         self.stats = RecordingStats()
-        self._queue: queue.Queue[tuple[str, Any, float]] = queue.Queue(maxsize=queue_size)
+        # A deque, not a queue.Queue: appending is one atomic call with no lock or
+        # condition to signal (a few us on the control thread); the writer polls it.
+        self._queue: deque[tuple[str, Any, float]] = deque()
+        self._queue_size = queue_size
+        self._closing: list[tuple[str, bytes]] | None = None
         self._file = open_file(path)  # errors here are the caller's: before any control
         self._start_ns = int(wall_clock() * 1e9)
         self._thread: threading.Thread | None = None
         self._attachments: list[tuple[str, bytes]] = []
+        self._switch_interval: float | None = None
         self.alarm: Callable[[str], None] | None = None
         """Called (from the writer thread) once when writing fails."""
 
@@ -253,8 +259,9 @@ class Recorder:
         """Start the writer; ``attachments`` (name, bytes) go in first (weights at start)."""
         self._attachments = list(attachments or [])
         # The writer holds the interpreter while it encodes: a control thread woken by
-        # its socket must not wait the default 5 ms for it.
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        # its socket must not wait the default 5 ms for it (restored at close).
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._write_all, name="amadeo-recorder", daemon=True)
         self._thread.start()
         return self
@@ -271,31 +278,27 @@ class Recorder:
 
     def step(self, record: StepRecord) -> bool:
         """Enqueue one period (never blocks). False if it was dropped (queue full)."""
-        return self._put(("step", record, self.wall_clock()))
+        if len(self._queue) >= self._queue_size:
+            self.stats.dropped += 1
+            return False
+        self._queue.append(("step", record, self.wall_clock()))
+        return True
 
     def event(self, t: float, level: int, message: str) -> bool:
-        return self._put(("event", Event(t, level, message), self.wall_clock()))
-
-    def _put(self, item: tuple[str, Any, float]) -> bool:
-        try:
-            self._queue.put_nowait(item)
-            return True
-        except queue.Full:
-            if item[0] == "step":
-                self.stats.dropped += 1
-            else:
-                self.stats.dropped_events += 1
+        if len(self._queue) >= self._queue_size:
+            self.stats.dropped_events += 1
             return False
+        self._queue.append(("event", Event(t, level, message), self.wall_clock()))
+        return True
 
-    def close(
-        self, attachments: list[tuple[str, bytes]] | None = None, wait: bool = True
-    ) -> RecordingStats:
+    def close(self, attachments: list[tuple[str, bytes]] | None = None) -> RecordingStats:
         """Finish: write what is queued, the final attachments and the index."""
         if self._thread is not None:
-            self._queue.put(("close", list(attachments or []), self.wall_clock()))
-            if wait:
-                self._thread.join()
-                self._thread = None
+            self._closing = list(attachments or [])
+            self._thread.join()
+            self._thread = None
+            if self._switch_interval is not None:
+                sys.setswitchinterval(self._switch_interval)
         return self.stats
 
     def summary(self) -> dict[str, object]:
@@ -311,11 +314,23 @@ class Recorder:
 
     # -- the writer thread --------------------------------------------------------------
     def _write_all(self) -> None:
-        writer: Writer | None = None
         try:
-            writer = Writer(self._file, compression=CompressionType.ZSTD)
+            self._write_until_closed()
+        except Exception as exc:  # noqa: BLE001 - reported as the recording's failure
+            self._fail(exc)
+        finally:
+            self._queue.clear()
+            try:
+                self.stats.bytes = self._file.tell() if not self._file.closed else self.stats.bytes
+                self._file.close()
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
+
+    def _write_until_closed(self) -> None:
+        writer: Writer | None = Writer(self._file, compression=CompressionType.ZSTD)
+        channels: dict[str, int] = {}
+        try:
             writer.start(profile=PROFILE, library="amadeo-console")
-            channels = {}
             for topic in TOPICS:
                 name, schema = SCHEMAS[topic]
                 sid = writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
@@ -328,34 +343,38 @@ class Recorder:
             self._fail(exc)
             writer = None
         last_flush = time.monotonic()
+        queue = self._queue
         while True:
-            try:
-                kind, item, wall = self._queue.get(timeout=self.flush_s)
-            except queue.Empty:
-                kind = "idle"
-            if writer is not None:
+            closing = self._closing  # read before draining: what follows is all queued
+            while queue:
+                kind, item, wall = queue.popleft()
+                if writer is None:
+                    continue  # failed: drain and discard, the session goes on
                 try:
                     if kind == "step":
                         self._write_step(writer, channels, item, wall)
-                    elif kind == "event":
+                    else:
                         self._write_event(writer, channels, item, wall)
-                    elif kind == "close":
-                        for name, data in item:
-                            self._attach(writer, name, data)
-                        writer.finish()
-                    if time.monotonic() - last_flush >= self.flush_s and kind != "close":
-                        writer.flush()
-                        last_flush = time.monotonic()
                 except (OSError, ValueError) as exc:
                     self._fail(exc)
                     writer = None
-            if kind == "close":
-                break
-        try:
-            self.stats.bytes = self._file.tell() if not self._file.closed else self.stats.bytes
-            self._file.close()
-        except OSError as exc:
-            self._fail(exc)
+            if closing is not None:
+                if writer is not None:
+                    try:
+                        for name, data in closing:
+                            self._attach(writer, name, data)
+                        writer.finish()
+                    except (OSError, ValueError) as exc:
+                        self._fail(exc)
+                return
+            if writer is not None and time.monotonic() - last_flush >= self.flush_s:
+                try:
+                    writer.flush()
+                except (OSError, ValueError) as exc:
+                    self._fail(exc)
+                    writer = None
+                last_flush = time.monotonic()
+            time.sleep(self.poll_s)
 
     def _fail(self, exc: Exception) -> None:
         if self.stats.error is None:
