@@ -651,6 +651,64 @@ def read_report(path: Path) -> tuple[Recording, SessionReport]:
     return rec, report(rec)
 
 
+@app.command("console")
+def console_cmd(
+    device: Annotated[str, typer.Option(help=f"Device URL: {DEVICE_HELP}.")] = "emulator",
+    patient: Annotated[
+        str,
+        typer.Option(
+            help="Preset (healthy, mild, moderate, severe, flaccid, spastic) or a .toml file."
+        ),
+    ] = "moderate",
+    controller: Annotated[
+        ControllerKind, typer.Option(help="rlnn (RLNN+PID), pid, or constant.")
+    ] = ControllerKind.RLNN,
+    duration: Annotated[float, typer.Option(help="Session length, s.", min=1.0)] = 300.0,
+    seed: Annotated[int, typer.Option(help="Seed of every random thing.", min=0)] = 1,
+    period_ms: Annotated[
+        float, typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0)
+    ] = 10.0,
+    out_dir: Annotated[
+        Path, typer.Option("--out", help="Folder for the session's recording (.mcap).")
+    ] = Path("sessions"),
+    record: Annotated[
+        bool, typer.Option("--record/--no-record", help="Record the session to MCAP.")
+    ] = True,
+    patient_id: Annotated[
+        str, typer.Option(help="Pseudonymous patient id stored in the recording.")
+    ] = "unassigned",
+) -> None:
+    """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
+    from amadeo_tui.console import ConsoleApp
+    from amadeo_tui.runner import SessionRunner
+
+    req = SessionRequest(
+        device=device,
+        patient=patient,
+        controller=controller,
+        duration_s=duration,
+        seed=seed,
+        period_s=period_ms / 1000.0,
+        safe_policy=SafePolicy.WAIT,
+    )
+    session, _ = build_session(req)
+    if record:
+        try:
+            attach_recorder(session, req, out_dir, patient_id)
+        except SetupError:
+            session.device.close()
+            raise
+    runner = SessionRunner(session, realtime=device == "sim")
+    ConsoleApp(runner).run()
+    runner.stop()
+    if runner.started:
+        print_summary(session.summary())
+    else:
+        session.device.close()
+        if session.recorder is not None:
+            session.recorder.discard()
+
+
 @app.command("report")
 def report_cmd(
     files: Annotated[list[Path], typer.Argument(help="Recordings (.mcap).")],

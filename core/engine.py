@@ -223,11 +223,14 @@ class Session:
         self.ended: str | None = None
         self.recorder: Recorder | None = None
         """Set before ``steps()`` to record the session (``core.recording``)."""
+        self.paused = False
+        """While True the session holds: IDLE commands, the session clock runs on."""
         self.t = 0.0
         """Session time of the newest STATE, s."""
         self._reset_next = False
         self._latched = False
         self._hold = np.zeros(1, dtype=bool)
+        self._paused = np.ones(1, dtype=bool)
         self._link_events_seen = 0
         self._nan_events_seen = 0
         self._recording_alarms: list[str] = []
@@ -298,7 +301,7 @@ class Session:
                 self.periods_elapsed = k + 1
                 t = self.t = k * self.period_s
                 self._watch_device(t, state)
-                hold = self._hold if self._latched else None
+                hold = self._hold if self._latched else (self._paused if self.paused else None)
                 safe, internals = self.loop.command(t, state.position, state.force, hold)
                 command = self.safety.command(state.seq, *safe, reset=self._reset_next)
                 self._reset_next = False

@@ -1,0 +1,314 @@
+"""``amadeo console``: the session console, a Textual app for a terminal (SSH, 80x24,
+256 colours, no mouse needed).
+
+Left: per-finger bars of position and force, and the five sensitivity knobs. Right: a
+rolling graph of the selected finger (position against target, force against the
+desired assistance) and the learning panel. Top: the session line and the alarm line;
+bottom: the status bar. Every action has a key (``?`` lists them); the protective stop
+(space) works from every screen. The session runs in ``SessionRunner``'s thread; the
+UI reads a snapshot 20 times a second.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from rich.text import Text
+from textual.app import App, ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.events import Click
+from textual.message import Message
+from textual.screen import ModalScreen
+from textual.widget import Widget
+from textual.widgets import Footer, Static
+
+from amadeo_tui.runner import SessionRunner, Snapshot
+from core.protocol import FINGERS, Mode
+
+FRAME_S = 1 / 20
+FORCE_RANGE_N = 20.0
+
+KEYS = (
+    ("space", "PROTECTIVE STOP (from every screen)"),
+    ("r", "reset a stop or a SAFE device"),
+    ("s", "start the session"),
+    ("p", "pause / resume"),
+    ("m", "mode: ACTIVE / PASSIVE"),
+    ("1-5", "select a finger for the graph"),
+    ("tab", "next knob; left/right +-1 %, shift+left/right +-10 %"),
+    ("?", "this help (escape closes)"),
+    ("q", "quit: device IDLE, recording finished"),
+)
+
+
+def bar(fraction: float, width: int, fill: str = "#", empty: str = ".") -> str:
+    n = int(round(max(0.0, min(1.0, fraction)) * width))
+    return fill * n + empty * (width - n)
+
+
+def force_bar(force: float, width: int) -> str:
+    """Extension to the left of the centre, grasp to the right."""
+    half = max(1, width // 2)
+    n = int(round(min(1.0, abs(force) / FORCE_RANGE_N) * half))
+    left = " " * half if force >= 0 else " " * (half - n) + "<" * n
+    right = ">" * n + " " * (half - n) if force > 0 else " " * half
+    return left + "|" + right
+
+
+def mini_chart(
+    series: list[tuple[np.ndarray, str]], width: int, height: int, lo: float, hi: float
+) -> list[str]:
+    """Series (values, marker) resampled to ``width`` columns on ``height`` rows."""
+    grid = [[" "] * width for _ in range(height)]
+    span = hi - lo if hi > lo else 1.0
+    for values, marker in series:
+        if len(values) == 0:
+            continue
+        cols = np.linspace(0, len(values) - 1, width).round().astype(int)
+        for c, v in enumerate(np.asarray(values)[cols]):
+            if np.isfinite(v):
+                r = int(round((hi - v) / span * (height - 1)))
+                grid[min(height - 1, max(0, r))][c] = marker
+    return ["".join(row) for row in grid]
+
+
+class Knob(Widget, can_focus=True):
+    """One finger's sensitivity, 0-100 %."""
+
+    BINDINGS = [
+        Binding("left", "nudge(-1)", "-1 %", show=False),
+        Binding("right", "nudge(1)", "+1 %", show=False),
+        Binding("shift+left", "nudge(-10)", "-10 %", show=False),
+        Binding("shift+right", "nudge(10)", "+10 %", show=False),
+    ]
+
+    class Changed(Message):
+        def __init__(self, finger: int, value: int) -> None:
+            super().__init__()
+            self.finger = finger
+            self.value = value
+
+    def __init__(self, finger: int, value: int) -> None:
+        super().__init__(id=f"knob-{finger}")
+        self.finger = finger
+        self.value = value
+
+    def render(self) -> Text:
+        width = max(5, self.size.width - 20)
+        mark = ">" if self.has_focus else " "
+        return Text(
+            f"{mark}{FINGERS[self.finger]:<7}{bar(self.value / 100, width, '=', '-')} "
+            f"{self.value:3d} %"
+        )
+
+    def set_value(self, value: int) -> None:
+        value = max(0, min(100, value))
+        if value != self.value:
+            self.value = value
+            self.refresh()
+            self.post_message(self.Changed(self.finger, value))
+
+    def action_nudge(self, step: int) -> None:
+        self.set_value(self.value + step)
+
+    def on_click(self, event: Click) -> None:
+        width = max(5, self.size.width - 20)
+        self.set_value(round((event.x - 8) / width * 100))
+
+    def on_focus(self) -> None:
+        self.refresh()
+
+    def on_blur(self) -> None:
+        self.refresh()
+
+
+class HelpScreen(ModalScreen[None]):
+    BINDINGS = [Binding("escape,question_mark,q", "dismiss", "close")]
+
+    def compose(self) -> ComposeResult:
+        lines = "\n".join(f"  {key:<7} {what}" for key, what in KEYS)
+        yield Static(f"Keys\n\n{lines}\n\n  escape closes this screen", id="help")
+
+
+class ConsoleApp(App[None]):
+    """The session console. ``runner`` is made by ``make_runner(patient)`` on start, so
+    the patient can be chosen first (``c``); a given ``runner`` starts ready."""
+
+    CSS_PATH = "console.tcss"
+    TITLE = "Amadeo console"
+    BINDINGS = [
+        Binding("space", "stop", "STOP", priority=True),
+        Binding("r", "reset", "reset"),
+        Binding("s", "start", "start"),
+        Binding("p", "pause", "pause"),
+        Binding("m", "mode", "mode"),
+        Binding("question_mark", "help", "help"),
+        Binding("q", "quit", "quit"),
+        *[Binding(str(i + 1), f"select({i})", show=False) for i in range(5)],
+    ]
+
+    def __init__(
+        self,
+        runner: SessionRunner,
+        *,
+        frozen: Snapshot | None = None,
+        on_exit: Callable[[], None] | None = None,
+    ) -> None:
+        super().__init__()
+        self.runner = runner
+        self.frozen = frozen
+        """A fixed snapshot to show instead of the live one (snapshot tests)."""
+        self.selected = 2
+        self._on_exit = on_exit
+        self._shown: Snapshot | None = None
+
+    # -- layout -------------------------------------------------------------------------
+    def compose(self) -> ComposeResult:
+        yield Static(id="session")
+        yield Static(id="alarm")
+        with Horizontal(id="main"):
+            with Vertical(id="left"):
+                yield Static(id="bars")
+                sens = self.snap().sensitivity
+                for i in range(5):
+                    yield Knob(i, round(sens[i] * 100))
+            with Vertical(id="right"):
+                yield Static(id="graph")
+                yield Static(id="learning")
+        yield Static(id="status")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        if self.frozen is None:
+            self.set_interval(FRAME_S, self.refresh_view)
+        # Drawn again once laid out (sizes are known then), and on every resize.
+        self.call_after_refresh(self.refresh_view)
+        # SIGHUP (the SSH connection dropped) quits like q. Not everywhere (Windows).
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, self.exit)
+
+    def on_resize(self) -> None:
+        self.call_after_refresh(self.refresh_view)
+
+    def snap(self) -> Snapshot:
+        return self.frozen if self.frozen is not None else self.runner.snapshot()
+
+    # -- drawing ------------------------------------------------------------------------
+    def refresh_view(self) -> None:
+        s = self.snap()
+        self._shown = s
+        clock = f"{s.t:6.1f} / {s.duration_s:g} s"
+        self.query_one("#session", Static).update(
+            f"{s.patient}  {s.mode.name}  {s.state}  {clock}  finger {FINGERS[self.selected]}"
+        )
+        alarm = self.query_one("#alarm", Static)
+        if s.alarms:
+            alarm.update(Text("ALARM: " + " | ".join(s.alarms), style="bold reverse red"))
+            alarm.add_class("on")
+        else:
+            alarm.update(Text("no alarm", style="dim"))
+            alarm.remove_class("on")
+        self.query_one("#bars", Static).update(self.bars_text(s))
+        self.query_one("#graph", Static).update(self.graph_text(s))
+        self.query_one("#learning", Static).update(self.learning_text(s))
+        self.query_one("#status", Static).update(self.status_text(s))
+
+    def bars_text(self, s: Snapshot) -> Text:
+        # 11 columns of label, the bar, 14 of value: every line fits its half.
+        width = max(8, self.query_one("#bars").size.width - 26)
+        width -= width % 2
+        lines = []
+        for i, name in enumerate(FINGERS):
+            lines.append(
+                f"{name:<7}pos {bar(s.position[i] / 100, width + 1)} {s.position[i]:5.1f} mm"
+            )
+            lines.append(f"{'':<7}ext {force_bar(s.force[i], width)} grasp {s.force[i]:+5.1f} N")
+        return Text("\n".join(lines), no_wrap=True, overflow="crop")
+
+    def graph_text(self, s: Snapshot) -> Text:
+        i = self.selected
+        width = max(10, self.query_one("#graph").size.width - 9)
+        rows = 4
+        pos = mini_chart(
+            [(s.history_target[:, i], "."), (s.history_position[:, i], "*")], width, rows, 0, 100
+        )
+        frc = mini_chart(
+            [(s.history_desired[:, i], "."), (s.history_force[:, i], "*")],
+            width,
+            rows,
+            -FORCE_RANGE_N / 2,
+            FORCE_RANGE_N / 2,
+        )
+        err = float(s.position[i] - s.target[i])
+        head = f"{FINGERS[i]}, 10 s: * measured . target"
+        lines = [head, "mm 100 " + pos[0], *("       " + r for r in pos[1:-1]), "     0 " + pos[-1]]
+        lines += ["N  +10 " + frc[0], *("       " + r for r in frc[1:-1]), "   -10 " + frc[-1]]
+        held = s.link != "ok" or s.state == "paused"
+        assist = "held (IDLE)" if held else f"{s.desired[i]:+5.2f} N"
+        lines.append(f"error {err:+5.1f} mm  assist {assist}")
+        return Text("\n".join(lines), no_wrap=True, overflow="crop")
+
+    def learning_text(self, s: Snapshot) -> Text:
+        i = self.selected
+        rate = "self-adaptive" if s.adaptive else "manual"
+        return Text(
+            f"learning rate {s.learning_rate[i]:.3g} {rate}, {s.hidden_units} hidden\n"
+            f"online error {s.online_error[i]:.2e}, preset {s.preset_error:.0e}",
+            no_wrap=True,
+            overflow="crop",
+        )
+
+    def status_text(self, s: Snapshot) -> Text:
+        loss = "-" if s.loss_pct is None else f"{s.loss_pct:.1f} %"
+        rtt = "-" if s.round_trip_ms is None else f"{s.round_trip_ms:.1f} ms"
+        rec = "not recording"
+        if s.recording:
+            rec = f"recording {Path(s.recording).name} {s.recording_bytes / 1e6:.1f} MB"
+        link = Text(f"link {s.link}", style="bold" if s.link == "ok" else "bold reverse red")
+        return Text.assemble(
+            f"{s.device}  ",
+            link,
+            f"  {s.loop_hz:4.0f} Hz  loss {loss}  rtt {rtt}  {s.t:6.1f} s\n{rec}",
+            no_wrap=True,
+            overflow="crop",
+        )
+
+    # -- actions ------------------------------------------------------------------------
+    def on_knob_changed(self, event: Knob.Changed) -> None:
+        self.runner.set_sensitivity(event.finger, event.value / 100)
+        if self.frozen is not None:
+            self.refresh_view()
+
+    def action_stop(self) -> None:
+        self.runner.protective_stop()
+
+    def action_reset(self) -> None:
+        self.runner.reset()
+
+    def action_start(self) -> None:
+        self.runner.start()
+
+    def action_pause(self) -> None:
+        self.runner.set_paused(self.snap().state != "paused")
+
+    def action_mode(self) -> None:
+        mode = Mode.PASSIVE if self.snap().mode == Mode.ACTIVE else Mode.ACTIVE
+        self.runner.set_mode(mode)
+
+    def action_select(self, finger: int) -> None:
+        self.selected = finger
+        self.refresh_view()
+
+    def action_help(self) -> None:
+        self.push_screen(HelpScreen())
+
+    def on_unmount(self) -> None:
+        self.runner.stop()
+        if self._on_exit is not None:
+            self._on_exit()

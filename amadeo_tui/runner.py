@@ -1,0 +1,259 @@
+"""The console's control thread: runs a ``Session`` off the UI thread and publishes the
+latest state as an immutable ``Snapshot``.
+
+The UI never drives the session, the device or the link: it reads ``snapshot()``
+(built on the UI thread from what the control thread last wrote: its newest record,
+immutable, and a ring of the last 10 s) and posts requests (knob, mode, pause, reset)
+that the control thread applies before the next period's command. The protective stop
+latches at once. Nothing here makes the control loop wait on the UI.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.engine import Session, StepRecord
+from core.protocol import N_FINGERS, Mode
+
+HISTORY_S = 10.0
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the console shows, at one instant (arrays of five, thumb .. little)."""
+
+    t: float
+    duration_s: float
+    state: str
+    """ready, running, paused, finished."""
+    mode: Mode
+    position: np.ndarray
+    force: np.ndarray
+    desired: np.ndarray
+    target: np.ndarray
+    sensitivity: tuple[float, ...]
+    link: str
+    """ok, lost, SAFE, STOPPED."""
+    device: str
+    loop_hz: float
+    loss_pct: float | None
+    round_trip_ms: float | None
+    recording: str | None
+    recording_bytes: int
+    alarms: tuple[str, ...]
+    learning_rate: np.ndarray
+    online_error: np.ndarray
+    preset_error: float
+    adaptive: bool
+    hidden_units: int
+    history_t: np.ndarray
+    """Times of the last ``HISTORY_S`` seconds, shape (k,); the rest are (k, 5)."""
+    history_position: np.ndarray
+    history_force: np.ndarray
+    history_desired: np.ndarray
+    history_target: np.ndarray
+    patient: str = ""
+    events: tuple[str, ...] = field(default_factory=tuple)
+    device_mode: Mode = Mode.IDLE
+    """The mode the device says it applies (its newest STATE)."""
+
+
+class SessionRunner:
+    """Runs ``session`` in a thread; ``realtime`` paces an in-process ``sim`` device to
+    the wall clock (a device over UDP is its own clock)."""
+
+    def __init__(
+        self,
+        session: Session,
+        *,
+        realtime: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.session = session
+        self.realtime = realtime
+        self.clock = clock
+        self._requests: deque[Callable[[], None]] = deque()
+        self._quit = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: str | None = None
+        n = max(2, round(HISTORY_S / session.period_s))
+        self._hist = np.full((n, 1 + 4 * N_FINGERS), np.nan)
+        self._hist_k = 0
+        self._rate_marks: deque[float] = deque(maxlen=200)
+        self._last: StepRecord | None = None
+        self._state = "ready"
+        self._link_stats: dict[str, object] | None = None
+        self._link_stats_at = -1.0
+
+    # -- the UI thread -----------------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._state = "running"
+        self._thread = threading.Thread(target=self._run, name="amadeo-control", daemon=True)
+        self._thread.start()
+
+    def snapshot(self) -> Snapshot:
+        """The console's view now (the UI thread calls this 20-30 times a second)."""
+        return self._build()
+
+    def set_sensitivity(self, finger: int, value: float) -> None:
+        self._requests.append(lambda: self.session.set_sensitivity(finger, value))
+
+    def set_mode(self, mode: Mode) -> None:
+        self._requests.append(lambda: self.session.set_mode(mode))
+
+    def set_paused(self, paused: bool) -> None:
+        def apply() -> None:
+            self.session.paused = paused
+            self._state = "paused" if paused else "running"
+
+        self._requests.append(apply)
+
+    def protective_stop(self) -> None:
+        """Latched at once here (the next command carries STOP), whatever the queue."""
+        self.session.protective_stop()
+
+    def reset(self) -> None:
+        self._requests.append(self.session.reset)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """End the session: the device goes IDLE and the recording is finished."""
+        self._quit.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Wait for the session to run to its end (it is not stopped)."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def finished(self) -> bool:
+        return self._state == "finished"
+
+    @property
+    def started(self) -> bool:
+        return self._thread is not None
+
+    # -- the control thread ------------------------------------------------------------
+    def _run(self) -> None:
+        session = self.session
+        start = self.clock()
+        try:
+            for rec in session.steps():
+                while self._requests:
+                    self._requests.popleft()()
+                self._record(rec)
+                if self._quit.is_set():
+                    break
+                if self.realtime:
+                    delay = start + rec.t + session.period_s - self.clock()
+                    if delay > 0:
+                        time.sleep(delay)
+        except Exception as exc:  # noqa: BLE001 - shown in the console, never silent
+            self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self._state = "finished"
+
+    def _record(self, rec: StepRecord) -> None:
+        i = rec.internals
+        row = self._hist[self._hist_k % len(self._hist)]
+        row[0] = rec.t
+        row[1 : 1 + N_FINGERS] = rec.state.position
+        row[1 + N_FINGERS : 1 + 2 * N_FINGERS] = rec.state.force
+        row[1 + 2 * N_FINGERS : 1 + 3 * N_FINGERS] = i.desired_assist_n
+        row[1 + 3 * N_FINGERS :] = rec.target_mm
+        self._hist_k += 1
+        self._rate_marks.append(self.clock())
+        self._last = rec
+
+    def _build(self) -> Snapshot:
+        s = self.session
+        rec = self._last
+        zeros = np.zeros(N_FINGERS)
+        ctrl = s.controller
+        rl = ctrl.rlnn
+        k = min(self._hist_k, len(self._hist))
+        order = np.roll(np.arange(len(self._hist)), -(self._hist_k % len(self._hist)))
+        hist = self._hist[order][-k:] if k else self._hist[:0]
+        now = self.clock()
+        if rec is not None and now - self._link_stats_at >= 1.0:
+            # The percentiles cost a millisecond: once a second is plenty.
+            self._link_stats, self._link_stats_at = s.device.link_stats(), now
+        link_stats = self._link_stats
+        link = "ok"
+        if rec is not None and rec.state.stopped:
+            link = "STOPPED"
+        elif rec is not None and rec.state.safe:
+            link = "SAFE"
+        if getattr(s.device, "lost", False):
+            link = "lost"
+        marks = self._rate_marks
+        hz = (len(marks) - 1) / (marks[-1] - marks[0]) if len(marks) > 2 else 0.0
+        recorder = s.recorder
+        rtt = None
+        loss = None
+        if link_stats is not None:
+            loss = float(link_stats["loss_pct"])  # type: ignore[arg-type]
+            rtt = link_stats["round_trip_ms"]["p50"]  # type: ignore[index]
+        alarms = []
+        if link == "lost":
+            alarms.append("LINK LOST: no STATE from the device")
+        elif link == "SAFE":
+            alarms.append("DEVICE SAFE: its watchdog latched (press r to reset)")
+        if link == "STOPPED" or s.safety.stop_latched.any():
+            alarms.append("PROTECTIVE STOP (press r to reset)")
+        if recorder is not None and recorder.stats.error:
+            alarms.append(f"RECORDING FAILED: {recorder.stats.error}")
+        if recorder is not None and recorder.stats.dropped:
+            alarms.append(f"RECORDING DROPPED {recorder.stats.dropped} periods")
+        if self.error:
+            alarms.append(f"SESSION ERROR: {self.error}")
+        return Snapshot(
+            t=rec.t if rec is not None else 0.0,
+            duration_s=s.duration_s,
+            state=self._state,
+            mode=Mode(int(ctrl.mode[0])),
+            position=rec.state.position if rec is not None else zeros,
+            force=rec.state.force if rec is not None else zeros,
+            desired=rec.internals.desired_assist_n if rec is not None else zeros,
+            target=rec.target_mm if rec is not None else zeros,
+            sensitivity=tuple(float(v) for v in ctrl.sensitivity[:N_FINGERS]),
+            link=link,
+            device=s.device.url,
+            loop_hz=hz,
+            loss_pct=loss,
+            round_trip_ms=rtt,  # type: ignore[arg-type]
+            recording=None if recorder is None else str(recorder.path),
+            recording_bytes=0 if recorder is None else _size(recorder.path),
+            alarms=tuple(alarms),
+            learning_rate=rl.learning_rate.copy() if rl is not None else zeros,
+            online_error=rl.error.copy() if rl is not None else zeros,
+            preset_error=s.config.rlnn.preset_error,
+            adaptive=s.config.rlnn.adaptive_learning_rate,
+            hidden_units=s.config.rlnn.hidden_units,
+            history_t=hist[:, 0].copy(),
+            history_position=hist[:, 1 : 1 + N_FINGERS].copy(),
+            history_force=hist[:, 1 + N_FINGERS : 1 + 2 * N_FINGERS].copy(),
+            history_desired=hist[:, 1 + 2 * N_FINGERS : 1 + 3 * N_FINGERS].copy(),
+            history_target=hist[:, 1 + 3 * N_FINGERS :].copy(),
+            patient=s.info.patient,
+            device_mode=rec.state.mode if rec is not None else Mode.IDLE,
+            events=tuple(
+                f"{t:.2f} s {k}: {d}" if d else f"{t:.2f} s {k}" for t, k, d in s.events[-5:]
+            ),
+        )
+
+
+def _size(path: object) -> int:
+    try:
+        return path.stat().st_size  # type: ignore[attr-defined]
+    except OSError:
+        return 0
