@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import importlib.metadata
 import json
+import multiprocessing
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +25,9 @@ from core.protocol import N_FINGERS, Mode
 from core.recording import Recorder, RecordingError, new_recording_path
 from emulator.device import BatchSimulator, Emulator, SimulatedDevice
 from emulator.patient import PatientParams, load
-from emulator.server import EmulatorServer
+from emulator.server import STANDALONE_SPIN_S, EmulatorServer
 
+STARTUP_TIMEOUT_S = 30.0
 DEVICE_HELP = "sim (in-process), emulator (bundled, over UDP on loopback) or udp://HOST:PORT"
 
 
@@ -71,31 +75,73 @@ def emulator_for(req: SessionRequest, base: ControllerConfig | None = None) -> E
     )
 
 
-class BundledEmulator(UdpDevice):
-    """``--device emulator``: an ``EmulatorServer`` in a background thread on a free
-    loopback port, spoken to over real UDP; stopped when the session closes."""
+def serve_bundled(req: SessionRequest, base: ControllerConfig | None, conn: Connection) -> None:
+    """The bundled emulator's process: serve on a free loopback port until told to stop,
+    or until the parent is gone (its end of the pipe closes)."""
+    server = EmulatorServer(
+        emulator_for(req, base), ("127.0.0.1", 0), spin_s=STANDALONE_SPIN_S
+    ).start()
+    conn.send(server.address)
+    with contextlib.suppress(EOFError, OSError):
+        conn.recv()
+    server.stop()
 
-    def __init__(self, server: EmulatorServer, config: LinkConfig | None = None) -> None:
-        host, port = server.address
-        super().__init__(host, port, server.period_s, config=config, url="emulator")
-        self.server = server.start()
+
+class BundledEmulator(UdpDevice):
+    """``--device emulator``: an ``EmulatorServer`` in a process of its own (it has a core
+    and an interpreter to itself, as a robot would) on a free loopback port, spoken to
+    over real UDP; stopped when the session closes, or when this process ends."""
+
+    def __init__(
+        self, req: SessionRequest, base: ControllerConfig | None, config: LinkConfig | None = None
+    ) -> None:
+        # fork, where there is one: spawn would re-run the caller's __main__ (a script
+        # without a main guard would start itself again). Called before any thread of
+        # ours runs (build_session comes first), so nothing is held across the fork.
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        ctx = multiprocessing.get_context(method)
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(
+            target=serve_bundled, args=(req, base, child), name="amadeo-emulator", daemon=True
+        )
+        self._process.start()
+        child.close()
+        if not self._conn.poll(STARTUP_TIMEOUT_S):
+            self._end_process()
+            raise SetupError(f"the bundled emulator did not start in {STARTUP_TIMEOUT_S:g} s")
+        try:
+            host, port = self._conn.recv()
+        except EOFError as exc:
+            self._end_process()
+            raise SetupError("the bundled emulator stopped while starting") from exc
+        super().__init__(host, port, req.period_s, config=config, url="emulator")
 
     def close(self) -> None:
         try:
             super().close()
         finally:
-            self.server.stop()
+            self._end_process()
+
+    def _end_process(self) -> None:
+        with contextlib.suppress(OSError, BrokenPipeError):
+            self._conn.send("stop")
+        self._process.join(timeout=3.0)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(timeout=3.0)
+        self._conn.close()
 
 
-def device_for(req: SessionRequest, emulator: Emulator | None) -> Device:
-    """The device a URL names. ``emulator`` is used by sim and emulator."""
+def device_for(
+    req: SessionRequest, emulator: Emulator | None, base: ControllerConfig | None = None
+) -> Device:
+    """The device a URL names (``emulator`` is the sim device's)."""
     url = req.device
     if url == "sim":
         assert emulator is not None
         return SimulatedDevice(emulator)
     if url == "emulator":
-        assert emulator is not None
-        return BundledEmulator(EmulatorServer(emulator, ("127.0.0.1", 0)))
+        return BundledEmulator(req, base)
     if url.startswith("udp://"):
         try:
             host, port = parse_udp_url(url)
@@ -132,12 +178,15 @@ def session_on(
 def build_session(
     req: SessionRequest, base: ControllerConfig | None = None
 ) -> tuple[Session, Emulator | None]:
-    """A session on the device ``req.device`` names, and the emulator behind it (None
-    for a device at a udp:// URL)."""
+    """A session on the device ``req.device`` names, and the in-process emulator behind
+    it (``sim`` only; None for the others)."""
     is_url = req.device.startswith("udp://")
+    # Built for emulator too: the patient is checked here, with a one-line error.
     emulator = None if is_url else emulator_for(req, base)
     patient = req.patient if emulator is None else emulator.patient.params[0].name
-    device = device_for(req, emulator)
+    device = device_for(req, emulator, base)
+    if req.device != "sim":
+        emulator = None  # the emulator that runs is in its own process
     try:
         return session_on(device, req, base, patient), emulator
     except Exception:
