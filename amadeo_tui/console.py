@@ -22,9 +22,10 @@ from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
+from textual.css.query import NoMatches
 from textual.events import Click
 from textual.message import Message
-from textual.screen import ModalScreen
+from textual.screen import ModalScreen, Screen
 from textual.widget import Widget
 from textual.widgets import Footer, Static
 
@@ -167,6 +168,8 @@ class ConsoleApp(App[None]):
         self.selected = 2
         self._on_exit = on_exit
         self._shown: Snapshot | None = None
+        self._main: Screen[object] | None = None
+        """The main screen, drawn also while the help screen is over it."""
 
     # -- layout -------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
@@ -201,27 +204,35 @@ class ConsoleApp(App[None]):
 
     # -- drawing ------------------------------------------------------------------------
     def refresh_view(self) -> None:
+        """Draw the main screen (under the help screen too) from the newest snapshot."""
+        try:
+            self._draw(self.screen_stack[0])
+        except (NoMatches, IndexError):
+            return  # shutting down: the widgets are gone
+
+    def _draw(self, main: Screen[object]) -> None:
+        self._main = main  # the helpers below read their widgets' sizes from it
         s = self.snap()
         self._shown = s
         clock = f"{s.t:6.1f} / {s.duration_s:g} s"
-        self.query_one("#session", Static).update(
+        self._main.query_one("#session", Static).update(
             f"{s.patient}  {s.mode.name}  {s.state}  {clock}  finger {FINGERS[self.selected]}"
         )
-        alarm = self.query_one("#alarm", Static)
+        alarm = self._main.query_one("#alarm", Static)
         if s.alarms:
             alarm.update(Text("ALARM: " + " | ".join(s.alarms), style="bold reverse red"))
             alarm.add_class("on")
         else:
             alarm.update(Text("no alarm", style="dim"))
             alarm.remove_class("on")
-        self.query_one("#bars", Static).update(self.bars_text(s))
-        self.query_one("#graph", Static).update(self.graph_text(s))
-        self.query_one("#learning", Static).update(self.learning_text(s))
-        self.query_one("#status", Static).update(self.status_text(s))
+        self._main.query_one("#bars", Static).update(self.bars_text(s))
+        self._main.query_one("#graph", Static).update(self.graph_text(s))
+        self._main.query_one("#learning", Static).update(self.learning_text(s))
+        self._main.query_one("#status", Static).update(self.status_text(s))
 
     def bars_text(self, s: Snapshot) -> Text:
         # 11 columns of label, the bar, 14 of value: every line fits its half.
-        width = max(8, self.query_one("#bars").size.width - 26)
+        width = max(8, self._main.query_one("#bars").size.width - 26)
         width -= width % 2
         lines = []
         for i, name in enumerate(FINGERS):
@@ -233,7 +244,7 @@ class ConsoleApp(App[None]):
 
     def graph_text(self, s: Snapshot) -> Text:
         i = self.selected
-        width = max(10, self.query_one("#graph").size.width - 9)
+        width = max(10, self._main.query_one("#graph").size.width - 9)
         rows = 4
         pos = mini_chart(
             [(s.history_target[:, i], "."), (s.history_position[:, i], "*")], width, rows, 0, 100

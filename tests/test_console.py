@@ -131,6 +131,20 @@ async def _the_mode_switch_reaches_the_device() -> None:
         assert runner.session.controller.mode[0] == Mode.PASSIVE
 
 
+def test_the_live_console_keeps_drawing_under_the_help_screen() -> None:
+    asyncio.run(_the_live_console_keeps_drawing_under_the_help_screen())
+
+
+async def _the_live_console_keeps_drawing_under_the_help_screen() -> None:
+    app, runner = live()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("s", "question_mark")
+        assert await until(lambda: runner.session.steps_done > 30)
+        assert app._shown is not None and app._shown.t > 0.2
+        await pilot.press("space")  # the stop works on the help screen too
+        assert await until(lambda: any(e[1] == "device_stopped" for e in runner.session.events))
+
+
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
 def test_the_console_runs_in_tmux_and_quits_with_a_complete_recording(tmp_path: Path) -> None:
     name = f"amadeo-test-{time.monotonic_ns()}"

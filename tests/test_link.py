@@ -248,7 +248,8 @@ def test_nothing_listens_beyond_loopback(rig: Callable[..., LinkRig]) -> None:
         assert sock.getsockname()[0] == "127.0.0.1"
     r.session.run()
     bundled, _ = build_session(SessionRequest(device="emulator", duration_s=0.1))
-    assert bundled.device.server.address[0] == "127.0.0.1"  # type: ignore[attr-defined]
+    # The bundled emulator (in its own process) listens on loopback; so does its host.
+    assert bundled.device.device_address[0] == "127.0.0.1"  # type: ignore[attr-defined]
     assert bundled.device.address[0] == "127.0.0.1"  # type: ignore[attr-defined]
     bundled.run()
 
