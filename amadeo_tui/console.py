@@ -169,6 +169,8 @@ class ConsoleApp(App[None]):
         self._on_exit = on_exit
         self._shown: Snapshot | None = None
         self._main: Screen[object] | None = None
+        self._paused = False
+        self._mode = runner.snapshot().mode
         """The main screen, drawn also while the help screen is over it."""
 
     # -- layout -------------------------------------------------------------------------
@@ -306,11 +308,13 @@ class ConsoleApp(App[None]):
         self.runner.start()
 
     def action_pause(self) -> None:
-        self.runner.set_paused(self.snap().state != "paused")
+        # Toggled here, not from the snapshot: two presses within a period both count.
+        self._paused = not self._paused
+        self.runner.set_paused(self._paused)
 
     def action_mode(self) -> None:
-        mode = Mode.PASSIVE if self.snap().mode == Mode.ACTIVE else Mode.ACTIVE
-        self.runner.set_mode(mode)
+        self._mode = Mode.PASSIVE if self._mode == Mode.ACTIVE else Mode.ACTIVE
+        self.runner.set_mode(self._mode)
 
     def action_select(self, finger: int) -> None:
         self.selected = finger

@@ -79,6 +79,7 @@ class SessionRunner:
         self.realtime = realtime
         self.clock = clock
         self._requests: deque[Callable[[], None]] = deque()
+        self._stops = 0
         self._quit = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: str | None = None
@@ -88,8 +89,6 @@ class SessionRunner:
         self._rate_marks: deque[float] = deque(maxlen=200)
         self._last: StepRecord | None = None
         self._state = "ready"
-        self._link_stats: dict[str, object] | None = None
-        self._link_stats_at = -1.0
 
     # -- the UI thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -117,11 +116,19 @@ class SessionRunner:
         self._requests.append(apply)
 
     def protective_stop(self) -> None:
-        """Latched at once here (the next command carries STOP), whatever the queue."""
+        """Latched at once here (the next command carries STOP), whatever the queue; a
+        reset asked for before it and not yet applied is void."""
+        self._stops += 1
         self.session.protective_stop()
 
     def reset(self) -> None:
-        self._requests.append(self.session.reset)
+        stops = self._stops
+
+        def apply() -> None:
+            if self._stops == stops:  # no stop since the operator asked
+                self.session.reset()
+
+        self._requests.append(apply)
 
     def stop(self, timeout: float = 5.0) -> None:
         """End the session: the device goes IDLE and the recording is finished."""
@@ -183,11 +190,7 @@ class SessionRunner:
         k = min(self._hist_k, len(self._hist))
         order = np.roll(np.arange(len(self._hist)), -(self._hist_k % len(self._hist)))
         hist = self._hist[order][-k:] if k else self._hist[:0]
-        now = self.clock()
-        if rec is not None and now - self._link_stats_at >= 1.0:
-            # The percentiles cost a millisecond: once a second is plenty.
-            self._link_stats, self._link_stats_at = s.device.link_stats(), now
-        link_stats = self._link_stats
+        glance = s.device.link_glance() if rec is not None else None
         link = "ok"
         if rec is not None and rec.state.stopped:
             link = "STOPPED"
@@ -196,13 +199,13 @@ class SessionRunner:
         if getattr(s.device, "lost", False):
             link = "lost"
         marks = self._rate_marks
-        hz = (len(marks) - 1) / (marks[-1] - marks[0]) if len(marks) > 2 else 0.0
+        span = marks[-1] - marks[0] if len(marks) > 2 else 0.0
+        hz = (len(marks) - 1) / span if span > 0 else 0.0
         recorder = s.recorder
         rtt = None
         loss = None
-        if link_stats is not None:
-            loss = float(link_stats["loss_pct"])  # type: ignore[arg-type]
-            rtt = link_stats["round_trip_ms"]["p50"]  # type: ignore[index]
+        if glance is not None:
+            loss, rtt = glance
         alarms = []
         if link == "lost":
             alarms.append("LINK LOST: no STATE from the device")

@@ -44,3 +44,8 @@ class Device(Protocol):
     def link_stats(self) -> dict[str, object] | None:
         """The link's statistics, or None for an in-process device."""
         ...
+
+    def link_glance(self) -> tuple[float, float | None] | None:
+        """Loss % and the recent round trip's median (ms): cheap enough for a UI frame
+        (None for an in-process device)."""
+        ...

@@ -354,6 +354,21 @@ class UdpDevice:
         self.events.append((round(now - self._t0, 4), kind, detail))
 
     # -- statistics -------------------------------------------------------------------
+    def link_glance(self) -> tuple[float, float | None]:
+        """Loss % and the median round trip of the last 256 commands, ms (cheap)."""
+        ring = self.round_trip
+        recent = ring.values[(ring.count - np.arange(1, min(ring.count, 256) + 1)) % _SAMPLES]
+        rtt = float(np.median(recent)) * 1e3 if len(recent) else None
+        return self._loss_pct(), rtt
+
+    def _loss_pct(self) -> float:
+        c = self.counts
+        if self._first_seq is None:
+            return 0.0
+        span = seq_diff(self._filter.newest, self._first_seq) + 1
+        distinct = c["states_received"] + c[Reject.LATE]
+        return 100.0 * max(0, span - distinct) / span if span else 0.0
+
     def stats(self) -> dict[str, object]:
         c = self.counts
         received = c["states_received"]

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import StreamReader
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
@@ -175,6 +176,14 @@ SCHEMAS: dict[str, tuple[str, dict[str, object]]] = {
 }
 
 
+def _json_list(values: np.ndarray) -> list[float | None]:
+    """Five values for JSON: a NaN or infinity is null (JSON has no NaN; Foxglove and
+    every JSON parser but Python's would refuse the message)."""
+    if np.isfinite(values).all():
+        return values.tolist()
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
 class RecordingError(OSError):
     """A recording that cannot be made or read (one line: the path and why)."""
 
@@ -251,6 +260,8 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self._attachments: list[tuple[str, bytes]] = []
         self._switch_interval: float | None = None
+        self._gone = False
+        """The writer thread has ended (closed, or failed)."""
         self.alarm: Callable[[str], None] | None = None
         """Called (from the writer thread) once when writing fails."""
 
@@ -278,6 +289,8 @@ class Recorder:
 
     def step(self, record: StepRecord) -> bool:
         """Enqueue one period (never blocks). False if it was dropped (queue full)."""
+        if self._gone:
+            return True  # the writer failed (reported as the error): nothing to queue for
         if len(self._queue) >= self._queue_size:
             self.stats.dropped += 1
             return False
@@ -285,6 +298,8 @@ class Recorder:
         return True
 
     def event(self, t: float, level: int, message: str) -> bool:
+        if self._gone:
+            return True
         if len(self._queue) >= self._queue_size:
             self.stats.dropped_events += 1
             return False
@@ -319,6 +334,7 @@ class Recorder:
         except Exception as exc:  # noqa: BLE001 - reported as the recording's failure
             self._fail(exc)
         finally:
+            self._gone = True
             self._queue.clear()
             try:
                 self.stats.bytes = self._file.tell() if not self._file.closed else self.stats.bytes
@@ -408,8 +424,8 @@ class Recorder:
                 "ack": s.ack,
                 "status": s.status,
                 "mode": int(s.mode),
-                "position": s.position.tolist(),
-                "force": s.force.tolist(),
+                "position": _json_list(s.position),
+                "force": _json_list(s.force),
             },
             t,
             wall,
@@ -424,15 +440,15 @@ class Recorder:
                 "ack": c.ack,
                 "mode": int(c.mode),
                 "flags": c.flags,
-                "position_setpoint": c.position_setpoint.tolist(),
-                "velocity_setpoint": c.velocity_setpoint.tolist(),
+                "position_setpoint": _json_list(c.position_setpoint),
+                "velocity_setpoint": _json_list(c.velocity_setpoint),
             },
             t,
             wall,
         )
-        ctrl: dict[str, object] = {"t": t, "target_mm": rec.target_mm.tolist()}
+        ctrl: dict[str, object] = {"t": t, "target_mm": _json_list(rec.target_mm)}
         for key, attr, _ in CONTROLLER_FIELDS:
-            ctrl[key] = getattr(i, attr).tolist()
+            ctrl[key] = _json_list(getattr(i, attr))
         self._add(writer, ch[CONTROLLER], CONTROLLER, ctrl, t, wall)
 
     def _write_event(self, writer: Writer, ch: dict[str, int], ev: Event, wall: float) -> None:
@@ -549,9 +565,10 @@ def recover(source: Path, target: Path) -> tuple[int, bool]:
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
         for r in kept:
-            if isinstance(r, Schema):
+            # A whole file repeats its schemas and channels in the summary: once each.
+            if isinstance(r, Schema) and r.id not in schema_ids:
                 schema_ids[r.id] = writer.register_schema(r.name, r.encoding, r.data)
-            elif isinstance(r, Channel):
+            elif isinstance(r, Channel) and r.id not in channel_ids:
                 channel_ids[r.id] = writer.register_channel(
                     r.topic, r.message_encoding, schema_ids.get(r.schema_id, 0), dict(r.metadata)
                 )

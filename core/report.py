@@ -76,12 +76,17 @@ def series(rec: Recording) -> Series:
     states, ctrl = rec.messages[STATE], rec.messages[CONTROLLER]
     n = min(len(states), len(ctrl), len(rec.messages[COMMAND]))
 
-    def col(msgs: list[dict[str, object]], key: str) -> np.ndarray:
-        return np.array([m[key] for m in msgs[:n]], dtype=float).reshape(n, -1)
+    def col(msgs: list[dict[str, object]], key: str, width: int = 5) -> np.ndarray:
+        if n == 0:
+            return np.zeros((0, width))
+        # NaN where a value was not finite (JSON null): as the live measures do, a
+        # non-finite value counts as zero.
+        values = np.array([m[key] for m in msgs[:n]], dtype=float).reshape(n, -1)
+        return np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
 
     return Series(
-        t=col(states, "t")[:, 0] if n else np.zeros(0),
-        mode=col(states, "mode")[:, 0] if n else np.zeros(0),
+        t=col(states, "t", 1)[:, 0],
+        mode=col(states, "mode", 1)[:, 0],
         position=col(states, "position"),
         force=col(states, "force"),
         target=col(ctrl, "target_mm"),

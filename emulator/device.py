@@ -366,6 +366,9 @@ class SimulatedDevice:
     def link_stats(self) -> None:
         return None
 
+    def link_glance(self) -> None:
+        return None
+
 
 class BatchSimulator:
     """Many emulated Amadeos stepped together: the engine's batch device."""

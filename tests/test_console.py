@@ -194,3 +194,18 @@ def test_the_console_runs_in_tmux_and_quits_with_a_complete_recording(tmp_path: 
     counts = {t: len(rec.messages[t]) for t in PERIODIC}
     assert len(set(counts.values())) == 1 and counts[PERIODIC[0]] > 200
     assert np.isfinite(rec.messages[PERIODIC[0]][-1]["position"]).all()
+
+
+def test_a_stop_after_a_queued_reset_stays_latched() -> None:
+    """r then space before the control thread got to the reset: the stop wins."""
+    session, _ = build_session(SessionRequest(device="sim", duration_s=1.0))
+    runner = SessionRunner(session)
+    runner.reset()
+    runner.protective_stop()
+    while runner._requests:  # what the control thread does before the next period
+        runner._requests.popleft()()
+    assert session.safety.stop_latched.all() and not session._reset_next
+    runner.reset()  # a reset asked for after the stop does clear it
+    while runner._requests:
+        runner._requests.popleft()()
+    assert not session.safety.stop_latched.any() and session._reset_next

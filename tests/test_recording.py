@@ -352,3 +352,43 @@ def test_run_records_into_sessions_by_default_and_replay_plots_it(tmp_path: Path
     none = amadeo("run", "--duration", "0.5", "--no-record", cwd=tmp_path)
     assert none.returncode == 0 and "recording:" not in none.stdout
     assert len(list((tmp_path / "sessions").glob("*.mcap"))) == 1
+
+
+def test_a_recording_without_a_whole_period_reports_empty(tmp_path: Path) -> None:
+    path = tmp_path / "empty.mcap"
+    recorder = Recorder(path, {"patient": "mild"})
+    recorder.start()
+    recorder.close()
+    rep = report(read_recording(path))
+    assert rep.steps == 0 and rep.duration_s == 0.0
+    assert all(f.repetitions == 0 and f.tracking_rms_mm == 0.0 for f in rep.fingers)
+
+
+def test_recover_of_a_whole_file_keeps_one_channel_per_topic(tmp_path: Path) -> None:
+    _, _, whole = recorded_session(SessionRequest(duration_s=0.2), tmp_path)
+    fixed = tmp_path / "again.mcap"
+    recover(whole, fixed)
+    with fixed.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    assert sorted(c.topic for c in summary.channels.values()) == sorted(TOPICS)
+
+
+def test_non_finite_values_are_json_null_and_the_report_stays_finite(tmp_path: Path) -> None:
+    from core.recording import Recording, _json_list
+
+    assert _json_list(np.array([1.0, np.nan, np.inf, -np.inf, 2.0])) == [1.0, None, None, None, 2.0]
+    five = [10.0, None, 30.0, 40.0, 50.0]
+    state = {"t": 0.0, "device_time_us": 0, "seq": 1, "ack": 0, "status": 0, "mode": 2}
+    ctrl_keys = ("target_mm", "velocity_mm_s", "robot_force_n", "desired_assist_n")
+    messages = {
+        STATE: [{**state, "t": k * 0.01, "position": five, "force": five} for k in range(3)],
+        COMMAND: [{"t": k * 0.01} for k in range(3)],
+        CONTROLLER: [{"t": k * 0.01, **{c: five for c in ctrl_keys}} for k in range(3)],
+        EVENTS: [],
+    }
+    rec = Recording(tmp_path / "x.mcap", messages, {}, {}, {}, True)
+    rep = report(rec)
+    for f in rep.fingers:
+        values = [v for v in vars(f).values() if isinstance(v, float)]
+        assert all(np.isfinite(values)), f
