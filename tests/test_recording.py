@@ -156,7 +156,6 @@ def test_reports_are_repeatable_and_tell_patients_apart(tmp_path: Path) -> None:
     rom = {
         r["patient"]: np.mean([f["active_rom_mm"] for f in r["fingers"]]) for r in (healthy, severe)
     }
-    print(rom)
     assert rom["healthy"] > rom["severe"] + 1.0  # a small difference: see the README
     for h, s in zip(healthy["fingers"], severe["fingers"], strict=True):
         assert h["participation"] > s["participation"] + 0.3
