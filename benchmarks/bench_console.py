@@ -1,0 +1,175 @@
+"""Benchmarks of the session console, run for real inside tmux (a pty, as over SSH).
+
+    .venv/bin/python benchmarks/bench_console.py            # 20 s per rate
+    .venv/bin/python benchmarks/bench_console.py --quick    # 8 s per rate
+
+For 100 Hz and 1 kHz device rates, ``amadeo console --device emulator`` runs in an
+80x24 tmux pane with a recording; the session is started with ``s`` and quit with
+``q``. Measured:
+
+* **launch to first full frame**: from starting the command to the first capture of
+  the pane that shows the status bar (``link``), polled every 20 ms;
+* **console CPU share**: user + system time of the console's process (UI, control
+  loop and recorder; the bundled emulator runs in a process of its own, reported
+  apart) over the running session, from /proc, in % of one core (target <= 30 %);
+* **host reaction p50 / p99**: from the link line the console prints when it quits,
+  against a headless ``amadeo run --device emulator`` of the same length (target:
+  within 10 %).
+
+Needs tmux (Debian's package). Benchmarks are never run by the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.machine import machine  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+AMADEO = ROOT / ".venv" / "bin" / "amadeo"
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def tmux(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["tmux", *args], capture_output=True, text=True)
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICKS
+
+
+def children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+def console_pid(pane_pid: int) -> int:
+    """The amadeo console process: the pane's shell runs it (its child, not the shell)."""
+    for _ in range(100):
+        for pid in [*children(pane_pid), pane_pid]:
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"console" in cmd and b"amadeo" in cmd and not cmd.startswith(b"sh\0"):
+                return pid
+        time.sleep(0.05)
+    raise RuntimeError("the console process did not appear")
+
+
+def run_console(period_ms: float, duration_s: float, out: Path) -> dict[str, float]:
+    name = f"bench-{os.getpid()}-{period_ms:g}"
+    command = (
+        f"{AMADEO} console --device emulator --period-ms {period_ms:g} --duration 600 "
+        f"--out {out}; sleep 30"
+    )
+    start = time.monotonic()
+    tmux("new-session", "-d", "-s", name, "-x", "80", "-y", "24", command)
+    try:
+        while "link" not in tmux("capture-pane", "-p", "-t", name).stdout:
+            if time.monotonic() - start > 30:
+                raise RuntimeError("no first frame in 30 s")
+            time.sleep(0.02)
+        first_frame = time.monotonic() - start
+        pane = int(tmux("display-message", "-p", "-t", name, "#{pane_pid}").stdout.strip())
+        pid = console_pid(pane)
+        tmux("send-keys", "-t", name, "s")
+        time.sleep(2.0)  # settle
+        emulators = children(pid)
+        c0, e0, t0 = cpu_seconds(pid), sum(cpu_seconds(e) for e in emulators), time.monotonic()
+        time.sleep(duration_s)
+        c1, e1, t1 = cpu_seconds(pid), sum(cpu_seconds(e) for e in emulators), time.monotonic()
+        tmux("send-keys", "-t", name, "q")
+        text = ""
+        for _ in range(200):
+            text = tmux("capture-pane", "-p", "-J", "-S", "-50", "-t", name).stdout
+            if "reaction p50/p99" in text:
+                break
+            time.sleep(0.1)
+    finally:
+        tmux("kill-session", "-t", name)
+    match = re.search(r"reaction\s+p50/p99\s+([\d.]+)/([\d.]+)\s+ms", text)
+    if match is None:
+        raise RuntimeError(f"no link line after quitting:\n{text}")
+    return {
+        "first_frame_s": first_frame,
+        "console_cpu_pct": 100.0 * (c1 - c0) / (t1 - t0),
+        "emulator_cpu_pct": 100.0 * (e1 - e0) / (t1 - t0),
+        "reaction_p50_ms": float(match.group(1)),
+        "reaction_p99_ms": float(match.group(2)),
+    }
+
+
+def run_headless(period_ms: float, duration_s: float) -> dict[str, float]:
+    res = subprocess.run(
+        [str(AMADEO), "run", "--device", "emulator", "--period-ms", f"{period_ms:g}"]
+        + ["--duration", f"{duration_s + 2:g}", "--no-record", "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
+    reaction = json.loads(res.stdout)["link"]["reaction_ms"]
+    return {"reaction_p50_ms": reaction["p50"], "reaction_p99_ms": reaction["p99"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="8 s per rate instead of 20 s")
+    args = parser.parse_args()
+    if shutil.which("tmux") is None:
+        sys.exit("error: needs tmux (apt install tmux)")
+    duration = 8.0 if args.quick else 20.0
+    for line in machine():
+        print(f"- {line}")
+    print(f"- console in an 80x24 tmux pane, --device emulator, {duration:g} s measured per rate")
+    print(f"- load average before the run: {os.getloadavg()[0]:.2f}\n", flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for period_ms, hz in ((10.0, 100), (1.0, 1000)):
+            console = run_console(period_ms, duration, Path(tmp))
+            headless = run_headless(period_ms, duration)
+            rows.append((hz, console, headless))
+    print(
+        "| rate | launch to first frame (s) | console CPU (% of a core) | emulator CPU (%) "
+        "| reaction p50 / p99, console (ms) | headless (ms) | p99 ratio |"
+    )
+    print("|---|---:|---:|---:|---|---|---:|")
+    for hz, c, h in rows:
+        ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
+        print(
+            f"| {hz} Hz | {c['first_frame_s']:.2f} | {c['console_cpu_pct']:.1f} "
+            f"| {c['emulator_cpu_pct']:.1f} | {c['reaction_p50_ms']:.3f} / "
+            f"{c['reaction_p99_ms']:.3f} | {h['reaction_p50_ms']:.3f} / "
+            f"{h['reaction_p99_ms']:.3f} | {ratio:.2f} |"
+        )
+    print()
+    for hz, c, h in rows:
+        ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
+        cpu = "met" if c["console_cpu_pct"] <= 30 else "NOT met"
+        react = "met" if ratio <= 1.10 else "NOT met"
+        launch = "met" if c["first_frame_s"] <= 1.5 else "NOT met"
+        print(
+            f"- {hz} Hz: CPU <= 30 % {cpu} ({c['console_cpu_pct']:.1f} %); reaction p99 "
+            f"within 10 % of headless {react} ({ratio:.2f}x); first frame <= 1.5 s {launch} "
+            f"({c['first_frame_s']:.2f} s)"
+        )
+
+
+if __name__ == "__main__":
+    main()
