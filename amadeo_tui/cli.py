@@ -28,7 +28,7 @@ from amadeo_tui.sessions import (
 )
 from amadeo_tui.termplot import line_plot
 from core.controllers import ControllerConfig, ControllerKind
-from core.engine import SafePolicy, SessionInfo, Summary
+from core.engine import SafePolicy, Session, SessionInfo, Summary
 from core.link import LinkError
 from core.protocol import FINGERS, N_FINGERS, Mode
 from core.recording import Recording, RecordingError, read_recording, recover
@@ -680,7 +680,7 @@ def console_cmd(
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
     from amadeo_tui.console import ConsoleApp
-    from amadeo_tui.runner import SessionRunner
+    from amadeo_tui.runner import ProcessRunner
 
     req = SessionRequest(
         device=device,
@@ -691,22 +691,27 @@ def console_cmd(
         period_s=period_ms / 1000.0,
         safe_policy=SafePolicy.WAIT,
     )
-    session, _ = build_session(req)
-    if record:
-        try:
-            attach_recorder(session, req, out_dir, patient_id)
-        except SetupError:
-            session.device.close()
-            raise
-    runner = SessionRunner(session, realtime=device == "sim")
+    load(patient)  # a bad patient is a one-line error here, before anything starts
+
+    def make() -> Session:
+        session, _ = build_session(req)
+        if record:
+            try:
+                attach_recorder(session, req, out_dir, patient_id)
+            except SetupError:
+                session.device.close()
+                raise
+        return session
+
+    try:
+        # The session runs in a process of its own: drawing never holds up its loop.
+        runner = ProcessRunner(make, realtime=device == "sim")
+    except RuntimeError as exc:
+        fail(str(exc))
     ConsoleApp(runner).run()
     runner.stop()
-    if runner.started:
-        print_summary(session.summary())
-    else:
-        session.device.close()
-        if session.recorder is not None:
-            session.recorder.discard()
+    if isinstance(runner.summary, Summary):
+        print_summary(runner.summary)
 
 
 @app.command("report")

@@ -10,11 +10,13 @@ latches at once. Nothing here makes the control loop wait on the UI.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 
 import numpy as np
 
@@ -22,6 +24,8 @@ from core.engine import Session, StepRecord
 from core.protocol import N_FINGERS, Mode
 
 HISTORY_S = 10.0
+HISTORY_ROWS = 400
+FRAME_S = 1 / 20
 
 
 @dataclass(frozen=True)
@@ -190,6 +194,10 @@ class SessionRunner:
         k = min(self._hist_k, len(self._hist))
         order = np.roll(np.arange(len(self._hist)), -(self._hist_k % len(self._hist)))
         hist = self._hist[order][-k:] if k else self._hist[:0]
+        # A graph is a few dozen columns wide: at most HISTORY_ROWS rows leave (the
+        # newest last), whatever the rate.
+        step = max(1, -(-len(hist) // HISTORY_ROWS))
+        hist = hist[::-1][::step][::-1]
         glance = s.device.link_glance() if rec is not None else None
         link = "ok"
         if rec is not None and rec.state.stopped:
@@ -260,3 +268,133 @@ def _size(path: object) -> int:
         return path.stat().st_size  # type: ignore[attr-defined]
     except OSError:
         return 0
+
+
+class ProcessRunner:
+    """A ``SessionRunner`` in a process of its own (forked), with the same interface: the
+    console's process only draws, so its frames never hold up the control loop. The
+    child sends a snapshot 20 times a second and takes requests at once (a protective
+    stop is latched as soon as it arrives)."""
+
+    def __init__(self, make: Callable[[], Session], *, realtime: bool = False) -> None:
+        import multiprocessing
+
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        ctx = multiprocessing.get_context(method)
+        self._conn, child = ctx.Pipe()
+        # Not a daemon: it starts the bundled emulator's process itself. It ends when
+        # told to, or when this process is gone (its end of the pipe closes).
+        self._process = ctx.Process(
+            target=_serve_runner, args=(make, realtime, child), name="amadeo-session"
+        )
+        self._process.start()
+        child.close()
+        self.summary: object | None = None
+        self.error: str | None = None
+        self._snapshot: Snapshot | None = None
+        self._started = False
+        if not self._conn.poll(60.0):
+            self.stop()
+            raise RuntimeError("the session process did not start")
+        self._drain()
+        if self._snapshot is None:
+            self.stop()
+            raise RuntimeError(self.error or "the session process stopped while starting")
+
+    def _send(self, *message: object) -> None:
+        with contextlib.suppress(OSError, BrokenPipeError):
+            self._conn.send(message)
+
+    def _drain(self) -> None:
+        with contextlib.suppress(EOFError, OSError):
+            while self._conn.poll():
+                kind, value = self._conn.recv()
+                if kind == "snapshot":
+                    self._snapshot = value
+                elif kind == "summary":
+                    self.summary = value
+                elif kind == "error":
+                    self.error = value
+
+    def snapshot(self) -> Snapshot:
+        self._drain()
+        assert self._snapshot is not None
+        return self._snapshot
+
+    def start(self) -> None:
+        self._started = True
+        self._send("start")
+
+    def set_sensitivity(self, finger: int, value: float) -> None:
+        self._send("sensitivity", finger, value)
+
+    def set_mode(self, mode: Mode) -> None:
+        self._send("mode", int(mode))
+
+    def set_paused(self, paused: bool) -> None:
+        self._send("pause", paused)
+
+    def protective_stop(self) -> None:
+        self._send("protective_stop")
+
+    def reset(self) -> None:
+        self._send("reset")
+
+    @property
+    def started(self) -> bool:
+        return self._started
+
+    @property
+    def finished(self) -> bool:
+        return self._snapshot is not None and self._snapshot.state == "finished"
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """End the session (device IDLE, recording finished) and wait for its summary."""
+        self._send("quit")
+        end = time.monotonic() + timeout
+        while self.summary is None and self._process.is_alive() and time.monotonic() < end:
+            if self._conn.poll(0.05):
+                self._drain()
+        self._process.join(timeout=max(0.1, end - time.monotonic()))
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(timeout=3.0)
+
+
+def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection) -> None:
+    """The session process: build the session, run it, answer the console."""
+    try:
+        runner = SessionRunner(make(), realtime=realtime)
+    except Exception as exc:  # noqa: BLE001 - sent to the console as one line
+        conn.send(("error", str(exc)))
+        return
+    actions: dict[str, Callable[..., None]] = {
+        "start": runner.start,
+        "sensitivity": runner.set_sensitivity,
+        "mode": lambda m: runner.set_mode(Mode(m)),
+        "pause": runner.set_paused,
+        "protective_stop": runner.protective_stop,
+        "reset": runner.reset,
+    }
+    next_frame = time.monotonic()
+    try:
+        while True:
+            if conn.poll(max(0.0, next_frame - time.monotonic())):
+                kind, *args = conn.recv()
+                if kind == "quit":
+                    break
+                actions[kind](*args)
+                continue
+            conn.send(("snapshot", runner.snapshot()))
+            next_frame = time.monotonic() + FRAME_S
+    except (EOFError, OSError):
+        pass  # the console is gone: end the session cleanly all the same
+    runner.stop()
+    session = runner.session
+    if not runner.started:  # never started: release the device, no empty recording
+        session.device.close()
+        if session.recorder is not None:
+            session.recorder.discard()
+    with contextlib.suppress(OSError, BrokenPipeError):
+        conn.send(("snapshot", runner.snapshot()))
+        conn.send(("summary", runner.session.summary() if runner.started else None))

@@ -9,9 +9,10 @@ For 100 Hz and 1 kHz device rates, ``amadeo console --device emulator`` runs in 
 
 * **launch to first full frame**: from starting the command to the first capture of
   the pane that shows the status bar (``link``), polled every 20 ms;
-* **console CPU share**: user + system time of the console's process (UI, control
-  loop and recorder; the bundled emulator runs in a process of its own, reported
-  apart) over the running session, from /proc, in % of one core (target <= 30 %);
+* **console CPU share**: user + system time of the console's process (the UI; the
+  session, its control loop and recorder, runs in a child process, reported apart,
+  and the bundled emulator in a grandchild) over the running session, from /proc, in
+  % of one core (target <= 30 %);
 * **host reaction p50 / p99**: from the link line the console prints when it quits,
   against a headless ``amadeo run --device emulator`` of the same length (target:
   within 10 %).
@@ -109,7 +110,7 @@ def run_console(period_ms: float, duration_s: float, out: Path) -> dict[str, flo
     return {
         "first_frame_s": first_frame,
         "console_cpu_pct": 100.0 * (c1 - c0) / (t1 - t0),
-        "emulator_cpu_pct": 100.0 * (e1 - e0) / (t1 - t0),
+        "session_cpu_pct": 100.0 * (e1 - e0) / (t1 - t0),
         "reaction_p50_ms": float(match.group(1)),
         "reaction_p99_ms": float(match.group(2)),
     }
@@ -146,7 +147,7 @@ def main() -> None:
             headless = run_headless(period_ms, duration)
             rows.append((hz, console, headless))
     print(
-        "| rate | launch to first frame (s) | console CPU (% of a core) | emulator CPU (%) "
+        "| rate | launch to first frame (s) | console CPU (% of a core) | session process CPU (%) "
         "| reaction p50 / p99, console (ms) | headless (ms) | p99 ratio |"
     )
     print("|---|---:|---:|---:|---|---|---:|")
@@ -154,7 +155,7 @@ def main() -> None:
         ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
         print(
             f"| {hz} Hz | {c['first_frame_s']:.2f} | {c['console_cpu_pct']:.1f} "
-            f"| {c['emulator_cpu_pct']:.1f} | {c['reaction_p50_ms']:.3f} / "
+            f"| {c['session_cpu_pct']:.1f} | {c['reaction_p50_ms']:.3f} / "
             f"{c['reaction_p99_ms']:.3f} | {h['reaction_p50_ms']:.3f} / "
             f"{h['reaction_p99_ms']:.3f} | {ratio:.2f} |"
         )
