@@ -11,6 +11,7 @@ latches at once. Nothing here makes the control loop wait on the UI.
 from __future__ import annotations
 
 import contextlib
+import signal
 import threading
 import time
 from collections import deque
@@ -363,6 +364,7 @@ class ProcessRunner:
 
 def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection) -> None:
     """The session process: build the session, run it, answer the console."""
+    ignore_terminal_signals()
     try:
         runner = SessionRunner(make(), realtime=realtime)
     except Exception as exc:  # noqa: BLE001 - sent to the console as one line
@@ -398,3 +400,12 @@ def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection)
     with contextlib.suppress(OSError, BrokenPipeError):
         conn.send(("snapshot", runner.snapshot()))
         conn.send(("summary", runner.session.summary() if runner.started else None))
+
+
+def ignore_terminal_signals() -> None:
+    """For a child process: ctrl+c and a dropped SSH connection (SIGHUP) reach the whole
+    process group; the parent handles them and tells its children to end (or they see
+    its end of the pipe close), so they end cleanly: device IDLE, recording finished."""
+    for name in ("SIGINT", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
