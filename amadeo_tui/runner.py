@@ -385,7 +385,10 @@ def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection)
                 kind, *args = conn.recv()
                 if kind == "quit":
                     break
-                actions[kind](*args)
+                try:
+                    actions[kind](*args)
+                except (KeyError, TypeError, ValueError) as exc:
+                    runner.error = f"console request {kind!r} refused: {exc}"
                 continue
             conn.send(("snapshot", runner.snapshot()))
             next_frame = time.monotonic() + FRAME_S
