@@ -361,21 +361,22 @@ class UdpDevice:
         rtt = float(np.median(recent)) * 1e3 if len(recent) else None
         return self._loss_pct(), rtt
 
+    def _distinct(self) -> int:
+        """Distinct STATEs seen, late ones included."""
+        return self.counts["states_received"] + self.counts[Reject.LATE]
+
     def _loss_pct(self) -> float:
-        c = self.counts
+        """The share of the seq span that never came, %."""
         if self._first_seq is None:
             return 0.0
         span = seq_diff(self._filter.newest, self._first_seq) + 1
-        distinct = c["states_received"] + c[Reject.LATE]
-        return 100.0 * max(0, span - distinct) / span if span else 0.0
+        return 100.0 * max(0, span - self._distinct()) / span if span else 0.0
 
     def stats(self) -> dict[str, object]:
         c = self.counts
         received = c["states_received"]
-        span = 0 if self._first_seq is None else seq_diff(self._filter.newest, self._first_seq) + 1
-        # Distinct STATEs seen, late ones included: the rest of the span never came.
-        distinct = received + c[Reject.LATE]
-        loss = 100.0 * max(0, span - distinct) / span if span else 0.0
+        distinct = self._distinct()
+        loss = self._loss_pct()
         return {
             "states_received": received,
             "commands_sent": c["commands_sent"],

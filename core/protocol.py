@@ -15,6 +15,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
+from typing import Any
 
 import numpy as np
 
@@ -223,15 +224,24 @@ def encode_command(command: Command) -> bytes:
     return _with_crc(body)
 
 
+def _framed(data: bytes, magic: bytes, body: struct.Struct) -> tuple[Any, ...] | Reject:
+    """The first three rules, the same for both messages (length, magic, CRC), then the
+    body's fields."""
+    size = body.size + _CRC.size
+    if len(data) != size:
+        return Reject.LENGTH
+    if data[:4] != magic:
+        return Reject.MAGIC
+    if not _crc_ok(data, size):
+        return Reject.CRC
+    return body.unpack_from(data)
+
+
 def decode_command(data: bytes) -> Command | Reject:
     """A COMMAND, or the first rule it breaks (in the order of ``protocol.md``)."""
-    if len(data) != COMMAND_SIZE:
-        return Reject.LENGTH
-    if data[:4] != COMMAND_MAGIC:
-        return Reject.MAGIC
-    if not _crc_ok(data, COMMAND_SIZE):
-        return Reject.CRC
-    fields = _COMMAND_BODY.unpack_from(data)
+    fields = _framed(data, COMMAND_MAGIC, _COMMAND_BODY)
+    if isinstance(fields, Reject):
+        return fields
     _, seq, ack, mode, flags, reserved = fields[:6]
     if reserved or flags & ~_FLAG_BITS:
         return Reject.RESERVED
@@ -269,13 +279,9 @@ def encode_state(state: State) -> bytes:
 
 def decode_state(data: bytes) -> State | Reject:
     """A STATE, or the first rule it breaks (in the order of ``protocol.md``)."""
-    if len(data) != STATE_SIZE:
-        return Reject.LENGTH
-    if data[:4] != STATE_MAGIC:
-        return Reject.MAGIC
-    if not _crc_ok(data, STATE_SIZE):
-        return Reject.CRC
-    fields = _STATE_BODY.unpack_from(data)
+    fields = _framed(data, STATE_MAGIC, _STATE_BODY)
+    if isinstance(fields, Reject):
+        return fields
     _, seq, ack, time_us, status, mode, reserved = fields[:7]
     if reserved or status & ~_STATUS_BITS:
         return Reject.RESERVED
