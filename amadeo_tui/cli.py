@@ -21,8 +21,7 @@ from amadeo_tui.sessions import (
     DEVICE_HELP,
     SessionRequest,
     SetupError,
-    attach_recorder,
-    build_session,
+    build_recorded_session,
     emulator_for,
     run_many,
 )
@@ -48,6 +47,26 @@ app = typer.Typer(
 )
 out = Console()
 err = Console(stderr=True)
+
+
+DeviceOption = Annotated[str, typer.Option(help=f"Device URL: {DEVICE_HELP}.")]
+PatientOption = Annotated[
+    str,
+    typer.Option(
+        help="Preset (healthy, mild, moderate, severe, flaccid, spastic) or a .toml file."
+    ),
+]
+PeriodOption = Annotated[float, typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0)]
+OutOption = Annotated[
+    Path, typer.Option("--out", help="Folder for the session's recording (.mcap).")
+]
+RecordOption = Annotated[
+    bool, typer.Option("--record/--no-record", help="Record the session to MCAP.")
+]
+PatientIdOption = Annotated[
+    str, typer.Option(help="Pseudonymous patient id stored in the recording.")
+]
+"""Options ``run`` and ``console`` share."""
 
 
 class ModeName(StrEnum):
@@ -116,13 +135,8 @@ def summary_table(summary: Summary) -> Table:
 
 @app.command()
 def run(
-    device: Annotated[str, typer.Option(help=f"Device URL: {DEVICE_HELP}.")] = "sim",
-    patient: Annotated[
-        str,
-        typer.Option(
-            help="Preset (healthy, mild, moderate, severe, flaccid, spastic) or a .toml file."
-        ),
-    ] = "moderate",
+    device: DeviceOption = "sim",
+    patient: PatientOption = "moderate",
     controller: Annotated[
         ControllerKind, typer.Option(help="rlnn (RLNN+PID), pid, or constant (standard protocol).")
     ] = ControllerKind.RLNN,
@@ -136,9 +150,7 @@ def run(
     sensitivity: Annotated[
         str, typer.Option(help="Assistance per finger, %: one value or five (thumb..little).")
     ] = "100",
-    period_ms: Annotated[
-        float, typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0)
-    ] = 10.0,
+    period_ms: PeriodOption = 10.0,
     weights: Annotated[
         Path | None,
         typer.Option(help="Start the RLNN from weights saved by 'amadeo train' (.npz)."),
@@ -152,15 +164,9 @@ def run(
             "--reset", help="Clear a SAFE or STOPPED latch left at the device, with RESET."
         ),
     ] = False,
-    out_dir: Annotated[
-        Path, typer.Option("--out", help="Folder for the session's recording (.mcap).")
-    ] = Path("sessions"),
-    record: Annotated[
-        bool, typer.Option("--record/--no-record", help="Record the session to MCAP.")
-    ] = True,
-    patient_id: Annotated[
-        str, typer.Option(help="Pseudonymous patient id stored in the recording.")
-    ] = "unassigned",
+    out_dir: OutOption = Path("sessions"),
+    record: RecordOption = True,
+    patient_id: PatientIdOption = "unassigned",
     on_safe: Annotated[
         SafePolicy,
         typer.Option(
@@ -183,13 +189,7 @@ def run(
         weights=weights,
         safe_policy=on_safe,
     )
-    session, _ = build_session(req)
-    if record:
-        try:
-            attach_recorder(session, req, out_dir, patient_id)
-        except SetupError:
-            session.device.close()
-            raise
+    session = build_recorded_session(req, out_dir if record else None, patient_id)
     if reset:
         session.reset()
     with progress_bar("session") as bar:
@@ -505,9 +505,7 @@ def emulator_cmd(
     bind: Annotated[str, typer.Option(help="HOST:PORT to listen on (loopback by default).")] = (
         "127.0.0.1:47200"
     ),
-    patient: Annotated[
-        str, typer.Option(help="Preset (healthy ... spastic) or a .toml file.")
-    ] = "moderate",
+    patient: PatientOption = "moderate",
     period_ms: Annotated[
         float, typer.Option(help="The device's period, ms (1-50).", min=1.0, max=50.0)
     ] = 10.0,
@@ -653,30 +651,17 @@ def read_report(path: Path) -> tuple[Recording, SessionReport]:
 
 @app.command("console")
 def console_cmd(
-    device: Annotated[str, typer.Option(help=f"Device URL: {DEVICE_HELP}.")] = "emulator",
-    patient: Annotated[
-        str,
-        typer.Option(
-            help="Preset (healthy, mild, moderate, severe, flaccid, spastic) or a .toml file."
-        ),
-    ] = "moderate",
+    device: DeviceOption = "emulator",
+    patient: PatientOption = "moderate",
     controller: Annotated[
         ControllerKind, typer.Option(help="rlnn (RLNN+PID), pid, or constant.")
     ] = ControllerKind.RLNN,
     duration: Annotated[float, typer.Option(help="Session length, s.", min=1.0)] = 300.0,
     seed: Annotated[int, typer.Option(help="Seed of every random thing.", min=0)] = 1,
-    period_ms: Annotated[
-        float, typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0)
-    ] = 10.0,
-    out_dir: Annotated[
-        Path, typer.Option("--out", help="Folder for the session's recording (.mcap).")
-    ] = Path("sessions"),
-    record: Annotated[
-        bool, typer.Option("--record/--no-record", help="Record the session to MCAP.")
-    ] = True,
-    patient_id: Annotated[
-        str, typer.Option(help="Pseudonymous patient id stored in the recording.")
-    ] = "unassigned",
+    period_ms: PeriodOption = 10.0,
+    out_dir: OutOption = Path("sessions"),
+    record: RecordOption = True,
+    patient_id: PatientIdOption = "unassigned",
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
     from amadeo_tui.console import ConsoleApp
@@ -694,14 +679,7 @@ def console_cmd(
     load(patient)  # a bad patient is a one-line error here, before anything starts
 
     def make() -> Session:
-        session, _ = build_session(req)
-        if record:
-            try:
-                attach_recorder(session, req, out_dir, patient_id)
-            except SetupError:
-                session.device.close()
-                raise
-        return session
+        return build_recorded_session(req, out_dir if record else None, patient_id)
 
     try:
         # The session runs in a process of its own: drawing never holds up its loop.

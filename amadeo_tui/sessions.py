@@ -269,3 +269,18 @@ def attach_recorder(
         raise SetupError(str(exc)) from exc
     session.recorder = recorder
     return recorder
+
+
+def build_recorded_session(
+    req: SessionRequest, folder: Path | None, patient_id: str = "unassigned"
+) -> Session:
+    """``build_session``, recording into ``folder`` (None: not recorded). If the
+    recording cannot be set up, the device is released before the SetupError."""
+    session, _ = build_session(req)
+    if folder is not None:
+        try:
+            attach_recorder(session, req, folder, patient_id)
+        except SetupError:
+            session.device.close()
+            raise
+    return session
