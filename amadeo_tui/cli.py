@@ -678,12 +678,12 @@ def console_cmd(
     )
     load(patient)  # a bad patient is a one-line error here, before anything starts
 
-    def make() -> Session:
-        return build_recorded_session(req, out_dir if record else None, patient_id)
+    def make(request: SessionRequest) -> Session:
+        return build_recorded_session(request, out_dir if record else None, patient_id)
 
     try:
         # The session runs in a process of its own: drawing never holds up its loop.
-        runner = ProcessRunner(make, realtime=device == "sim")
+        runner = ProcessRunner(make, req, realtime=device == "sim")
     except RuntimeError as exc:
         fail(str(exc))
     ConsoleApp(runner).run()

@@ -30,7 +30,9 @@ from textual.widget import Widget
 from textual.widgets import Footer, Static
 
 from amadeo_tui.runner import SessionRunner, Snapshot
+from amadeo_tui.settings import Choice, SettingsScreen
 from core.protocol import FINGERS, Mode
+from core.rlnn import learning_summary
 
 FRAME_S = 1 / 20
 FORCE_RANGE_N = 20.0
@@ -41,10 +43,11 @@ KEYS = (
     ("s", "start the session"),
     ("p", "pause / resume"),
     ("m", "mode: ACTIVE / PASSIVE"),
+    ("c", "settings: patient, hidden units, learning rate"),
     ("1-5", "select a finger for the graph"),
-    ("tab", "next knob; left/right +-1 %, shift+left/right +-10 %"),
+    ("tab", "next knob; left/right +-1 %, shift +-10 %"),
     ("?", "this help (escape closes)"),
-    ("q", "quit: device IDLE, recording finished"),
+    ("q", "quit (or ctrl+c): device IDLE, recording done"),
 )
 
 
@@ -77,6 +80,24 @@ def mini_chart(
                 r = int(round((hi - v) / span * (height - 1)))
                 grid[min(height - 1, max(0, r))][c] = marker
     return ["".join(row) for row in grid]
+
+
+SPARKS = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values: np.ndarray, width: int) -> str:
+    """Positive finite ``values`` resampled to at most ``width`` columns, on a log scale
+    (an error spans decades)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v) & (v > 0)]
+    if len(v) == 0:
+        return " " * width
+    v = v[np.linspace(0, len(v) - 1, min(width, len(v))).round().astype(int)]
+    logs = np.log10(v)
+    lo, hi = float(logs.min()), float(logs.max())
+    span = hi - lo if hi > lo else 1.0
+    idx = np.round((logs - lo) / span * (len(SPARKS) - 1)).astype(int)
+    return "".join(SPARKS[k] for k in idx).ljust(width)
 
 
 class Knob(Widget, can_focus=True):
@@ -149,8 +170,11 @@ class ConsoleApp(App[None]):
         Binding("s", "start", "start"),
         Binding("p", "pause", "pause"),
         Binding("m", "mode", "mode"),
+        Binding("c", "settings", "settings"),
         Binding("question_mark", "help", "help"),
         Binding("q", "quit", "quit"),
+        # Textual's own ctrl+c only says how to quit: here it quits, as in a shell.
+        Binding("ctrl+c", "quit", show=False, priority=True),
         *[Binding(str(i + 1), f"select({i})", show=False) for i in range(5)],
     ]
 
@@ -246,8 +270,9 @@ class ConsoleApp(App[None]):
 
     def graph_text(self, s: Snapshot) -> Text:
         i = self.selected
-        width = max(10, self._main.query_one("#graph").size.width - 9)
-        rows = 4
+        graph = self._main.query_one("#graph")
+        width = max(10, graph.size.width - 9)
+        rows = max(4, (graph.size.height - 2) // 2)  # two charts, a title, the error
         pos = mini_chart(
             [(s.history_target[:, i], "."), (s.history_position[:, i], "*")], width, rows, 0, 100
         )
@@ -269,10 +294,15 @@ class ConsoleApp(App[None]):
 
     def learning_text(self, s: Snapshot) -> Text:
         i = self.selected
-        rate = "self-adaptive" if s.adaptive else "manual"
+        err = s.online_error[i]
+        trend = sparkline(
+            s.history_error[:, i], max(8, self._main.query_one("#learning").size.width - 30)
+        )
+        state = "converged" if np.isfinite(err) and err < s.preset_error else "learning"
         return Text(
-            f"learning rate {s.learning_rate[i]:.3g} {rate}, {s.hidden_units} hidden\n"
-            f"online error {s.online_error[i]:.2e}, preset {s.preset_error:.0e}",
+            f"learning {learning_summary(s.rlnn)}\n"
+            f"rate now {s.learning_rate[i]:.3g}, {s.hidden_units} hidden units\n"
+            f"online error {err:.1e} {trend} {state}",
             no_wrap=True,
             overflow="crop",
         )
@@ -322,6 +352,14 @@ class ConsoleApp(App[None]):
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen())
+
+    def action_settings(self) -> None:
+        s = self.snap()
+
+        def apply(choice: Choice) -> None:
+            self.runner.configure(choice.patient, choice.rlnn)
+
+        self.push_screen(SettingsScreen(s.patient_source, s.rlnn, s.rebuildable, apply))
 
     def on_unmount(self) -> None:
         self.runner.stop()

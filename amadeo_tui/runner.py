@@ -16,13 +16,18 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.engine import Session, StepRecord
 from core.protocol import N_FINGERS, Mode
+from core.rlnn import RLNNConfig
+
+if TYPE_CHECKING:
+    from amadeo_tui.sessions import SessionRequest
 
 HISTORY_S = 10.0
 HISTORY_ROWS = 400
@@ -63,15 +68,28 @@ class Snapshot:
     history_force: np.ndarray
     history_desired: np.ndarray
     history_target: np.ndarray
+    history_error: np.ndarray
+    """The RLNN's online error (NaN before it has one)."""
     patient: str = ""
     events: tuple[str, ...] = field(default_factory=tuple)
     device_mode: Mode = Mode.IDLE
     """The mode the device says it applies (its newest STATE)."""
+    patient_source: str = ""
+    """The patient as chosen: a preset name or a patient file's path."""
+    rlnn: RLNNConfig = field(default_factory=RLNNConfig)
+    """The RLNN's settings now (what the settings screen starts from)."""
+    rebuildable: bool = False
+    """The patient and the hidden units can still be chosen (not started, and the
+    runner knows how to build the session again)."""
 
 
 class SessionRunner:
     """Runs ``session`` in a thread; ``realtime`` paces an in-process ``sim`` device to
-    the wall clock (a device over UDP is its own clock)."""
+    the wall clock (a device over UDP is its own clock).
+
+    With ``build`` and the ``request`` the session was built from, the patient and the
+    RLNN's settings can be chosen again before start (``configure``): the session is
+    built anew (its device released, its empty recording discarded)."""
 
     def __init__(
         self,
@@ -79,8 +97,12 @@ class SessionRunner:
         *,
         realtime: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        build: Callable[[SessionRequest], Session] | None = None,
+        request: SessionRequest | None = None,
     ) -> None:
         self.session = session
+        self._build_session = build
+        self.request = request
         self.realtime = realtime
         self.clock = clock
         self._requests: deque[Callable[[], None]] = deque()
@@ -89,7 +111,7 @@ class SessionRunner:
         self._thread: threading.Thread | None = None
         self.error: str | None = None
         n = max(2, round(HISTORY_S / session.period_s))
-        self._hist = np.full((n, 1 + 4 * N_FINGERS), np.nan)
+        self._hist = np.full((n, 1 + 5 * N_FINGERS), np.nan)
         self._hist_k = 0
         self._rate_marks: deque[float] = deque(maxlen=200)
         self._last: StepRecord | None = None
@@ -119,6 +141,40 @@ class SessionRunner:
             self._state = "paused" if paused else "running"
 
         self._requests.append(apply)
+
+    def configure(self, patient: str, rlnn: RLNNConfig) -> None:
+        """Choose the patient and the RLNN's settings. Before start the session is built
+        again with them; once started only the learning settings can change (from the
+        next period), and a different patient or hidden-unit count is a ValueError."""
+        if self.started or self._build_session is None or self.request is None:
+            if patient != self._patient_source() or (
+                rlnn.hidden_units != self.session.config.rlnn.hidden_units
+            ):
+                raise ValueError("the patient and the hidden units are chosen before start")
+            self._requests.append(lambda: self.session.set_learning(rlnn))
+            return
+        ctrl = self.session.controller
+        old = replace(
+            self.request,
+            sensitivity=tuple(float(v) for v in ctrl.sensitivity[:N_FINGERS]),
+            mode=Mode(int(ctrl.mode[0])),
+        )
+        release(self.session)
+        try:
+            self._rebuild(replace(old, patient=patient, rlnn=rlnn))
+        except Exception:
+            self._rebuild(old)  # the settings before, on a device of its own again
+            raise
+
+    def _rebuild(self, request: SessionRequest) -> None:
+        assert self._build_session is not None
+        self.session = self._build_session(request)
+        self.request = request
+        self._hist[:] = np.nan
+        self._hist_k = 0
+
+    def _patient_source(self) -> str:
+        return self.request.patient if self.request is not None else self.session.info.patient
 
     def protective_stop(self) -> None:
         """Latched at once here (the next command carries STOP), whatever the queue; a
@@ -181,7 +237,8 @@ class SessionRunner:
         row[1 : 1 + N_FINGERS] = rec.state.position
         row[1 + N_FINGERS : 1 + 2 * N_FINGERS] = rec.state.force
         row[1 + 2 * N_FINGERS : 1 + 3 * N_FINGERS] = i.desired_assist_n
-        row[1 + 3 * N_FINGERS :] = rec.target_mm
+        row[1 + 3 * N_FINGERS : 1 + 4 * N_FINGERS] = rec.target_mm
+        row[1 + 4 * N_FINGERS :] = i.online_error
         self._hist_k += 1
         self._rate_marks.append(self.clock())
         self._last = rec
@@ -255,13 +312,24 @@ class SessionRunner:
             history_position=hist[:, 1 : 1 + N_FINGERS].copy(),
             history_force=hist[:, 1 + N_FINGERS : 1 + 2 * N_FINGERS].copy(),
             history_desired=hist[:, 1 + 2 * N_FINGERS : 1 + 3 * N_FINGERS].copy(),
-            history_target=hist[:, 1 + 3 * N_FINGERS :].copy(),
+            history_target=hist[:, 1 + 3 * N_FINGERS : 1 + 4 * N_FINGERS].copy(),
+            history_error=hist[:, 1 + 4 * N_FINGERS :].copy(),
             patient=s.info.patient,
             device_mode=rec.state.mode if rec is not None else Mode.IDLE,
+            patient_source=self._patient_source(),
+            rlnn=s.config.rlnn,
+            rebuildable=not self.started and self._build_session is not None,
             events=tuple(
                 f"{t:.2f} s {k}: {d}" if d else f"{t:.2f} s {k}" for t, k, d in s.events[-5:]
             ),
         )
+
+
+def release(session: Session) -> None:
+    """A session that never started: free its device, discard its empty recording."""
+    session.device.close()
+    if session.recorder is not None:
+        session.recorder.discard()
 
 
 def _size(path: object) -> int:
@@ -277,7 +345,13 @@ class ProcessRunner:
     child sends a snapshot 20 times a second and takes requests at once (a protective
     stop is latched as soon as it arrives)."""
 
-    def __init__(self, make: Callable[[], Session], *, realtime: bool = False) -> None:
+    def __init__(
+        self,
+        build: Callable[[SessionRequest], Session],
+        request: SessionRequest,
+        *,
+        realtime: bool = False,
+    ) -> None:
         import multiprocessing
 
         method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
@@ -286,13 +360,14 @@ class ProcessRunner:
         # Not a daemon: it starts the bundled emulator's process itself. It ends when
         # told to, or when this process is gone (its end of the pipe closes).
         self._process = ctx.Process(
-            target=_serve_runner, args=(make, realtime, child), name="amadeo-session"
+            target=_serve_runner, args=(build, request, realtime, child), name="amadeo-session"
         )
         self._process.start()
         child.close()
         self.summary: object | None = None
         self.error: str | None = None
         self._snapshot: Snapshot | None = None
+        self._configured: list[str | None] = []
         self._started = False
         if not self._conn.poll(60.0):
             self.stop()
@@ -316,6 +391,8 @@ class ProcessRunner:
                     self.summary = value
                 elif kind == "error":
                     self.error = value
+                elif kind == "configured":
+                    self._configured.append(value)
 
     def snapshot(self) -> Snapshot:
         self._drain()
@@ -334,6 +411,23 @@ class ProcessRunner:
 
     def set_paused(self, paused: bool) -> None:
         self._send("pause", paused)
+
+    def configure(self, patient: str, rlnn: RLNNConfig, timeout: float = 30.0) -> None:
+        """``SessionRunner.configure`` in the session process; its refusal is a
+        ValueError here. Waits for the answer (building a session takes a moment)."""
+        self._configured.clear()
+        self._send("configure", patient, rlnn)
+        end = time.monotonic() + timeout
+        while not self._configured and time.monotonic() < end:
+            if not self._process.is_alive():
+                raise ValueError(self.error or "the session process has ended")
+            if self._conn.poll(0.05):
+                self._drain()
+        if not self._configured:
+            raise ValueError("the session process did not answer")
+        refused = self._configured[-1]
+        if refused is not None:
+            raise ValueError(refused)
 
     def protective_stop(self) -> None:
         self._send("protective_stop")
@@ -362,14 +456,30 @@ class ProcessRunner:
             self._process.join(timeout=3.0)
 
 
-def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection) -> None:
+def _serve_runner(
+    build: Callable[[SessionRequest], Session],
+    request: SessionRequest,
+    realtime: bool,
+    conn: Connection,
+) -> None:
     """The session process: build the session, run it, answer the console."""
     ignore_terminal_signals()
     try:
-        runner = SessionRunner(make(), realtime=realtime)
+        runner = SessionRunner(build(request), realtime=realtime, build=build, request=request)
     except Exception as exc:  # noqa: BLE001 - sent to the console as one line
         conn.send(("error", str(exc)))
         return
+
+    def configure(patient: str, rlnn: RLNNConfig) -> None:
+        try:
+            runner.configure(patient, rlnn)
+        except Exception as exc:  # noqa: BLE001 - the console shows it as one line
+            conn.send(("snapshot", runner.snapshot()))
+            conn.send(("configured", str(exc) or type(exc).__name__))
+            return
+        conn.send(("snapshot", runner.snapshot()))
+        conn.send(("configured", None))
+
     actions: dict[str, Callable[..., None]] = {
         "start": runner.start,
         "sensitivity": runner.set_sensitivity,
@@ -377,6 +487,7 @@ def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection)
         "pause": runner.set_paused,
         "protective_stop": runner.protective_stop,
         "reset": runner.reset,
+        "configure": configure,
     }
     next_frame = time.monotonic()
     try:
@@ -397,9 +508,7 @@ def _serve_runner(make: Callable[[], Session], realtime: bool, conn: Connection)
     runner.stop()
     session = runner.session
     if not runner.started:  # never started: release the device, no empty recording
-        session.device.close()
-        if session.recorder is not None:
-            session.recorder.discard()
+        release(session)
     with contextlib.suppress(OSError, BrokenPipeError):
         conn.send(("snapshot", runner.snapshot()))
         conn.send(("summary", runner.session.summary() if runner.started else None))

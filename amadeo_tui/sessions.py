@@ -23,6 +23,7 @@ from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from core.protocol import N_FINGERS, Mode
 from core.recording import Recorder, RecordingError, new_recording_path
+from core.rlnn import RLNNConfig
 from emulator.device import BatchSimulator, Emulator, SimulatedDevice
 from emulator.patient import PatientParams, load
 from emulator.server import STANDALONE_SPIN_S, EmulatorServer
@@ -47,13 +48,18 @@ class SessionRequest:
     period_s: float = 0.010
     weights: Path | None = None
     safe_policy: SafePolicy = SafePolicy.RESET
+    rlnn: RLNNConfig | None = None
+    """The RLNN's settings (hidden units, learning); None: those of ``base``."""
 
 
 def controller_config(
     req: SessionRequest, base: ControllerConfig | None = None
 ) -> ControllerConfig:
     base = base or ControllerConfig()
-    return replace(base, kind=req.controller, mode=req.mode, sensitivity=tuple(req.sensitivity))
+    rlnn = base.rlnn if req.rlnn is None else req.rlnn
+    return replace(
+        base, kind=req.controller, mode=req.mode, sensitivity=tuple(req.sensitivity), rlnn=rlnn
+    )
 
 
 def intention_for(config: ControllerConfig) -> GraspRelease | ContinuousPassiveMotion:

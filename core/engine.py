@@ -9,7 +9,7 @@ command passes ``core.safety.SafetyStage`` last, in both.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Protocol
 
@@ -22,6 +22,7 @@ from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import FINGERS, N_FINGERS, Command, Mode, State, seq_diff
 from core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
+from core.rlnn import RLNNConfig, learning_summary
 from core.safety import SafetyStage
 
 
@@ -254,6 +255,15 @@ class Session:
     def set_mode(self, mode: Mode) -> None:
         self.controller.set_mode(mode)
         self._event(self.t, "mode", mode.name)
+
+    def set_learning(self, cfg: RLNNConfig) -> None:
+        """The RLNN's learning settings, from the next period (``RLNN.set_learning``)."""
+        rl = self.controller.rlnn
+        if rl is None:
+            raise ValueError("learning settings apply to the rlnn controller only")
+        rl.set_learning(cfg)
+        self.config = replace(self.config, rlnn=cfg)
+        self._event(self.t, "learning", learning_summary(cfg))
 
     def _event(self, t: float, kind: str, detail: str) -> None:
         self.events.append((t, kind, detail))

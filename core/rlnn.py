@@ -140,6 +140,15 @@ def _ones_column(n: int, cols: int) -> np.ndarray:
     return buf
 
 
+def learning_summary(cfg: RLNNConfig) -> str:
+    """One line of the learning settings, e.g. ``manual 0.05, preset 5e-05``."""
+    if cfg.adaptive_learning_rate:
+        rate = f"self-adaptive {cfg.learning_rate_min:g}-{cfg.learning_rate_max:g}"
+    else:
+        rate = f"manual {cfg.learning_rate:g}"
+    return f"{rate}, preset {cfg.preset_error:g}"
+
+
 class RLNN:
     """``n`` fingers' actor and critic networks.
 
@@ -350,6 +359,17 @@ class RLNN:
         self.error = np.full(n, np.nan)
         self.converged = np.zeros(n, dtype=bool)
         self.learning_rate = np.full(n, self.cfg.learning_rate)
+
+    def set_learning(self, cfg: RLNNConfig) -> None:
+        """New learning settings (rate, manual or self-adaptive, its bounds, the preset
+        error), from the next period. The networks' shape is fixed: a different
+        ``hidden_units`` is a ValueError."""
+        if cfg.hidden_units != self.cfg.hidden_units:
+            raise ValueError("the hidden-unit count is chosen before a session starts")
+        self.cfg = cfg
+        self._derive()
+        if not cfg.adaptive_learning_rate:
+            self.learning_rate = np.full(self.n, cfg.learning_rate)
 
     # -- weights --------------------------------------------------------------
     def weights(self) -> dict[str, np.ndarray]:

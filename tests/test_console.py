@@ -13,11 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from textual.widgets import Input, Static
 
 from amadeo_tui.console import ConsoleApp
 from amadeo_tui.runner import SessionRunner, Snapshot
 from amadeo_tui.sessions import SessionRequest, build_session
-from core.engine import SafePolicy
+from amadeo_tui.settings import SettingsScreen
+from core.engine import SafePolicy, Session
 from core.protocol import Mode
 from core.recording import PERIODIC, read_recording
 from tests.conftest import ROOT
@@ -64,6 +66,9 @@ class TestScreens:
 
     def test_help_screen(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(), press=["question_mark"])
+
+    def test_settings_screen(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        assert snap_compare(app_for(rebuildable=True), press=["c"])
 
 
 def live(patient: str = "moderate") -> tuple[ConsoleApp, SessionRunner]:
@@ -145,6 +150,98 @@ async def _the_live_console_keeps_drawing_under_the_help_screen() -> None:
         assert await until(lambda: any(e[1] == "device_stopped" for e in runner.session.events))
 
 
+def rebuildable(patient: str = "moderate") -> tuple[ConsoleApp, SessionRunner]:
+    """A live console whose session can be built again before start (as the real one)."""
+    req = SessionRequest(device="sim", patient=patient, duration_s=30.0, seed=2)
+
+    def build(r: SessionRequest) -> Session:
+        return build_session(r)[0]
+
+    runner = SessionRunner(build(req), realtime=True, build=build, request=req)
+    return ConsoleApp(runner), runner
+
+
+def test_the_patient_and_the_rlnn_are_chosen_before_start() -> None:
+    asyncio.run(_the_patient_and_the_rlnn_are_chosen_before_start())
+
+
+async def _the_patient_and_the_rlnn_are_chosen_before_start() -> None:
+    app, runner = rebuildable()
+    first = runner.session
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("tab", "left", "left")  # the index knob: 98 %, kept across
+        await pilot.press("c")
+        assert isinstance(app.screen, SettingsScreen)
+        await pilot.press("ctrl+u", *"mild", "tab", "ctrl+u", *"12", "enter")
+        assert not isinstance(app.screen, SettingsScreen)
+        s = runner.session
+        assert s is not first and s.info.patient == "mild"
+        assert s.controller.rlnn is not None and s.controller.rlnn.wa1.shape[1] == 12
+        await pilot.press("s")
+        assert await until(lambda: s.steps_done > 10)
+        assert s.controller.sensitivity[1] == pytest.approx(0.98)
+        await pilot.press("q")
+
+
+def test_a_bad_setting_is_one_line_on_the_screen_and_changes_nothing() -> None:
+    asyncio.run(_a_bad_setting_is_one_line_on_the_screen_and_changes_nothing())
+
+
+async def _a_bad_setting_is_one_line_on_the_screen_and_changes_nothing() -> None:
+    app, runner = rebuildable()
+    first = runner.session
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("c", "ctrl+u", *"nobody", "enter")
+        error = str(app.screen.query_one("#settings-error", Static).render())
+        assert "unknown patient 'nobody'" in error and "\n" not in error
+        await pilot.press("ctrl+u", *"mild", "tab", "tab", "ctrl+u", *"-1", "enter")
+        error = str(app.screen.query_one("#settings-error", Static).render())
+        assert "learning_rate must be > 0" in error
+        await pilot.press("escape")
+        assert runner.session is first and first.info.patient == "moderate"
+
+
+def test_learning_settings_change_while_running_and_are_recorded() -> None:
+    asyncio.run(_learning_settings_change_while_running_and_are_recorded())
+
+
+async def _learning_settings_change_while_running_and_are_recorded() -> None:
+    app, runner = rebuildable()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("s")
+        s = runner.session
+        assert await until(lambda: s.steps_done > 10)
+        await pilot.press("c")
+        assert app.screen.query_one("#patient", Input).disabled  # fixed once running
+        assert app.screen.query_one("#hidden", Input).disabled
+        app.screen.query_one("#rate-max", Input).value = "0.2"  # (typing is slow here)
+        await pilot.press("tab", "tab", "tab", "tab", "enter")  # to the rate mode: switch
+        await pilot.press("shift+tab", "enter")  # apply from the preset-error field
+        rl = s.controller.rlnn
+        assert rl is not None
+        assert await until(lambda: rl.cfg.adaptive_learning_rate)
+        assert rl.cfg.learning_rate_max == 0.2 and s.config.rlnn == rl.cfg
+        assert await until(lambda: any(e[1] == "learning" for e in s.events))
+        event = next(e for e in s.events if e[1] == "learning")
+        assert event[2] == "self-adaptive 0.005-0.2, preset 5e-05"
+        assert runner.session is s
+
+
+def test_ctrl_c_quits_and_ends_the_session() -> None:
+    asyncio.run(_ctrl_c_quits_and_ends_the_session())
+
+
+async def _ctrl_c_quits_and_ends_the_session() -> None:
+    app, runner = live()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("s")
+        assert await until(lambda: runner.session.steps_done > 5)
+        assert app.return_code is None
+        await pilot.press("ctrl+c")
+        assert app.return_code == 0  # the app is exiting (not a "press q" notice)
+    assert runner.finished  # unmounting stopped the session
+
+
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
 def test_the_console_runs_in_tmux_and_quits_with_a_complete_recording(tmp_path: Path) -> None:
     name = f"amadeo-test-{time.monotonic_ns()}"
@@ -169,6 +266,15 @@ def test_the_console_runs_in_tmux_and_quits_with_a_complete_recording(tmp_path: 
         deadline = time.monotonic() + 20
         while "link" not in screen() and time.monotonic() < deadline:
             time.sleep(0.2)
+        # The patient is chosen before start: the session process builds it again.
+        keys = [["c"], ["C-u"], ["-l", "mild"], ["Enter"]]
+        for key in keys:
+            subprocess.run(["tmux", "send-keys", "-t", name, *key], check=True)
+            time.sleep(0.3)
+        deadline = time.monotonic() + 20
+        while not screen().startswith("mild") and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert screen().startswith("mild"), screen()
         subprocess.run(["tmux", "send-keys", "-t", name, "s"], check=True)
         time.sleep(2.0)
         first = screen()
@@ -188,7 +294,8 @@ def test_the_console_runs_in_tmux_and_quits_with_a_complete_recording(tmp_path: 
             pytest.fail("the console did not quit on q")
     finally:
         subprocess.run(["tmux", "kill-session", "-t", name], capture_output=True)
-    (path,) = tmp_path.glob("*.mcap")
+    (path,) = tmp_path.glob("*.mcap")  # the first patient's (empty) file is gone
+    assert path.name.endswith("_mild.mcap")
     rec = read_recording(path)
     assert rec.complete
     counts = {t: len(rec.messages[t]) for t in PERIODIC}
