@@ -739,11 +739,27 @@ def recover_cmd(
 def replay_cmd(
     file: Annotated[Path, typer.Argument(help="A recording (.mcap).")],
     finger: Annotated[
-        int, typer.Option(help="Finger to plot, 1 (thumb) - 5 (little).", min=1, max=5)
+        int, typer.Option(help="Finger to show, 1 (thumb) - 5 (little).", min=1, max=5)
     ] = 3,
+    plot: Annotated[
+        bool,
+        typer.Option(
+            "--plot",
+            help="Print the report and a plot of the finger instead of opening the console "
+            "(also what happens when the output is not a terminal).",
+        ),
+    ] = False,
 ) -> None:
-    """A recorded session: its report and a plot of one finger's position and force."""
+    """A recorded session in the console, read-only: play/pause, seek and speed (press ?
+    for keys); or, with --plot, its report and a plot of one finger."""
     rec, rep = read_report(file)
+    if not plot and sys.stdout.isatty() and sys.stdin.isatty():
+        from amadeo_tui.replay import ReplayApp, ReplayRunner
+
+        app = ReplayApp(ReplayRunner(rec))
+        app.selected = finger - 1
+        app.run()
+        return
     out.print(report_table(rep))
     s = series(rec)
     i = finger - 1

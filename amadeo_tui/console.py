@@ -16,6 +16,7 @@ import contextlib
 import signal
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rich.text import Text
@@ -33,6 +34,9 @@ from amadeo_tui.runner import SessionRunner, Snapshot
 from amadeo_tui.settings import Choice, SettingsScreen
 from core.protocol import FINGERS, Mode
 from core.rlnn import learning_summary
+
+if TYPE_CHECKING:
+    from amadeo_tui.replay import ReplayRunner
 
 FRAME_S = 1 / 20
 FORCE_RANGE_N = 20.0
@@ -116,10 +120,16 @@ class Knob(Widget, can_focus=True):
             self.finger = finger
             self.value = value
 
-    def __init__(self, finger: int, value: int) -> None:
-        super().__init__(id=f"knob-{finger}")
+    def __init__(self, finger: int, value: int, *, disabled: bool = False) -> None:
+        super().__init__(id=f"knob-{finger}", disabled=disabled)
         self.finger = finger
         self.value = value
+
+    def show(self, value: int) -> None:
+        """Show ``value`` without asking for it (a replay's knobs follow the file)."""
+        if value != self.value:
+            self.value = value
+            self.refresh()
 
     def render(self) -> Text:
         width = max(5, self.size.width - 20)
@@ -153,8 +163,12 @@ class Knob(Widget, can_focus=True):
 class HelpScreen(ModalScreen[None]):
     BINDINGS = [Binding("escape,question_mark,q", "dismiss", "close")]
 
+    def __init__(self, keys: tuple[tuple[str, str], ...] = KEYS) -> None:
+        super().__init__()
+        self.keys = keys
+
     def compose(self) -> ComposeResult:
-        lines = "\n".join(f"  {key:<7} {what}" for key, what in KEYS)
+        lines = "\n".join(f"  {key:<7} {what}" for key, what in self.keys)
         yield Static(f"Keys\n\n{lines}\n\n  escape closes this screen", id="help")
 
 
@@ -164,6 +178,9 @@ class ConsoleApp(App[None]):
 
     CSS_PATH = "console.tcss"
     TITLE = "Amadeo console"
+    KEYS = KEYS
+    READ_ONLY = False
+    """A replay: the knobs follow the recording and nothing is sent anywhere."""
     BINDINGS = [
         Binding("space", "stop", "STOP", priority=True),
         Binding("r", "reset", "reset"),
@@ -180,7 +197,7 @@ class ConsoleApp(App[None]):
 
     def __init__(
         self,
-        runner: SessionRunner,
+        runner: SessionRunner | ReplayRunner,
         *,
         frozen: Snapshot | None = None,
         on_exit: Callable[[], None] | None = None,
@@ -206,7 +223,7 @@ class ConsoleApp(App[None]):
                 yield Static(id="bars")
                 sens = self.snap().sensitivity
                 for i in range(5):
-                    yield Knob(i, round(sens[i] * 100))
+                    yield Knob(i, round(sens[i] * 100), disabled=self.READ_ONLY)
             with Vertical(id="right"):
                 yield Static(id="graph")
                 yield Static(id="learning")
@@ -255,6 +272,9 @@ class ConsoleApp(App[None]):
         self._main.query_one("#graph", Static).update(self.graph_text(s))
         self._main.query_one("#learning", Static).update(self.learning_text(s))
         self._main.query_one("#status", Static).update(self.status_text(s))
+        if self.READ_ONLY:
+            for i in range(5):
+                self._main.query_one(f"#knob-{i}", Knob).show(round(s.sensitivity[i] * 100))
 
     def bars_text(self, s: Snapshot) -> Text:
         # 11 columns of label, the bar, 14 of value: every line fits its half.
@@ -302,7 +322,9 @@ class ConsoleApp(App[None]):
         return Text(
             f"learning {learning_summary(s.rlnn)}\n"
             f"rate now {s.learning_rate[i]:.3g}, {s.hidden_units} hidden units\n"
-            f"online error {err:.1e} {trend} {state}",
+            f"online error {err:.1e} {trend} {state}"
+            if np.isfinite(err)
+            else "online error -",
             no_wrap=True,
             overflow="crop",
         )
@@ -351,7 +373,7 @@ class ConsoleApp(App[None]):
         self.refresh_view()
 
     def action_help(self) -> None:
-        self.push_screen(HelpScreen())
+        self.push_screen(HelpScreen(self.KEYS))
 
     def action_settings(self) -> None:
         s = self.snap()

@@ -484,6 +484,18 @@ class Recording:
     """The file ended properly (footer read); False for a torn file."""
     problem: str | None = None
     """Why reading stopped early, for a torn file."""
+    log_ns: dict[str, list[int]] = field(default_factory=dict)
+    """Per topic, the messages' log times, ns (session time ``t`` after the start)."""
+
+    def event_times(self) -> list[float]:
+        """Session time of each event, s (from the log times: those of the periodic
+        topics are the start plus their ``t``)."""
+        states, logs = self.messages.get(STATE, []), self.log_ns.get(STATE, [])
+        events = self.log_ns.get(EVENTS, [])
+        if not states or not logs:
+            return [0.0] * len(events)
+        start = logs[0] - round(float(states[0]["t"]) * 1e9)
+        return [(ns - start) * 1e-9 for ns in events]
 
 
 _CORRUPT = (McapError, EOFError, ValueError, KeyError, IndexError, TypeError, struct.error, OSError)
@@ -501,6 +513,7 @@ def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
     a one-line ``RecordingError``."""
     messages: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}
     publish: dict[str, list[int]] = {t: [] for t in topics}
+    logs: dict[str, list[int]] = {t: [] for t in topics}
     metadata: dict[str, dict[str, str]] = {}
     attachments: dict[str, bytes] = {}
     channels: dict[int, str] = {}
@@ -515,6 +528,7 @@ def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
                 if topic in messages:
                     messages[topic].append(json.loads(record.data))
                     publish[topic].append(record.publish_time)
+                    logs[topic].append(record.log_time)
             elif isinstance(record, Metadata):
                 metadata[record.name] = dict(record.metadata)
             elif isinstance(record, Attachment):
@@ -533,7 +547,7 @@ def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
         problem = f"stopped at a torn record after {seen} records ({type(exc).__name__})"
     if not channels:
         raise RecordingError(f"{path} holds no amadeo channels: not a session recording")
-    return Recording(path, messages, publish, metadata, attachments, complete, problem)
+    return Recording(path, messages, publish, metadata, attachments, complete, problem, logs)
 
 
 def recover(source: Path, target: Path) -> tuple[int, bool]:

@@ -344,7 +344,7 @@ def test_run_records_into_sessions_by_default_and_replay_plots_it(tmp_path: Path
     assert res.returncode == 0, res.stderr
     (path,) = (tmp_path / "sessions").glob("*_healthy.mcap")
     assert f"recording: sessions/{path.name}" in res.stdout
-    shown = amadeo("replay", str(path), cwd=tmp_path)
+    shown = amadeo("replay", str(path), "--plot", cwd=tmp_path)
     assert shown.returncode == 0, shown.stderr
     assert "middle position" in shown.stdout and "middle force" in shown.stdout
     assert "ROM mm" in shown.stdout
