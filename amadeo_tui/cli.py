@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -34,6 +36,9 @@ from core.recording import Recording, RecordingError, read_recording, recover
 from core.report import SessionReport, report, series, write_csv
 from core.rlnn import RLNN, RLNNConfig, WeightsFileError
 from emulator.patient import PatientFileError, load
+
+UI_NICENESS = 10
+"""How much lower than the session's the console's drawing runs (``nice``)."""
 
 if TYPE_CHECKING:
     from amadeo_tui.experiments import EpochLog
@@ -686,10 +691,24 @@ def console_cmd(
         runner = ProcessRunner(make, req, realtime=device == "sim")
     except RuntimeError as exc:
         fail(str(exc))
-    ConsoleApp(runner).run()
-    runner.stop()
-    if isinstance(runner.summary, Summary):
-        print_summary(runner.summary)
+    # The session's process (and the emulator's) are forked: lowering this process's
+    # priority now lowers only the drawing, so on a busy machine the control loop wins.
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(UI_NICENESS)
+    ui = ConsoleApp(runner)
+    try:
+        ui.run()
+    finally:
+        runner.stop()  # whatever ended the UI: device IDLE, recording finished
+    # After a hang-up (SIGHUP: the SSH connection dropped) there is no terminal left to
+    # print to; the session has ended cleanly all the same.
+    with contextlib.suppress(OSError):
+        if isinstance(runner.summary, Summary):
+            print_summary(runner.summary)
+        if ui.frames:
+            err.print(
+                f"console: {ui.frames} frames, {ui.frame_rate():.1f} frames/s", highlight=False
+            )
 
 
 @app.command("report")

@@ -14,6 +14,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -211,6 +213,11 @@ class ConsoleApp(App[None]):
         self._shown: Snapshot | None = None
         self._main: Screen[object] | None = None
         self._paused = False
+        self._frames = 0
+        """Frames drawn (the status bar shows the rate; ``frame_rate`` the mean)."""
+        self._frame_times: deque[float] = deque(maxlen=41)
+        self._first_frame: float | None = None
+        self._texts: dict[str, Text] = {}
         self._mode = runner.snapshot().mode
         """The main screen, drawn also while the help screen is over it."""
 
@@ -257,24 +264,39 @@ class ConsoleApp(App[None]):
         self._main = main  # the helpers below read their widgets' sizes from it
         s = self.snap()
         self._shown = s
+        self._frames += 1
+        self._frame_times.append(time.monotonic())
+        if self._first_frame is None:
+            self._first_frame = self._frame_times[-1]
         clock = f"{s.t:6.1f} / {s.duration_s:g} s"
-        self._main.query_one("#session", Static).update(
-            f"{s.patient}  {s.mode.name}  {s.state}  {clock}  finger {FINGERS[self.selected]}"
+        self._put(
+            "#session",
+            Text(
+                f"{s.patient}  {s.mode.name}  {s.state}  {clock}  finger {FINGERS[self.selected]}"
+            ),
         )
         alarm = self._main.query_one("#alarm", Static)
         if s.alarms:
-            alarm.update(Text("ALARM: " + " | ".join(s.alarms), style="bold reverse red"))
+            self._put("#alarm", Text("ALARM: " + " | ".join(s.alarms), style="bold reverse red"))
             alarm.add_class("on")
         else:
-            alarm.update(Text("no alarm", style="dim"))
+            self._put("#alarm", Text("no alarm", style="dim"))
             alarm.remove_class("on")
-        self._main.query_one("#bars", Static).update(self.bars_text(s))
-        self._main.query_one("#graph", Static).update(self.graph_text(s))
-        self._main.query_one("#learning", Static).update(self.learning_text(s))
-        self._main.query_one("#status", Static).update(self.status_text(s))
+        self._put("#bars", self.bars_text(s))
+        self._put("#graph", self.graph_text(s))
+        self._put("#learning", self.learning_text(s))
+        self._put("#status", self.status_text(s))
         if self.READ_ONLY:
             for i in range(5):
                 self._main.query_one(f"#knob-{i}", Knob).show(round(s.sensitivity[i] * 100))
+
+    def _put(self, selector: str, text: Text) -> None:
+        """Show ``text`` in a panel of the main screen if it changed. The panels' sizes
+        are fixed by the stylesheet, so no layout pass is needed (it is most of a
+        frame's cost)."""
+        if self._texts.get(selector) != text:
+            self._texts[selector] = text
+            self._main.query_one(selector, Static).update(text, layout=False)
 
     def bars_text(self, s: Snapshot) -> Text:
         # 11 columns of label, the bar, 14 of value: every line fits its half.
@@ -329,17 +351,32 @@ class ConsoleApp(App[None]):
             overflow="crop",
         )
 
+    def frame_rate(self, recent: bool = False) -> float:
+        """Frames drawn per second: over the last 40 frames, or since the first."""
+        times = self._frame_times
+        if len(times) < 2:
+            return 0.0
+        first = times[0] if recent or self._first_frame is None else self._first_frame
+        n = len(times) - 1 if recent or self._first_frame is None else self._frames - 1
+        return n / (times[-1] - first) if times[-1] > first else 0.0
+
+    @property
+    def frames(self) -> int:
+        return self._frames
+
     def status_text(self, s: Snapshot) -> Text:
         loss = "-" if s.loss_pct is None else f"{s.loss_pct:.1f} %"
         rtt = "-" if s.round_trip_ms is None else f"{s.round_trip_ms:.1f} ms"
         rec = "not recording"
+        # The drawing rate, live only (a frozen screen must not depend on the clock).
+        ui = "" if self.frozen is not None else f"  ui {self.frame_rate(recent=True):.0f} fps"
         if s.recording:
             rec = f"recording {Path(s.recording).name} {s.recording_bytes / 1e6:.1f} MB"
         link = Text(f"link {s.link}", style="bold" if s.link == "ok" else "bold reverse red")
         return Text.assemble(
             f"{s.device}  ",
             link,
-            f"  {s.loop_hz:4.0f} Hz  loss {loss}  rtt {rtt}  {s.t:6.1f} s\n{rec}",
+            f"  {s.loop_hz:4.0f} Hz  loss {loss}  rtt {rtt}  {s.t:6.1f} s\n{rec}{ui}",
             no_wrap=True,
             overflow="crop",
         )

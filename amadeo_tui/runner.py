@@ -116,6 +116,7 @@ class SessionRunner:
         self._rate_marks: deque[float] = deque(maxlen=200)
         self._last: StepRecord | None = None
         self._state = "ready"
+        self._period_done = threading.Event()
 
     # -- the UI thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -202,6 +203,16 @@ class SessionRunner:
         if self._thread is not None:
             self._thread.join(timeout)
 
+    def after_period(self) -> None:
+        """Wait (a few periods at most) until the control thread has sent a period's
+        command, so that what follows (a snapshot, its pickling: they hold the
+        interpreter lock) runs while the loop waits for the next STATE, not while it
+        computes a command."""
+        if self._state not in ("running", "paused"):
+            return
+        self._period_done.clear()
+        self._period_done.wait(3 * self.session.period_s)
+
     @property
     def finished(self) -> bool:
         return self._state == "finished"
@@ -242,6 +253,18 @@ class SessionRunner:
         self._hist_k += 1
         self._rate_marks.append(self.clock())
         self._last = rec
+        self._period_done.set()  # the period's command is out: the quiet part begins
+
+    def _history_rows(self) -> np.ndarray:
+        """The ring's rows, oldest first, thinned to at most HISTORY_ROWS (a graph is a
+        few dozen columns wide) with the newest kept: only those rows are copied, so
+        the copy costs the same at any rate (the control thread waits on it for the
+        interpreter lock)."""
+        n, written = len(self._hist), self._hist_k
+        k = min(written, n)
+        step = max(1, -(-k // HISTORY_ROWS))
+        ages = np.arange(0, k, step)[::-1]  # 0 = the newest row; oldest first
+        return self._hist[(written - 1 - ages) % n]
 
     def _build(self) -> Snapshot:
         s = self.session
@@ -249,13 +272,7 @@ class SessionRunner:
         zeros = np.zeros(N_FINGERS)
         ctrl = s.controller
         rl = ctrl.rlnn
-        k = min(self._hist_k, len(self._hist))
-        order = np.roll(np.arange(len(self._hist)), -(self._hist_k % len(self._hist)))
-        hist = self._hist[order][-k:] if k else self._hist[:0]
-        # A graph is a few dozen columns wide: at most HISTORY_ROWS rows leave (the
-        # newest last), whatever the rate.
-        step = max(1, -(-len(hist) // HISTORY_ROWS))
-        hist = hist[::-1][::step][::-1]
+        hist = self._history_rows()
         glance = s.device.link_glance() if rec is not None else None
         link = "ok"
         if rec is not None and rec.state.stopped:
@@ -501,6 +518,7 @@ def _serve_runner(
                 except (KeyError, TypeError, ValueError) as exc:
                     runner.error = f"console request {kind!r} refused: {exc}"
                 continue
+            runner.after_period()
             conn.send(("snapshot", runner.snapshot()))
             next_frame = time.monotonic() + FRAME_S
     except (EOFError, OSError):

@@ -1,12 +1,14 @@
 """Benchmarks of the session console, run for real inside tmux (a pty, as over SSH).
 
-    .venv/bin/python benchmarks/bench_console.py            # 20 s per rate
-    .venv/bin/python benchmarks/bench_console.py --quick    # 8 s per rate
+    .venv/bin/python benchmarks/bench_console.py            # 3 rounds of 20 s per rate
+    .venv/bin/python benchmarks/bench_console.py --quick --rounds 1
 
 For 100 Hz and 1 kHz device rates, ``amadeo console --device emulator`` runs in an
 80x24 tmux pane with a recording; the session is started with ``s`` and quit with
 ``q``. Measured:
 
+* **frames per second**: what the console prints when it quits (frames drawn over
+  its run; it draws 20 a second when it keeps up);
 * **launch to first full frame**: from starting the command to the first capture of
   the pane that shows the status bar (``link``), polled every 20 ms;
 * **console CPU share**: user + system time of the console's process (the UI; the
@@ -14,8 +16,8 @@ For 100 Hz and 1 kHz device rates, ``amadeo console --device emulator`` runs in 
   and the bundled emulator in a grandchild) over the running session, from /proc, in
   % of one core (target <= 30 %);
 * **host reaction p50 / p99**: from the link line the console prints when it quits,
-  against a headless ``amadeo run --device emulator`` of the same length (target:
-  within 10 %).
+  against a headless ``amadeo run --device emulator`` of the same length, recorded
+  as the console's session is (target: within 10 %).
 
 Needs tmux (Debian's package). Benchmarks are never run by the tests.
 """
@@ -27,6 +29,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -99,27 +102,30 @@ def run_console(period_ms: float, duration_s: float, out: Path) -> dict[str, flo
         text = ""
         for _ in range(200):
             text = tmux("capture-pane", "-p", "-J", "-S", "-50", "-t", name).stdout
-            if "reaction p50/p99" in text:
+            if "reaction p50/p99" in text and "frames/s" in text:
                 break
             time.sleep(0.1)
     finally:
         tmux("kill-session", "-t", name)
     match = re.search(r"reaction\s+p50/p99\s+([\d.]+)/([\d.]+)\s+ms", text)
-    if match is None:
-        raise RuntimeError(f"no link line after quitting:\n{text}")
+    frames = re.search(r"console: (\d+) frames, ([\d.]+) frames/s", text)
+    if match is None or frames is None:
+        raise RuntimeError(f"no link or frames line after quitting:\n{text}")
     return {
         "first_frame_s": first_frame,
         "console_cpu_pct": 100.0 * (c1 - c0) / (t1 - t0),
         "session_cpu_pct": 100.0 * (e1 - e0) / (t1 - t0),
         "reaction_p50_ms": float(match.group(1)),
         "reaction_p99_ms": float(match.group(2)),
+        "fps": float(frames.group(2)),
     }
 
 
-def run_headless(period_ms: float, duration_s: float) -> dict[str, float]:
+def run_headless(period_ms: float, duration_s: float, out: Path) -> dict[str, float]:
+    """The same session without the console: recorded too, as the console records."""
     res = subprocess.run(
         [str(AMADEO), "run", "--device", "emulator", "--period-ms", f"{period_ms:g}"]
-        + ["--duration", f"{duration_s + 2:g}", "--no-record", "--json"],
+        + ["--duration", f"{duration_s + 2:g}", "--out", str(out), "--json"],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -131,44 +137,58 @@ def run_headless(period_ms: float, duration_s: float) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="8 s per rate instead of 20 s")
+    parser.add_argument("--quick", action="store_true", help="8 s per run instead of 20 s")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="console + headless runs per rate (median)"
+    )
     args = parser.parse_args()
     if shutil.which("tmux") is None:
         sys.exit("error: needs tmux (apt install tmux)")
+    if args.rounds < 1:
+        sys.exit("error: --rounds must be >= 1")
     duration = 8.0 if args.quick else 20.0
     for line in machine():
         print(f"- {line}")
-    print(f"- console in an 80x24 tmux pane, --device emulator, {duration:g} s measured per rate")
+    print(
+        f"- console in an 80x24 tmux pane, --device emulator, recorded; {duration:g} s "
+        f"measured per run, {args.rounds} rounds (console, then headless) per rate"
+    )
     print(f"- load average before the run: {os.getloadavg()[0]:.2f}\n", flush=True)
-    rows = []
+    print(
+        "| rate | round | first frame (s) | console CPU (% of a core) | frames/s "
+        "| session process CPU (%) | reaction p50 / p99, console (ms) | headless (ms) "
+        "| p99 ratio |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---|---|---:|", flush=True)
+    summary = []
     with tempfile.TemporaryDirectory() as tmp:
         for period_ms, hz in ((10.0, 100), (1.0, 1000)):
-            console = run_console(period_ms, duration, Path(tmp))
-            headless = run_headless(period_ms, duration)
-            rows.append((hz, console, headless))
-    print(
-        "| rate | launch to first frame (s) | console CPU (% of a core) | session process CPU (%) "
-        "| reaction p50 / p99, console (ms) | headless (ms) | p99 ratio |"
-    )
-    print("|---|---:|---:|---:|---|---|---:|")
-    for hz, c, h in rows:
-        ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
-        print(
-            f"| {hz} Hz | {c['first_frame_s']:.2f} | {c['console_cpu_pct']:.1f} "
-            f"| {c['session_cpu_pct']:.1f} | {c['reaction_p50_ms']:.3f} / "
-            f"{c['reaction_p99_ms']:.3f} | {h['reaction_p50_ms']:.3f} / "
-            f"{h['reaction_p99_ms']:.3f} | {ratio:.2f} |"
-        )
+            ratios, rows = [], []
+            for k in range(args.rounds):
+                c = run_console(period_ms, duration, Path(tmp))
+                h = run_headless(period_ms, duration, Path(tmp))
+                ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
+                ratios.append(ratio)
+                rows.append(c)
+                print(
+                    f"| {hz} Hz | {k + 1} | {c['first_frame_s']:.2f} | {c['console_cpu_pct']:.1f} "
+                    f"| {c['fps']:.1f} | {c['session_cpu_pct']:.1f} "
+                    f"| {c['reaction_p50_ms']:.3f} / {c['reaction_p99_ms']:.3f} "
+                    f"| {h['reaction_p50_ms']:.3f} / {h['reaction_p99_ms']:.3f} | {ratio:.2f} |",
+                    flush=True,
+                )
+            summary.append((hz, rows, statistics.median(ratios)))
     print()
-    for hz, c, h in rows:
-        ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
-        cpu = "met" if c["console_cpu_pct"] <= 30 else "NOT met"
-        react = "met" if ratio <= 1.10 else "NOT met"
-        launch = "met" if c["first_frame_s"] <= 1.5 else "NOT met"
+    for hz, rows, ratio in summary:
+        cpu = max(r["console_cpu_pct"] for r in rows)
+        first = max(r["first_frame_s"] for r in rows)
+        fps = min(r["fps"] for r in rows)
         print(
-            f"- {hz} Hz: CPU <= 30 % {cpu} ({c['console_cpu_pct']:.1f} %); reaction p99 "
-            f"within 10 % of headless {react} ({ratio:.2f}x); first frame <= 1.5 s {launch} "
-            f"({c['first_frame_s']:.2f} s)"
+            f"- {hz} Hz: CPU <= 30 % {'met' if cpu <= 30 else 'NOT met'} (worst {cpu:.1f} %); "
+            f"reaction p99 within 10 % of headless {'met' if ratio <= 1.10 else 'NOT met'} "
+            f"(median ratio {ratio:.2f}x); first frame <= 1.5 s "
+            f"{'met' if first <= 1.5 else 'NOT met'} (worst {first:.2f} s); "
+            f"{fps:.1f} frames/s or more"
         )
 
 

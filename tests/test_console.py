@@ -316,3 +316,49 @@ def test_a_stop_after_a_queued_reset_stays_latched() -> None:
     while runner._requests:
         runner._requests.popleft()()
     assert not session.safety.stop_latched.any() and session._reset_next
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_a_dropped_terminal_sighup_ends_the_session_cleanly(tmp_path: Path) -> None:
+    """Killing the tmux session hangs up the console's terminal (SIGHUP), as a dropped
+    SSH connection does: the recording is finished and no process is left behind."""
+    name = f"amadeo-hup-{time.monotonic_ns()}"
+    amadeo = Path(ROOT / ".venv/bin/amadeo")
+    command = (
+        f"{amadeo if amadeo.exists() else 'amadeo'} console --device emulator --duration 60 "
+        f"--out {tmp_path}"
+    )
+    env = {"TERM": "xterm-256color", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+    subprocess.run(
+        ["tmux", "new-session", "-d", "-s", name, "-x", "80", "-y", "24", command],
+        check=True,
+        cwd=ROOT,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            pane = subprocess.run(
+                ["tmux", "capture-pane", "-p", "-t", name], capture_output=True, text=True
+            ).stdout
+            if "link" in pane:
+                break
+            time.sleep(0.2)
+        subprocess.run(["tmux", "send-keys", "-t", name, "s"], check=True)
+        time.sleep(2.0)
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", name], capture_output=True)
+
+    def left_behind() -> list[str]:
+        ps = subprocess.run(["ps", "-eww", "-o", "args"], capture_output=True, text=True).stdout
+        return [line for line in ps.splitlines() if str(tmp_path) in line]
+
+    deadline = time.monotonic() + 20
+    while left_behind() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert left_behind() == []
+    (path,) = tmp_path.glob("*.mcap")
+    rec = read_recording(path)
+    assert rec.complete, rec.problem  # finished: footer and index written
+    counts = {t: len(rec.messages[t]) for t in PERIODIC}
+    assert len(set(counts.values())) == 1 and counts[PERIODIC[0]] > 100
