@@ -16,7 +16,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING
 
@@ -83,6 +83,91 @@ class Snapshot:
     runner knows how to build the session again)."""
 
 
+def pack(snap: Snapshot) -> tuple[tuple[object, ...], ...]:
+    """A snapshot as plain values for the pipe: arrays as lists (numpy arrays pickle at
+    about 13 µs each, in the session process's interpreter; lists at a fraction)."""
+    return tuple(
+        (1, v.tolist(), v.shape) if isinstance(v, np.ndarray) else (0, v)
+        for v in (getattr(snap, name) for name in _SNAPSHOT_FIELDS)
+    )
+
+
+def unpack(values: tuple[tuple[object, ...], ...]) -> Snapshot:
+    """``pack``'s inverse."""
+    kwargs = {
+        name: np.array(v[1], dtype=float).reshape(v[2]) if v[0] else v[1]  # type: ignore[call-overload]
+        for name, v in zip(_SNAPSHOT_FIELDS, values, strict=True)
+    }
+    return Snapshot(**kwargs)  # type: ignore[arg-type]
+
+
+_SNAPSHOT_FIELDS = tuple(f.name for f in fields(Snapshot))
+
+
+class History:
+    """The last ``HISTORY_S`` of periods in a ring: time, then per finger position,
+    force, desired assistance, target and online error. The control thread writes a
+    row a period (``push``); readers copy rows out: the new ones (``since``: what the
+    session process sends the console) or a graph's worth (``fields``)."""
+
+    COLUMNS = 1 + 5 * N_FINGERS
+    NAMES = ("position", "force", "desired", "target", "error")
+
+    def __init__(self, rows: int) -> None:
+        self.ring = np.full((max(2, rows), self.COLUMNS), np.nan)
+        self.written = 0
+        """Rows written since the start (the ring holds the newest of them)."""
+
+    def push(self, t: float, *columns: np.ndarray) -> None:
+        """One period: ``t`` and the five-finger arrays in ``NAMES`` order."""
+        row = self.ring[self.written % len(self.ring)]
+        row[0] = t
+        for j, values in enumerate(columns):
+            row[1 + j * N_FINGERS : 1 + (j + 1) * N_FINGERS] = values
+        self.written += 1  # after the row: a reader never takes a half-written one
+
+    def clear(self) -> None:
+        self.ring[:] = np.nan
+        self.written = 0
+
+    def since(self, k: int) -> tuple[int, np.ndarray]:
+        """The rows written from the ``k``-th on (at most a ring's worth), and how many
+        rows have been written."""
+        written, n = self.written, len(self.ring)
+        return written, self.ring[np.arange(max(k, written - n), written) % n]
+
+    def extend(self, written: int, rows: np.ndarray) -> None:
+        """Take rows from ``since`` (another process's ring of the same size)."""
+        if written < self.written:  # the session was built again: a new history
+            self.clear()
+        n = len(self.ring)
+        self.ring[np.arange(written - len(rows), written) % n] = rows
+        self.written = written
+
+    def thinned(self) -> np.ndarray:
+        """The ring's rows, oldest first, thinned to at most HISTORY_ROWS (a graph is a
+        few dozen columns wide) with the newest kept: only those rows are copied."""
+        n, written = len(self.ring), self.written
+        k = min(written, n)
+        step = max(1, -(-k // HISTORY_ROWS))
+        ages = np.arange(0, k, step)[::-1]  # 0 = the newest row; oldest first
+        return self.ring[(written - 1 - ages) % n]
+
+    def fields(self) -> dict[str, np.ndarray]:
+        """The ``Snapshot``'s ``history_*`` arrays."""
+        hist = self.thinned()
+        out = {"history_t": hist[:, 0].copy()}
+        for j, name in enumerate(self.NAMES):
+            out[f"history_{name}"] = hist[:, 1 + j * N_FINGERS : 1 + (j + 1) * N_FINGERS].copy()
+        return out
+
+    @staticmethod
+    def empty() -> dict[str, np.ndarray]:
+        out = {"history_t": np.zeros(0)}
+        out.update({f"history_{name}": np.zeros((0, N_FINGERS)) for name in History.NAMES})
+        return out
+
+
 class SessionRunner:
     """Runs ``session`` in a thread; ``realtime`` paces an in-process ``sim`` device to
     the wall clock (a device over UDP is its own clock).
@@ -111,8 +196,7 @@ class SessionRunner:
         self._thread: threading.Thread | None = None
         self.error: str | None = None
         n = max(2, round(HISTORY_S / session.period_s))
-        self._hist = np.full((n, 1 + 5 * N_FINGERS), np.nan)
-        self._hist_k = 0
+        self.history = History(n)
         self._rate_marks: deque[float] = deque(maxlen=200)
         self._last: StepRecord | None = None
         self._state = "ready"
@@ -126,9 +210,19 @@ class SessionRunner:
         self._thread = threading.Thread(target=self._run, name="amadeo-control", daemon=True)
         self._thread.start()
 
-    def snapshot(self) -> Snapshot:
-        """The console's view now (the UI thread calls this 20-30 times a second)."""
-        return self._build()
+    def snapshot(self, history: bool = True) -> Snapshot:
+        """The console's view now (the UI thread calls this 20-30 times a second);
+        without ``history`` its ``history_*`` arrays are empty."""
+        return self._build(history)
+
+    def frame(self, since: int) -> tuple[Snapshot, int, np.ndarray]:
+        """What the session process sends the console: the snapshot without its history,
+        the rows written, and the history rows from the ``since``-th (all of them if
+        the session was built again since)."""
+        if self.history.written < since:
+            since = 0
+        written, rows = self.history.since(since)
+        return self.snapshot(history=False), written, rows
 
     def set_sensitivity(self, finger: int, value: float) -> None:
         self._requests.append(lambda: self.session.set_sensitivity(finger, value))
@@ -171,8 +265,7 @@ class SessionRunner:
         assert self._build_session is not None
         self.session = self._build_session(request)
         self.request = request
-        self._hist[:] = np.nan
-        self._hist_k = 0
+        self.history.clear()
 
     def _patient_source(self) -> str:
         return self.request.patient if self.request is not None else self.session.info.patient
@@ -243,36 +336,24 @@ class SessionRunner:
 
     def _record(self, rec: StepRecord) -> None:
         i = rec.internals
-        row = self._hist[self._hist_k % len(self._hist)]
-        row[0] = rec.t
-        row[1 : 1 + N_FINGERS] = rec.state.position
-        row[1 + N_FINGERS : 1 + 2 * N_FINGERS] = rec.state.force
-        row[1 + 2 * N_FINGERS : 1 + 3 * N_FINGERS] = i.desired_assist_n
-        row[1 + 3 * N_FINGERS : 1 + 4 * N_FINGERS] = rec.target_mm
-        row[1 + 4 * N_FINGERS :] = i.online_error
-        self._hist_k += 1
+        self.history.push(
+            rec.t,
+            rec.state.position,
+            rec.state.force,
+            i.desired_assist_n,
+            rec.target_mm,
+            i.online_error,
+        )
         self._rate_marks.append(self.clock())
         self._last = rec
         self._period_done.set()  # the period's command is out: the quiet part begins
 
-    def _history_rows(self) -> np.ndarray:
-        """The ring's rows, oldest first, thinned to at most HISTORY_ROWS (a graph is a
-        few dozen columns wide) with the newest kept: only those rows are copied, so
-        the copy costs the same at any rate (the control thread waits on it for the
-        interpreter lock)."""
-        n, written = len(self._hist), self._hist_k
-        k = min(written, n)
-        step = max(1, -(-k // HISTORY_ROWS))
-        ages = np.arange(0, k, step)[::-1]  # 0 = the newest row; oldest first
-        return self._hist[(written - 1 - ages) % n]
-
-    def _build(self) -> Snapshot:
+    def _build(self, history: bool = True) -> Snapshot:
         s = self.session
         rec = self._last
         zeros = np.zeros(N_FINGERS)
         ctrl = s.controller
         rl = ctrl.rlnn
-        hist = self._history_rows()
         glance = s.device.link_glance() if rec is not None else None
         link = "ok"
         if rec is not None and rec.state.stopped:
@@ -325,12 +406,7 @@ class SessionRunner:
             preset_error=s.config.rlnn.preset_error,
             adaptive=s.config.rlnn.adaptive_learning_rate,
             hidden_units=s.config.rlnn.hidden_units,
-            history_t=hist[:, 0].copy(),
-            history_position=hist[:, 1 : 1 + N_FINGERS].copy(),
-            history_force=hist[:, 1 + N_FINGERS : 1 + 2 * N_FINGERS].copy(),
-            history_desired=hist[:, 1 + 2 * N_FINGERS : 1 + 3 * N_FINGERS].copy(),
-            history_target=hist[:, 1 + 3 * N_FINGERS : 1 + 4 * N_FINGERS].copy(),
-            history_error=hist[:, 1 + 4 * N_FINGERS :].copy(),
+            **(self.history.fields() if history else History.empty()),
             patient=s.info.patient,
             device_mode=rec.state.mode if rec is not None else Mode.IDLE,
             patient_source=self._patient_source(),
@@ -384,6 +460,8 @@ class ProcessRunner:
         self.summary: object | None = None
         self.error: str | None = None
         self._snapshot: Snapshot | None = None
+        self._history: History | None = None
+        """The session's history, kept up to date from the rows each frame brings."""
         self._configured: list[str | None] = []
         self._started = False
         if not self._conn.poll(60.0):
@@ -399,17 +477,24 @@ class ProcessRunner:
             self._conn.send(message)
 
     def _drain(self) -> None:
+        newest: Snapshot | None = None
         with contextlib.suppress(EOFError, OSError):
             while self._conn.poll():
                 kind, value = self._conn.recv()
-                if kind == "snapshot":
-                    self._snapshot = value
+                if kind == "frame":
+                    packed, written, rows, ring_rows = value
+                    newest = unpack(packed)
+                    if self._history is None or len(self._history.ring) != ring_rows:
+                        self._history = History(ring_rows)
+                    self._history.extend(written, rows)
                 elif kind == "summary":
                     self.summary = value
                 elif kind == "error":
                     self.error = value
                 elif kind == "configured":
                     self._configured.append(value)
+        if newest is not None and self._history is not None:
+            self._snapshot = replace(newest, **self._history.fields())
 
     def snapshot(self) -> Snapshot:
         self._drain()
@@ -458,6 +543,7 @@ class ProcessRunner:
 
     @property
     def finished(self) -> bool:
+        self._drain()
         return self._snapshot is not None and self._snapshot.state == "finished"
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -487,14 +573,21 @@ def _serve_runner(
         conn.send(("error", str(exc)))
         return
 
+    sent = 0  # history rows the console has
+
+    def send_frame() -> None:
+        nonlocal sent
+        snap, sent, rows = runner.frame(sent)
+        conn.send(("frame", (pack(snap), sent, rows, len(runner.history.ring))))
+
     def configure(patient: str, rlnn: RLNNConfig) -> None:
         try:
             runner.configure(patient, rlnn)
         except Exception as exc:  # noqa: BLE001 - the console shows it as one line
-            conn.send(("snapshot", runner.snapshot()))
+            send_frame()
             conn.send(("configured", str(exc) or type(exc).__name__))
             return
-        conn.send(("snapshot", runner.snapshot()))
+        send_frame()
         conn.send(("configured", None))
 
     actions: dict[str, Callable[..., None]] = {
@@ -519,7 +612,7 @@ def _serve_runner(
                     runner.error = f"console request {kind!r} refused: {exc}"
                 continue
             runner.after_period()
-            conn.send(("snapshot", runner.snapshot()))
+            send_frame()
             next_frame = time.monotonic() + FRAME_S
     except (EOFError, OSError):
         pass  # the console is gone: end the session cleanly all the same
@@ -528,7 +621,7 @@ def _serve_runner(
     if not runner.started:  # never started: release the device, no empty recording
         release(session)
     with contextlib.suppress(OSError, BrokenPipeError):
-        conn.send(("snapshot", runner.snapshot()))
+        send_frame()
         conn.send(("summary", runner.session.summary() if runner.started else None))
 
 

@@ -1,0 +1,99 @@
+"""The console's session runners: the history ring the session process sends in pieces,
+and the session process itself."""
+
+from __future__ import annotations
+
+import pickle
+import time
+from dataclasses import fields
+
+import numpy as np
+
+from amadeo_tui.runner import (
+    HISTORY_ROWS,
+    History,
+    ProcessRunner,
+    SessionRunner,
+    Snapshot,
+    pack,
+    unpack,
+)
+from amadeo_tui.sessions import SessionRequest, build_session
+from core.engine import Session, Summary
+from core.protocol import N_FINGERS
+
+
+def push_rows(history: History, start: int, count: int) -> None:
+    for k in range(start, start + count):
+        five = np.full(N_FINGERS, float(k))
+        history.push(k * 0.01, five, five + 0.1, five + 0.2, five + 0.3, five + 0.4)
+
+
+def test_the_history_sent_in_pieces_is_the_session_s_history() -> None:
+    rng = np.random.default_rng(7)
+    source, mirror = History(700), History(700)
+    sent = 0
+    for _ in range(60):
+        push_rows(source, source.written, int(rng.integers(0, 90)))
+        sent, rows = source.since(sent)
+        mirror.extend(sent, rows)
+        theirs, ours = source.fields(), mirror.fields()
+        assert theirs.keys() == ours.keys()
+        for key in theirs:
+            np.testing.assert_array_equal(theirs[key], ours[key])
+    assert source.written > 2 * len(source.ring)  # the ring wrapped, more than once
+    assert len(mirror.fields()["history_t"]) <= HISTORY_ROWS
+    # The session built again (a new patient): its history starts afresh, and so does
+    # the mirror's.
+    source.clear()
+    push_rows(source, 0, 5)
+    sent, rows = source.since(0)
+    mirror.extend(sent, rows)
+    np.testing.assert_array_equal(mirror.fields()["history_t"], np.arange(5) * 0.01)
+    np.testing.assert_array_equal(mirror.fields()["history_error"][:, 0], np.arange(5) + 0.4)
+
+
+def test_the_thinned_history_keeps_the_newest_row_and_its_order() -> None:
+    history = History(1000)
+    push_rows(history, 0, 2500)
+    t = history.fields()["history_t"]
+    assert len(t) <= HISTORY_ROWS and t[-1] == 2499 * 0.01
+    assert np.all(np.diff(t) > 0) and t[0] >= 1500 * 0.01
+
+
+def build(req: SessionRequest) -> Session:
+    return build_session(req)[0]
+
+
+def test_the_session_process_sends_frames_with_their_history() -> None:
+    req = SessionRequest(device="sim", patient="mild", duration_s=2.0, seed=4)
+    runner = ProcessRunner(build, req, realtime=True)
+    try:
+        assert runner.snapshot().state == "ready" and len(runner.snapshot().history_t) == 0
+        runner.start()
+        deadline = time.monotonic() + 20
+        while not runner.finished and time.monotonic() < deadline:
+            time.sleep(0.05)
+        snap = runner.snapshot()
+        assert runner.finished and snap.t == 1.99
+        assert snap.history_t[-1] == snap.t and np.all(np.diff(snap.history_t) > 0)
+        np.testing.assert_array_equal(snap.history_position[-1], snap.position)
+    finally:
+        runner.stop()
+    assert isinstance(runner.summary, Summary) and runner.summary.steps == 200
+
+
+def test_a_snapshot_crosses_the_pipe_unchanged() -> None:
+    session = build(SessionRequest(device="sim", patient="mild", duration_s=0.5, seed=4))
+    runner = SessionRunner(session)
+    runner.start()
+    runner.wait(timeout=30)
+    for snap in (runner.snapshot(), runner.snapshot(history=False)):
+        back = unpack(pickle.loads(pickle.dumps(pack(snap))))
+        for f in fields(Snapshot):
+            ours, theirs = getattr(back, f.name), getattr(snap, f.name)
+            if isinstance(theirs, np.ndarray):
+                assert ours.shape == theirs.shape and ours.dtype == theirs.dtype, f.name
+                np.testing.assert_array_equal(ours, theirs)
+            else:
+                assert ours == theirs and type(ours) is type(theirs), f.name
