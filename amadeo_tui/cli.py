@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from amadeo_tui.cpus import keep_to_control, keep_to_rest
 from amadeo_tui.sessions import (
     DEVICE_HELP,
     SessionRequest,
@@ -194,6 +195,8 @@ def run(
         weights=weights,
         safe_policy=on_safe,
     )
+    if device != "sim":
+        keep_to_control()  # real time: the last CPU is the emulator's (amadeo_tui/cpus.py)
     session = build_recorded_session(req, out_dir if record else None, patient_id)
     if reset:
         session.reset()
@@ -541,6 +544,7 @@ def emulator_cmd(
         period_s=period_ms / 1000.0,
         mode=Mode.PASSIVE if mode == ModeName.passive else Mode.ACTIVE,
     )
+    keep_to_rest()  # off the CPUs a host on this machine keeps to (amadeo_tui/cpus.py)
     server = EmulatorServer(emulator_for(req), (host, port), spin_s=spin_us * 1e-6)
     warn_if_exposed(host)
     name = server.emulator.patient.params[0].name
@@ -692,9 +696,11 @@ def console_cmd(
     except RuntimeError as exc:
         fail(str(exc))
     # The session's process (and the emulator's) are forked: lowering this process's
-    # priority now lowers only the drawing, so on a busy machine the control loop wins.
+    # priority now lowers only the drawing, so on a busy machine the control loop wins;
+    # and the drawing keeps off the control loop's CPUs (amadeo_tui/cpus.py).
     with contextlib.suppress(OSError, AttributeError):
         os.nice(UI_NICENESS)
+    keep_to_rest()
     ui = ConsoleApp(runner)
     try:
         ui.run()

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from amadeo_tui.cpus import keep_to_control
 from core.engine import Session, StepRecord
 from core.protocol import N_FINGERS, Mode
 from core.rlnn import RLNNConfig
@@ -567,6 +568,7 @@ def _serve_runner(
 ) -> None:
     """The session process: build the session, run it, answer the console."""
     ignore_terminal_signals()
+    keep_to_control()
     try:
         runner = SessionRunner(build(request), realtime=realtime, build=build, request=request)
     except Exception as exc:  # noqa: BLE001 - sent to the console as one line

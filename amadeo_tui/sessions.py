@@ -84,9 +84,11 @@ def emulator_for(req: SessionRequest, base: ControllerConfig | None = None) -> E
 def serve_bundled(req: SessionRequest, base: ControllerConfig | None, conn: Connection) -> None:
     """The bundled emulator's process: serve on a free loopback port until told to stop,
     or until the parent is gone (its end of the pipe closes)."""
+    from amadeo_tui.cpus import keep_to_rest
     from amadeo_tui.runner import ignore_terminal_signals
 
     ignore_terminal_signals()
+    keep_to_rest()  # a robot has processors of its own: off the control loop's CPUs
     server = EmulatorServer(
         emulator_for(req, base), ("127.0.0.1", 0), spin_s=STANDALONE_SPIN_S
     ).start()
