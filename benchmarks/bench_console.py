@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_console.py            # 3 rounds of 20 s per rate
     .venv/bin/python benchmarks/bench_console.py --quick --rounds 1
+    .venv/bin/python benchmarks/bench_console.py --seconds 60    # what the README quotes
 
 For 100 Hz and 1 kHz device rates, ``amadeo console --device emulator`` runs in an
 80x24 tmux pane with a recording; the session is started with ``s`` and quit with
@@ -139,6 +140,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="8 s per run instead of 20 s")
     parser.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="seconds measured per run (a p99 of a "
+        "short run is noisy: 20 s at 100 Hz is 2,000 samples)",
+    )
+    parser.add_argument(
         "--rounds", type=int, default=3, help="console + headless runs per rate (median)"
     )
     args = parser.parse_args()
@@ -146,7 +154,7 @@ def main() -> None:
         sys.exit("error: needs tmux (apt install tmux)")
     if args.rounds < 1:
         sys.exit("error: --rounds must be >= 1")
-    duration = 8.0 if args.quick else 20.0
+    duration = args.seconds or (8.0 if args.quick else 20.0)
     for line in machine():
         print(f"- {line}")
     print(
