@@ -247,6 +247,10 @@ class SessionRunner:
                 rlnn.hidden_units != self.session.config.rlnn.hidden_units
             ):
                 raise ValueError("the patient and the hidden units are chosen before start")
+            rl = self.session.controller.rlnn
+            if rl is None:
+                raise ValueError("learning settings apply to the rlnn controller only")
+            rl.check_learning(rlnn)  # refused here, not on the control thread
             self._requests.append(lambda: self.session.set_learning(rlnn))
             return
         ctrl = self.session.controller
@@ -322,7 +326,7 @@ class SessionRunner:
         try:
             for rec in session.steps():
                 while self._requests:
-                    self._requests.popleft()()
+                    self._apply(self._requests.popleft())
                 self._record(rec)
                 if self._quit.is_set():
                     break
@@ -334,6 +338,14 @@ class SessionRunner:
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
             self._state = "finished"
+
+    def _apply(self, request: Callable[[], None]) -> None:
+        """One operator request, on the control thread: a refused one is shown as the
+        session's error, never the end of the session."""
+        try:
+            request()
+        except (ValueError, TypeError, IndexError) as exc:
+            self.error = f"request refused: {exc}"
 
     def _record(self, rec: StepRecord) -> None:
         i = rec.internals

@@ -34,7 +34,7 @@ networks produce a NaN or infinity is restored from them.
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +138,16 @@ def _ones_column(n: int, cols: int) -> np.ndarray:
     buf = np.zeros((n, cols))
     buf[:, -1] = 1.0
     return buf
+
+
+LEARNING_FIELDS = (
+    "learning_rate",
+    "adaptive_learning_rate",
+    "learning_rate_min",
+    "learning_rate_max",
+    "preset_error",
+)
+"""The RLNN settings that can change while a session runs (``RLNN.set_learning``)."""
 
 
 def learning_summary(cfg: RLNNConfig) -> str:
@@ -360,12 +370,21 @@ class RLNN:
         self.converged = np.zeros(n, dtype=bool)
         self.learning_rate = np.full(n, self.cfg.learning_rate)
 
-    def set_learning(self, cfg: RLNNConfig) -> None:
-        """New learning settings (rate, manual or self-adaptive, its bounds, the preset
-        error), from the next period. The networks' shape is fixed: a different
-        ``hidden_units`` is a ValueError."""
+    def check_learning(self, cfg: RLNNConfig) -> None:
+        """A ValueError unless ``cfg`` differs from the settings in use only in what
+        can change during a session: the learning rate, manual or self-adaptive, its
+        bounds, the preset error (the networks' shape and the rest are fixed)."""
         if cfg.hidden_units != self.cfg.hidden_units:
             raise ValueError("the hidden-unit count is chosen before a session starts")
+        if replace(cfg, **{k: getattr(self.cfg, k) for k in LEARNING_FIELDS}) != self.cfg:
+            raise ValueError(
+                "during a session only the learning rate, its mode, Min, Max and the "
+                "preset error change"
+            )
+
+    def set_learning(self, cfg: RLNNConfig) -> None:
+        """New learning settings (``check_learning``), from the next period."""
+        self.check_learning(cfg)
         self.cfg = cfg
         self._derive()
         if not cfg.adaptive_learning_rate:

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import pickle
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
+import pytest
 
 from amadeo_tui.runner import (
     HISTORY_ROWS,
@@ -97,3 +98,19 @@ def test_a_snapshot_crosses_the_pipe_unchanged() -> None:
                 np.testing.assert_array_equal(ours, theirs)
             else:
                 assert ours == theirs and type(ours) is type(theirs), f.name
+
+
+def test_a_refused_learning_change_is_shown_and_the_session_goes_on() -> None:
+    session = build(SessionRequest(device="sim", patient="mild", duration_s=1.0, seed=4))
+    runner = SessionRunner(session)
+    runner.start()
+    runner.wait(timeout=30)
+    rl = session.controller.rlnn
+    assert rl is not None
+    with pytest.raises(ValueError, match="only the learning rate"):
+        runner.configure("mild", replace(rl.cfg, discount=0.5))  # not a live setting
+    with pytest.raises(ValueError, match="before start"):
+        runner.configure("mild", replace(rl.cfg, hidden_units=12))
+    # A request that fails on the control thread ends nothing: it is shown.
+    runner._apply(lambda: session.set_sensitivity(7, 0.5))
+    assert runner.error is not None and runner.error.startswith("request refused")
