@@ -344,9 +344,7 @@ class ConsoleApp(App[None]):
         return Text(
             f"learning {learning_summary(s.rlnn)}\n"
             f"rate now {s.learning_rate[i]:.3g}, {s.hidden_units} hidden units\n"
-            f"online error {err:.1e} {trend} {state}"
-            if np.isfinite(err)
-            else "online error -",
+            + (f"online error {err:.1e} {trend} {state}" if np.isfinite(err) else "online error -"),
             no_wrap=True,
             overflow="crop",
         )

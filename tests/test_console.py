@@ -362,3 +362,16 @@ def test_a_dropped_terminal_sighup_ends_the_session_cleanly(tmp_path: Path) -> N
     assert rec.complete, rec.problem  # finished: footer and index written
     counts = {t: len(rec.messages[t]) for t in PERIODIC}
     assert len(set(counts.values())) == 1 and counts[PERIODIC[0]] > 100
+
+
+def test_the_learning_panel_before_any_online_error() -> None:
+    asyncio.run(_the_learning_panel_before_any_online_error())
+
+
+async def _the_learning_panel_before_any_online_error() -> None:
+    app = app_for(online_error=np.full(5, np.nan))
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        text = str(app.query_one("#learning", Static).render())
+        assert "learning manual 0.05, preset 5e-05" in text and "10 hidden units" in text
+        assert "online error -" in text
