@@ -411,7 +411,9 @@ def train_cmd(
         float, typer.Option(help="Stop once an epoch's error is below this.", min=0.0)
     ] = 5e-5,
     hidden: Annotated[int, typer.Option(help="Hidden units per network.", min=1, max=200)] = 10,
-    learning_rate: Annotated[float, typer.Option(help="Learning rate (manual).", min=1e-6)] = 0.05,
+    learning_rate: Annotated[
+        float, typer.Option(help="Learning rate (manual).", min=1e-6, max=1.0)
+    ] = 0.05,
     seed: Annotated[int, typer.Option(min=0)] = 1,
 ) -> None:
     """Offline pre-training on the emulator (the paper's Figs. 5 and 6)."""

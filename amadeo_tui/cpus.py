@@ -38,7 +38,7 @@ def split() -> tuple[set[int], set[int]] | None:
 def _pin(index: int) -> None:
     parts = split()
     if parts is not None:
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, ValueError):  # a bad AMADEO_CPUS: unpinned
             os.sched_setaffinity(0, parts[index])
 
 

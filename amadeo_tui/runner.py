@@ -11,13 +11,14 @@ latches at once. Nothing here makes the control loop wait on the UI.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,6 +34,8 @@ if TYPE_CHECKING:
 HISTORY_S = 10.0
 HISTORY_ROWS = 400
 FRAME_S = 1 / 20
+REFUSED_SHOWN_S = 10.0
+"""How long a refused request stays on the alarm line, s."""
 
 
 @dataclass(frozen=True)
@@ -125,7 +128,7 @@ class History:
         row[0] = t
         for j, values in enumerate(columns):
             row[1 + j * N_FINGERS : 1 + (j + 1) * N_FINGERS] = values
-        self.written += 1  # after the row: a reader never takes a half-written one
+        self.written += 1  # after the row: readers take rows below ``written`` only
 
     def clear(self) -> None:
         self.ring[:] = np.nan
@@ -135,7 +138,7 @@ class History:
         """The rows written from the ``k``-th on (at most a ring's worth), and how many
         rows have been written."""
         written, n = self.written, len(self.ring)
-        return written, self.ring[np.arange(max(k, written - n), written) % n]
+        return written, self.ring[np.arange(max(k, written - n + 1), written) % n]
 
     def extend(self, written: int, rows: np.ndarray) -> None:
         """Take rows from ``since`` (another process's ring of the same size)."""
@@ -149,7 +152,7 @@ class History:
         """The ring's rows, oldest first, thinned to at most HISTORY_ROWS (a graph is a
         few dozen columns wide) with the newest kept: only those rows are copied."""
         n, written = len(self.ring), self.written
-        k = min(written, n)
+        k = min(written, n - 1)  # not the oldest slot of a full ring: it is written next
         step = max(1, -(-k // HISTORY_ROWS))
         ages = np.arange(0, k, step)[::-1]  # 0 = the newest row; oldest first
         return self.ring[(written - 1 - ages) % n]
@@ -196,12 +199,15 @@ class SessionRunner:
         self._quit = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: str | None = None
+        self.refused: tuple[float, str] | None = None
+        """The newest operator request the session refused: (when, why)."""
         n = max(2, round(HISTORY_S / session.period_s))
         self.history = History(n)
         self._rate_marks: deque[float] = deque(maxlen=200)
         self._last: StepRecord | None = None
         self._state = "ready"
-        self._period_done = threading.Event()
+        self.period_fd: int | None = None
+        """Set by ``tell_after_period``: written once, after the next period."""
 
     # -- the UI thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -259,12 +265,19 @@ class SessionRunner:
             sensitivity=tuple(float(v) for v in ctrl.sensitivity[:N_FINGERS]),
             mode=Mode(int(ctrl.mode[0])),
         )
+        stopped = bool(self.session.safety.stop_latched.any())
         release(self.session)
         try:
             self._rebuild(replace(old, patient=patient, rlnn=rlnn))
-        except Exception:
+        except Exception as exc:
             self._rebuild(old)  # the settings before, on a device of its own again
-            raise
+            if stopped:
+                self.session.protective_stop()
+            if isinstance(exc, ValueError):
+                raise
+            raise ValueError(str(exc) or type(exc).__name__) from exc
+        if stopped:  # latched until the operator's reset, whatever was rebuilt
+            self.session.protective_stop()
 
     def _rebuild(self, request: SessionRequest) -> None:
         assert self._build_session is not None
@@ -301,15 +314,14 @@ class SessionRunner:
         if self._thread is not None:
             self._thread.join(timeout)
 
-    def after_period(self) -> None:
-        """Wait (a few periods at most) until the control thread has sent a period's
-        command, so that what follows (a snapshot, its pickling: they hold the
-        interpreter lock) runs while the loop waits for the next STATE, not while it
-        computes a command."""
+    def tell_after_period(self, fd: int) -> bool:
+        """Have the control thread write a byte to ``fd`` once it has sent the next
+        period's command (the quiet part of the period begins). False if no period is
+        coming (not started, or finished)."""
         if self._state not in ("running", "paused"):
-            return
-        self._period_done.clear()
-        self._period_done.wait(3 * self.session.period_s)
+            return False
+        self.period_fd = fd
+        return True
 
     @property
     def finished(self) -> bool:
@@ -345,7 +357,7 @@ class SessionRunner:
         try:
             request()
         except (ValueError, TypeError, IndexError) as exc:
-            self.error = f"request refused: {exc}"
+            self.refused = (self.clock(), f"{exc}")
 
     def _record(self, rec: StepRecord) -> None:
         i = rec.internals
@@ -359,7 +371,11 @@ class SessionRunner:
         )
         self._rate_marks.append(self.clock())
         self._last = rec
-        self._period_done.set()  # the period's command is out: the quiet part begins
+        fd = self.period_fd
+        if fd is not None:  # the period's command is out: the quiet part begins
+            self.period_fd = None
+            with contextlib.suppress(OSError):
+                os.write(fd, b"\0")
 
     def _build(self, history: bool = True) -> Snapshot:
         s = self.session
@@ -396,6 +412,8 @@ class SessionRunner:
             alarms.append(f"RECORDING DROPPED {recorder.stats.dropped} periods")
         if self.error:
             alarms.append(f"SESSION ERROR: {self.error}")
+        if self.refused is not None and self.clock() - self.refused[0] < REFUSED_SHOWN_S:
+            alarms.append(f"REQUEST REFUSED: {self.refused[1]}")
         return Snapshot(
             t=rec.t if rec is not None else 0.0,
             duration_s=s.duration_s,
@@ -588,6 +606,8 @@ def _serve_runner(
         return
 
     sent = 0  # history rows the console has
+    period_r, period_w = os.pipe()
+    os.set_blocking(period_r, False)
 
     def send_frame() -> None:
         nonlocal sent
@@ -623,9 +643,17 @@ def _serve_runner(
                 try:
                     actions[kind](*args)
                 except (KeyError, TypeError, ValueError) as exc:
-                    runner.error = f"console request {kind!r} refused: {exc}"
+                    runner.refused = (time.monotonic(), f"console request {kind!r}: {exc}")
                 continue
-            runner.after_period()
+            # The frame (building and pickling it hold the interpreter lock) waits for
+            # the quiet part of a period, after its command has gone out, but never
+            # for longer than 3 periods, and never past a request that has arrived.
+            if runner.tell_after_period(period_w):
+                ready = wait([conn, period_r], timeout=3 * runner.session.period_s)
+                with contextlib.suppress(BlockingIOError, OSError):
+                    os.read(period_r, 64)
+                if conn in ready:
+                    continue
             send_frame()
             next_frame = time.monotonic() + FRAME_S
     except (EOFError, OSError):

@@ -67,6 +67,15 @@ def parse_choice(patient: str, adaptive: bool, fields: dict[str, str], base: RLN
     return Choice(patient, rlnn)
 
 
+class Field(Input):
+    """A text field that leaves ``space`` to the app: the protective stop must work on
+    this screen too (Textual gives a key an Input takes to the Input, before even a
+    priority binding)."""
+
+    def check_consume_key(self, key: str, character: str | None = None) -> bool:
+        return key != "space" and super().check_consume_key(key, character)
+
+
 class RateMode(Widget, can_focus=True):
     """Manual or self-adaptive learning rate: enter, left or right switches."""
 
@@ -113,13 +122,13 @@ class SettingsScreen(ModalScreen[Choice | None]):
             yield Static("Session settings", id="settings-title")
             with Horizontal(classes="row"):
                 yield Label("patient", classes="label")
-                yield Input(self.patient, id="patient", disabled=fixed)
+                yield Field(self.patient, id="patient", disabled=fixed)
             yield Static(f"{'':16}{' '.join(PRESETS)} or a .toml", classes="hint")
             for key, label, attr, _ in NUMBERS:
                 with Horizontal(classes="row"):
                     yield Label(label, classes="label")
                     value = getattr(self.rlnn, attr)
-                    yield Input(f"{value:g}", id=key, disabled=fixed and key == "hidden")
+                    yield Field(f"{value:g}", id=key, disabled=fixed and key == "hidden")
             yield RateMode(self.rlnn.adaptive_learning_rate)
             note = "running: patient and hidden units are fixed" if fixed else "before start"
             yield Static(note, classes="hint")

@@ -98,12 +98,12 @@ class RLNNConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.hidden_units <= 200:
             raise ValueError("hidden_units must be 1-200")
-        if not 0.0 < self.learning_rate_min <= self.learning_rate_max:
-            raise ValueError("need 0 < learning_rate_min <= learning_rate_max")
-        if not self.learning_rate > 0:
-            raise ValueError("learning_rate must be > 0")
-        if not self.preset_error > 0:
-            raise ValueError("preset_error must be > 0")
+        if not 0.0 < self.learning_rate_min <= self.learning_rate_max <= 1.0:
+            raise ValueError("need 0 < learning_rate_min <= learning_rate_max <= 1")
+        if not 0.0 < self.learning_rate <= 1.0:
+            raise ValueError("learning_rate must be in (0, 1]")
+        if not 0.0 < self.preset_error < 1.0:
+            raise ValueError("preset_error must be in (0, 1)")
         if not self.distrust_factor > 1.0:
             raise ValueError("distrust_factor must be > 1")
         if not 0.0 <= self.prediction_discount < 1.0:

@@ -196,7 +196,12 @@ async def _a_bad_setting_is_one_line_on_the_screen_and_changes_nothing() -> None
         assert "unknown patient 'nobody'" in error and "\n" not in error
         await pilot.press("ctrl+u", *"mild", "tab", "tab", "ctrl+u", *"-1", "enter")
         error = str(app.screen.query_one("#settings-error", Static).render())
-        assert "learning_rate must be > 0" in error
+        assert "learning_rate must be in (0, 1]" in error
+        app.screen.query_one("#rate", Input).value = "0.05"
+        app.screen.query_one("#preset", Input).value = "inf"  # float() takes it; we do not
+        await pilot.press("enter")
+        error = str(app.screen.query_one("#settings-error", Static).render())
+        assert "preset_error must be in (0, 1)" in error
         await pilot.press("escape")
         assert runner.session is first and first.info.patient == "moderate"
 
@@ -375,3 +380,24 @@ async def _the_learning_panel_before_any_online_error() -> None:
         text = str(app.query_one("#learning", Static).render())
         assert "learning manual 0.05, preset 5e-05" in text and "10 hidden units" in text
         assert "online error -" in text
+
+
+def test_the_stop_key_works_on_the_settings_screen() -> None:
+    asyncio.run(_the_stop_key_works_on_the_settings_screen())
+
+
+async def _the_stop_key_works_on_the_settings_screen() -> None:
+    app, runner = rebuildable()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("s")
+        s = runner.session
+        assert await until(lambda: s.steps_done > 10)
+        await pilot.press("c")
+        assert isinstance(app.screen, SettingsScreen)
+        field = app.screen.focused
+        assert isinstance(field, Input)  # a text field has the focus, and yet:
+        before = field.value
+        await pilot.press("space")
+        assert s.safety.stop_latched.all()
+        assert await until(lambda: any(e[1] == "device_stopped" for e in s.events))
+        assert field.value == before  # the space went to the stop, not into the field

@@ -113,4 +113,21 @@ def test_a_refused_learning_change_is_shown_and_the_session_goes_on() -> None:
         runner.configure("mild", replace(rl.cfg, hidden_units=12))
     # A request that fails on the control thread ends nothing: it is shown.
     runner._apply(lambda: session.set_sensitivity(7, 0.5))
-    assert runner.error is not None and runner.error.startswith("request refused")
+    assert runner.error is None and runner.refused is not None
+    assert any(a.startswith("REQUEST REFUSED") for a in runner.snapshot().alarms)
+    runner.refused = (runner.refused[0] - 11.0, runner.refused[1])  # 11 s later: gone
+    assert not any(a.startswith("REQUEST REFUSED") for a in runner.snapshot().alarms)
+
+
+def test_a_rebuild_before_start_keeps_a_latched_stop() -> None:
+    req = SessionRequest(device="sim", patient="mild", duration_s=1.0, seed=4)
+    runner = SessionRunner(build(req), build=build, request=req)
+    runner.protective_stop()
+    assert runner.session.controller.rlnn is not None
+    runner.configure("moderate", runner.session.controller.rlnn.cfg)
+    assert runner.session.info.patient == "moderate"
+    assert runner.session.safety.stop_latched.all()  # latched until the operator's reset
+    assert any("PROTECTIVE STOP" in a for a in runner.snapshot().alarms)
+    with pytest.raises(ValueError, match="unknown patient"):
+        runner.configure("nobody", runner.session.controller.rlnn.cfg)
+    assert runner.session.info.patient == "moderate" and runner.session.safety.stop_latched.all()
