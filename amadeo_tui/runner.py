@@ -11,14 +11,13 @@ latches at once. Nothing here makes the control loop wait on the UI.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
-from multiprocessing.connection import Connection, wait
+from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -206,8 +205,7 @@ class SessionRunner:
         self._rate_marks: deque[float] = deque(maxlen=200)
         self._last: StepRecord | None = None
         self._state = "ready"
-        self.period_fd: int | None = None
-        """Set by ``tell_after_period``: written once, after the next period."""
+        self._period_done = threading.Event()
 
     # -- the UI thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -314,14 +312,15 @@ class SessionRunner:
         if self._thread is not None:
             self._thread.join(timeout)
 
-    def tell_after_period(self, fd: int) -> bool:
-        """Have the control thread write a byte to ``fd`` once it has sent the next
-        period's command (the quiet part of the period begins). False if no period is
-        coming (not started, or finished)."""
+    def after_period(self) -> None:
+        """Wait (a period at most) until the control thread has sent a period's
+        command, so that what follows (a snapshot, its pickling: they hold the
+        interpreter lock) runs while the loop waits for the next STATE, not while it
+        computes a command."""
         if self._state not in ("running", "paused"):
-            return False
-        self.period_fd = fd
-        return True
+            return
+        self._period_done.clear()
+        self._period_done.wait(self.session.period_s)
 
     @property
     def finished(self) -> bool:
@@ -371,11 +370,7 @@ class SessionRunner:
         )
         self._rate_marks.append(self.clock())
         self._last = rec
-        fd = self.period_fd
-        if fd is not None:  # the period's command is out: the quiet part begins
-            self.period_fd = None
-            with contextlib.suppress(OSError):
-                os.write(fd, b"\0")
+        self._period_done.set()  # the period's command is out: the quiet part begins
 
     def _build(self, history: bool = True) -> Snapshot:
         s = self.session
@@ -466,8 +461,9 @@ def _size(path: object) -> int:
 class ProcessRunner:
     """A ``SessionRunner`` in a process of its own (forked), with the same interface: the
     console's process only draws, so its frames never hold up the control loop. The
-    child sends a snapshot 20 times a second and takes requests at once (a protective
-    stop is latched as soon as it arrives)."""
+    child sends a frame 20 times a second and takes requests as they come (a protective
+    stop is latched when its turn comes: at once, or after a frame that waits at most
+    one period for the quiet part of a period)."""
 
     def __init__(
         self,
@@ -606,8 +602,6 @@ def _serve_runner(
         return
 
     sent = 0  # history rows the console has
-    period_r, period_w = os.pipe()
-    os.set_blocking(period_r, False)
 
     def send_frame() -> None:
         nonlocal sent
@@ -646,14 +640,11 @@ def _serve_runner(
                     runner.refused = (time.monotonic(), f"console request {kind!r}: {exc}")
                 continue
             # The frame (building and pickling it hold the interpreter lock) waits for
-            # the quiet part of a period, after its command has gone out, but never
-            # for longer than 3 periods, and never past a request that has arrived.
-            if runner.tell_after_period(period_w):
-                ready = wait([conn, period_r], timeout=3 * runner.session.period_s)
-                with contextlib.suppress(BlockingIOError, OSError):
-                    os.read(period_r, 64)
-                if conn in ready:
-                    continue
+            # the quiet part of a period, after its command has gone out: at most one
+            # period, during which a request (a stop) waits too.
+            runner.after_period()
+            if conn.poll():
+                continue  # a request came meanwhile: it goes first
             send_frame()
             next_frame = time.monotonic() + FRAME_S
     except (EOFError, OSError):
