@@ -340,10 +340,10 @@ class ConsoleApp(App[None]):
         trend = sparkline(
             s.history_error[:, i], max(8, self._main.query_one("#learning").size.width - 30)
         )
-        state = "converged" if np.isfinite(err) and err < s.preset_error else "learning"
+        state = "converged" if np.isfinite(err) and err < s.rlnn.preset_error else "learning"
         return Text(
             f"learning {learning_summary(s.rlnn)}\n"
-            f"rate now {s.learning_rate[i]:.3g}, {s.hidden_units} hidden units\n"
+            f"rate now {s.learning_rate[i]:.3g}, {s.rlnn.hidden_units} hidden units\n"
             + (f"online error {err:.1e} {trend} {state}" if np.isfinite(err) else "online error -"),
             no_wrap=True,
             overflow="crop",

@@ -130,12 +130,14 @@ class ReplayRunner:
             for t, level, msg in recent
             if level >= WARNING and tc - t <= ALARM_WINDOW_S
         ]
+        recorded = int(s.mode[k])
+        mode = Mode(recorded) if recorded in (0, 1, 2) else Mode.IDLE
         play = f"replay {'playing' if self.playing else 'paused'} x{self.speed:g}"
         return Snapshot(
             t=tc,
             duration_s=self.duration_s,
             state=play,
-            mode=Mode(int(s.mode[k])) if int(s.mode[k]) in (0, 1, 2) else Mode.IDLE,
+            mode=mode,
             position=s.position[k],
             force=s.force[k],
             desired=s.desired_assist[k],
@@ -151,9 +153,6 @@ class ReplayRunner:
             alarms=tuple(alarms[-2:]),
             learning_rate=self.learning_rate[k],
             online_error=self.online_error[k],
-            preset_error=self.rlnn.preset_error,
-            adaptive=self.rlnn.adaptive_learning_rate,
-            hidden_units=self.rlnn.hidden_units,
             history_t=self.t[rows],
             history_position=s.position[rows],
             history_force=s.force[rows],
@@ -162,7 +161,7 @@ class ReplayRunner:
             history_error=self.online_error[rows],
             patient=self.meta.get("patient", "?"),
             events=tuple(f"{t:.2f} s {msg}" for t, _, msg in recent[-5:]),
-            device_mode=Mode(int(s.mode[k])) if int(s.mode[k]) in (0, 1, 2) else Mode.IDLE,
+            device_mode=mode,
             patient_source=self.meta.get("patient_source", ""),
             rlnn=self.rlnn,
             rebuildable=False,

@@ -62,9 +62,6 @@ class Snapshot:
     alarms: tuple[str, ...]
     learning_rate: np.ndarray
     online_error: np.ndarray
-    preset_error: float
-    adaptive: bool
-    hidden_units: int
     history_t: np.ndarray
     """Times of the last ``HISTORY_S`` seconds, shape (k,); the rest are (k, 5)."""
     history_position: np.ndarray
@@ -429,9 +426,6 @@ class SessionRunner:
             alarms=tuple(alarms),
             learning_rate=rl.learning_rate.copy() if rl is not None else zeros,
             online_error=rl.error.copy() if rl is not None else zeros,
-            preset_error=s.config.rlnn.preset_error,
-            adaptive=s.config.rlnn.adaptive_learning_rate,
-            hidden_units=s.config.rlnn.hidden_units,
             **(self.history.fields() if history else History.empty()),
             patient=s.info.patient,
             device_mode=rec.state.mode if rec is not None else Mode.IDLE,

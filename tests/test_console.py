@@ -206,6 +206,16 @@ async def _a_bad_setting_is_one_line_on_the_screen_and_changes_nothing() -> None
         assert runner.session is first and first.info.patient == "moderate"
 
 
+async def settings_while_running(app: ConsoleApp, runner: SessionRunner, pilot) -> Session:  # type: ignore[no-untyped-def]
+    """Start the session, let it run 10 periods, open the settings screen."""
+    await pilot.press("s")
+    s = runner.session
+    assert await until(lambda: s.steps_done > 10)
+    await pilot.press("c")
+    assert isinstance(app.screen, SettingsScreen)
+    return s
+
+
 def test_learning_settings_change_while_running_and_are_recorded() -> None:
     asyncio.run(_learning_settings_change_while_running_and_are_recorded())
 
@@ -213,10 +223,7 @@ def test_learning_settings_change_while_running_and_are_recorded() -> None:
 async def _learning_settings_change_while_running_and_are_recorded() -> None:
     app, runner = rebuildable()
     async with app.run_test(size=(80, 24)) as pilot:
-        await pilot.press("s")
-        s = runner.session
-        assert await until(lambda: s.steps_done > 10)
-        await pilot.press("c")
+        s = await settings_while_running(app, runner, pilot)
         assert app.screen.query_one("#patient", Input).disabled  # fixed once running
         assert app.screen.query_one("#hidden", Input).disabled
         app.screen.query_one("#rate-max", Input).value = "0.2"  # (typing is slow here)
@@ -389,11 +396,7 @@ def test_the_stop_key_works_on_the_settings_screen() -> None:
 async def _the_stop_key_works_on_the_settings_screen() -> None:
     app, runner = rebuildable()
     async with app.run_test(size=(80, 24)) as pilot:
-        await pilot.press("s")
-        s = runner.session
-        assert await until(lambda: s.steps_done > 10)
-        await pilot.press("c")
-        assert isinstance(app.screen, SettingsScreen)
+        s = await settings_while_running(app, runner, pilot)
         field = app.screen.focused
         assert isinstance(field, Input)  # a text field has the focus, and yet:
         before = field.value
