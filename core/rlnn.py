@@ -39,9 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core import kernels
 from core.fastnp import all_finite as _finite
-from core.fastnp import count_nonzero as _count
-from core.fastnp import einsum as _einsum
 
 N_INPUTS = 7
 """Actor inputs: position, velocity, force, force change, tracking error, target
@@ -50,7 +49,6 @@ velocity, last setpoint offset (each normalised to about -1..1)."""
 WEIGHT_FORMAT = 1
 
 
-_HALF = np.array(0.5)
 _ONE = np.array(1.0)
 _ZERO = np.array(0.0)
 
@@ -163,10 +161,9 @@ class RLNN:
     """``n`` fingers' actor and critic networks.
 
     ``wa1``, ``wa2``, ``wc1``, ``wc2`` and the traces are views into one buffer per
-    network (each finger's two layers side by side, so one numpy operation updates
-    both); assigning one copies the values in. The per-period work runs in
-    preallocated buffers with the same operations, in the same order, as the plain
-    formulas (bit-identical results); every array it hands out (``u``, ``j``,
+    network (each finger's two layers side by side, the layout the kernel reads);
+    assigning one copies the values in. The per-period work is one call of the
+    compiled ``core.kernels.rlnn_step``; every array it hands out (``u``, ``j``,
     ``td_error``, ``miss``, ``error``, ``critic_error``) is new each period.
     """
 
@@ -179,27 +176,10 @@ class RLNN:
         self._wa = _packed(n, h, i + 1)
         self._wc = _packed(n, h, i + 2)
         self._xb = _ones_column(n, i + 1)  # actor input and bias
-        self._cb = _ones_column(n, i + 2)  # critic input, action and bias
-        self._gb = _ones_column(n, h + 1)  # actor hidden layer and bias
         self._ga = _packed(n, h, i + 1)  # actor gradient of this period
-        # The critic's gradient: two buffers written in turn (their layer-2 part is the
-        # critic's hidden layer and bias: the bias column stays 1), and zeros for "no
+        # The critic's gradient: two buffers written in turn, and zeros for "no
         # previous period". _gc_prev / _gc_now index them.
         self._gc = [_packed(n, h, i + 2) for _ in range(3)]
-        for buf in self._gc[1:]:
-            buf[:, -1] = 1.0
-        self._q = np.zeros((n, h))
-        self._dq = np.zeros((n, h))
-        self._hh = np.zeros((n, h))
-        self._s = np.zeros(n)
-        self._du = np.zeros(n)
-        self._dj_du = np.zeros(n)
-        self._k_critic = np.zeros(n)
-        self._k_actor = np.zeros(n)
-        self._adhdp = np.zeros(n)
-        self._scratch_a = np.zeros_like(self._wa)
-        self._scratch_a2 = np.zeros_like(self._wa)
-        self._scratch_c = np.zeros_like(self._wc)
         self._ta = _packed(n, h, i + 1)
         self._tc = _packed(n, h, i + 2)
         self._gc_prev, self._gc_now = 0, 1
@@ -216,24 +196,31 @@ class RLNN:
         self.initial = self.weights()
 
     def _derive(self) -> None:
-        """The constants of the update, as 0-d arrays (numpy combines them faster than
-        Python floats, with the same results)."""
+        """The constants of the update: the kernel's, and the trust's as 0-d arrays
+        (numpy combines those with arrays faster than Python floats)."""
         cfg = self.cfg
         g = cfg.prediction_discount
-        self._k_one_minus_g = np.array(1.0 - g)
-        self._k_g = np.array(g)
-        self._k_lam_c = np.array(cfg.discount * cfg.trace_decay)
-        self._k_lam_a = np.array(cfg.trace_decay)
-        self._k_discount = np.array(cfg.discount)
-        self._k_critic_gain = np.array(cfg.critic_gain)
-        self._k_resume = np.array(cfg.resume_factor * cfg.preset_error)
-        self._k_preset = np.array(cfg.preset_error)
+        k = np.zeros(kernels.N_CONSTANTS)
+        k[kernels.K_ONE_MINUS_G] = 1.0 - g
+        k[kernels.K_G] = g
+        k[kernels.K_LAM_C] = cfg.discount * cfg.trace_decay
+        k[kernels.K_LAM_A] = cfg.trace_decay
+        k[kernels.K_DISCOUNT] = cfg.discount
+        k[kernels.K_CRITIC_GAIN] = cfg.critic_gain
+        k[kernels.K_RESUME] = cfg.resume_factor * cfg.preset_error
+        k[kernels.K_PRESET] = cfg.preset_error
+        k[kernels.K_ALPHA] = self.error_alpha
+        k[kernels.K_ONE_MINUS_ALPHA] = 1.0 - self.error_alpha
+        k[kernels.K_LR_MIN] = cfg.learning_rate_min
+        k[kernels.K_LR_MAX] = cfg.learning_rate_max
+        k[kernels.K_HALF] = 10.0 * cfg.preset_error
+        self._k = k
+        self._flags = (kernels.F_LEARNING if cfg.learning else 0) | (
+            kernels.F_ADAPTIVE if cfg.adaptive_learning_rate else 0
+        )
         hi = cfg.distrust_factor * cfg.preset_error
         self._k_distrust = np.array(hi)
         self._k_trust_span = np.array(hi - cfg.preset_error)
-        a = self.error_alpha
-        self._k_alpha = np.array(a)
-        self._k_one_minus_alpha = np.array(1 - a)
 
     def _make_views(self) -> None:
         """(Re)build every view of the buffers."""
@@ -243,29 +230,11 @@ class RLNN:
         self._v_trace_a1, self._v_trace_a2 = _layers(self._ta, h, i + 1)
         self._v_trace_c1, self._v_trace_c2 = _layers(self._tc, h, i + 2)
         self._v_ga1, self._v_ga2 = _layers(self._ga, h, i + 1)
-        # Per critic-gradient buffer: (buffer, layer 1, layer 2, hidden part of layer 2).
-        self._v_gc = []
-        for buf in self._gc:
-            w1, w2 = _layers(buf, h, i + 2)
-            self._v_gc.append((buf, w1, w2, w2[:, :-1]))
+        self._v_gc = [_layers(buf, h, i + 2) for buf in self._gc]
         self._v_wa_flat = self._wa.reshape(-1)
         self._v_wc_flat = self._wc.reshape(-1)
-        self._v_wa2_hidden = self._v_wa2[:, :-1]
-        self._v_wc2_hidden = self._v_wc2[:, :-1]
-        self._v_wc1_action = self._v_wc1[:, :, N_INPUTS]
         self._v_x_in = self._xb[:, :N_INPUTS]
         self._v_x_columns = [self._v_x_in[:, k] for k in range(N_INPUTS)]
-        self._v_g = self._gb[:, :h]
-        # Broadcasting views, made once.
-        self._v_du_col = self._du[:, None]
-        self._v_dq_col = self._dq[:, :, None]
-        self._v_xb_row = self._xb[:, None, :]
-        self._v_cb_row = self._cb[:, None, :]
-        self._v_cb_x = self._cb[:, :N_INPUTS]
-        self._v_cb_u = self._cb[:, N_INPUTS]
-        self._v_k_critic_col = self._k_critic[:, None]
-        self._v_k_actor_col = self._k_actor[:, None]
-        self._v_adhdp_col = self._adhdp[:, None]
 
     def __getstate__(self) -> dict[str, object]:
         return {k: v for k, v in self.__dict__.items() if k[:3] != "_v_"}
@@ -347,12 +316,12 @@ class RLNN:
     @property
     def grad_c1(self) -> np.ndarray:
         """The critic's hidden-layer gradient of the last period (read only)."""
-        return self._v_gc[self._gc_prev][1]
+        return self._v_gc[self._gc_prev][0]
 
     @property
     def grad_c2(self) -> np.ndarray:
         """The critic's output-layer gradient of the last period (read only)."""
-        return self._v_gc[self._gc_prev][2]
+        return self._v_gc[self._gc_prev][1]
 
     def _alloc_state(self) -> None:
         n = self.n
@@ -469,119 +438,53 @@ class RLNN:
         """The columns of ``input_buffer``, one (n,) view per input."""
         return self._v_x_columns
 
-    def _actor(self, x: np.ndarray) -> np.ndarray:
-        """Actor forward pass; leaves its gradient in ``_ga``. Returns ``u``."""
-        xb = self._xb
-        if x is not self._v_x_in:
-            self._v_x_in[...] = x
-        q = _einsum("nhi,ni->nh", self._v_wa1, xb, out=self._q)
-        q *= _HALF
-        g = np.tanh(q, out=self._v_g)
-        s = _einsum("nh,nh->n", self._v_wa2, self._gb, out=self._s)
-        s *= _HALF
-        u = np.tanh(s)
-        du = np.multiply(u, u, out=self._du)
-        np.subtract(_ONE, du, out=du)
-        du *= _HALF
-        np.multiply(self._v_du_col, self._gb, out=self._v_ga2)
-        dq = np.multiply(self._v_du_col, self._v_wa2_hidden, out=self._dq)
-        dq *= _HALF
-        gg = np.multiply(g, g, out=self._hh)
-        np.subtract(_ONE, gg, out=gg)
-        dq *= gg
-        np.multiply(self._v_dq_col, self._v_xb_row, out=self._v_ga1)
-        return u
-
-    def _critic(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Critic forward pass on the actor's inputs and ``u``; leaves its gradient in
-        ``_gc_now``. Returns ``J`` and ``dJ/du``."""
-        np.copyto(self._v_cb_x, self._v_x_in)
-        np.copyto(self._v_cb_u, u)
-        _, grad1, pb, p = self._v_gc[self._gc_now]
-        q = _einsum("nhi,ni->nh", self._v_wc1, self._cb, out=self._q)
-        q *= _HALF
-        np.tanh(q, out=p)
-        j = _einsum("nh,nh->n", self._v_wc2, pb)
-        dp = np.multiply(self._v_wc2_hidden, _HALF, out=self._dq)
-        pp = np.multiply(p, p, out=self._hh)
-        np.subtract(_ONE, pp, out=pp)
-        dp *= pp
-        np.multiply(self._v_dq_col, self._v_cb_row, out=grad1)
-        dj_du = _einsum("nh,nh->n", dp, self._v_wc1_action, out=self._dj_du)
-        return j, dj_du
-
     # -- one period -----------------------------------------------------------
     def step(self, x: np.ndarray, outcome: np.ndarray) -> np.ndarray:
         """Learn from ``outcome`` (the force measured now, / scale) and estimate anew.
 
         ``x`` is (n, N_INPUTS) (it may be ``input_buffer``). Returns the new output
-        ``u`` (n,).
+        ``u`` (n,). One call of ``core.kernels.rlnn_step`` does the work.
         """
         cfg = self.cfg
-        u = self._actor(x)
-        j, dj_du = self._critic(u)
-        all_prev = _count(self.have_prev) == self.n
-        if all_prev:
-            delta = self._k_one_minus_g * outcome + self._k_g * u - self.u
-            miss = outcome - self.u
-        else:
-            g = cfg.prediction_discount
-            delta = np.where(self.have_prev, (1.0 - g) * outcome + g * u - self.u, 0.0)
-            miss = np.where(self.have_prev, outcome - self.u, 0.0)
-        cost = miss * miss
-        if all_prev and _finite(self.error):
-            # Every finger has a previous estimate and a running error (no NaN in it).
-            self.error = self._k_one_minus_alpha * self.error + self._k_alpha * cost
-        else:
-            a = self.error_alpha
-            first = self.have_prev & np.isnan(self.error)
-            self.error = np.where(first, cost, self.error)
-            self.error = np.where(self.have_prev, (1 - a) * self.error + a * cost, self.error)
-        # np.nan_to_num changes nothing in a finite array.
-        error = self.error if _finite(self.error) else np.nan_to_num(self.error, nan=1.0)
-        if cfg.adaptive_learning_rate:
-            half = 10.0 * cfg.preset_error
-            frac = error / (error + half)
-            self.learning_rate = (
-                cfg.learning_rate_min + (cfg.learning_rate_max - cfg.learning_rate_min) * frac
-            )
-        self.converged = np.where(self.converged, error <= self._k_resume, error < self._k_preset)
-        if not cfg.learning:
-            lr = np.zeros(self.n)
-        elif all_prev:
-            lr = np.where(self.converged, _ZERO, self.learning_rate)
-        else:
-            learn = self.have_prev & ~self.converged
-            lr = np.where(learn, self.learning_rate, 0.0)
+        if x is not self._v_x_in:
+            self._v_x_in[...] = x
+        flags = self._flags
         if cfg.turn_steps:
             critic_turn = (self.steps // cfg.turn_steps) % 2 == 1
-            actor_turn = not critic_turn
+            flags |= kernels.F_ACTOR_TURN if not critic_turn else kernels.F_CRITIC_TURN
         else:
-            critic_turn = actor_turn = True
-        if all_prev:
-            self.critic_error = self.j - cost - self._k_discount * j
-        else:
-            self.critic_error = np.where(self.have_prev, self.j - cost - cfg.discount * j, 0.0)
-        if critic_turn:
-            tc = self._tc
-            tc *= self._k_lam_c
-            tc += self._gc[self._gc_prev]
-            np.multiply(lr, self.critic_error, out=self._k_critic)
-            self._wc -= np.multiply(self._v_k_critic_col, tc, out=self._scratch_c)
-        ga = self._ga
-        if actor_turn:
-            np.multiply(lr, delta, out=self._k_actor)
-            np.multiply(lr * self._k_critic_gain * j, dj_du, out=self._adhdp)
-            change = np.multiply(self._v_k_actor_col, self._ta, out=self._scratch_a)
-            change -= np.multiply(self._v_adhdp_col, ga, out=self._scratch_a2)
-            self._wa += change
-        ta = self._ta
-        ta *= self._k_lam_a
-        ta += ga
+            flags |= kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN
+        out = np.empty((kernels.N_OUT, self.n))
+        converged = np.empty(self.n, dtype=bool)
+        kernels.rlnn_step(
+            self._wa,
+            self._wc,
+            self._ta,
+            self._tc,
+            self._ga,
+            self._gc[self._gc_prev],
+            self._gc[self._gc_now],
+            self._xb,
+            np.asarray(outcome, dtype=float),
+            self.u,
+            self.j,
+            self.have_prev,
+            self.error,
+            self.converged,
+            self.learning_rate,
+            self._k,
+            flags,
+            out,
+            converged,
+        )
         self._gc_prev, self._gc_now = self._gc_now, 3 - self._gc_now  # 1 <-> 2
-        self.u, self.j, self.td_error = u, j, delta
-        self.miss = miss
-        if not all_prev:
+        u = out[kernels.OUT_U]
+        self.u, self.j, self.td_error = u, out[kernels.OUT_J], out[kernels.OUT_DELTA]
+        self.miss, self.critic_error = out[kernels.OUT_MISS], out[kernels.OUT_CRITIC_ERROR]
+        self.error, self.converged = out[kernels.OUT_ERROR], converged
+        if cfg.adaptive_learning_rate:
+            self.learning_rate = out[kernels.OUT_LR]
+        if not self.have_prev.all():
             self.have_prev[:] = True
         self.steps += 1
         if self.steps % cfg.snapshot_steps == 0 and self.all_finite():

@@ -15,7 +15,8 @@ Per finger, in this order:
    explicit ``reset()``. A session on ``hold`` (its device latched SAFE or STOPPED) gets
    IDLE commands too, without STOP.
 
-The stage counts what it changed so the session summary can report it.
+The stage counts what it changed so the session summary can report it. The per-finger
+work is one call of the compiled ``core.kernels.safety_apply``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core import kernels
 from core.protocol import (
     N_FINGERS,
     POSITION_MAX_MM,
@@ -83,6 +85,15 @@ class SafetyStage:
         self.stop_latched = np.zeros(n_sessions, dtype=bool)
         self.counts = SafetyCounts()
         self._seq = 0
+        k = np.zeros(kernels.N_SAFETY_CONSTANTS)
+        k[kernels.S_MAX_FORCE] = cfg.max_force_n
+        k[kernels.S_STIFFNESS] = cfg.servo_stiffness_n_per_mm
+        k[kernels.S_YIELD] = cfg.yield_force_n
+        k[kernels.S_MAX_STEP] = cfg.max_force_slew_n_per_s * period_s / cfg.servo_stiffness_n_per_mm
+        k[kernels.S_POSITION_MIN] = cfg.position_min_mm
+        k[kernels.S_POSITION_MAX] = cfg.position_max_mm
+        k[kernels.S_MAX_VELOCITY] = cfg.max_velocity_cm_s
+        self._k = k
 
     def protective_stop(self, sessions: np.ndarray | None = None) -> None:
         """Latch the protective stop (all sessions by default)."""
@@ -110,50 +121,44 @@ class SafetyStage:
         """Make a proposal safe. Returns (mode, flags, setpoint mm, speed cm/s).
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
-        cfg = self.cfg
+        n_sessions = self.n_sessions
+        stop = self.stop_latched.copy()  # one reading, whatever another thread does
+        idle = stop if hold is None else stop | hold
+        mode_out = np.empty(n_sessions, dtype=np.int64)
+        flags = np.empty(n_sessions, dtype=np.int64)
+        n = n_sessions * N_FINGERS
+        ranged = np.empty(n)
+        speed_r = np.empty(n)
+        counts = np.zeros(kernels.N_SAFETY_COUNTS, dtype=np.int64)
+        kernels.safety_apply(
+            np.asarray(mode, dtype=np.int64),
+            np.asarray(setpoint_mm, dtype=float),
+            np.asarray(speed_cm_s, dtype=float),
+            np.asarray(position_mm, dtype=float),
+            np.asarray(force_n, dtype=float),
+            idle,
+            stop,
+            self.last_position,
+            self.last_offset,
+            self._k,
+            N_FINGERS,
+            int(Mode.IDLE),
+            int(Mode.ACTIVE),
+            int(Flag.STOP),
+            mode_out,
+            flags,
+            ranged,
+            speed_r,
+            counts,
+        )
         c = self.counts
-        pos_ok = np.isfinite(position_mm)
-        self.last_position = np.where(pos_ok, position_mm, self.last_position)
-        anchor = np.where(np.isfinite(self.last_position), self.last_position, 50.0)
-        bad = ~(pos_ok & np.isfinite(setpoint_mm) & np.isfinite(speed_cm_s) & np.isfinite(force_n))
-        c.nan_holds += int(bad.sum())
-        k = cfg.servo_stiffness_n_per_mm
-        offset = np.where(bad, 0.0, setpoint_mm - anchor)
-        speed = np.where(bad, 0.0, speed_cm_s)
-        # Force limit on the commanded force.
-        limit = cfg.max_force_n / k
-        clamped = np.clip(offset, -limit, limit)
-        c.force_clamps += int(np.count_nonzero(clamped != offset))
-        offset = clamped
-        # Yield to a finger already pushing beyond the limit.
-        force = np.where(np.isfinite(force_n), force_n, 0.0)
-        over_pos = force > cfg.max_force_n
-        over_neg = force < -cfg.max_force_n
-        give = cfg.yield_force_n / k
-        yielded = np.where(over_pos, np.maximum(offset, give), offset)
-        yielded = np.where(over_neg, np.minimum(yielded, -give), yielded)
-        c.yields += int(np.count_nonzero(over_pos | over_neg))
-        offset = yielded
-        # Slew limit on the commanded force.
-        max_step = cfg.max_force_slew_n_per_s * self.period_s / k
-        slewed = np.clip(offset, self.last_offset - max_step, self.last_offset + max_step)
-        c.slew_limits += int(np.count_nonzero(slewed != offset))
-        offset = slewed
-        # Range.
-        target = anchor + offset
-        ranged = np.clip(target, cfg.position_min_mm, cfg.position_max_mm)
-        speed_r = np.clip(speed, 0.0, cfg.max_velocity_cm_s)
-        c.range_clamps += int(np.count_nonzero((ranged != target) | (speed_r != speed)))
-        # Protective stop, and hold.
-        idle = self.stop_latched if hold is None else self.stop_latched | hold
-        stop_f = np.repeat(idle, N_FINGERS)
-        ranged = np.where(stop_f, np.clip(anchor, cfg.position_min_mm, cfg.position_max_mm), ranged)
-        speed_r = np.where(stop_f, 0.0, speed_r)
-        mode_out = np.where(idle, int(Mode.IDLE), np.asarray(mode, dtype=np.int64))
-        mode_out = np.clip(mode_out, int(Mode.IDLE), int(Mode.ACTIVE))
-        flags = np.where(self.stop_latched, int(Flag.STOP), 0)
-        c.stopped_commands += int(self.stop_latched.sum())
-        self.last_offset = np.where(mode_out.repeat(N_FINGERS) == Mode.IDLE, 0.0, ranged - anchor)
+        if counts.any():
+            c.nan_holds += int(counts[kernels.C_NAN_HOLDS])
+            c.force_clamps += int(counts[kernels.C_FORCE_CLAMPS])
+            c.yields += int(counts[kernels.C_YIELDS])
+            c.slew_limits += int(counts[kernels.C_SLEW_LIMITS])
+            c.range_clamps += int(counts[kernels.C_RANGE_CLAMPS])
+            c.stopped_commands += int(counts[kernels.C_STOPPED])
         return mode_out, flags, ranged, speed_r
 
     def command(

@@ -27,12 +27,14 @@ from core.protocol import (
     State,
     Status,
 )
+from emulator import kernels
 from emulator.patient import PatientModel, PatientParams
-from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams, servo_step
+from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
 _ZERO = np.array(0.0)
 _TEN = np.array(10.0)
+_FIFTH = np.array(0.2)
 _FORTY = np.array(40.0)
 _NEG_FORTY = np.array(-40.0)
 _TRAVEL = np.array(TRAVEL_MM)
@@ -112,7 +114,7 @@ class Emulator:
         self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
         self._stop_weights = 1 << (3 + np.arange(N_FINGERS))
         self._resolutions_of: SlideParams | None = None
-        self._measure_finger()
+        self._physics(0)  # what the force sensor measures at the start
 
     # -- commands -------------------------------------------------------------
     def receive(
@@ -172,39 +174,66 @@ class Emulator:
         as they are now (a STOP received during the period frees the motors for all of
         it: the UDP server, which integrates each period ahead, integrates it again
         from a ``checkpoint`` when a latch changes)."""
-        p = self.slide
+        self._physics(self.slide.substeps)
+
+    def _physics(self, substeps: int) -> None:
+        """``substeps`` sub-steps of the physics kernel, then the patient's force in the
+        final state (0 sub-steps: only that). Rebinds, never mutates, the state."""
         integ = self.integrator
+        pat = self.patient
         powered = self.powered
         n_on = _count(powered)
-        pat = self.patient
-        motor_sum = np.zeros(self.n)
+        flags = pat.kernel_flags
         if n_on:
+            flags |= kernels.F_ANY_ON | (kernels.F_ALL_ON if n_on == self.n else 0)
+        # The sub-steps' start times and the end, accumulated as the physics does.
+        times = [self.t]
+        for _ in range(substeps):
+            times.append(times[-1] + integ.h)
+        x_int, v_int, shape = self._intentions(times)
+        tremor = pat.tremor_at(np.array(times)[:, None])
+        out = np.empty((kernels.N_OUT, self.n))
+        kernels.integrate(
+            self.x,
+            self.v,
+            self.ref,
+            self.ref_rate,
+            pat.fatigue,
+            powered,
+            self.setpoint,
             # The applied command holds for the whole period.
-            reach = self.speed_mm_s * integ._k_h
-            neg_reach = -reach
-        for _ in range(p.substeps):
-            if n_on:
-                ref, ref_rate = servo_step(
-                    self.ref, self.setpoint, reach, neg_reach, integ._k_inv_h
-                )
-                if n_on == self.n:
-                    # where(powered, ref, x) and ref_rate * powered change nothing.
-                    self.ref, self.ref_rate = ref, ref_rate
-                else:
-                    self.ref = np.where(powered, ref, self.x)
-                    self.ref_rate = ref_rate * powered
-            else:
-                self.ref, self.ref_rate = self.x, np.zeros(self.n)
-            finger, active, _ = self._patient_force()
-            x_new, v_new, motor = integ.step(
-                self.x, self.v, self.ref, self.ref_rate, powered, finger
-            )
-            pat.tire(active, v_new, integ.h)
-            self.x, self.v = x_new, v_new
-            motor_sum += motor
-            self.t += integ.h
-        self.motor = motor_sum / p.substeps
-        self._measure_finger()
+            self.speed_mm_s * integ.h,
+            x_int,
+            v_int,
+            shape,
+            tremor,
+            pat.kernel_params,
+            integ.kernel_constants,
+            substeps,
+            flags,
+            out,
+        )
+        self.x, self.v = out[kernels.O_X], out[kernels.O_V]
+        self.ref, self.ref_rate = out[kernels.O_REF], out[kernels.O_REF_RATE]
+        self.motor, pat.fatigue = out[kernels.O_MOTOR], out[kernels.O_FATIGUE]
+        self._finger, self._active = out[kernels.O_FINGER], out[kernels.O_ACTIVE]
+        self._resist = out[kernels.O_RESIST]
+        self.t = times[-1]
+
+    def _intentions(self, times: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The patient's intention at each of ``times``: position, velocity and
+        ``tanh(v / 5 mm/s)``, each (len(times), n)."""
+        pat = self.patient
+        since = np.array(times)[:, None] - self.exercise_t0
+        if self.n > _FEW_FINGERS and getattr(self.intention, "elementwise", False):
+            # The same time gives the same target whatever finger asks (the exercises):
+            # evaluated once per distinct reaction delay (for many fingers, it pays).
+            return pat.intentions(self.intention, since)
+        x_int = np.empty((len(times), self.n))
+        v_int = np.empty((len(times), self.n))
+        for row, t in enumerate(since[:, 0]):
+            x_int[row], v_int[row] = self.intention(t - pat.delay)
+        return x_int, v_int, np.tanh(v_int * _FIFTH)
 
     def apply_pending(self) -> None:
         """At a period boundary: apply the newest command received, and the latches."""
@@ -249,20 +278,6 @@ class Emulator:
             self._active,
             self._resist,
         ) = checkpoint  # type: ignore[assignment]
-
-    def _patient_force(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The patient's force in the present state: (total, active, passive part)."""
-        pat = self.patient
-        if self.n > _FEW_FINGERS and getattr(self.intention, "elementwise", False):
-            # The same time gives the same target whatever finger asks (the exercises):
-            # evaluated once per distinct reaction delay (for many fingers, it pays).
-            x_int, v_int, shape = pat.intention(self.intention, self.t - self.exercise_t0)
-            return pat.force_with(self.t, self.x, self.v, x_int, v_int, shape)
-        x_int, v_int = self.intention(self.t - self.exercise_t0 - pat.delay)
-        return pat.force(self.t, self.x, self.v, x_int, v_int)
-
-    def _measure_finger(self) -> None:
-        self._finger, self._active, self._resist = self._patient_force()
 
     # -- measurement ----------------------------------------------------------
     def measured(self) -> tuple[np.ndarray, np.ndarray]:

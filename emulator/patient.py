@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from core.fastnp import count_nonzero as _count
+from emulator import kernels
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 N_FINGERS = len(FINGERS)
@@ -42,12 +43,7 @@ PRESETS = ("healthy", "mild", "moderate", "severe", "flaccid", "spastic")
 
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python floats.
-_ZERO = np.array(0.0)
-_ONE = np.array(1.0)
 _FIFTH = np.array(0.2)
-_MILLI = np.array(1e-3)
-_INV_FADE = np.array(1.0 / ACTIVE_FADE_MM)
-_MAX_FATIGUE = np.array(0.95)
 
 
 class PatientFileError(ValueError):
@@ -205,6 +201,23 @@ def load(spec: str) -> PatientParams:
     return _parse(text, path.stem, source=str(path))
 
 
+_KERNEL_ROWS = (
+    (kernels.P_STRENGTH, "strength_n"),
+    (kernels.P_EFFORT, "effort_n"),
+    (kernels.P_GAIN, "gain_n_per_mm"),
+    (kernels.P_DAMPING, "damping_n_s_per_mm"),
+    (kernels.P_ROM_LO, "active_rom_min_mm"),
+    (kernels.P_ROM_HI, "active_rom_max_mm"),
+    (kernels.P_PASSIVE, "passive_stiffness_n_per_mm"),
+    (kernels.P_REST, "rest_position_mm"),
+    (kernels.P_SPASTICITY, "spasticity_n_s_per_mm"),
+    (kernels.P_SPASTIC_THRESHOLD, "spastic_threshold_mm_s"),
+    (kernels.P_FATIGUE_RATE, "fatigue_per_j"),
+    (kernels.P_RECOVERY, "recovery_s"),
+)
+assert sorted(row for row, _ in _KERNEL_ROWS) == list(range(kernels.N_PATIENT_PARAMS))
+
+
 class PatientModel:
     """The patients of ``n_sessions`` sessions, vectorised over all their fingers.
 
@@ -219,21 +232,27 @@ class PatientModel:
         def stack(name: str) -> np.ndarray:
             return np.concatenate([p.array(name) for p in params])
 
-        self.strength = stack("strength_n")
-        self.effort = stack("effort_n")
-        self.gain = stack("gain_n_per_mm")
-        self.damping = stack("damping_n_s_per_mm")
+        # The parameters the physics kernel reads, as rows of one block: the named
+        # arrays are views of it (changing one in place changes the physics).
+        block = np.empty((kernels.N_PATIENT_PARAMS, self.n))
+        for row, name in _KERNEL_ROWS:
+            block[row] = stack(name)
+        self.kernel_params = block
+        self.strength = block[kernels.P_STRENGTH]
+        self.effort = block[kernels.P_EFFORT]
+        self.gain = block[kernels.P_GAIN]
+        self.damping = block[kernels.P_DAMPING]
+        self.rom_lo = block[kernels.P_ROM_LO]
+        self.rom_hi = block[kernels.P_ROM_HI]
+        self.k_passive = block[kernels.P_PASSIVE]
+        self.rest = block[kernels.P_REST]
+        self.spasticity = block[kernels.P_SPASTICITY]
+        self.spastic_threshold = block[kernels.P_SPASTIC_THRESHOLD]
+        self.fatigue_rate = block[kernels.P_FATIGUE_RATE]
+        self.recovery = block[kernels.P_RECOVERY]
         self.delay = stack("reaction_delay_s")
-        self.rom_lo = stack("active_rom_min_mm")
-        self.rom_hi = stack("active_rom_max_mm")
-        self.k_passive = stack("passive_stiffness_n_per_mm")
-        self.rest = stack("rest_position_mm")
-        self.spasticity = stack("spasticity_n_s_per_mm")
-        self.spastic_threshold = stack("spastic_threshold_mm_s")
         self.tremor_amp = stack("tremor_amplitude_n")
         self.tremor_freq = stack("tremor_frequency_hz")
-        self.fatigue_rate = stack("fatigue_per_j")
-        self.recovery = stack("recovery_s")
         self.fatigue = stack("initial_fatigue").copy()
         self.tremor_phase = rng.uniform(0.0, 2 * np.pi, self.n)
         self.tremor_omega = 2 * np.pi * self.tremor_freq
@@ -244,53 +263,26 @@ class PatientModel:
         self._delays = self._delay_of = self.delay
 
     @property
-    def strength_cap(self) -> np.ndarray:
-        """The force each finger can produce now, N."""
-        return self.strength * (1.0 - self.fatigue)
+    def kernel_flags(self) -> int:
+        """Which optional terms the physics kernel adds (``emulator.kernels.F_*``)."""
+        return (
+            (kernels.F_SPASTIC if self.any_spastic else 0)
+            | (kernels.F_TREMOR if self.any_tremor else 0)
+            | (kernels.F_FATIGUE if self.any_fatigue else 0)
+        )
 
-    def force(
-        self,
-        t: float,
-        x: np.ndarray,
-        v: np.ndarray,
-        x_int: np.ndarray,
-        v_int: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Force on the slide (N) given the intention; returns (total, active, passive part)."""
-        return self.force_with(t, x, v, x_int, v_int, np.tanh(v_int * _FIFTH))
+    def tremor_at(self, t: np.ndarray) -> np.ndarray:
+        """The tremor force at the times ``t`` (a column (k, 1)): (k, n), N."""
+        if not self.any_tremor:
+            return np.zeros((len(t), self.n))
+        return self.tremor_amp * np.sin(self.tremor_omega * t + self.tremor_phase)
 
-    def force_with(
-        self,
-        t: float,
-        x: np.ndarray,
-        v: np.ndarray,
-        x_int: np.ndarray,
-        v_int: np.ndarray,
-        effort_shape: np.ndarray,
+    def intentions(
+        self, intention: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], t: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``force`` given ``effort_shape = tanh(v_int / 5 mm/s)`` (which the caller may
-        have computed once per distinct intention)."""
-        cap = self.strength * (_ONE - self.fatigue)  # strength_cap
-        drive = self.effort * effort_shape + self.gain * (x_int - x)
-        active = np.minimum(np.maximum(drive + self.damping * (v_int - v), -cap), cap)
-        # Outside the active range the finger cannot act: its force fades out over 5 mm.
-        beyond = np.maximum(self.rom_lo - x, x - self.rom_hi)
-        if _count(beyond > _ZERO):  # inside everywhere: the factor below is exactly 1
-            outside = np.maximum(beyond, _ZERO)
-            active *= np.maximum(_ZERO, _ONE - outside * _INV_FADE)
-        resist = -self.k_passive * (x - self.rest)
-        if self.any_spastic:
-            resist -= self.spasticity * np.maximum(_ZERO, -v - self.spastic_threshold)
-        total = active + resist
-        if self.any_tremor:
-            total += self.tremor_amp * np.sin(self.tremor_omega * t + self.tremor_phase)
-        return total, active, resist
-
-    def intention(
-        self, intention: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], t: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What each finger intends at time ``t`` (the exercise ``intention`` shows, seen
-        ``reaction_delay_s`` late): position, velocity and ``tanh(v_int / 5 mm/s)``.
+        """What each finger intends at the times ``t`` (a column (k, 1)) of an
+        elementwise exercise ``intention`` shows, seen ``reaction_delay_s`` late:
+        position, velocity and ``tanh(v_int / 5 mm/s)``, each (k, n).
 
         Each is computed once per distinct delay (fingers often share one) and spread to
         the fingers: the same values as ``intention(t - delay)`` finger by finger.
@@ -301,15 +293,14 @@ class PatientModel:
             self._delays, at = np.unique(self.delay, return_inverse=True)
             self._delay_of = at.reshape(-1)
             self._delays_of = self.delay.copy()
-        x_u, v_u = intention(t - self._delays)
+        times = t - self._delays
+        x_u, v_u = intention(times.reshape(-1))
+        x_u, v_u = x_u.reshape(times.shape), v_u.reshape(times.shape)
         shape_u = np.tanh(v_u * _FIFTH)
         at = self._delay_of
-        return x_u[at], v_u[at], shape_u[at]
+        return x_u[:, at], v_u[:, at], shape_u[:, at]
 
-    def tire(self, active: np.ndarray, v: np.ndarray, h: float) -> None:
-        """Advance fatigue by ``h`` seconds of work at force ``active`` and speed ``v``."""
-        if not self.any_fatigue:
-            return
-        power_w = np.maximum(_ZERO, active * v) * _MILLI
-        rate = self.fatigue_rate * power_w - self.fatigue / self.recovery
-        self.fatigue = np.minimum(np.maximum(self.fatigue + h * rate, _ZERO), _MAX_FATIGUE)
+    @property
+    def strength_cap(self) -> np.ndarray:
+        """The force each finger can produce now, N."""
+        return self.strength * (1.0 - self.fatigue)

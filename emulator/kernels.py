@@ -1,0 +1,216 @@
+"""Compiled kernel of the emulator's physics: one period of slides and patients.
+
+The formulas are those of ``slide.py`` (``SlideIntegrator.step``, ``servo_step``) and
+``patient.py`` (``PatientModel.force_with``, ``tire``), finger by finger, in the same
+order of operations, so the kernel gives the numpy formulas' results bit for bit. What
+needs the exercise (the patient's intention) or a transcendental function of time (the
+tremor) is computed by the caller for every sub-step at once and passed in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from core.kernels import _max, _min, _sign
+
+# Rows of the patient parameter block (``PatientModel.kernel_params``).
+P_STRENGTH = 0
+P_EFFORT = 1
+P_GAIN = 2
+P_DAMPING = 3
+P_ROM_LO = 4
+P_ROM_HI = 5
+P_PASSIVE = 6
+P_REST = 7
+P_SPASTICITY = 8
+P_SPASTIC_THRESHOLD = 9
+P_FATIGUE_RATE = 10
+P_RECOVERY = 11
+N_PATIENT_PARAMS = 12
+
+# The slide constants (``slide_constants``).
+S_H = 0
+S_INV_H = 1
+S_M_H = 2
+S_STIFFNESS = 3
+S_DAMPING = 4
+S_GAIN_ON = 5
+S_DENOM_FREE = 6
+S_DENOM_ON = 7
+S_COULOMB_ON = 8
+S_FMAX = 9
+S_STICK = 10
+S_COULOMB = 11
+S_STATIC = 12
+S_TRAVEL = 13
+S_INV_FADE = 14
+N_SLIDE_CONSTANTS = 15
+
+# Flags.
+F_SPASTIC = 1
+F_TREMOR = 2
+F_FATIGUE = 4
+F_ANY_ON = 8
+F_ALL_ON = 16
+
+# Rows of the output block.
+O_X, O_V, O_REF, O_REF_RATE, O_MOTOR, O_FATIGUE, O_FINGER, O_ACTIVE, O_RESIST = range(9)
+N_OUT = 9
+
+
+@njit(cache=True, inline="always")
+def _patient(f, x, v, x_int, v_int, shape, tremor, fatigue, p, inv_fade, flags):  # noqa: ANN001
+    """``PatientModel.force_with`` for finger ``f``: (total, active, resist)."""
+    cap = p[P_STRENGTH, f] * (1.0 - fatigue)
+    drive = p[P_EFFORT, f] * shape + p[P_GAIN, f] * (x_int - x)
+    active = _min(_max(drive + p[P_DAMPING, f] * (v_int - v), -cap), cap)
+    beyond = _max(p[P_ROM_LO, f] - x, x - p[P_ROM_HI, f])
+    if beyond > 0.0:
+        active *= _max(0.0, 1.0 - beyond * inv_fade)
+    resist = -p[P_PASSIVE, f] * (x - p[P_REST, f])
+    if flags & F_SPASTIC:
+        resist -= p[P_SPASTICITY, f] * _max(0.0, -v - p[P_SPASTIC_THRESHOLD, f])
+    total = active + resist
+    if flags & F_TREMOR:
+        total += tremor
+    return total, active, resist
+
+
+@njit(cache=True)
+def integrate(
+    x0: np.ndarray,
+    v0: np.ndarray,
+    ref0: np.ndarray,
+    ref_rate0: np.ndarray,
+    fatigue0: np.ndarray,
+    powered: np.ndarray,
+    setpoint: np.ndarray,
+    reach: np.ndarray,
+    x_int: np.ndarray,
+    v_int: np.ndarray,
+    shape: np.ndarray,
+    tremor: np.ndarray,
+    p: np.ndarray,
+    k: np.ndarray,
+    substeps: int,
+    flags: int,
+    out: np.ndarray,
+) -> None:
+    """One period of ``substeps`` sub-steps for every slide, then the patient's force
+    in the final state (what the force sensor measures).
+
+    ``x_int``, ``v_int``, ``shape`` (``tanh(v_int / 5)``) and ``tremor`` are
+    (substeps + 1, n): the patient's intention and tremor at each sub-step's start and
+    at the end. The inputs are not changed; ``out`` (``N_OUT`` rows) receives the new
+    state, the mean motor force and the patient's forces.
+    """
+    h = k[S_H]
+    any_on = (flags & F_ANY_ON) != 0
+    all_on = (flags & F_ALL_ON) != 0
+    for f in range(x0.shape[0]):
+        x = x0[f]
+        v = v0[f]
+        r = ref0[f]
+        r_rate = ref_rate0[f]
+        fat = fatigue0[f]
+        on = powered[f]
+        motor_sum = 0.0
+        for s in range(substeps):
+            # The servo reference (servo_step), or the slide itself when unpowered.
+            if any_on:
+                step = _min(_max(setpoint[f] - r, -reach[f]), reach[f])
+                new_rate = step * k[S_INV_H]
+                if on:
+                    r = r + step
+                    r_rate = new_rate
+                else:
+                    r = x
+                    r_rate = new_rate * 0.0
+            else:
+                r = x
+                r_rate = 0.0
+            force, active, _ = _patient(
+                f,
+                x,
+                v,
+                x_int[s, f],
+                v_int[s, f],
+                shape[s, f],
+                tremor[s, f],
+                fat,
+                p,
+                k[S_INV_FADE],
+                flags,
+            )
+            # SlideIntegrator.step: backward Euler on the servo and the guide's damping.
+            servo = k[S_STIFFNESS] * (r - x) + k[S_DAMPING] * r_rate
+            momentum = k[S_M_H] * v + force
+            if all_on:
+                drive = servo
+                gain = k[S_GAIN_ON]
+                denom = k[S_DENOM_ON]
+            else:
+                w = 1.0 if on else 0.0
+                drive = w * servo
+                gain = w * k[S_GAIN_ON]
+                denom = k[S_DENOM_FREE] + gain
+            motor_est = drive - gain * ((momentum + drive) / denom)
+            slide_on = all_on
+            if abs(motor_est) > k[S_FMAX]:
+                applied = _sign(motor_est) * k[S_FMAX]
+                gain = 0.0
+                denom = k[S_DENOM_FREE] + gain
+                slide_on = False
+            else:
+                applied = drive
+            v_nofric = (momentum + applied) / denom
+            at_rest = abs(v) < k[S_STICK]
+            net = applied + force
+            direction = _sign(net if at_rest else v)
+            friction = k[S_COULOMB_ON] if slide_on else k[S_COULOMB] / denom
+            v_new = v_nofric - direction * friction
+            hold = v_new * v_nofric <= 0.0
+            if at_rest and abs(net) <= k[S_STATIC]:
+                hold = True
+            if hold:
+                v_new = 0.0
+            x_new = x + h * v_new
+            if x_new < 0.0:
+                x_new = 0.0
+                if v_new < 0:
+                    v_new = 0.0
+            elif x_new > k[S_TRAVEL]:
+                x_new = k[S_TRAVEL]
+                if v_new > 0:
+                    v_new = 0.0
+            motor_sum += applied - gain * v_new
+            # PatientModel.tire, with the force at the sub-step's start.
+            if flags & F_FATIGUE:
+                power_w = _max(0.0, active * v_new) * 1e-3
+                rate = p[P_FATIGUE_RATE, f] * power_w - fat / p[P_RECOVERY, f]
+                fat = _min(_max(fat + h * rate, 0.0), 0.95)
+            x = x_new
+            v = v_new
+        force, active, resist = _patient(
+            f,
+            x,
+            v,
+            x_int[substeps, f],
+            v_int[substeps, f],
+            shape[substeps, f],
+            tremor[substeps, f],
+            fat,
+            p,
+            k[S_INV_FADE],
+            flags,
+        )
+        out[O_X, f] = x
+        out[O_V, f] = v
+        out[O_REF, f] = r
+        out[O_REF_RATE, f] = r_rate
+        out[O_MOTOR, f] = motor_sum / substeps if substeps else 0.0
+        out[O_FATIGUE, f] = fat
+        out[O_FINGER, f] = force
+        out[O_ACTIVE, f] = active
+        out[O_RESIST, f] = resist
