@@ -22,15 +22,13 @@ from enum import StrEnum
 
 import numpy as np
 
+from core import kernels
 from core.aan import (
     AANCase,
     AANConfig,
-    assist_from_error,
-    direction_from_error,
     motion_direction,
 )
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
-from core.fastnp import all_finite as _finite
 from core.fastnp import count_nonzero as _count
 from core.pid import PID, PIDConfig
 from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
@@ -210,6 +208,66 @@ class Controller:
         self._cpm_speeds = np.full(self.n, self._cpm_speed)
         self._k_scale = np.array(cfg.rlnn.force_scale_n)
         self._k_inv_input_force = np.array(1.0 / cfg.rlnn.input_force_n)
+        self._k = self._kernel_constants()
+        aan = cfg.aan
+        self._flags = (
+            (kernels.CF_RLNN if self.rlnn is not None else 0)
+            | (kernels.CF_RESIDUAL if cfg.rlnn.residual else 0)
+            | (kernels.CF_CONSTANT if cfg.kind == ControllerKind.CONSTANT else 0)
+            | (kernels.CF_HOLD if self._hold_on else 0)
+            | (kernels.CF_UNIT_STIFFNESS if aan.tracking_stiffness_n_per_mm == 1.0 else 0)
+            | (kernels.CF_UNIT_RAMP if aan.ramp_mm == 1.0 else 0)
+            | (kernels.CF_UNIT_CONSTANT_STIFFNESS if self._unit_stiffness else 0)
+        )
+        self._none = np.zeros(0)  # for the kernel's arguments that do not apply
+        self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
+        self._no_passive = np.zeros(self.n, dtype=bool)
+        self._all_passive = np.ones(self.n, dtype=bool)
+
+    def _kernel_constants(self) -> np.ndarray:
+        """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""
+        cfg, pid = self.cfg, self.pid
+        aan = cfg.aan
+        k = np.zeros(kernels.N_CONTROLLER_CONSTANTS)
+        k[kernels.C_FILTER] = cfg.velocity_filter
+        k[kernels.C_ONE_MINUS_FILTER] = 1.0 - cfg.velocity_filter
+        k[kernels.C_DT] = self.period_s
+        k[kernels.C_INV_DT] = 1.0 / self.period_s
+        k[kernels.C_LEAD_S] = self.lead_s
+        k[kernels.C_MASS] = cfg.slide_mass_kg * 1e-3
+        k[kernels.C_FRICTION] = aan.friction_compensation_n
+        k[kernels.C_SLIDE_DAMPING] = aan.slide_damping_n_s_per_mm
+        k[kernels.C_INV_FRICTION_VELOCITY] = 1.0 / cfg.friction_velocity_mm_s
+        k[kernels.C_GOVERNOR] = cfg.governor_n
+        k[kernels.C_HOLD_BAND] = cfg.hold_band_n
+        k[kernels.C_HOLD_VELOCITY] = cfg.hold_velocity_mm_s
+        k[kernels.C_MAX_FORCE] = cfg.safety.max_force_n
+        k[kernels.C_CONSTANT_ASSIST] = cfg.constant_assist_n
+        k[kernels.C_CONSTANT_STIFFNESS] = cfg.constant_stiffness_n_per_mm
+        k[kernels.C_CPM_SPEED] = self._cpm_speed
+        k[kernels.C_MAX_SPEED] = VELOCITY_MAX_CM_S
+        k[kernels.C_SCALE] = cfg.rlnn.force_scale_n
+        k[kernels.C_INV_INPUT_FORCE] = 1.0 / cfg.rlnn.input_force_n
+        k[kernels.C_TUNNEL] = aan.tunnel_mm
+        k[kernels.C_RAMP] = aan.ramp_mm
+        k[kernels.C_STIFFNESS] = aan.tracking_stiffness_n_per_mm
+        k[kernels.C_TRACKING_DAMPING] = aan.tracking_damping_n_s_per_mm
+        k[kernels.C_FORCE_THRESHOLD] = aan.force_threshold_n
+        k[kernels.C_MOTION_THRESHOLD] = aan.motion_threshold_mm_s
+        k[kernels.C_KP] = pid.kp
+        k[kernels.C_KI] = pid.ki
+        k[kernels.C_KD] = pid.kd
+        k[kernels.C_PID_FILTER] = pid.cfg.derivative_filter
+        k[kernels.C_PID_ONE_MINUS_FILTER] = 1.0 - pid.cfg.derivative_filter
+        k[kernels.C_PID_LIMIT] = pid.cfg.output_limit_mm
+        k[kernels.C_PID_INTEGRAL_LIMIT] = pid.cfg.integral_limit_mm
+        return k
+
+    def _passive_fingers(self, count: int, mask: np.ndarray | None) -> np.ndarray:
+        """Per finger: is its session PASSIVE (from ``_passive``'s answer)?"""
+        if count == 0:
+            return self._no_passive
+        return self._all_passive if mask is None else mask
 
     # -- knobs ------------------------------------------------------------------
     def set_sensitivity(self, finger: int, value: float, session: int = 0) -> None:
@@ -304,9 +362,21 @@ class Controller:
     def commanded(self, setpoint_mm: np.ndarray) -> None:
         """What the safety stage let through: the PID follows it (anti-windup) and the
         RLNN sees the command it was under."""
-        offset = setpoint_mm - self.position_now
-        self.pid.limit(offset - self.velocity * self._k_lead)
-        self.last_offset = offset
+        n = self.n
+        pid = self.pid
+        out = np.empty((3, n))
+        kernels.controller_commanded(
+            np.asarray(setpoint_mm, dtype=float),
+            self.position_now,
+            self.velocity,
+            pid.offset,
+            pid.integral,
+            self.lead_s,
+            out[0],
+            out[1],
+            out[2],
+        )
+        self.last_offset, pid.offset, pid.integral = out[0], out[1], out[2]
 
     # -- one period -------------------------------------------------------------
     def step(
@@ -321,151 +391,106 @@ class Controller:
         the force-control experiments (step response, training)."""
         cfg = self.cfg
         n = self.n
-        position = np.array(position, dtype=float)
-        force = np.array(force, dtype=float)
-        finite_in: np.ndarray | None = None  # None: every measurement is finite
-        if _finite(position) and _finite(force):
-            x, f = position, force
-        else:
-            finite_in = np.isfinite(position) & np.isfinite(force)
-            x = np.where(finite_in, position, self.last_good_position)
-            f = np.where(finite_in, force, self.last_good_force)
-        self.last_good_position, self.last_good_force = x, f
-        prev = self.prev_position
-        if not _finite(prev):  # NaN before the first period
-            prev = np.where(np.isnan(prev), x, prev)
-        self.velocity = (
-            self._k_filter * self.velocity + self._k_one_minus_filter * (x - prev) / self._k_dt
-        )
-        v = self.velocity
+        position = np.asarray(position, dtype=float)
+        force = np.asarray(force, dtype=float)
         count, mask = self._passive()
         if self._exercise_key() is None:
             x_ref, v_ref = self.reference(t + self.lead_s)
         else:
             self._exercise(t + self.lead_s, t, count < self.n_sessions, count > 0)
             x_ref, v_ref = self._targets(0, count, mask)
-        error = x_ref - x
-        df = f - self.prev_force
-
-        # High level: the RLNN's estimate of the finger's next force.
         rl = self.rlnn
+        flags = self._flags
+        inputs = np.empty((kernels.N_INPUT_ROWS, n))
+        held = kernels.controller_inputs(
+            position,
+            force,
+            self.last_good_position,
+            self.last_good_force,
+            self.prev_position,
+            self.velocity,
+            self.prev_force,
+            x_ref,
+            v_ref,
+            self.last_offset,
+            self._k,
+            flags,
+            inputs,
+            self._xb,
+        )
+        x, f, v = inputs[kernels.I_X], inputs[kernels.I_F], inputs[kernels.I_V]
+        self.last_good_position, self.last_good_force = x, f
+        self.velocity = v
+        # High level: the RLNN's estimate of the finger's next force.
         if rl is not None:
-            c = rl.input_columns
-            np.divide(np.subtract(x, _FIFTY, out=c[0]), _FIFTY, out=c[0])
-            np.divide(v, _HUNDRED, out=c[1])
-            np.multiply(f, self._k_inv_input_force, out=c[2])
-            np.multiply(df, _TWO, out=c[3])
-            np.divide(error, _TWENTY, out=c[4])
-            np.divide(v_ref, _HUNDRED, out=c[5])
-            np.divide(self.last_offset, _FIVE, out=c[6])
-            scale = self._k_scale
-            if rl.cfg.residual:
-                u = rl.step(rl.input_buffer, df / scale)
-                estimate = f + scale * u
-            else:
-                u = rl.step(rl.input_buffer, f / scale)
-                estimate = scale * u
-            trust = rl.trust
-            patient_est = trust * estimate + (_ONE - trust) * f
-            extra = (estimate, rl.j, rl.td_error, rl.learning_rate, rl.error)
+            u = rl.step(rl.input_buffer, inputs[kernels.I_OUTCOME])
+            online_error, rlnn_k = rl.error, rl.kernel_constants
         else:
-            patient_est = f
-            zeros = np.zeros(n)
-            trust = zeros
-            extra = (f, zeros, zeros, zeros, zeros)
+            u = online_error = rlnn_k = self._none
         self.prev_position, self.prev_force = x, f
-
-        # AAN: the robot force the finger needs.
         if force_target is not None:
-            desired = np.array(force_target, dtype=float)
-            case = self._supply.copy()
-        elif cfg.kind == ControllerKind.CONSTANT:
-            direction = direction_from_error(error, v_ref, cfg.aan)
-            spring = error if self._unit_stiffness else self._k_constant_stiffness * error
-            desired = self._k_constant_assist * direction + spring
-            # np.clip(desired, -max, max), bit for bit.
-            desired = np.minimum(self._k_max_force, np.maximum(self._k_neg_max_force, desired))
-            case = self._track.copy()
-        else:
-            desired, case = assist_from_error(
-                error, v, v_ref, patient_est, self.sensitivity, cfg.aan
-            )
-
-        # Low level: the admittance PID on the robot-force error sets the offset.
-        acceleration = (v - self.prev_velocity) * self._k_inv_dt
+            force_target = np.asarray(force_target, dtype=float)
+            flags |= kernels.CF_FORCE_TARGET
+        # AAN, the PID force loop, the setpoints.
+        pid = self.pid
+        out = np.empty((kernels.N_CONTROLLER_OUT, n))
+        case = np.empty(n, dtype=np.int8)
+        bad_out = kernels.controller_output(
+            inputs,
+            self.prev_velocity,
+            np.tanh(v * self._k_inv_fv),
+            x_ref,
+            v_ref,
+            self.sensitivity,
+            self._passive_fingers(count, mask),
+            u,
+            online_error,
+            rlnn_k,
+            self._none if force_target is None else force_target,
+            pid.integral,
+            pid.derivative,
+            pid.prev_measured,
+            pid.offset,
+            self._k,
+            flags,
+            out,
+            case,
+        )
         self.prev_velocity = v
-        slide = self._slide_force(v, acceleration)
-        robot_now = slide - f
-        # With a force target: force control on the force the finger receives (-force).
-        robot_est = slide - patient_est if force_target is None else -patient_est
-        reference = desired
-        hold: np.ndarray | None = None  # PID alone: neither
-        freeze: np.ndarray | None = None
+        pid.integral, pid.derivative = out[kernels.CO_INTEGRAL], out[kernels.CO_DERIVATIVE]
+        pid.prev_measured, pid.rate = out[kernels.CO_PREV_MEASURED], out[kernels.CO_RATE]
+        pid.offset = offset = out[kernels.CO_OFFSET]
+        desired, setpoint = out[kernels.CO_DESIRED], out[kernels.CO_SETPOINT]
+        speed, robot_now = out[kernels.CO_SPEED], out[kernels.CO_ROBOT_NOW]
+        self.last_offset = out[kernels.CO_LAST_OFFSET]
         if rl is not None:
-            # The RLNN regulates the desired force it hands the PID: never more than
-            # ``governor_n`` ahead of the force it anticipates (no overshoot, slower).
-            trusted = trust > _ZERO
-            n_trusted = _count(trusted)
-            if n_trusted:
-                # np.clip(desired - robot_est, -governor, governor), bit for bit.
-                lead = np.minimum(
-                    self._k_governor, np.maximum(self._k_neg_governor, desired - robot_est)
-                )
-                if n_trusted == n:
-                    reference = robot_est + lead
-                else:
-                    reference = np.where(trusted, robot_est + lead, desired)
-                # Conditional integration: no integral while the governor limits.
-                freeze = trusted & (np.abs(lead) >= self._k_governor)
-                if self._hold_on:
-                    # A resting slide whose measured force is within the resolution
-                    # its stiction allows stays at rest: no stick-slip hunting.
-                    measured = robot_now if force_target is None else -f
-                    hold = trusted & (np.abs(desired - measured) < self._k_hold)
-                    hold &= np.abs(v) < self._k_hold_velocity
-        offset = self.pid.update(reference - robot_est, robot_est, hold, freeze)
-        setpoint = x + v * self._k_lead + offset
-        speed = self._max_speed.copy()
-
-        # PASSIVE: position control along the CPM profile.
-        if count:
-            if mask is None:
-                setpoint = x_ref.copy()
-                speed = self._cpm_speeds.copy()
-                desired = np.zeros(n)
-            else:
-                setpoint = np.where(mask, x_ref, setpoint)
-                speed = np.where(mask, self._cpm_speed, speed)
-                desired = np.where(mask, 0.0, desired)
+            extra = (out[kernels.CO_ESTIMATE], rl.j, rl.td_error, rl.learning_rate, rl.error)
+        else:
+            zeros = np.zeros(n)
+            extra = (f, zeros, zeros, zeros, zeros)
+        finite_in = None if not held else np.isfinite(position) & np.isfinite(force)
 
         # NaN guard: drop the finger to friction compensation, restore its weights.
-        if (
-            finite_in is None
-            and _finite(setpoint)
-            and _finite(desired)
-            and (rl is None or rl.all_finite())
-        ):
+        if finite_in is None and not bad_out and (rl is None or rl.step_finite):
             bad = np.zeros(n, dtype=bool)
-            any_bad = False
         else:
             ok = np.isfinite(setpoint) & np.isfinite(desired)
             bad = ~(ok if finite_in is None else finite_in & ok)
             if rl is not None:
                 bad |= ~rl.finite_fingers()
-            any_bad = bool(bad.any())
-        if any_bad:
-            direction = motion_direction(x, x_ref, v_ref, cfg.aan)
-            friction = cfg.aan.friction_compensation_n * direction
-            desired = np.where(bad, friction, desired)
-            setpoint = np.where(bad, x + friction / self.k_servo, setpoint)
-            speed = np.where(bad, VELOCITY_MAX_CM_S, speed)
-            self.pid.reset(bad)
-            if rl is not None:
-                rl.restore(bad)
-            for i in np.flatnonzero(bad):
-                self.events.append((t, int(i), "nan_recovery"))
+            if bad.any():
+                direction = motion_direction(x, x_ref, v_ref, cfg.aan)
+                friction = cfg.aan.friction_compensation_n * direction
+                desired = np.where(bad, friction, desired)
+                setpoint = np.where(bad, x + friction / self.k_servo, setpoint)
+                speed = np.where(bad, VELOCITY_MAX_CM_S, speed)
+                self.pid.reset(bad)
+                if rl is not None:
+                    rl.restore(bad)
+                for i in np.flatnonzero(bad):
+                    self.events.append((t, int(i), "nan_recovery"))
+                self.last_offset = setpoint - x
         self.position_now = x
-        self.last_offset = setpoint - x
         proposal = Proposal(self.mode.copy(), setpoint, speed)
         internals = Internals(
             target_mm=x_ref,

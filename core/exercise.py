@@ -11,16 +11,12 @@ Positions in mm (0 = extension end, 100 = grasp end), velocities in mm/s. Before
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from core.fastnp import count_nonzero as _count
-
-_ZERO = np.array(0.0)
-_ONE = np.array(1.0)
-_TWO = np.array(2.0)
-_HALF = np.array(0.5)
+from core import kernels
 
 
 @dataclass(frozen=True)
@@ -43,8 +39,26 @@ class ExerciseConfig:
             raise ValueError("cpm_speed_mm_s must be in (0, 100] mm/s")
 
 
+def _evaluate(
+    kernel: Callable[..., None], t: np.ndarray | float, *constants: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Run an exercise kernel on ``t`` (any shape): position and velocity, same shape
+    (numpy scalars for a scalar ``t``)."""
+    times = np.asarray(t, dtype=float)
+    flat = times.reshape(-1)
+    x = np.empty(flat.shape)
+    v = np.empty(flat.shape)
+    kernel(flat, *constants, x, v)
+    if times.ndim == 0:
+        return x[0], v[0]
+    return x.reshape(times.shape), v.reshape(times.shape)
+
+
 class GraspRelease:
-    """Cosine grasp/release cycles: starts at the extension end, grasps, releases."""
+    """Cosine grasp/release cycles: starts at the extension end, grasps, releases.
+
+    ``x = lo + span / 2 (1 - cos(w t))``, ``v = span / 2 w sin(w t)`` with ``w = 2 pi /
+    cycle`` (``core.kernels.grasp_release``)."""
 
     elementwise = True
     """Each time maps to its target on its own (whatever its place in the array)."""
@@ -54,22 +68,15 @@ class GraspRelease:
         self.lo = cfg.rom_min_mm
         self.span = cfg.rom_max_mm - cfg.rom_min_mm
         self.omega = 2.0 * np.pi / cfg.cycle_s
-        # Constants as 0-d arrays (numpy combines them faster than Python floats).
-        self._k_lo = np.array(self.lo)
-        self._k_half_span = np.array(0.5 * self.span)
-        self._k_peak_speed = np.array(0.5 * self.span * self.omega)
-        self._k_omega = np.array(self.omega)
+        self._constants = (self.lo, 0.5 * self.span, 0.5 * self.span * self.omega, self.omega)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        t = np.maximum(np.asarray(t, dtype=float), _ZERO)
-        phase = self._k_omega * t
-        x = self._k_lo + self._k_half_span * (_ONE - np.cos(phase))
-        v = self._k_peak_speed * np.sin(phase)
-        return x, v
+        return _evaluate(kernels.grasp_release, t, *self._constants)
 
 
 class ContinuousPassiveMotion:
-    """Constant-speed sweeps between the ends of the range (a triangle wave)."""
+    """Constant-speed sweeps between the ends of the range (a triangle wave,
+    ``core.kernels.cpm``)."""
 
     elementwise = True
     """Each time maps to its target on its own (whatever its place in the array)."""
@@ -80,24 +87,7 @@ class ContinuousPassiveMotion:
         self.span = cfg.rom_max_mm - cfg.rom_min_mm
         self.speed = cfg.cpm_speed_mm_s
         self.period = 2.0 * self.span / self.speed
-        # Constants as 0-d arrays (numpy combines them faster than Python floats).
-        self._k_period = np.array(self.period)
-        self._k_lo = np.array(self.lo)
-        self._k_span = np.array(self.span)
+        self._constants = (self.lo, self.span, self.speed, self.period)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        t = np.maximum(np.asarray(t, dtype=float), _ZERO)
-        phase = np.mod(t, self._k_period) / self._k_period
-        rising = phase < _HALF
-        count = _count(rising)
-        if count == rising.size:
-            frac = _TWO * phase
-            v = np.full(rising.shape, self.speed)
-        elif count == 0:
-            frac = _TWO - _TWO * phase
-            v = np.full(rising.shape, -self.speed)
-        else:
-            frac = np.where(rising, _TWO * phase, _TWO - _TWO * phase)
-            v = np.where(rising, self.speed, -self.speed)
-        x = self._k_lo + self._k_span * frac
-        return x, v
+        return _evaluate(kernels.cpm, t, *self._constants)

@@ -32,7 +32,9 @@ K_ONE_MINUS_ALPHA = 9
 K_LR_MIN = 10
 K_LR_MAX = 11
 K_HALF = 12
-N_CONSTANTS = 13
+K_DISTRUST = 13
+K_TRUST_SPAN = 14
+N_CONSTANTS = 15
 
 # Flags of the RLNN kernel.
 F_LEARNING = 1
@@ -45,6 +47,15 @@ OUT_U, OUT_J, OUT_DELTA, OUT_MISS, OUT_CRITIC_ERROR, OUT_ERROR, OUT_LR = range(7
 N_OUT = 7
 
 _MAX_FLOAT = np.finfo(np.float64).max
+
+
+@njit(cache=True, inline="always")
+def _sigmoid(q: float) -> float:
+    """The bipolar sigmoid ``(1 - e^-q) / (1 + e^-q)`` (the paper's eq. 15, equal to
+    ``tanh(q / 2)``), evaluated on ``|q|`` so ``e^-|q|`` never overflows."""
+    e = math.exp(-abs(q))
+    t = (1.0 - e) / (1.0 + e)
+    return t if q >= 0.0 else -t
 
 
 @njit(cache=True)
@@ -68,7 +79,7 @@ def rlnn_step(
     flags: int,
     out: np.ndarray,
     converged_out: np.ndarray,
-) -> None:
+) -> bool:
     """One RLNN period for every finger (the formulas of ``core.rlnn``'s docstring).
 
     Per finger ``n``: the actor's forward pass on ``xb[n]`` (inputs and the bias 1)
@@ -82,7 +93,8 @@ def rlnn_step(
     ``gc_*``: (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its
     bias last. Writes ``out`` (``N_OUT`` rows: u, J, delta, miss, critic error,
     running error, learning rate in use) and ``converged_out``; updates the weights,
-    traces and gradients in place.
+    traces and gradients in place. Returns True if every weight, ``u`` and ``J`` is
+    finite now (False may also mean weights so large their sum overflows).
     """
     n, cols_a = xb.shape
     n_in = cols_a - 1
@@ -97,6 +109,7 @@ def rlnn_step(
     g_hidden = np.empty(h_units)
     dq = np.empty(h_units)
     cb = np.empty(cols_c)
+    finite = True
     for f in range(n):
         # Actor: u = sigma(sum_h wa2_h g_h + bias), g_h = sigma(sum_i wa1_hi x_i).
         s = 0.0
@@ -105,11 +118,11 @@ def rlnn_step(
             row = h * cols_a
             for i in range(cols_a):
                 q += wa[f, row + i] * xb[f, i]
-            g = math.tanh(q * 0.5)
+            g = _sigmoid(q)
             g_hidden[h] = g
             s += wa[f, base_a + h] * g
         s += wa[f, base_a + h_units]
-        u = math.tanh(s * 0.5)
+        u = _sigmoid(s)
         du = (1.0 - u * u) * 0.5
         for h in range(h_units):
             g = g_hidden[h]
@@ -132,7 +145,7 @@ def rlnn_step(
             row = h * cols_c
             for i in range(cols_c):
                 q += wc[f, row + i] * cb[i]
-            p = math.tanh(q * 0.5)
+            p = _sigmoid(q)
             gc_now[f, base_c + h] = p
             j += wc[f, base_c + h] * p
             dp = wc[f, base_c + h] * 0.5 * (1.0 - p * p)
@@ -168,19 +181,33 @@ def rlnn_step(
         conv = e_used <= k[K_RESUME] if converged[f] else e_used < k[K_PRESET]
         lr = rate if (learning and prev and not conv) else 0.0
         critic_error = (j_prev[f] - cost - k[K_DISCOUNT] * j) if prev else 0.0
-        # Critic along its trace of last period's gradient.
+        # Critic along its trace of last period's gradient. ``total`` sums the weights
+        # (a finiteness check on the way).
+        total = u + j
         if critic_turn:
             k_critic = lr * critic_error
             for c in range(wc.shape[1]):
                 t = tc[f, c] * k[K_LAM_C] + gc_prev[f, c]
                 tc[f, c] = t
-                wc[f, c] -= k_critic * t
+                w = wc[f, c] - k_critic * t
+                wc[f, c] = w
+                total += w
+        else:
+            for c in range(wc.shape[1]):
+                total += wc[f, c]
         # Actor: TD(lambda) on its prediction, minus the ADHDP critic term.
         if actor_turn:
             k_actor = lr * delta
             adhdp = lr * k[K_CRITIC_GAIN] * j * dj_du
             for c in range(wa.shape[1]):
-                wa[f, c] += k_actor * ta[f, c] - adhdp * ga[f, c]
+                w = wa[f, c] + (k_actor * ta[f, c] - adhdp * ga[f, c])
+                wa[f, c] = w
+                total += w
+        else:
+            for c in range(wa.shape[1]):
+                total += wa[f, c]
+        if not math.isfinite(total):
+            finite = False
         for c in range(wa.shape[1]):
             ta[f, c] = ta[f, c] * k[K_LAM_A] + ga[f, c]
         out[OUT_U, f] = u
@@ -191,6 +218,7 @@ def rlnn_step(
         out[OUT_ERROR, f] = e
         out[OUT_LR, f] = rate
         converged_out[f] = conv
+    return finite
 
 
 # Safety stage: its constants, and the counts it returns.
@@ -208,30 +236,37 @@ N_SAFETY_COUNTS = 6
 
 @njit(cache=True, inline="always")
 def _max(a: float, b: float) -> float:
-    """np.maximum(a, b) on non-NaN values (b when they are equal: 0.0 and -0.0 too)."""
-    return a if a > b else b
+    """np.maximum(a, b), bit for bit: NaN if either is, b when they are equal (0.0
+    and -0.0 too)."""
+    if a > b or a != a:
+        return a
+    return b
 
 
 @njit(cache=True, inline="always")
 def _min(a: float, b: float) -> float:
-    """np.minimum(a, b) on non-NaN values (b when they are equal)."""
-    return a if a < b else b
+    """np.minimum(a, b), bit for bit: NaN if either is, b when they are equal."""
+    if a < b or a != a:
+        return a
+    return b
 
 
 @njit(cache=True, inline="always")
 def _clip(a: float, lo: float, hi: float) -> float:
-    """np.clip on non-NaN values: np.minimum(np.maximum(a, lo), hi)."""
+    """np.clip(a, lo, hi) as np.minimum(np.maximum(a, lo), hi)."""
     return _min(_max(a, lo), hi)
 
 
 @njit(cache=True, inline="always")
 def _sign(a: float) -> float:
-    """np.sign on non-NaN values (0.0 for both zeros)."""
+    """np.sign: 0.0 for both zeros, NaN for NaN."""
     if a > 0.0:
         return 1.0
     if a < 0.0:
         return -1.0
-    return 0.0
+    if a == 0.0:
+        return 0.0
+    return a  # NaN
 
 
 @njit(cache=True)
@@ -325,3 +360,365 @@ def safety_apply(
         setpoint_out[f] = ranged
         speed_out[f] = speed_r
         last_offset[f] = 0.0 if mode_out[s] == mode_idle else ranged - anchor
+
+
+# The controller's constants (``Controller.kernel_constants``).
+(
+    C_FILTER,
+    C_ONE_MINUS_FILTER,
+    C_DT,
+    C_INV_DT,
+    C_LEAD_S,
+    C_MASS,
+    C_FRICTION,
+    C_SLIDE_DAMPING,
+    C_INV_FRICTION_VELOCITY,
+    C_GOVERNOR,
+    C_HOLD_BAND,
+    C_HOLD_VELOCITY,
+    C_MAX_FORCE,
+    C_CONSTANT_ASSIST,
+    C_CONSTANT_STIFFNESS,
+    C_CPM_SPEED,
+    C_MAX_SPEED,
+    C_SCALE,
+    C_INV_INPUT_FORCE,
+    C_TUNNEL,
+    C_RAMP,
+    C_STIFFNESS,
+    C_TRACKING_DAMPING,
+    C_FORCE_THRESHOLD,
+    C_MOTION_THRESHOLD,
+    C_KP,
+    C_KI,
+    C_KD,
+    C_PID_FILTER,
+    C_PID_ONE_MINUS_FILTER,
+    C_PID_LIMIT,
+    C_PID_INTEGRAL_LIMIT,
+) = range(32)
+N_CONTROLLER_CONSTANTS = 32
+
+# The controller's flags.
+CF_RLNN = 1
+CF_RESIDUAL = 2
+CF_FORCE_TARGET = 4
+CF_CONSTANT = 8
+CF_HOLD = 16
+CF_UNIT_STIFFNESS = 32
+CF_UNIT_RAMP = 64
+CF_UNIT_CONSTANT_STIFFNESS = 128
+
+# Rows of the controller's input block (``controller_inputs``).
+I_X, I_F, I_V, I_ERROR, I_DF, I_OUTCOME = range(6)
+N_INPUT_ROWS = 6
+
+# Rows of the controller's output block (``controller_output``).
+(
+    CO_DESIRED,
+    CO_ROBOT_NOW,
+    CO_ESTIMATE,
+    CO_SETPOINT,
+    CO_SPEED,
+    CO_LAST_OFFSET,
+    CO_OFFSET,
+    CO_INTEGRAL,
+    CO_DERIVATIVE,
+    CO_PREV_MEASURED,
+    CO_RATE,
+) = range(11)
+N_CONTROLLER_OUT = 11
+
+# AAN cases (core.aan.AANCase).
+_TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def controller_inputs(
+    position: np.ndarray,
+    force: np.ndarray,
+    last_good_position: np.ndarray,
+    last_good_force: np.ndarray,
+    prev_position: np.ndarray,
+    velocity: np.ndarray,
+    prev_force: np.ndarray,
+    x_ref: np.ndarray,
+    v_ref: np.ndarray,
+    last_offset: np.ndarray,
+    c: np.ndarray,
+    flags: int,
+    out: np.ndarray,
+    xb: np.ndarray,
+) -> int:
+    """The first part of ``Controller.step``, per finger: the measurement (the last
+    finite one where a value is not finite), the filtered velocity, the tracking
+    error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
+    it learns from. Writes ``out`` (``N_INPUT_ROWS`` rows). Returns how many fingers
+    had a non-finite measurement."""
+    rlnn = (flags & CF_RLNN) != 0
+    residual = (flags & CF_RESIDUAL) != 0
+    held = 0
+    for f in range(position.shape[0]):
+        x = position[f]
+        force_f = force[f]
+        if not (math.isfinite(x) and math.isfinite(force_f)):
+            x = last_good_position[f]
+            force_f = last_good_force[f]
+            held += 1
+        prev = prev_position[f]
+        if math.isnan(prev):  # before the first period
+            prev = x
+        v = c[C_FILTER] * velocity[f] + c[C_ONE_MINUS_FILTER] * (x - prev) / c[C_DT]
+        error = x_ref[f] - x
+        df = force_f - prev_force[f]
+        out[I_X, f] = x
+        out[I_F, f] = force_f
+        out[I_V, f] = v
+        out[I_ERROR, f] = error
+        out[I_DF, f] = df
+        if rlnn:
+            xb[f, 0] = (x - 50.0) / 50.0
+            xb[f, 1] = v / 100.0
+            xb[f, 2] = force_f * c[C_INV_INPUT_FORCE]
+            xb[f, 3] = df * 2.0
+            xb[f, 4] = error / 20.0
+            xb[f, 5] = v_ref[f] / 100.0
+            xb[f, 6] = last_offset[f] / 5.0
+            out[I_OUTCOME, f] = (df if residual else force_f) / c[C_SCALE]
+    return held
+
+
+@njit(cache=True)
+def controller_output(
+    inputs: np.ndarray,
+    prev_velocity: np.ndarray,
+    smooth: np.ndarray,
+    x_ref: np.ndarray,
+    v_ref: np.ndarray,
+    sensitivity: np.ndarray,
+    passive: np.ndarray,
+    u: np.ndarray,
+    online_error: np.ndarray,
+    rlnn_k: np.ndarray,
+    force_target: np.ndarray,
+    pid_integral: np.ndarray,
+    pid_derivative: np.ndarray,
+    pid_prev_measured: np.ndarray,
+    pid_offset: np.ndarray,
+    c: np.ndarray,
+    flags: int,
+    out: np.ndarray,
+    case_out: np.ndarray,
+) -> int:
+    """The rest of ``Controller.step`` after the RLNN, per finger: the patient's force
+    (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
+    standard protocol's, or a force target), the robot-force estimate, the RLNN's
+    governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
+    control. ``smooth`` is ``tanh(v / friction velocity)``; ``passive`` is per finger.
+
+    Writes ``out`` (``N_CONTROLLER_OUT`` rows: the PID's new state among them) and
+    ``case_out``. Returns how many fingers have a non-finite setpoint or assistance.
+    """
+    rlnn = (flags & CF_RLNN) != 0
+    residual = (flags & CF_RESIDUAL) != 0
+    targeted = (flags & CF_FORCE_TARGET) != 0
+    constant = (flags & CF_CONSTANT) != 0
+    hold_on = (flags & CF_HOLD) != 0
+    governor = c[C_GOVERNOR]
+    scale = c[C_SCALE]
+    bad = 0
+    for f in range(inputs.shape[1]):
+        x = inputs[I_X, f]
+        force = inputs[I_F, f]
+        v = inputs[I_V, f]
+        error = inputs[I_ERROR, f]
+        vr = v_ref[f]
+        # The patient's force: the RLNN's estimate as far as its online error allows.
+        if rlnn:
+            e = online_error[f]
+            if math.isnan(e):
+                e = math.inf
+            elif math.isinf(e):
+                e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
+            trust = _min(1.0, _max(0.0, (rlnn_k[K_DISTRUST] - e) / rlnn_k[K_TRUST_SPAN]))
+            estimate = force + scale * u[f] if residual else scale * u[f]
+            patient = trust * estimate + (1.0 - trust) * force
+        else:
+            trust = 0.0
+            estimate = force
+            patient = force
+        # The robot force the finger needs.
+        if targeted:
+            desired = force_target[f]
+            case = _SUPPLY
+        else:
+            moving = abs(vr) > c[C_MOTION_THRESHOLD]
+            direction = _sign(vr) if moving else _sign(error)
+            if constant:
+                if flags & CF_UNIT_CONSTANT_STIFFNESS:
+                    spring = error
+                else:
+                    spring = c[C_CONSTANT_STIFFNESS] * error
+                desired = c[C_CONSTANT_ASSIST] * direction + spring
+                desired = _min(c[C_MAX_FORCE], _max(-c[C_MAX_FORCE], desired))
+                case = _TRACK
+            else:
+                desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
+        # The robot force now, and as the patient's estimated force leaves it.
+        acceleration = (v - prev_velocity[f]) * c[C_INV_DT]
+        slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth[f] + c[C_SLIDE_DAMPING] * v
+        robot_now = slide - force
+        robot_est = -patient if targeted else slide - patient
+        reference = desired
+        hold = False
+        freeze = False
+        if rlnn and trust > 0.0:
+            # The governor: the force handed to the PID leads the anticipated one by at
+            # most ``governor_n`` (and the integral waits while it limits).
+            lead = _min(governor, _max(-governor, desired - robot_est))
+            reference = robot_est + lead
+            freeze = abs(lead) >= governor
+            if hold_on:
+                measured = -force if targeted else robot_now
+                hold = abs(desired - measured) < c[C_HOLD_BAND] and abs(v) < c[C_HOLD_VELOCITY]
+        # The PID force loop (core.pid.PID.update).
+        pid_error = reference - robot_est
+        prev = pid_prev_measured[f]
+        if math.isnan(prev):
+            prev = robot_est
+        derivative = c[C_PID_FILTER] * pid_derivative[f] + c[C_PID_ONE_MINUS_FILTER] * (
+            prev - robot_est
+        )
+        offset = pid_offset[f]
+        integral = pid_integral[f]
+        limit = c[C_PID_LIMIT]
+        ilimit = c[C_PID_INTEGRAL_LIMIT]
+        grown = _min(_max(integral + c[C_KI] * pid_error, -ilimit), ilimit)
+        into_clamp = abs(offset) >= limit and pid_error * offset > 0
+        new_integral = integral if (into_clamp or freeze) else grown
+        rate = c[C_KP] * pid_error + new_integral + c[C_KD] * derivative
+        if hold:
+            new_integral = 0.0
+            rate = 0.0
+        new_offset = _min(_max(offset + rate, -limit), limit)
+        setpoint = x + v * c[C_LEAD_S] + new_offset
+        speed = c[C_MAX_SPEED]
+        # PASSIVE: position control along the CPM profile.
+        if passive[f]:
+            setpoint = x_ref[f]
+            speed = c[C_CPM_SPEED]
+            desired = 0.0
+        if not (math.isfinite(setpoint) and math.isfinite(desired)):
+            bad += 1
+        out[CO_DESIRED, f] = desired
+        out[CO_ROBOT_NOW, f] = robot_now
+        out[CO_ESTIMATE, f] = estimate
+        out[CO_SETPOINT, f] = setpoint
+        out[CO_SPEED, f] = speed
+        out[CO_LAST_OFFSET, f] = setpoint - x
+        out[CO_OFFSET, f] = new_offset
+        out[CO_INTEGRAL, f] = new_integral
+        out[CO_DERIVATIVE, f] = derivative
+        out[CO_PREV_MEASURED, f] = robot_est
+        out[CO_RATE, f] = rate
+        case_out[f] = case
+    return bad
+
+
+@njit(cache=True, inline="always")
+def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):  # noqa: ANN001
+    """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
+    abs_error = abs(error)
+    tunnel = c[C_TUNNEL]
+    lag = _sign(error) * _max(0.0, abs_error - tunnel)  # dead band
+    spring = lag if flags & CF_UNIT_STIFFNESS else c[C_STIFFNESS] * lag
+    need = c[C_FRICTION] * direction + c[C_SLIDE_DAMPING] * v_ref + spring
+    if abs_error <= tunnel:
+        need += 0.0  # no damping term (kept: it turns -0.0 into 0.0)
+    else:
+        need += c[C_TRACKING_DAMPING] * (v_ref - v)
+    deficit = (need - patient) * direction
+    # Inside the tunnel the patient is keeping up: no help. Help ramps in at its edge.
+    edge = error * direction - tunnel
+    if not flags & CF_UNIT_RAMP:
+        edge = edge / c[C_RAMP]
+    gate = _min(1.0, _max(0.0, edge + 1.0))
+    help_ = _max(0.0, deficit) * gate * direction * sensitivity
+    # ADEQUATE > FRICTION > SUPPLY > TRACK in precedence and in value.
+    if deficit <= 0.0 or gate <= 0.0:
+        case = _ADEQUATE
+    elif patient * direction < c[C_FORCE_THRESHOLD]:
+        case = _FRICTION_CASE
+    elif abs(v) > c[C_MOTION_THRESHOLD]:
+        case = _TRACK
+    else:
+        case = _SUPPLY
+    return help_, case
+
+
+@njit(cache=True)
+def controller_commanded(
+    setpoint_mm: np.ndarray,
+    position_now: np.ndarray,
+    velocity: np.ndarray,
+    pid_offset: np.ndarray,
+    pid_integral: np.ndarray,
+    lead_s: float,
+    last_offset_out: np.ndarray,
+    offset_out: np.ndarray,
+    integral_out: np.ndarray,
+) -> None:
+    """``Controller.commanded``: the PID follows the offset the safety stage let
+    through where it cut it (``core.pid.PID.limit``); the RLNN's last offset."""
+    for f in range(setpoint_mm.shape[0]):
+        offset = setpoint_mm[f] - position_now[f]
+        commanded = offset - velocity[f] * lead_s
+        pid = pid_offset[f]
+        integral = pid_integral[f]
+        if abs(commanded) < abs(pid):
+            pid = commanded
+            if integral * pid > 0:
+                integral = 0.0
+        last_offset_out[f] = offset
+        offset_out[f] = pid
+        integral_out[f] = integral
+
+
+@njit(cache=True)
+def grasp_release(
+    t: np.ndarray,
+    lo: float,
+    half_span: float,
+    peak_speed: float,
+    omega: float,
+    x_out: np.ndarray,
+    v_out: np.ndarray,
+) -> None:
+    """``core.exercise.GraspRelease`` at the times ``t`` (1-D): cosine cycles."""
+    for i in range(t.shape[0]):
+        phase = omega * _max(t[i], 0.0)
+        x_out[i] = lo + half_span * (1.0 - math.cos(phase))
+        v_out[i] = peak_speed * math.sin(phase)
+
+
+@njit(cache=True)
+def cpm(
+    t: np.ndarray,
+    lo: float,
+    span: float,
+    speed: float,
+    period: float,
+    x_out: np.ndarray,
+    v_out: np.ndarray,
+) -> None:
+    """``core.exercise.ContinuousPassiveMotion`` at the times ``t`` (1-D): a triangle
+    wave at constant speed."""
+    for i in range(t.shape[0]):
+        phase = (_max(t[i], 0.0) % period) / period
+        if phase < 0.5:
+            frac = 2.0 * phase
+            v_out[i] = speed
+        else:
+            frac = 2.0 - 2.0 * phase
+            v_out[i] = -speed
+        x_out[i] = lo + span * frac

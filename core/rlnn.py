@@ -214,11 +214,13 @@ class RLNN:
         k[kernels.K_LR_MIN] = cfg.learning_rate_min
         k[kernels.K_LR_MAX] = cfg.learning_rate_max
         k[kernels.K_HALF] = 10.0 * cfg.preset_error
+        hi = cfg.distrust_factor * cfg.preset_error
+        k[kernels.K_DISTRUST] = hi
+        k[kernels.K_TRUST_SPAN] = hi - cfg.preset_error
         self._k = k
         self._flags = (kernels.F_LEARNING if cfg.learning else 0) | (
             kernels.F_ADAPTIVE if cfg.adaptive_learning_rate else 0
         )
-        hi = cfg.distrust_factor * cfg.preset_error
         self._k_distrust = np.array(hi)
         self._k_trust_span = np.array(hi - cfg.preset_error)
 
@@ -332,6 +334,9 @@ class RLNN:
         self.u = np.zeros(n)
         self.j = np.zeros(n)
         self.have_prev = np.zeros(n, dtype=bool)
+        self._all_prev = False
+        self.step_finite = True
+        """After the last ``step``: were every weight, ``u`` and ``J`` finite?"""
         self.td_error = np.zeros(n)
         self.miss = np.zeros(n)
         self.critic_error = np.zeros(n)
@@ -378,6 +383,7 @@ class RLNN:
         for tr in (self.trace_a1, self.trace_a2, self.trace_c1, self.trace_c2):
             tr[mask] = 0.0
         self.have_prev[mask] = False
+        self._all_prev = False
         self.u[mask] = 0.0
         self.j[mask] = 0.0
 
@@ -428,6 +434,11 @@ class RLNN:
 
     # -- forward --------------------------------------------------------------
     @property
+    def kernel_constants(self) -> np.ndarray:
+        """The constants of the kernels (``core.kernels.K_*``), for the settings in use."""
+        return self._k
+
+    @property
     def input_buffer(self) -> np.ndarray:
         """(n, N_INPUTS) view the caller may fill with the actor's inputs and pass to
         ``step`` (saves a copy)."""
@@ -456,7 +467,7 @@ class RLNN:
             flags |= kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN
         out = np.empty((kernels.N_OUT, self.n))
         converged = np.empty(self.n, dtype=bool)
-        kernels.rlnn_step(
+        self.step_finite = kernels.rlnn_step(
             self._wa,
             self._wc,
             self._ta,
@@ -484,10 +495,11 @@ class RLNN:
         self.error, self.converged = out[kernels.OUT_ERROR], converged
         if cfg.adaptive_learning_rate:
             self.learning_rate = out[kernels.OUT_LR]
-        if not self.have_prev.all():
+        if not self._all_prev:
             self.have_prev[:] = True
+            self._all_prev = True
         self.steps += 1
-        if self.steps % cfg.snapshot_steps == 0 and self.all_finite():
+        if self.steps % cfg.snapshot_steps == 0 and self.step_finite:
             self.snapshot()
         return u
 

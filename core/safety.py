@@ -62,7 +62,7 @@ class SafetyConfig:
             raise ValueError("servo_stiffness_n_per_mm must be > 0")
 
 
-@dataclass
+@dataclass(frozen=True)
 class SafetyCounts:
     nan_holds: int = 0
     force_clamps: int = 0
@@ -83,7 +83,7 @@ class SafetyStage:
         self.last_position = np.full(n, np.nan)
         self.last_offset = np.zeros(n)
         self.stop_latched = np.zeros(n_sessions, dtype=bool)
-        self.counts = SafetyCounts()
+        self._counts = np.zeros(kernels.N_SAFETY_COUNTS, dtype=np.int64)
         self._seq = 0
         k = np.zeros(kernels.N_SAFETY_CONSTANTS)
         k[kernels.S_MAX_FORCE] = cfg.max_force_n
@@ -121,15 +121,10 @@ class SafetyStage:
         """Make a proposal safe. Returns (mode, flags, setpoint mm, speed cm/s).
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
-        n_sessions = self.n_sessions
         stop = self.stop_latched.copy()  # one reading, whatever another thread does
         idle = stop if hold is None else stop | hold
-        mode_out = np.empty(n_sessions, dtype=np.int64)
-        flags = np.empty(n_sessions, dtype=np.int64)
-        n = n_sessions * N_FINGERS
-        ranged = np.empty(n)
-        speed_r = np.empty(n)
-        counts = np.zeros(kernels.N_SAFETY_COUNTS, dtype=np.int64)
+        modes = np.empty((2, self.n_sessions), dtype=np.int64)  # mode, flags
+        out = np.empty((2, self.n_sessions * N_FINGERS))  # setpoint, speed
         kernels.safety_apply(
             np.asarray(mode, dtype=np.int64),
             np.asarray(setpoint_mm, dtype=float),
@@ -145,21 +140,26 @@ class SafetyStage:
             int(Mode.IDLE),
             int(Mode.ACTIVE),
             int(Flag.STOP),
-            mode_out,
-            flags,
-            ranged,
-            speed_r,
-            counts,
+            modes[0],
+            modes[1],
+            out[0],
+            out[1],
+            self._counts,
         )
-        c = self.counts
-        if counts.any():
-            c.nan_holds += int(counts[kernels.C_NAN_HOLDS])
-            c.force_clamps += int(counts[kernels.C_FORCE_CLAMPS])
-            c.yields += int(counts[kernels.C_YIELDS])
-            c.slew_limits += int(counts[kernels.C_SLEW_LIMITS])
-            c.range_clamps += int(counts[kernels.C_RANGE_CLAMPS])
-            c.stopped_commands += int(counts[kernels.C_STOPPED])
-        return mode_out, flags, ranged, speed_r
+        return modes[0], modes[1], out[0], out[1]
+
+    @property
+    def counts(self) -> SafetyCounts:
+        """What the stage changed so far."""
+        c = self._counts
+        return SafetyCounts(
+            nan_holds=int(c[kernels.C_NAN_HOLDS]),
+            force_clamps=int(c[kernels.C_FORCE_CLAMPS]),
+            yields=int(c[kernels.C_YIELDS]),
+            slew_limits=int(c[kernels.C_SLEW_LIMITS]),
+            range_clamps=int(c[kernels.C_RANGE_CLAMPS]),
+            stopped_commands=int(c[kernels.C_STOPPED]),
+        )
 
     def command(
         self,

@@ -35,8 +35,6 @@ from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams
 _ZERO = np.array(0.0)
 _TEN = np.array(10.0)
 _FIFTH = np.array(0.2)
-_FORTY = np.array(40.0)
-_NEG_FORTY = np.array(-40.0)
 _TRAVEL = np.array(TRAVEL_MM)
 _IDLE = np.array(int(Mode.IDLE), dtype=np.int64)
 _NONE = np.array(0, dtype=np.int64)
@@ -112,8 +110,8 @@ class Emulator:
         self._active = np.zeros(n)
         self._resist = np.zeros(n)
         self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
+        self._each_finger = np.arange(n)
         self._stop_weights = 1 << (3 + np.arange(N_FINGERS))
-        self._resolutions_of: SlideParams | None = None
         self._physics(0)  # what the force sensor measures at the start
 
     # -- commands -------------------------------------------------------------
@@ -190,8 +188,7 @@ class Emulator:
         times = [self.t]
         for _ in range(substeps):
             times.append(times[-1] + integ.h)
-        x_int, v_int, shape = self._intentions(times)
-        tremor = pat.tremor_at(np.array(times)[:, None])
+        x_int, v_int, shape, at = self._intentions(times)
         out = np.empty((kernels.N_OUT, self.n))
         kernels.integrate(
             self.x,
@@ -206,7 +203,8 @@ class Emulator:
             x_int,
             v_int,
             shape,
-            tremor,
+            at,
+            np.array(times),
             pat.kernel_params,
             integ.kernel_constants,
             substeps,
@@ -220,20 +218,26 @@ class Emulator:
         self._resist = out[kernels.O_RESIST]
         self.t = times[-1]
 
-    def _intentions(self, times: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The patient's intention at each of ``times``: position, velocity and
-        ``tanh(v / 5 mm/s)``, each (len(times), n)."""
+    def _intentions(
+        self, times: list[float]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The patient's intention at each of ``times``, for the physics kernel:
+        position, velocity and ``tanh(v / 5 mm/s)`` on a grid (len(times), m), and
+        each finger's column of it (n,)."""
         pat = self.patient
         since = np.array(times)[:, None] - self.exercise_t0
         if self.n > _FEW_FINGERS and getattr(self.intention, "elementwise", False):
             # The same time gives the same target whatever finger asks (the exercises):
             # evaluated once per distinct reaction delay (for many fingers, it pays).
             return pat.intentions(self.intention, since)
-        x_int = np.empty((len(times), self.n))
-        v_int = np.empty((len(times), self.n))
-        for row, t in enumerate(since[:, 0]):
-            x_int[row], v_int[row] = self.intention(t - pat.delay)
-        return x_int, v_int, np.tanh(v_int * _FIFTH)
+        if getattr(self.intention, "elementwise", False):
+            x_int, v_int = self.intention(since - pat.delay)  # all the times in one call
+        else:
+            x_int = np.empty((len(times), self.n))
+            v_int = np.empty((len(times), self.n))
+            for row, t in enumerate(since[:, 0]):
+                x_int[row], v_int[row] = self.intention(t - pat.delay)
+        return x_int, v_int, np.tanh(v_int * _FIFTH), self._each_finger
 
     def apply_pending(self) -> None:
         """At a period boundary: apply the newest command received, and the latches."""
@@ -283,16 +287,17 @@ class Emulator:
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
         """Position (mm) and force (N) as the sensors report them: quantised, noisy."""
         p = self.slide
-        if self._resolutions_of is not p:
-            self._k_pos_res = np.array(p.position_resolution_mm)
-            self._k_force_res = np.array(p.force_resolution_n)
-            self._resolutions_of = p
-        # np.round(a) is np.rint(a).
-        pos = np.rint(self.x / self._k_pos_res) * self._k_pos_res
-        noisy = self._finger + self.rng.normal(0.0, p.force_noise_n, self.n)
-        force = np.rint(noisy / self._k_force_res) * self._k_force_res
-        # np.clip(force, -40, 40), bit for bit.
-        return pos, np.minimum(_FORTY, np.maximum(_NEG_FORTY, force))
+        out = np.empty((2, self.n))
+        kernels.measure(
+            self.x,
+            self._finger,
+            self.rng.normal(0.0, p.force_noise_n, self.n),
+            p.position_resolution_mm,
+            p.force_resolution_n,
+            out[0],
+            out[1],
+        )
+        return out[0], out[1]
 
     def status(self) -> np.ndarray:
         """Status word per session."""

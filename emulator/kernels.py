@@ -9,6 +9,8 @@ tremor) is computed by the caller for every sub-step at once and passed in.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -27,7 +29,10 @@ P_SPASTICITY = 8
 P_SPASTIC_THRESHOLD = 9
 P_FATIGUE_RATE = 10
 P_RECOVERY = 11
-N_PATIENT_PARAMS = 12
+P_TREMOR_AMPLITUDE = 12
+P_TREMOR_PHASE = 13
+P_TREMOR_OMEGA = 14
+N_PATIENT_PARAMS = 15
 
 # The slide constants (``slide_constants``).
 S_H = 0
@@ -60,8 +65,9 @@ N_OUT = 9
 
 
 @njit(cache=True, inline="always")
-def _patient(f, x, v, x_int, v_int, shape, tremor, fatigue, p, inv_fade, flags):  # noqa: ANN001
-    """``PatientModel.force_with`` for finger ``f``: (total, active, resist)."""
+def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):  # noqa: ANN001
+    """The patient model of ``patient.py`` for finger ``f`` at time ``t``: (total,
+    active, resist)."""
     cap = p[P_STRENGTH, f] * (1.0 - fatigue)
     drive = p[P_EFFORT, f] * shape + p[P_GAIN, f] * (x_int - x)
     active = _min(_max(drive + p[P_DAMPING, f] * (v_int - v), -cap), cap)
@@ -73,7 +79,9 @@ def _patient(f, x, v, x_int, v_int, shape, tremor, fatigue, p, inv_fade, flags):
         resist -= p[P_SPASTICITY, f] * _max(0.0, -v - p[P_SPASTIC_THRESHOLD, f])
     total = active + resist
     if flags & F_TREMOR:
-        total += tremor
+        total += p[P_TREMOR_AMPLITUDE, f] * math.sin(
+            p[P_TREMOR_OMEGA, f] * t + p[P_TREMOR_PHASE, f]
+        )
     return total, active, resist
 
 
@@ -90,7 +98,8 @@ def integrate(
     x_int: np.ndarray,
     v_int: np.ndarray,
     shape: np.ndarray,
-    tremor: np.ndarray,
+    at: np.ndarray,
+    times: np.ndarray,
     p: np.ndarray,
     k: np.ndarray,
     substeps: int,
@@ -100,10 +109,11 @@ def integrate(
     """One period of ``substeps`` sub-steps for every slide, then the patient's force
     in the final state (what the force sensor measures).
 
-    ``x_int``, ``v_int``, ``shape`` (``tanh(v_int / 5)``) and ``tremor`` are
-    (substeps + 1, n): the patient's intention and tremor at each sub-step's start and
-    at the end. The inputs are not changed; ``out`` (``N_OUT`` rows) receives the new
-    state, the mean motor force and the patient's forces.
+    ``x_int``, ``v_int`` and ``shape`` (``tanh(v_int / 5)``) are (substeps + 1, m):
+    the patient's intention at each of ``times`` (the sub-steps' starts and the end),
+    finger ``f`` reading column ``at[f]``. The inputs are not changed; ``out``
+    (``N_OUT`` rows) receives the new state, the mean motor force and the patient's
+    forces.
     """
     h = k[S_H]
     any_on = (flags & F_ANY_ON) != 0
@@ -115,6 +125,7 @@ def integrate(
         r_rate = ref_rate0[f]
         fat = fatigue0[f]
         on = powered[f]
+        col = at[f]
         motor_sum = 0.0
         for s in range(substeps):
             # The servo reference (servo_step), or the slide itself when unpowered.
@@ -134,16 +145,16 @@ def integrate(
                 f,
                 x,
                 v,
-                x_int[s, f],
-                v_int[s, f],
-                shape[s, f],
-                tremor[s, f],
+                x_int[s, col],
+                v_int[s, col],
+                shape[s, col],
+                times[s],
                 fat,
                 p,
                 k[S_INV_FADE],
                 flags,
             )
-            # SlideIntegrator.step: backward Euler on the servo and the guide's damping.
+            # The slide (slide.py): backward Euler on the servo and the guide's damping.
             servo = k[S_STIFFNESS] * (r - x) + k[S_DAMPING] * r_rate
             momentum = k[S_M_H] * v + force
             if all_on:
@@ -196,10 +207,10 @@ def integrate(
             f,
             x,
             v,
-            x_int[substeps, f],
-            v_int[substeps, f],
-            shape[substeps, f],
-            tremor[substeps, f],
+            x_int[substeps, col],
+            v_int[substeps, col],
+            shape[substeps, col],
+            times[substeps],
             fat,
             p,
             k[S_INV_FADE],
@@ -214,3 +225,21 @@ def integrate(
         out[O_FINGER, f] = force
         out[O_ACTIVE, f] = active
         out[O_RESIST, f] = resist
+
+
+@njit(cache=True)
+def measure(
+    x: np.ndarray,
+    finger: np.ndarray,
+    noise: np.ndarray,
+    position_resolution: float,
+    force_resolution: float,
+    position_out: np.ndarray,
+    force_out: np.ndarray,
+) -> None:
+    """The sensors: position quantised, force plus ``noise`` quantised and limited to
+    +-40 N (``Emulator.measured``)."""
+    for f in range(x.shape[0]):
+        position_out[f] = np.rint(x[f] / position_resolution) * position_resolution
+        force = np.rint((finger[f] + noise[f]) / force_resolution) * force_resolution
+        force_out[f] = _min(40.0, _max(-40.0, force))

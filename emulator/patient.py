@@ -24,6 +24,7 @@ table of parameters, each a number (all fingers) or a list of five (thumb .. lit
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -159,8 +160,10 @@ def from_mapping(
     return PatientParams(**values)  # type: ignore[arg-type]
 
 
+@functools.cache
 def preset(name: str) -> PatientParams:
-    """One of the bundled presets: healthy, mild, moderate, severe, flaccid, spastic."""
+    """One of the bundled presets: healthy, mild, moderate, severe, flaccid, spastic
+    (read once: the parameters are frozen)."""
     if name not in PRESETS:
         raise PatientFileError(
             f"unknown patient preset {name!r} (choose from {', '.join(PRESETS)})"
@@ -214,8 +217,12 @@ _KERNEL_ROWS = (
     (kernels.P_SPASTIC_THRESHOLD, "spastic_threshold_mm_s"),
     (kernels.P_FATIGUE_RATE, "fatigue_per_j"),
     (kernels.P_RECOVERY, "recovery_s"),
+    (kernels.P_TREMOR_AMPLITUDE, "tremor_amplitude_n"),
 )
-assert sorted(row for row, _ in _KERNEL_ROWS) == list(range(kernels.N_PATIENT_PARAMS))
+_DERIVED_ROWS = (kernels.P_TREMOR_PHASE, kernels.P_TREMOR_OMEGA)  # set by PatientModel
+assert sorted([row for row, _ in _KERNEL_ROWS] + list(_DERIVED_ROWS)) == list(
+    range(kernels.N_PATIENT_PARAMS)
+)
 
 
 class PatientModel:
@@ -251,11 +258,13 @@ class PatientModel:
         self.fatigue_rate = block[kernels.P_FATIGUE_RATE]
         self.recovery = block[kernels.P_RECOVERY]
         self.delay = stack("reaction_delay_s")
-        self.tremor_amp = stack("tremor_amplitude_n")
+        self.tremor_amp = block[kernels.P_TREMOR_AMPLITUDE]
         self.tremor_freq = stack("tremor_frequency_hz")
         self.fatigue = stack("initial_fatigue").copy()
-        self.tremor_phase = rng.uniform(0.0, 2 * np.pi, self.n)
-        self.tremor_omega = 2 * np.pi * self.tremor_freq
+        self.tremor_phase = block[kernels.P_TREMOR_PHASE]
+        self.tremor_phase[...] = rng.uniform(0.0, 2 * np.pi, self.n)
+        self.tremor_omega = block[kernels.P_TREMOR_OMEGA]
+        self.tremor_omega[...] = 2 * np.pi * self.tremor_freq
         self.any_spastic = bool(np.any(self.spasticity > 0))
         self.any_tremor = bool(np.any(self.tremor_amp > 0))
         self.any_fatigue = bool(np.any(self.fatigue_rate > 0) or np.any(self.fatigue > 0))
@@ -271,21 +280,16 @@ class PatientModel:
             | (kernels.F_FATIGUE if self.any_fatigue else 0)
         )
 
-    def tremor_at(self, t: np.ndarray) -> np.ndarray:
-        """The tremor force at the times ``t`` (a column (k, 1)): (k, n), N."""
-        if not self.any_tremor:
-            return np.zeros((len(t), self.n))
-        return self.tremor_amp * np.sin(self.tremor_omega * t + self.tremor_phase)
-
     def intentions(
         self, intention: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], t: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """What each finger intends at the times ``t`` (a column (k, 1)) of an
         elementwise exercise ``intention`` shows, seen ``reaction_delay_s`` late:
-        position, velocity and ``tanh(v_int / 5 mm/s)``, each (k, n).
+        position, velocity and ``tanh(v_int / 5 mm/s)``, each (k, m) for the ``m``
+        distinct delays, and each finger's column of them (n,).
 
-        Each is computed once per distinct delay (fingers often share one) and spread to
-        the fingers: the same values as ``intention(t - delay)`` finger by finger.
+        Each is computed once per distinct delay (fingers often share one): the same
+        values as ``intention(t - delay)`` finger by finger.
         """
         seen = self._delays_of
         if seen is None or seen.shape != self.delay.shape or _count(seen != self.delay):
@@ -296,9 +300,7 @@ class PatientModel:
         times = t - self._delays
         x_u, v_u = intention(times.reshape(-1))
         x_u, v_u = x_u.reshape(times.shape), v_u.reshape(times.shape)
-        shape_u = np.tanh(v_u * _FIFTH)
-        at = self._delay_of
-        return x_u[:, at], v_u[:, at], shape_u[:, at]
+        return x_u, v_u, np.tanh(v_u * _FIFTH), self._delay_of
 
     @property
     def strength_cap(self) -> np.ndarray:
