@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -45,6 +46,24 @@ _TWENTY = np.array(20.0)
 _FIFTY = np.array(50.0)
 _HUNDRED = np.array(100.0)
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
+# The kernel's row numbers, as module globals (faster to read than kernels.*).
+_I_X, _I_F, _I_V = kernels.I_X, kernels.I_F, kernels.I_V
+_CO_DESIRED, _CO_ROBOT_NOW, _CO_ESTIMATE = (
+    kernels.CO_DESIRED,
+    kernels.CO_ROBOT_NOW,
+    kernels.CO_ESTIMATE,
+)
+_CO_SETPOINT, _CO_SPEED, _CO_LAST_OFFSET = (
+    kernels.CO_SETPOINT,
+    kernels.CO_SPEED,
+    kernels.CO_LAST_OFFSET,
+)
+_CO_OFFSET, _CO_INTEGRAL, _CO_DERIVATIVE = (
+    kernels.CO_OFFSET,
+    kernels.CO_INTEGRAL,
+    kernels.CO_DERIVATIVE,
+)
+_CO_PREV_MEASURED, _CO_RATE = kernels.CO_PREV_MEASURED, kernels.CO_RATE
 
 
 class ControllerKind(StrEnum):
@@ -100,18 +119,17 @@ class ControllerConfig:
             raise ValueError("constant_assist_n must be within 0 and the safety force limit")
 
 
-@dataclass(frozen=True)
-class Proposal:
-    """What a controller asks for this period, before the safety stage."""
+class Proposal(NamedTuple):
+    """What a controller asks for this period, before the safety stage (immutable: a
+    named tuple, which builds faster than a frozen dataclass on the hot path)."""
 
     mode: np.ndarray  # (sessions,)
     setpoint_mm: np.ndarray  # (n,)
     speed_cm_s: np.ndarray  # (n,)
 
 
-@dataclass(frozen=True)
-class Internals:
-    """Per finger controller internals of one period (all shape (n,))."""
+class Internals(NamedTuple):
+    """Per finger controller internals of one period (all shape (n,); immutable)."""
 
     target_mm: np.ndarray
     target_velocity_mm_s: np.ndarray
@@ -126,6 +144,22 @@ class Internals:
     learning_rate: np.ndarray
     online_error: np.ndarray
     nan_recovered: np.ndarray
+
+
+def _filled(n: int, value: float) -> np.ndarray:
+    """np.full(n, value), faster."""
+    out = np.empty(n)
+    out.fill(value)
+    return out
+
+
+def _at_two(exercise: object, t_lead: float, t: float) -> tuple[tuple[float, float], ...]:
+    """An elementwise exercise's target at two times: ((x, v), (x, v))."""
+    at = getattr(exercise, "at", None)
+    if at is not None:
+        return at(t_lead), at(t)
+    x, v = exercise(np.array([t_lead, t]))  # type: ignore[operator]
+    return (float(x[0]), float(v[0])), (float(x[1]), float(v[1]))
 
 
 class Controller:
@@ -166,12 +200,10 @@ class Controller:
         self.lead_s = cfg.lead_periods * period_s
         # The exercise at the two instants of the last period (t + lead, t).
         self._ref_t: tuple[float, float, tuple[object, ...]] | None = None
-        self._ref_active: tuple[np.ndarray, np.ndarray] | None = None
-        self._ref_passive: tuple[np.ndarray, np.ndarray] | None = None
+        self._ref_active: tuple[tuple[float, float], ...] | None = None
+        self._ref_passive: tuple[tuple[float, float], ...] | None = None
         # Per finger: its session, and the index of the two exercise instants.
         self._session_of = np.repeat(np.arange(n_sessions), N_FINGERS)
-        self._at_lead = np.zeros(n, dtype=np.intp)
-        self._at_now = np.ones(n, dtype=np.intp)
         self._max_speed = np.full(n, VELOCITY_MAX_CM_S)
         self._supply = np.full(n, AANCase.SUPPLY, dtype=np.int8)
         self._track = np.full(n, AANCase.TRACK, dtype=np.int8)
@@ -219,7 +251,18 @@ class Controller:
             | (kernels.CF_UNIT_RAMP if aan.ramp_mm == 1.0 else 0)
             | (kernels.CF_UNIT_CONSTANT_STIFFNESS if self._unit_stiffness else 0)
         )
-        self._none = np.zeros(0)  # for the kernel's arguments that do not apply
+        # For the kernel's arguments that do not apply: empty arrays of the right types.
+        self._none = np.zeros(0)
+        self._no_rlnn = (
+            *(np.zeros((0, 0)) for _ in range(6)),
+            *(np.zeros(0) for _ in range(2)),
+            np.zeros(0, dtype=bool),
+            np.zeros(0),
+            np.zeros(0, dtype=bool),
+            np.zeros(0),
+            np.zeros(kernels.N_CONSTANTS),
+        )
+        self._no_rlnn_out = (np.zeros((kernels.N_OUT, 0)), np.zeros(0, dtype=bool))
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
         self._no_passive = np.zeros(self.n, dtype=bool)
         self._all_passive = np.ones(self.n, dtype=bool)
@@ -297,29 +340,26 @@ class Controller:
         return (active, passive)
 
     def _exercise(self, t_lead: float, t: float, active: bool, passive: bool) -> None:
-        """The exercises at ``t_lead`` and ``t`` (index 0 and 1), kept for ``reference``."""
-        times = np.array([t_lead, t])
+        """The exercises at ``t_lead`` and ``t`` (index 0 and 1), kept for ``reference``:
+        per exercise, ((x, v) at t_lead, (x, v) at t), the same for every finger."""
         key = self._exercise_key()
         self._ref_t = None if key is None else (t_lead, t, key)
-        self._ref_active = self.active_exercise(times) if active else None
-        self._ref_passive = self.passive_exercise(times) if passive else None
+        self._ref_active = _at_two(self.active_exercise, t_lead, t) if active else None
+        self._ref_passive = _at_two(self.passive_exercise, t_lead, t) if passive else None
 
     def _targets(
         self, which: int, count: int, mask: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]:
         """The per-finger target of the exercise computed at instant ``which``."""
-        at = self._at_now if which else self._at_lead
+        n = self.n
         if count == 0:
-            xa, va = self._ref_active  # type: ignore[misc]
-            return xa[at], va[at]
-        xp, vp = self._ref_passive  # type: ignore[misc]
+            xa, va = self._ref_active[which]  # type: ignore[index]
+            return _filled(n, xa), _filled(n, va)
+        xp, vp = self._ref_passive[which]  # type: ignore[index]
         if mask is None:
-            return xp[at], vp[at]
-        xa, va = self._ref_active  # type: ignore[misc]
-        return (
-            np.where(mask, xp[which], xa[which]),
-            np.where(mask, vp[which], va[which]),
-        )
+            return _filled(n, xp), _filled(n, vp)
+        xa, va = self._ref_active[which]  # type: ignore[index]
+        return np.where(mask, xp, xa), np.where(mask, vp, va)
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The exercise target at time t for every finger (per its session's mode)."""
@@ -401,8 +441,21 @@ class Controller:
             x_ref, v_ref = self._targets(0, count, mask)
         rl = self.rlnn
         flags = self._flags
+        if force_target is not None:
+            force_target = np.asarray(force_target, dtype=float)
+            flags |= kernels.CF_FORCE_TARGET
+        pid = self.pid
         inputs = np.empty((kernels.N_INPUT_ROWS, n))
-        held = kernels.controller_inputs(
+        out = np.empty((kernels.N_CONTROLLER_OUT, n))
+        case = np.empty(n, dtype=np.int8)
+        if rl is not None:
+            rl_state, rl_flags = rl.kernel_state(), rl.kernel_flags()
+            rl_out = np.empty((kernels.N_OUT, n))
+            converged = np.empty(n, dtype=bool)
+        else:
+            rl_state, rl_flags = self._no_rlnn, 0
+            rl_out, converged = self._no_rlnn_out
+        held, bad_out, finite = kernels.controller_step(
             position,
             force,
             self.last_good_position,
@@ -410,42 +463,12 @@ class Controller:
             self.prev_position,
             self.velocity,
             self.prev_force,
-            x_ref,
-            v_ref,
-            self.last_offset,
-            self._k,
-            flags,
-            inputs,
-            self._xb,
-        )
-        x, f, v = inputs[kernels.I_X], inputs[kernels.I_F], inputs[kernels.I_V]
-        self.last_good_position, self.last_good_force = x, f
-        self.velocity = v
-        # High level: the RLNN's estimate of the finger's next force.
-        if rl is not None:
-            u = rl.step(rl.input_buffer, inputs[kernels.I_OUTCOME])
-            online_error, rlnn_k = rl.error, rl.kernel_constants
-        else:
-            u = online_error = rlnn_k = self._none
-        self.prev_position, self.prev_force = x, f
-        if force_target is not None:
-            force_target = np.asarray(force_target, dtype=float)
-            flags |= kernels.CF_FORCE_TARGET
-        # AAN, the PID force loop, the setpoints.
-        pid = self.pid
-        out = np.empty((kernels.N_CONTROLLER_OUT, n))
-        case = np.empty(n, dtype=np.int8)
-        bad_out = kernels.controller_output(
-            inputs,
             self.prev_velocity,
-            np.tanh(v * self._k_inv_fv),
+            self.last_offset,
             x_ref,
             v_ref,
             self.sensitivity,
             self._passive_fingers(count, mask),
-            u,
-            online_error,
-            rlnn_k,
             self._none if force_target is None else force_target,
             pid.integral,
             pid.derivative,
@@ -453,25 +476,36 @@ class Controller:
             pid.offset,
             self._k,
             flags,
+            inputs,
             out,
             case,
+            *rl_state,
+            self._xb,
+            rl_flags,
+            rl_out,
+            converged,
         )
-        self.prev_velocity = v
-        pid.integral, pid.derivative = out[kernels.CO_INTEGRAL], out[kernels.CO_DERIVATIVE]
-        pid.prev_measured, pid.rate = out[kernels.CO_PREV_MEASURED], out[kernels.CO_RATE]
-        pid.offset = offset = out[kernels.CO_OFFSET]
-        desired, setpoint = out[kernels.CO_DESIRED], out[kernels.CO_SETPOINT]
-        speed, robot_now = out[kernels.CO_SPEED], out[kernels.CO_ROBOT_NOW]
-        self.last_offset = out[kernels.CO_LAST_OFFSET]
         if rl is not None:
-            extra = (out[kernels.CO_ESTIMATE], rl.j, rl.td_error, rl.learning_rate, rl.error)
+            rl.commit(rl_out, converged, finite)
+        x, f, v = inputs[_I_X], inputs[_I_F], inputs[_I_V]
+        self.last_good_position = self.prev_position = x
+        self.last_good_force = self.prev_force = f
+        self.velocity = self.prev_velocity = v
+        desired, robot_now = out[_CO_DESIRED], out[_CO_ROBOT_NOW]
+        estimate, setpoint, speed = out[_CO_ESTIMATE], out[_CO_SETPOINT], out[_CO_SPEED]
+        self.last_offset = out[_CO_LAST_OFFSET]
+        pid.offset = offset = out[_CO_OFFSET]
+        pid.integral, pid.derivative = out[_CO_INTEGRAL], out[_CO_DERIVATIVE]
+        pid.prev_measured, pid.rate = out[_CO_PREV_MEASURED], out[_CO_RATE]
+        if rl is not None:
+            extra = (estimate, rl.j, rl.td_error, rl.learning_rate, rl.error)
         else:
             zeros = np.zeros(n)
             extra = (f, zeros, zeros, zeros, zeros)
         finite_in = None if not held else np.isfinite(position) & np.isfinite(force)
 
         # NaN guard: drop the finger to friction compensation, restore its weights.
-        if finite_in is None and not bad_out and (rl is None or rl.step_finite):
+        if finite_in is None and not bad_out and finite:
             bad = np.zeros(n, dtype=bool)
         else:
             ok = np.isfinite(setpoint) & np.isfinite(desired)

@@ -11,6 +11,7 @@ Positions in mm (0 = extension end, 100 = grasp end), velocities in mm/s. Before
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -73,6 +74,12 @@ class GraspRelease:
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         return _evaluate(kernels.grasp_release, t, *self._constants)
 
+    def at(self, t: float) -> tuple[float, float]:
+        """The target at one time (the kernel's arithmetic, in Python floats)."""
+        lo, half_span, peak_speed, omega = self._constants
+        phase = omega * (t if t > 0.0 else 0.0)
+        return lo + half_span * (1.0 - math.cos(phase)), peak_speed * math.sin(phase)
+
 
 class ContinuousPassiveMotion:
     """Constant-speed sweeps between the ends of the range (a triangle wave,
@@ -91,3 +98,11 @@ class ContinuousPassiveMotion:
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         return _evaluate(kernels.cpm, t, *self._constants)
+
+    def at(self, t: float) -> tuple[float, float]:
+        """The target at one time (the kernel's arithmetic, in Python floats)."""
+        lo, span, speed, period = self._constants
+        phase = ((t if t > 0.0 else 0.0) % period) / period
+        if phase < 0.5:
+            return lo + span * (2.0 * phase), speed
+        return lo + span * (2.0 - 2.0 * phase), -speed

@@ -64,11 +64,8 @@ def rlnn_step(
     wc: np.ndarray,
     ta: np.ndarray,
     tc: np.ndarray,
-    ga: np.ndarray,
     gc_prev: np.ndarray,
     gc_now: np.ndarray,
-    xb: np.ndarray,
-    outcome: np.ndarray,
     u_prev: np.ndarray,
     j_prev: np.ndarray,
     have_prev: np.ndarray,
@@ -76,6 +73,8 @@ def rlnn_step(
     converged: np.ndarray,
     learning_rate: np.ndarray,
     k: np.ndarray,
+    xb: np.ndarray,
+    outcome: np.ndarray,
     flags: int,
     out: np.ndarray,
     converged_out: np.ndarray,
@@ -83,13 +82,13 @@ def rlnn_step(
     """One RLNN period for every finger (the formulas of ``core.rlnn``'s docstring).
 
     Per finger ``n``: the actor's forward pass on ``xb[n]`` (inputs and the bias 1)
-    and its gradient (into ``ga``), the critic's on the inputs and ``u`` (its
+    and its gradient, the critic's on the inputs and ``u`` (its
     gradient into ``gc_now``), the TD errors against last period's ``u_prev`` and
     ``j_prev``, the running error, the learning rate, the stopping criterion, then
     the critic's update along its trace (with last period's gradient ``gc_prev``),
     the actor's, and the actor's trace.
 
-    Packed buffers (``wa``, ``ta``, ``ga``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``,
+    Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``,
     ``gc_*``: (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its
     bias last. Writes ``out`` (``N_OUT`` rows: u, J, delta, miss, critic error,
     running error, learning rate in use) and ``converged_out``; updates the weights,
@@ -106,6 +105,7 @@ def rlnn_step(
     adaptive = (flags & F_ADAPTIVE) != 0
     critic_turn = (flags & F_CRITIC_TURN) != 0
     actor_turn = (flags & F_ACTOR_TURN) != 0
+    gl = np.empty(wa.shape[1])  # the actor's gradient, one finger at a time
     g_hidden = np.empty(h_units)
     dq = np.empty(h_units)
     cb = np.empty(cols_c)
@@ -126,13 +126,13 @@ def rlnn_step(
         du = (1.0 - u * u) * 0.5
         for h in range(h_units):
             g = g_hidden[h]
-            ga[f, base_a + h] = du * g
+            gl[base_a + h] = du * g
             dq[h] = du * wa[f, base_a + h] * 0.5 * (1.0 - g * g)
-        ga[f, base_a + h_units] = du
+        gl[base_a + h_units] = du
         for h in range(h_units):
             row = h * cols_a
             for i in range(cols_a):
-                ga[f, row + i] = dq[h] * xb[f, i]
+                gl[row + i] = dq[h] * xb[f, i]
         # Critic: J = sum_h wc2_h p_h + bias on (inputs, u, 1).
         for i in range(n_in):
             cb[i] = xb[f, i]
@@ -200,7 +200,7 @@ def rlnn_step(
             k_actor = lr * delta
             adhdp = lr * k[K_CRITIC_GAIN] * j * dj_du
             for c in range(wa.shape[1]):
-                w = wa[f, c] + (k_actor * ta[f, c] - adhdp * ga[f, c])
+                w = wa[f, c] + (k_actor * ta[f, c] - adhdp * gl[c])
                 wa[f, c] = w
                 total += w
         else:
@@ -209,7 +209,7 @@ def rlnn_step(
         if not math.isfinite(total):
             finite = False
         for c in range(wa.shape[1]):
-            ta[f, c] = ta[f, c] * k[K_LAM_A] + ga[f, c]
+            ta[f, c] = ta[f, c] * k[K_LAM_A] + gl[c]
         out[OUT_U, f] = u
         out[OUT_J, f] = j
         out[OUT_DELTA, f] = delta
@@ -492,7 +492,6 @@ def controller_inputs(
 def controller_output(
     inputs: np.ndarray,
     prev_velocity: np.ndarray,
-    smooth: np.ndarray,
     x_ref: np.ndarray,
     v_ref: np.ndarray,
     sensitivity: np.ndarray,
@@ -514,7 +513,7 @@ def controller_output(
     (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
     standard protocol's, or a force target), the robot-force estimate, the RLNN's
     governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
-    control. ``smooth`` is ``tanh(v / friction velocity)``; ``passive`` is per finger.
+    control. ``passive`` is per finger.
 
     Writes ``out`` (``N_CONTROLLER_OUT`` rows: the PID's new state among them) and
     ``case_out``. Returns how many fingers have a non-finite setpoint or assistance.
@@ -566,7 +565,9 @@ def controller_output(
                 desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
         # The robot force now, and as the patient's estimated force leaves it.
         acceleration = (v - prev_velocity[f]) * c[C_INV_DT]
-        slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth[f] + c[C_SLIDE_DAMPING] * v
+        # The slide model m a + F_c tanh(v / v_s) + b v (Controller.robot_force_estimate).
+        smooth = math.tanh(v * c[C_INV_FRICTION_VELOCITY])
+        slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth + c[C_SLIDE_DAMPING] * v
         robot_now = slide - force
         robot_est = -patient if targeted else slide - patient
         reference = desired
@@ -623,6 +624,117 @@ def controller_output(
         out[CO_RATE, f] = rate
         case_out[f] = case
     return bad
+
+
+@njit(cache=True)
+def controller_step(
+    position: np.ndarray,
+    force: np.ndarray,
+    last_good_position: np.ndarray,
+    last_good_force: np.ndarray,
+    prev_position: np.ndarray,
+    velocity: np.ndarray,
+    prev_force: np.ndarray,
+    prev_velocity: np.ndarray,
+    last_offset: np.ndarray,
+    x_ref: np.ndarray,
+    v_ref: np.ndarray,
+    sensitivity: np.ndarray,
+    passive: np.ndarray,
+    force_target: np.ndarray,
+    pid_integral: np.ndarray,
+    pid_derivative: np.ndarray,
+    pid_prev_measured: np.ndarray,
+    pid_offset: np.ndarray,
+    c: np.ndarray,
+    flags: int,
+    inputs: np.ndarray,
+    out: np.ndarray,
+    case_out: np.ndarray,
+    wa: np.ndarray,
+    wc: np.ndarray,
+    ta: np.ndarray,
+    tc: np.ndarray,
+    gc_prev: np.ndarray,
+    gc_now: np.ndarray,
+    u_prev: np.ndarray,
+    j_prev: np.ndarray,
+    have_prev: np.ndarray,
+    online_error: np.ndarray,
+    converged: np.ndarray,
+    learning_rate: np.ndarray,
+    rk: np.ndarray,
+    xb: np.ndarray,
+    rlnn_flags: int,
+    rlnn_out: np.ndarray,
+    converged_out: np.ndarray,
+) -> tuple[int, int, bool]:
+    """One ``Controller.step`` in one call: ``controller_inputs``, then (with the
+    RLNN, ``flags & CF_RLNN``) ``rlnn_step``, then ``controller_output``. Returns the
+    three's counts: fingers with a non-finite measurement, fingers with a non-finite
+    setpoint or assistance, and whether the RLNN's weights are all finite."""
+    held = controller_inputs(
+        position,
+        force,
+        last_good_position,
+        last_good_force,
+        prev_position,
+        velocity,
+        prev_force,
+        x_ref,
+        v_ref,
+        last_offset,
+        c,
+        flags,
+        inputs,
+        xb,
+    )
+    finite = True
+    u = rlnn_out[OUT_U]
+    error = online_error
+    if flags & CF_RLNN:
+        finite = rlnn_step(
+            wa,
+            wc,
+            ta,
+            tc,
+            gc_prev,
+            gc_now,
+            u_prev,
+            j_prev,
+            have_prev,
+            online_error,
+            converged,
+            learning_rate,
+            rk,
+            xb,
+            inputs[I_OUTCOME],
+            rlnn_flags,
+            rlnn_out,
+            converged_out,
+        )
+        error = rlnn_out[OUT_ERROR]
+    bad = controller_output(
+        inputs,
+        prev_velocity,
+        x_ref,
+        v_ref,
+        sensitivity,
+        passive,
+        u,
+        error,
+        rk,
+        force_target,
+        pid_integral,
+        pid_derivative,
+        pid_prev_measured,
+        pid_offset,
+        c,
+        flags,
+        out,
+        case_out,
+    )
+    return held, bad, finite
 
 
 @njit(cache=True, inline="always")
@@ -722,3 +834,42 @@ def cpm(
             frac = 2.0 - 2.0 * phase
             v_out[i] = -speed
         x_out[i] = lo + span * frac
+
+
+@njit(cache=True, inline="always")
+def _nan_to_num(a: float) -> float:
+    """np.nan_to_num: NaN 0, infinities the largest finite values."""
+    if math.isnan(a):
+        return 0.0
+    if math.isinf(a):
+        return _MAX_FLOAT if a > 0 else -_MAX_FLOAT
+    return a
+
+
+@njit(cache=True)
+def metrics_update(
+    position: np.ndarray,
+    target: np.ndarray,
+    velocity: np.ndarray,
+    force: np.ndarray,
+    robot_force: np.ndarray,
+    dt: float,
+    sq_error: np.ndarray,
+    assist_abs: np.ndarray,
+    robot_work: np.ndarray,
+    patient_work: np.ndarray,
+    peak_force: np.ndarray,
+) -> None:
+    """One period of ``core.metrics.Metrics`` (non-finite values count as
+    ``np.nan_to_num`` makes them), accumulated in place."""
+    for f in range(position.shape[0]):
+        error = _nan_to_num(position[f] - target[f])
+        robot = _nan_to_num(robot_force[f])
+        robot_power = _nan_to_num(robot_force[f] * velocity[f])
+        patient_power = _nan_to_num(force[f] * velocity[f])
+        sq_error[f] += error * error
+        assist_abs[f] += abs(robot)
+        # N * mm/s * s = mJ
+        robot_work[f] += _max(0.0, robot_power) * dt * 1e-3
+        patient_work[f] += _max(0.0, patient_power) * dt * 1e-3
+        peak_force[f] = _max(peak_force[f], abs(_nan_to_num(force[f])))

@@ -10,6 +10,8 @@ one on the emulator.
 * work: positive mechanical work on the slide, of the patient (measured force times
   velocity) and of the robot (estimated robot force times velocity), J;
 * participation: patient's positive work / (patient's + robot's), 0-1.
+
+The per-period accumulation is the compiled ``core.kernels.metrics_update``.
 """
 
 from __future__ import annotations
@@ -18,11 +20,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core.fastnp import all_finite as _finite
+from core import kernels
 from core.protocol import FINGERS, N_FINGERS
-
-_ZERO = np.array(0.0)
-_MILLI = np.array(1e-3)
 
 
 @dataclass(frozen=True)
@@ -41,7 +40,6 @@ class Metrics:
         n = n_sessions * N_FINGERS
         self.n_sessions = n_sessions
         self.period_s = period_s
-        self._k_dt = np.array(period_s)  # numpy combines 0-d arrays faster than floats
         self.steps = 0
         self.sq_error = np.zeros(n)
         self.assist_abs = np.zeros(n)
@@ -57,30 +55,19 @@ class Metrics:
         force: np.ndarray,
         robot_force: np.ndarray,
     ) -> None:
-        error = position - target
-        robot_power = robot_force * velocity
-        patient_power = force * velocity
-        if (
-            _finite(error)
-            and _finite(robot_force)
-            and _finite(robot_power)
-            and _finite(patient_power)
-            and _finite(force)
-        ):
-            # np.nan_to_num would change nothing.
-            abs_robot, abs_force = np.abs(robot_force), np.abs(force)
-        else:
-            error = np.nan_to_num(error)
-            abs_robot = np.abs(np.nan_to_num(robot_force))
-            robot_power = np.nan_to_num(robot_power)
-            patient_power = np.nan_to_num(patient_power)
-            abs_force = np.abs(np.nan_to_num(force))
-        self.sq_error += error * error
-        self.assist_abs += abs_robot
-        # N * mm/s * s = mJ
-        self.robot_work += np.maximum(_ZERO, robot_power) * self._k_dt * _MILLI
-        self.patient_work += np.maximum(_ZERO, patient_power) * self._k_dt * _MILLI
-        self.peak_force = np.maximum(self.peak_force, abs_force)
+        kernels.metrics_update(
+            np.asarray(position, dtype=float),
+            target,
+            velocity,
+            np.asarray(force, dtype=float),
+            robot_force,
+            self.period_s,
+            self.sq_error,
+            self.assist_abs,
+            self.robot_work,
+            self.patient_work,
+            self.peak_force,
+        )
         self.steps += 1
 
     def fingers(self, session: int = 0) -> list[FingerSummary]:

@@ -176,7 +176,6 @@ class RLNN:
         self._wa = _packed(n, h, i + 1)
         self._wc = _packed(n, h, i + 2)
         self._xb = _ones_column(n, i + 1)  # actor input and bias
-        self._ga = _packed(n, h, i + 1)  # actor gradient of this period
         # The critic's gradient: two buffers written in turn, and zeros for "no
         # previous period". _gc_prev / _gc_now index them.
         self._gc = [_packed(n, h, i + 2) for _ in range(3)]
@@ -231,7 +230,6 @@ class RLNN:
         self._v_wc1, self._v_wc2 = _layers(self._wc, h, i + 2)
         self._v_trace_a1, self._v_trace_a2 = _layers(self._ta, h, i + 1)
         self._v_trace_c1, self._v_trace_c2 = _layers(self._tc, h, i + 2)
-        self._v_ga1, self._v_ga2 = _layers(self._ga, h, i + 1)
         self._v_gc = [_layers(buf, h, i + 2) for buf in self._gc]
         self._v_wa_flat = self._wa.reshape(-1)
         self._v_wc_flat = self._wc.reshape(-1)
@@ -456,27 +454,31 @@ class RLNN:
         ``x`` is (n, N_INPUTS) (it may be ``input_buffer``). Returns the new output
         ``u`` (n,). One call of ``core.kernels.rlnn_step`` does the work.
         """
-        cfg = self.cfg
         if x is not self._v_x_in:
             self._v_x_in[...] = x
-        flags = self._flags
-        if cfg.turn_steps:
-            critic_turn = (self.steps // cfg.turn_steps) % 2 == 1
-            flags |= kernels.F_ACTOR_TURN if not critic_turn else kernels.F_CRITIC_TURN
-        else:
-            flags |= kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN
         out = np.empty((kernels.N_OUT, self.n))
         converged = np.empty(self.n, dtype=bool)
-        self.step_finite = kernels.rlnn_step(
+        finite = kernels.rlnn_step(
+            *self.kernel_state(),
+            self._xb,
+            np.asarray(outcome, dtype=float),
+            self.kernel_flags(),
+            out,
+            converged,
+        )
+        self.commit(out, converged, finite)
+        return out[kernels.OUT_U]
+
+    def kernel_state(self) -> tuple[np.ndarray, ...]:
+        """The arrays ``core.kernels.rlnn_step`` takes before the inputs: weights,
+        traces, gradients and last period's state."""
+        return (
             self._wa,
             self._wc,
             self._ta,
             self._tc,
-            self._ga,
             self._gc[self._gc_prev],
             self._gc[self._gc_now],
-            self._xb,
-            np.asarray(outcome, dtype=float),
             self.u,
             self.j,
             self.have_prev,
@@ -484,24 +486,35 @@ class RLNN:
             self.converged,
             self.learning_rate,
             self._k,
-            flags,
-            out,
-            converged,
         )
+
+    def kernel_flags(self) -> int:
+        """The kernel's flags for this period (which network learns in turn)."""
+        if self.cfg.turn_steps:
+            critic_turn = (self.steps // self.cfg.turn_steps) % 2 == 1
+            return self._flags | (kernels.F_CRITIC_TURN if critic_turn else kernels.F_ACTOR_TURN)
+        return self._flags | kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN
+
+    def commit(self, out: np.ndarray, converged: np.ndarray, finite: bool) -> None:
+        """Take the kernel's period: its outputs (``out``, ``converged``) become the
+        state, and every ``snapshot_steps`` periods finite weights the good ones."""
         self._gc_prev, self._gc_now = self._gc_now, 3 - self._gc_now  # 1 <-> 2
-        u = out[kernels.OUT_U]
-        self.u, self.j, self.td_error = u, out[kernels.OUT_J], out[kernels.OUT_DELTA]
+        self.u, self.j, self.td_error = (
+            out[kernels.OUT_U],
+            out[kernels.OUT_J],
+            out[kernels.OUT_DELTA],
+        )
         self.miss, self.critic_error = out[kernels.OUT_MISS], out[kernels.OUT_CRITIC_ERROR]
         self.error, self.converged = out[kernels.OUT_ERROR], converged
-        if cfg.adaptive_learning_rate:
+        if self.cfg.adaptive_learning_rate:
             self.learning_rate = out[kernels.OUT_LR]
         if not self._all_prev:
             self.have_prev[:] = True
             self._all_prev = True
+        self.step_finite = finite
         self.steps += 1
-        if self.steps % cfg.snapshot_steps == 0 and self.step_finite:
+        if self.steps % self.cfg.snapshot_steps == 0 and finite:
             self.snapshot()
-        return u
 
     @property
     def trust(self) -> np.ndarray:

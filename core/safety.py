@@ -37,6 +37,8 @@ from core.protocol import (
     next_seq,
 )
 
+_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
+
 
 @dataclass(frozen=True)
 class SafetyConfig:
@@ -122,31 +124,33 @@ class SafetyStage:
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
         stop = self.stop_latched.copy()  # one reading, whatever another thread does
-        idle = stop if hold is None else stop | hold
-        modes = np.empty((2, self.n_sessions), dtype=np.int64)  # mode, flags
-        out = np.empty((2, self.n_sessions * N_FINGERS))  # setpoint, speed
+        mode_out = np.empty(self.n_sessions, dtype=np.int64)
+        flags = np.empty(self.n_sessions, dtype=np.int64)
+        n = self.n_sessions * N_FINGERS
+        setpoint = np.empty(n)
+        speed = np.empty(n)
         kernels.safety_apply(
             np.asarray(mode, dtype=np.int64),
             np.asarray(setpoint_mm, dtype=float),
             np.asarray(speed_cm_s, dtype=float),
             np.asarray(position_mm, dtype=float),
             np.asarray(force_n, dtype=float),
-            idle,
+            stop if hold is None else stop | hold,
             stop,
             self.last_position,
             self.last_offset,
             self._k,
             N_FINGERS,
-            int(Mode.IDLE),
-            int(Mode.ACTIVE),
-            int(Flag.STOP),
-            modes[0],
-            modes[1],
-            out[0],
-            out[1],
+            _IDLE,
+            _ACTIVE,
+            _STOP,
+            mode_out,
+            flags,
+            setpoint,
+            speed,
             self._counts,
         )
-        return modes[0], modes[1], out[0], out[1]
+        return mode_out, flags, setpoint, speed
 
     @property
     def counts(self) -> SafetyCounts:
