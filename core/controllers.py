@@ -254,7 +254,7 @@ class Controller:
         # For the kernel's arguments that do not apply: empty arrays of the right types.
         self._none = np.zeros(0)
         self._no_rlnn = (
-            *(np.zeros((0, 0)) for _ in range(6)),
+            *(np.zeros((0, 0)) for _ in range(4)),
             *(np.zeros(0) for _ in range(2)),
             np.zeros(0, dtype=bool),
             np.zeros(0),
@@ -262,7 +262,11 @@ class Controller:
             np.zeros(0),
             np.zeros(kernels.N_CONSTANTS),
         )
-        self._no_rlnn_out = (np.zeros((kernels.N_OUT, 0)), np.zeros(0, dtype=bool))
+        self._no_rlnn_out = (
+            np.zeros((kernels.N_OUT, 0)),
+            np.zeros(0, dtype=bool),
+            np.zeros((0, 0)),
+        )
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
         self._no_passive = np.zeros(self.n, dtype=bool)
         self._all_passive = np.ones(self.n, dtype=bool)
@@ -452,9 +456,10 @@ class Controller:
             rl_state, rl_flags = rl.kernel_state(), rl.kernel_flags()
             rl_out = np.empty((kernels.N_OUT, n))
             converged = np.empty(n, dtype=bool)
+            scratch = rl.scratch
         else:
             rl_state, rl_flags = self._no_rlnn, 0
-            rl_out, converged = self._no_rlnn_out
+            rl_out, converged, scratch = self._no_rlnn_out
         held, bad_out, finite = kernels.controller_step(
             position,
             force,
@@ -484,6 +489,7 @@ class Controller:
             rl_flags,
             rl_out,
             converged,
+            scratch,
         )
         if rl is not None:
             rl.commit(rl_out, converged, finite)

@@ -16,7 +16,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+PARALLEL_MIN_FINGERS = 200
+"""From this many fingers (40 sessions) on, the kernels that allow it share the fingers
+among the CPU's threads (numba's prange): the batch case. Below it they run on the
+calling thread alone, as the real-time loop needs."""
 
 # Indices into the RLNN kernel's constants (``rlnn_constants``).
 K_ONE_MINUS_G = 0
@@ -41,6 +46,7 @@ F_LEARNING = 1
 F_ADAPTIVE = 2
 F_CRITIC_TURN = 4
 F_ACTOR_TURN = 8
+F_NEXT_CRITIC_TURN = 16
 
 # Rows of the RLNN kernel's output block.
 OUT_U, OUT_J, OUT_DELTA, OUT_MISS, OUT_CRITIC_ERROR, OUT_ERROR, OUT_LR = range(7)
@@ -58,14 +64,12 @@ def _sigmoid(q: float) -> float:
     return t if q >= 0.0 else -t
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def rlnn_step(
     wa: np.ndarray,
     wc: np.ndarray,
     ta: np.ndarray,
     tc: np.ndarray,
-    gc_prev: np.ndarray,
-    gc_now: np.ndarray,
     u_prev: np.ndarray,
     j_prev: np.ndarray,
     have_prev: np.ndarray,
@@ -78,147 +82,233 @@ def rlnn_step(
     flags: int,
     out: np.ndarray,
     converged_out: np.ndarray,
+    scratch: np.ndarray,
 ) -> bool:
     """One RLNN period for every finger (the formulas of ``core.rlnn``'s docstring).
 
     Per finger ``n``: the actor's forward pass on ``xb[n]`` (inputs and the bias 1)
-    and its gradient, the critic's on the inputs and ``u`` (its
-    gradient into ``gc_now``), the TD errors against last period's ``u_prev`` and
-    ``j_prev``, the running error, the learning rate, the stopping criterion, then
-    the critic's update along its trace (with last period's gradient ``gc_prev``),
-    the actor's, and the actor's trace.
+    and its gradient, the critic's on the inputs and ``u`` and its gradient, the TD
+    errors against last period's ``u_prev`` and ``j_prev``, the running error, the
+    learning rate, the stopping criterion, then the critic's update along its trace,
+    the actor's, and the traces.
 
-    Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``,
-    ``gc_*``: (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its
-    bias last. Writes ``out`` (``N_OUT`` rows: u, J, delta, miss, critic error,
+    The critic's trace ``tc`` is kept one period ahead: it already holds last
+    period's gradient (``lambda * gamma * trace + grad J(t-1)``, added at the end of
+    last period when this one is a critic turn), so no gradient is stored between
+    periods.
+
+    Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``:
+    (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its bias
+    last. Writes ``out`` (``N_OUT`` rows: u, J, delta, miss, critic error,
     running error, learning rate in use) and ``converged_out``; updates the weights,
-    traces and gradients in place. Returns True if every weight, ``u`` and ``J`` is
-    finite now (False may also mean weights so large their sum overflows).
+    traces and gradients in place. ``scratch`` (n, ``rlnn_scratch_width``) is work
+    space, a row per finger (a row per thread measured slower). Returns True if every
+    weight, ``u`` and ``J`` is finite now (False may also
+    mean weights so large their sum overflows).
     """
     n, cols_a = xb.shape
+    nonfinite = 0
+    if n >= PARALLEL_MIN_FINGERS:
+        for f in prange(n):
+            nonfinite += _rlnn_finger(
+                f,
+                wa,
+                wc,
+                ta,
+                tc,
+                u_prev,
+                j_prev,
+                have_prev,
+                error,
+                converged,
+                learning_rate,
+                k,
+                xb,
+                outcome,
+                flags,
+                out,
+                converged_out,
+                scratch,
+            )
+    else:
+        for f in range(n):
+            nonfinite += _rlnn_finger(
+                f,
+                wa,
+                wc,
+                ta,
+                tc,
+                u_prev,
+                j_prev,
+                have_prev,
+                error,
+                converged,
+                learning_rate,
+                k,
+                xb,
+                outcome,
+                flags,
+                out,
+                converged_out,
+                scratch,
+            )
+    return nonfinite == 0
+
+
+def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
+    """Columns of ``rlnn_step``'s scratch: per finger, the actor's gradient, its hidden
+    layer, dq, the critic's input and the critic's gradient."""
+    cols_a, cols_c = inputs + 1, inputs + 2
+    actor = hidden_units * cols_a + hidden_units + 1
+    critic = hidden_units * cols_c + hidden_units + 1
+    return actor + 2 * hidden_units + cols_c + critic
+
+
+@njit(cache=True, inline="always")
+def _rlnn_finger(
+    f,
+    wa,
+    wc,
+    ta,
+    tc,
+    u_prev,
+    j_prev,
+    have_prev,
+    error,
+    converged,
+    learning_rate,
+    k,
+    xb,
+    outcome,
+    flags,
+    out,
+    converged_out,
+    scratch,
+):
+    """``rlnn_step`` for finger ``f``; returns 1 if a weight, ``u`` or ``J`` is not
+    finite (or the weights' sum overflows), else 0."""
+    cols_a = xb.shape[1]
     n_in = cols_a - 1
     cols_c = n_in + 2
     h_units = (wa.shape[1] - 1) // (cols_a + 1)
     base_a = h_units * cols_a
     base_c = h_units * cols_c
+    o_hidden = wa.shape[1]
+    o_dq = o_hidden + h_units
+    o_cb = o_dq + h_units
+    o_gc = o_cb + cols_c  # the critic's gradient of this period
     learning = (flags & F_LEARNING) != 0
     adaptive = (flags & F_ADAPTIVE) != 0
     critic_turn = (flags & F_CRITIC_TURN) != 0
     actor_turn = (flags & F_ACTOR_TURN) != 0
-    gl = np.empty(wa.shape[1])  # the actor's gradient, one finger at a time
-    g_hidden = np.empty(h_units)
-    dq = np.empty(h_units)
-    cb = np.empty(cols_c)
-    finite = True
-    for f in range(n):
-        # Actor: u = sigma(sum_h wa2_h g_h + bias), g_h = sigma(sum_i wa1_hi x_i).
-        s = 0.0
-        for h in range(h_units):
-            q = 0.0
-            row = h * cols_a
-            for i in range(cols_a):
-                q += wa[f, row + i] * xb[f, i]
-            g = _sigmoid(q)
-            g_hidden[h] = g
-            s += wa[f, base_a + h] * g
-        s += wa[f, base_a + h_units]
-        u = _sigmoid(s)
-        du = (1.0 - u * u) * 0.5
-        for h in range(h_units):
-            g = g_hidden[h]
-            gl[base_a + h] = du * g
-            dq[h] = du * wa[f, base_a + h] * 0.5 * (1.0 - g * g)
-        gl[base_a + h_units] = du
-        for h in range(h_units):
-            row = h * cols_a
-            for i in range(cols_a):
-                gl[row + i] = dq[h] * xb[f, i]
-        # Critic: J = sum_h wc2_h p_h + bias on (inputs, u, 1).
-        for i in range(n_in):
-            cb[i] = xb[f, i]
-        cb[n_in] = u
-        cb[n_in + 1] = 1.0
-        j = 0.0
-        dj_du = 0.0
-        for h in range(h_units):
-            q = 0.0
-            row = h * cols_c
-            for i in range(cols_c):
-                q += wc[f, row + i] * cb[i]
-            p = _sigmoid(q)
-            gc_now[f, base_c + h] = p
-            j += wc[f, base_c + h] * p
-            dp = wc[f, base_c + h] * 0.5 * (1.0 - p * p)
-            for i in range(cols_c):
-                gc_now[f, row + i] = dp * cb[i]
-            dj_du += dp * wc[f, row + n_in]
-        gc_now[f, base_c + h_units] = 1.0
-        j += wc[f, base_c + h_units]
-        # TD errors against last period's estimate and cost-to-go.
-        prev = have_prev[f]
-        if prev:
-            delta = k[K_ONE_MINUS_G] * outcome[f] + k[K_G] * u - u_prev[f]
-            miss = outcome[f] - u_prev[f]
-        else:
-            delta = 0.0
-            miss = 0.0
-        cost = miss * miss
-        e = error[f]
-        if prev:
-            if math.isnan(e):
-                e = cost
-            e = k[K_ONE_MINUS_ALPHA] * e + k[K_ALPHA] * cost
-        e_used = e
-        if math.isnan(e_used):
-            e_used = 1.0
-        elif math.isinf(e_used):
-            e_used = _MAX_FLOAT if e_used > 0 else -_MAX_FLOAT
-        rate = learning_rate[f]
-        if adaptive:
-            frac = e_used / (e_used + k[K_HALF])
-            rate = k[K_LR_MIN] + (k[K_LR_MAX] - k[K_LR_MIN]) * frac
-        # Stopping criterion, with hysteresis: learning resumes only above the resume level.
-        conv = e_used <= k[K_RESUME] if converged[f] else e_used < k[K_PRESET]
-        lr = rate if (learning and prev and not conv) else 0.0
-        critic_error = (j_prev[f] - cost - k[K_DISCOUNT] * j) if prev else 0.0
-        # Critic along its trace of last period's gradient. ``total`` sums the weights
-        # (a finiteness check on the way).
-        total = u + j
-        if critic_turn:
-            k_critic = lr * critic_error
-            for c in range(wc.shape[1]):
-                t = tc[f, c] * k[K_LAM_C] + gc_prev[f, c]
-                tc[f, c] = t
-                w = wc[f, c] - k_critic * t
-                wc[f, c] = w
-                total += w
-        else:
-            for c in range(wc.shape[1]):
-                total += wc[f, c]
-        # Actor: TD(lambda) on its prediction, minus the ADHDP critic term.
-        if actor_turn:
-            k_actor = lr * delta
-            adhdp = lr * k[K_CRITIC_GAIN] * j * dj_du
-            for c in range(wa.shape[1]):
-                w = wa[f, c] + (k_actor * ta[f, c] - adhdp * gl[c])
-                wa[f, c] = w
-                total += w
-        else:
-            for c in range(wa.shape[1]):
-                total += wa[f, c]
-        if not math.isfinite(total):
-            finite = False
+    next_critic_turn = (flags & F_NEXT_CRITIC_TURN) != 0
+    # Actor: u = sigma(sum_h wa2_h g_h + bias), g_h = sigma(sum_i wa1_hi x_i).
+    s = 0.0
+    for h in range(h_units):
+        q = 0.0
+        row = h * cols_a
+        for i in range(cols_a):
+            q += wa[f, row + i] * xb[f, i]
+        g = _sigmoid(q)
+        scratch[f, o_hidden + h] = g
+        s += wa[f, base_a + h] * g
+    s += wa[f, base_a + h_units]
+    u = _sigmoid(s)
+    du = (1.0 - u * u) * 0.5
+    for h in range(h_units):
+        g = scratch[f, o_hidden + h]
+        scratch[f, base_a + h] = du * g
+        scratch[f, o_dq + h] = du * wa[f, base_a + h] * 0.5 * (1.0 - g * g)
+    scratch[f, base_a + h_units] = du
+    for h in range(h_units):
+        row = h * cols_a
+        for i in range(cols_a):
+            scratch[f, row + i] = scratch[f, o_dq + h] * xb[f, i]
+    # Critic: J = sum_h wc2_h p_h + bias on (inputs, u, 1).
+    for i in range(n_in):
+        scratch[f, o_cb + i] = xb[f, i]
+    scratch[f, o_cb + n_in] = u
+    scratch[f, o_cb + n_in + 1] = 1.0
+    j = 0.0
+    dj_du = 0.0
+    for h in range(h_units):
+        q = 0.0
+        row = h * cols_c
+        for i in range(cols_c):
+            q += wc[f, row + i] * scratch[f, o_cb + i]
+        p = _sigmoid(q)
+        scratch[f, o_gc + base_c + h] = p
+        j += wc[f, base_c + h] * p
+        dp = wc[f, base_c + h] * 0.5 * (1.0 - p * p)
+        for i in range(cols_c):
+            scratch[f, o_gc + row + i] = dp * scratch[f, o_cb + i]
+        dj_du += dp * wc[f, row + n_in]
+    scratch[f, o_gc + base_c + h_units] = 1.0
+    j += wc[f, base_c + h_units]
+    # TD errors against last period's estimate and cost-to-go.
+    prev = have_prev[f]
+    if prev:
+        delta = k[K_ONE_MINUS_G] * outcome[f] + k[K_G] * u - u_prev[f]
+        miss = outcome[f] - u_prev[f]
+    else:
+        delta = 0.0
+        miss = 0.0
+    cost = miss * miss
+    e = error[f]
+    if prev:
+        if math.isnan(e):
+            e = cost
+        e = k[K_ONE_MINUS_ALPHA] * e + k[K_ALPHA] * cost
+    e_used = e
+    if math.isnan(e_used):
+        e_used = 1.0
+    elif math.isinf(e_used):
+        e_used = _MAX_FLOAT if e_used > 0 else -_MAX_FLOAT
+    rate = learning_rate[f]
+    if adaptive:
+        frac = e_used / (e_used + k[K_HALF])
+        rate = k[K_LR_MIN] + (k[K_LR_MAX] - k[K_LR_MIN]) * frac
+    # Stopping criterion, with hysteresis: learning resumes only above the resume level.
+    conv = e_used <= k[K_RESUME] if converged[f] else e_used < k[K_PRESET]
+    lr = rate if (learning and prev and not conv) else 0.0
+    critic_error = (j_prev[f] - cost - k[K_DISCOUNT] * j) if prev else 0.0
+    # Critic along its trace of last period's gradient. ``total`` sums the weights
+    # (a finiteness check on the way).
+    total = u + j
+    if critic_turn:
+        k_critic = lr * critic_error
+        for c in range(wc.shape[1]):
+            w = wc[f, c] - k_critic * tc[f, c]
+            wc[f, c] = w
+            total += w
+    else:
+        for c in range(wc.shape[1]):
+            total += wc[f, c]
+    if next_critic_turn:
+        for c in range(wc.shape[1]):
+            tc[f, c] = tc[f, c] * k[K_LAM_C] + scratch[f, o_gc + c]
+    # Actor: TD(lambda) on its prediction, minus the ADHDP critic term.
+    if actor_turn:
+        k_actor = lr * delta
+        adhdp = lr * k[K_CRITIC_GAIN] * j * dj_du
         for c in range(wa.shape[1]):
-            ta[f, c] = ta[f, c] * k[K_LAM_A] + gl[c]
-        out[OUT_U, f] = u
-        out[OUT_J, f] = j
-        out[OUT_DELTA, f] = delta
-        out[OUT_MISS, f] = miss
-        out[OUT_CRITIC_ERROR, f] = critic_error
-        out[OUT_ERROR, f] = e
-        out[OUT_LR, f] = rate
-        converged_out[f] = conv
-    return finite
+            w = wa[f, c] + (k_actor * ta[f, c] - adhdp * scratch[f, c])
+            wa[f, c] = w
+            total += w
+    else:
+        for c in range(wa.shape[1]):
+            total += wa[f, c]
+    for c in range(wa.shape[1]):
+        ta[f, c] = ta[f, c] * k[K_LAM_A] + scratch[f, c]
+    out[OUT_U, f] = u
+    out[OUT_J, f] = j
+    out[OUT_DELTA, f] = delta
+    out[OUT_MISS, f] = miss
+    out[OUT_CRITIC_ERROR, f] = critic_error
+    out[OUT_ERROR, f] = e
+    out[OUT_LR, f] = rate
+    converged_out[f] = conv
+    return 0 if math.isfinite(total) else 1
 
 
 # Safety stage: its constants, and the counts it returns.
@@ -655,8 +745,6 @@ def controller_step(
     wc: np.ndarray,
     ta: np.ndarray,
     tc: np.ndarray,
-    gc_prev: np.ndarray,
-    gc_now: np.ndarray,
     u_prev: np.ndarray,
     j_prev: np.ndarray,
     have_prev: np.ndarray,
@@ -668,6 +756,7 @@ def controller_step(
     rlnn_flags: int,
     rlnn_out: np.ndarray,
     converged_out: np.ndarray,
+    rlnn_scratch: np.ndarray,
 ) -> tuple[int, int, bool]:
     """One ``Controller.step`` in one call: ``controller_inputs``, then (with the
     RLNN, ``flags & CF_RLNN``) ``rlnn_step``, then ``controller_output``. Returns the
@@ -698,8 +787,6 @@ def controller_step(
             wc,
             ta,
             tc,
-            gc_prev,
-            gc_now,
             u_prev,
             j_prev,
             have_prev,
@@ -712,6 +799,7 @@ def controller_step(
             rlnn_flags,
             rlnn_out,
             converged_out,
+            rlnn_scratch,
         )
         error = rlnn_out[OUT_ERROR]
     bad = controller_output(
@@ -738,7 +826,7 @@ def controller_step(
 
 
 @njit(cache=True, inline="always")
-def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):  # noqa: ANN001
+def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
     abs_error = abs(error)
     tunnel = c[C_TUNNEL]

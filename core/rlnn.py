@@ -47,6 +47,7 @@ N_INPUTS = 7
 velocity, last setpoint offset (each normalised to about -1..1)."""
 
 WEIGHT_FORMAT = 1
+_BOTH_TURNS = kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN | kernels.F_NEXT_CRITIC_TURN
 
 
 _ONE = np.array(1.0)
@@ -176,12 +177,11 @@ class RLNN:
         self._wa = _packed(n, h, i + 1)
         self._wc = _packed(n, h, i + 2)
         self._xb = _ones_column(n, i + 1)  # actor input and bias
-        # The critic's gradient: two buffers written in turn, and zeros for "no
-        # previous period". _gc_prev / _gc_now index them.
-        self._gc = [_packed(n, h, i + 2) for _ in range(3)]
         self._ta = _packed(n, h, i + 1)
-        self._tc = _packed(n, h, i + 2)
-        self._gc_prev, self._gc_now = 0, 1
+        self._tc = _packed(n, h, i + 2)  # one period ahead (core.kernels.rlnn_step)
+        self.scratch = np.empty((n, kernels.rlnn_scratch_width(h, i)))
+        """The kernel's work space, a row per finger (made once: a block this large made
+        each period costs its page faults)."""
         self._make_views()
         self.wa1[...] = rng.uniform(-r, r, (n, h, i + 1))
         self.wa2[...] = rng.uniform(-r, r, (n, h + 1))
@@ -230,7 +230,6 @@ class RLNN:
         self._v_wc1, self._v_wc2 = _layers(self._wc, h, i + 2)
         self._v_trace_a1, self._v_trace_a2 = _layers(self._ta, h, i + 1)
         self._v_trace_c1, self._v_trace_c2 = _layers(self._tc, h, i + 2)
-        self._v_gc = [_layers(buf, h, i + 2) for buf in self._gc]
         self._v_wa_flat = self._wa.reshape(-1)
         self._v_wc_flat = self._wc.reshape(-1)
         self._v_x_in = self._xb[:, :N_INPUTS]
@@ -299,6 +298,7 @@ class RLNN:
 
     @property
     def trace_c1(self) -> np.ndarray:
+        """The critic's trace, kept one period ahead: the one the next update uses."""
         return self._v_trace_c1
 
     @trace_c1.setter
@@ -313,22 +313,10 @@ class RLNN:
     def trace_c2(self, value: np.ndarray) -> None:
         self._v_trace_c2[...] = value
 
-    @property
-    def grad_c1(self) -> np.ndarray:
-        """The critic's hidden-layer gradient of the last period (read only)."""
-        return self._v_gc[self._gc_prev][0]
-
-    @property
-    def grad_c2(self) -> np.ndarray:
-        """The critic's output-layer gradient of the last period (read only)."""
-        return self._v_gc[self._gc_prev][1]
-
     def _alloc_state(self) -> None:
         n = self.n
         self._ta[...] = 0.0
         self._tc[...] = 0.0
-        # The critic's gradient: last period's (used now) and this period's (written now).
-        self._gc_prev, self._gc_now = 0, 1
         self.u = np.zeros(n)
         self.j = np.zeros(n)
         self.have_prev = np.zeros(n, dtype=bool)
@@ -465,6 +453,7 @@ class RLNN:
             self.kernel_flags(),
             out,
             converged,
+            self.scratch,
         )
         self.commit(out, converged, finite)
         return out[kernels.OUT_U]
@@ -477,8 +466,6 @@ class RLNN:
             self._wc,
             self._ta,
             self._tc,
-            self._gc[self._gc_prev],
-            self._gc[self._gc_now],
             self.u,
             self.j,
             self.have_prev,
@@ -489,16 +476,22 @@ class RLNN:
         )
 
     def kernel_flags(self) -> int:
-        """The kernel's flags for this period (which network learns in turn)."""
-        if self.cfg.turn_steps:
-            critic_turn = (self.steps // self.cfg.turn_steps) % 2 == 1
-            return self._flags | (kernels.F_CRITIC_TURN if critic_turn else kernels.F_ACTOR_TURN)
-        return self._flags | kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN
+        """The kernel's flags for this period (which network learns in turn, and whether
+        the critic learns next period, for its trace)."""
+        turn = self.cfg.turn_steps
+        if not turn:
+            return self._flags | _BOTH_TURNS
+        critic_turn = (self.steps // turn) % 2 == 1
+        critic_next = ((self.steps + 1) // turn) % 2 == 1
+        return (
+            self._flags
+            | (kernels.F_CRITIC_TURN if critic_turn else kernels.F_ACTOR_TURN)
+            | (kernels.F_NEXT_CRITIC_TURN if critic_next else 0)
+        )
 
     def commit(self, out: np.ndarray, converged: np.ndarray, finite: bool) -> None:
         """Take the kernel's period: its outputs (``out``, ``converged``) become the
         state, and every ``snapshot_steps`` periods finite weights the good ones."""
-        self._gc_prev, self._gc_now = self._gc_now, 3 - self._gc_now  # 1 <-> 2
         self.u, self.j, self.td_error = (
             out[kernels.OUT_U],
             out[kernels.OUT_J],

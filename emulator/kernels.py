@@ -12,9 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-from core.kernels import _max, _min, _sign
+from core.kernels import PARALLEL_MIN_FINGERS, _max, _min, _sign
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0
@@ -65,7 +65,7 @@ N_OUT = 9
 
 
 @njit(cache=True, inline="always")
-def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):  # noqa: ANN001
+def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):
     """The patient model of ``patient.py`` for finger ``f`` at time ``t``: (total,
     active, resist)."""
     cap = p[P_STRENGTH, f] * (1.0 - fatigue)
@@ -85,7 +85,7 @@ def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):  # n
     return total, active, resist
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def integrate(
     x0: np.ndarray,
     v0: np.ndarray,
@@ -115,116 +115,187 @@ def integrate(
     (``N_OUT`` rows) receives the new state, the mean motor force and the patient's
     forces.
     """
+    n = x0.shape[0]
+    if n >= PARALLEL_MIN_FINGERS:
+        for f in prange(n):
+            _integrate_finger(
+                f,
+                x0,
+                v0,
+                ref0,
+                ref_rate0,
+                fatigue0,
+                powered,
+                setpoint,
+                reach,
+                x_int,
+                v_int,
+                shape,
+                at,
+                times,
+                p,
+                k,
+                substeps,
+                flags,
+                out,
+            )
+    else:
+        for f in range(n):
+            _integrate_finger(
+                f,
+                x0,
+                v0,
+                ref0,
+                ref_rate0,
+                fatigue0,
+                powered,
+                setpoint,
+                reach,
+                x_int,
+                v_int,
+                shape,
+                at,
+                times,
+                p,
+                k,
+                substeps,
+                flags,
+                out,
+            )
+
+
+@njit(cache=True, inline="always")
+def _integrate_finger(
+    f,
+    x0,
+    v0,
+    ref0,
+    ref_rate0,
+    fatigue0,
+    powered,
+    setpoint,
+    reach,
+    x_int,
+    v_int,
+    shape,
+    at,
+    times,
+    p,
+    k,
+    substeps,
+    flags,
+    out,
+):
+    """``integrate`` for slide ``f``."""
     h = k[S_H]
     any_on = (flags & F_ANY_ON) != 0
     all_on = (flags & F_ALL_ON) != 0
-    for f in range(x0.shape[0]):
-        x = x0[f]
-        v = v0[f]
-        r = ref0[f]
-        r_rate = ref_rate0[f]
-        fat = fatigue0[f]
-        on = powered[f]
-        col = at[f]
-        motor_sum = 0.0
-        for s in range(substeps):
-            # The servo reference (servo_step), or the slide itself when unpowered.
-            if any_on:
-                step = _min(_max(setpoint[f] - r, -reach[f]), reach[f])
-                new_rate = step * k[S_INV_H]
-                if on:
-                    r = r + step
-                    r_rate = new_rate
-                else:
-                    r = x
-                    r_rate = new_rate * 0.0
+    x = x0[f]
+    v = v0[f]
+    r = ref0[f]
+    r_rate = ref_rate0[f]
+    fat = fatigue0[f]
+    on = powered[f]
+    col = at[f]
+    motor_sum = 0.0
+    for s in range(substeps):
+        # The servo reference (servo_step), or the slide itself when unpowered.
+        if any_on:
+            step = _min(_max(setpoint[f] - r, -reach[f]), reach[f])
+            new_rate = step * k[S_INV_H]
+            if on:
+                r = r + step
+                r_rate = new_rate
             else:
                 r = x
-                r_rate = 0.0
-            force, active, _ = _patient(
-                f,
-                x,
-                v,
-                x_int[s, col],
-                v_int[s, col],
-                shape[s, col],
-                times[s],
-                fat,
-                p,
-                k[S_INV_FADE],
-                flags,
-            )
-            # The slide (slide.py): backward Euler on the servo and the guide's damping.
-            servo = k[S_STIFFNESS] * (r - x) + k[S_DAMPING] * r_rate
-            momentum = k[S_M_H] * v + force
-            if all_on:
-                drive = servo
-                gain = k[S_GAIN_ON]
-                denom = k[S_DENOM_ON]
-            else:
-                w = 1.0 if on else 0.0
-                drive = w * servo
-                gain = w * k[S_GAIN_ON]
-                denom = k[S_DENOM_FREE] + gain
-            motor_est = drive - gain * ((momentum + drive) / denom)
-            slide_on = all_on
-            if abs(motor_est) > k[S_FMAX]:
-                applied = _sign(motor_est) * k[S_FMAX]
-                gain = 0.0
-                denom = k[S_DENOM_FREE] + gain
-                slide_on = False
-            else:
-                applied = drive
-            v_nofric = (momentum + applied) / denom
-            at_rest = abs(v) < k[S_STICK]
-            net = applied + force
-            direction = _sign(net if at_rest else v)
-            friction = k[S_COULOMB_ON] if slide_on else k[S_COULOMB] / denom
-            v_new = v_nofric - direction * friction
-            hold = v_new * v_nofric <= 0.0
-            if at_rest and abs(net) <= k[S_STATIC]:
-                hold = True
-            if hold:
-                v_new = 0.0
-            x_new = x + h * v_new
-            if x_new < 0.0:
-                x_new = 0.0
-                if v_new < 0:
-                    v_new = 0.0
-            elif x_new > k[S_TRAVEL]:
-                x_new = k[S_TRAVEL]
-                if v_new > 0:
-                    v_new = 0.0
-            motor_sum += applied - gain * v_new
-            # PatientModel.tire, with the force at the sub-step's start.
-            if flags & F_FATIGUE:
-                power_w = _max(0.0, active * v_new) * 1e-3
-                rate = p[P_FATIGUE_RATE, f] * power_w - fat / p[P_RECOVERY, f]
-                fat = _min(_max(fat + h * rate, 0.0), 0.95)
-            x = x_new
-            v = v_new
-        force, active, resist = _patient(
+                r_rate = new_rate * 0.0
+        else:
+            r = x
+            r_rate = 0.0
+        force, active, _ = _patient(
             f,
             x,
             v,
-            x_int[substeps, col],
-            v_int[substeps, col],
-            shape[substeps, col],
-            times[substeps],
+            x_int[s, col],
+            v_int[s, col],
+            shape[s, col],
+            times[s],
             fat,
             p,
             k[S_INV_FADE],
             flags,
         )
-        out[O_X, f] = x
-        out[O_V, f] = v
-        out[O_REF, f] = r
-        out[O_REF_RATE, f] = r_rate
-        out[O_MOTOR, f] = motor_sum / substeps if substeps else 0.0
-        out[O_FATIGUE, f] = fat
-        out[O_FINGER, f] = force
-        out[O_ACTIVE, f] = active
-        out[O_RESIST, f] = resist
+        # The slide (slide.py): backward Euler on the servo and the guide's damping.
+        servo = k[S_STIFFNESS] * (r - x) + k[S_DAMPING] * r_rate
+        momentum = k[S_M_H] * v + force
+        if all_on:
+            drive = servo
+            gain = k[S_GAIN_ON]
+            denom = k[S_DENOM_ON]
+        else:
+            w = 1.0 if on else 0.0
+            drive = w * servo
+            gain = w * k[S_GAIN_ON]
+            denom = k[S_DENOM_FREE] + gain
+        motor_est = drive - gain * ((momentum + drive) / denom)
+        slide_on = all_on
+        if abs(motor_est) > k[S_FMAX]:
+            applied = _sign(motor_est) * k[S_FMAX]
+            gain = 0.0
+            denom = k[S_DENOM_FREE] + gain
+            slide_on = False
+        else:
+            applied = drive
+        v_nofric = (momentum + applied) / denom
+        at_rest = abs(v) < k[S_STICK]
+        net = applied + force
+        direction = _sign(net if at_rest else v)
+        friction = k[S_COULOMB_ON] if slide_on else k[S_COULOMB] / denom
+        v_new = v_nofric - direction * friction
+        hold = v_new * v_nofric <= 0.0
+        if at_rest and abs(net) <= k[S_STATIC]:
+            hold = True
+        if hold:
+            v_new = 0.0
+        x_new = x + h * v_new
+        if x_new < 0.0:
+            x_new = 0.0
+            if v_new < 0:
+                v_new = 0.0
+        elif x_new > k[S_TRAVEL]:
+            x_new = k[S_TRAVEL]
+            if v_new > 0:
+                v_new = 0.0
+        motor_sum += applied - gain * v_new
+        # PatientModel.tire, with the force at the sub-step's start.
+        if flags & F_FATIGUE:
+            power_w = _max(0.0, active * v_new) * 1e-3
+            rate = p[P_FATIGUE_RATE, f] * power_w - fat / p[P_RECOVERY, f]
+            fat = _min(_max(fat + h * rate, 0.0), 0.95)
+        x = x_new
+        v = v_new
+    force, active, resist = _patient(
+        f,
+        x,
+        v,
+        x_int[substeps, col],
+        v_int[substeps, col],
+        shape[substeps, col],
+        times[substeps],
+        fat,
+        p,
+        k[S_INV_FADE],
+        flags,
+    )
+    out[O_X, f] = x
+    out[O_V, f] = v
+    out[O_REF, f] = r
+    out[O_REF_RATE, f] = r_rate
+    out[O_MOTOR, f] = motor_sum / substeps if substeps else 0.0
+    out[O_FATIGUE, f] = fat
+    out[O_FINGER, f] = force
+    out[O_ACTIVE, f] = active
+    out[O_RESIST, f] = resist
 
 
 @njit(cache=True)
