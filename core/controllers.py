@@ -24,11 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from core import kernels
-from core.aan import (
-    AANCase,
-    AANConfig,
-    motion_direction,
-)
+from core.aan import AANConfig, motion_direction
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
 from core.fastnp import count_nonzero as _count
 from core.pid import PID, PIDConfig
@@ -36,15 +32,6 @@ from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from core.rlnn import N_INPUTS, RLNN, RLNNConfig
 from core.safety import SafetyConfig
 
-# Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars
-# (and gives the same results).
-_ZERO = np.array(0.0)
-_ONE = np.array(1.0)
-_TWO = np.array(2.0)
-_FIVE = np.array(5.0)
-_TWENTY = np.array(20.0)
-_FIFTY = np.array(50.0)
-_HUNDRED = np.array(100.0)
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
 # The kernel's row numbers, as module globals (faster to read than kernels.*).
 _I_X, _I_F, _I_V = kernels.I_X, kernels.I_F, kernels.I_V
@@ -204,42 +191,22 @@ class Controller:
         self._ref_passive: tuple[tuple[float, float], ...] | None = None
         # Per finger: its session, and the index of the two exercise instants.
         self._session_of = np.repeat(np.arange(n_sessions), N_FINGERS)
-        self._max_speed = np.full(n, VELOCITY_MAX_CM_S)
-        self._supply = np.full(n, AANCase.SUPPLY, dtype=np.int8)
-        self._track = np.full(n, AANCase.TRACK, dtype=np.int8)
         if self.rlnn is not None:
             assert self.rlnn.input_buffer.shape[1] == N_INPUTS
         self._derive()
 
     def _derive(self) -> None:
-        """The settings' constants, as 0-d arrays: numpy combines those with arrays
-        faster than Python floats, with the same results (computed once: the
-        settings do not change after construction)."""
-        cfg, period_s = self.cfg, self.period_s
-        a = cfg.velocity_filter
-        self._k_filter = np.array(a)
-        self._k_one_minus_filter = np.array(1.0 - a)
-        self._k_dt = np.array(period_s)
-        self._k_inv_dt = np.array(1.0 / period_s)
-        self._k_lead = np.array(self.lead_s)
+        """The settings' constants (computed once: the settings do not change after
+        construction): the kernel's, and the slide model's as 0-d arrays for
+        ``robot_force_estimate`` (numpy combines those with arrays faster than floats)."""
+        cfg = self.cfg
         self._k_mass = np.array(cfg.slide_mass_kg * 1e-3)
         self._k_friction = np.array(cfg.aan.friction_compensation_n)
         self._k_damping = np.array(cfg.aan.slide_damping_n_s_per_mm)
         self._k_inv_fv = np.array(1.0 / cfg.friction_velocity_mm_s)
-        self._k_governor = np.array(cfg.governor_n)
-        self._k_neg_governor = np.array(-cfg.governor_n)
         self._hold_on = cfg.hold_band_n > 0 and cfg.hold_velocity_mm_s > 0
-        self._k_hold = np.array(cfg.hold_band_n)
-        self._k_hold_velocity = np.array(cfg.hold_velocity_mm_s)
-        self._k_max_force = np.array(cfg.safety.max_force_n)
-        self._k_neg_max_force = np.array(-cfg.safety.max_force_n)
-        self._k_constant_assist = np.array(cfg.constant_assist_n)
-        self._k_constant_stiffness = np.array(cfg.constant_stiffness_n_per_mm)
         self._unit_stiffness = cfg.constant_stiffness_n_per_mm == 1.0  # x * 1.0 is x
         self._cpm_speed = min(VELOCITY_MAX_CM_S, (1.5 * cfg.exercise.cpm_speed_mm_s + 5.0) / 10.0)
-        self._cpm_speeds = np.full(self.n, self._cpm_speed)
-        self._k_scale = np.array(cfg.rlnn.force_scale_n)
-        self._k_inv_input_force = np.array(1.0 / cfg.rlnn.input_force_n)
         self._k = self._kernel_constants()
         aan = cfg.aan
         self._flags = (

@@ -1,9 +1,9 @@
 """numpy entry points for the per-period hot path, in one place.
 
 On arrays of five values numpy's Python dispatch costs as much as the arithmetic, so
-the hot path calls two C functions directly (the same kernels, the same results) and
-checks finiteness with one dot product. Public numpy is the fallback where those
-private names do not exist.
+the numpy code left around the compiled kernels (``core.kernels``) counts with the C
+function behind np.count_nonzero directly and checks finiteness with one dot product.
+Public numpy is the fallback where the private name does not exist.
 """
 
 from __future__ import annotations
@@ -17,14 +17,6 @@ try:  # the C function behind np.count_nonzero, without its Python dispatch laye
 except ImportError:  # pragma: no cover - numpy < 2
     count_nonzero = np.count_nonzero
 
-try:  # einsum without its Python dispatch layer (same kernels, same results)
-    from numpy._core.multiarray import c_einsum as einsum
-except ImportError:  # pragma: no cover - numpy < 2
-    try:
-        from numpy.core.multiarray import c_einsum as einsum
-    except ImportError:
-        einsum = np.einsum
-
 
 def all_finite(a: np.ndarray) -> bool:
     """True if every value of the 1-D float array ``a`` is finite (False may also mean
@@ -32,4 +24,4 @@ def all_finite(a: np.ndarray) -> bool:
     return math.isfinite(a.dot(a))
 
 
-__all__ = ["all_finite", "count_nonzero", "einsum"]
+__all__ = ["all_finite", "count_nonzero"]

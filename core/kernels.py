@@ -55,7 +55,7 @@ N_OUT = 7
 _MAX_FLOAT = np.finfo(np.float64).max
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sigmoid(q: float) -> float:
     """The bipolar sigmoid ``(1 - e^-q) / (1 + e^-q)`` (the paper's eq. 15, equal to
     ``tanh(q / 2)``), evaluated on ``|q|`` so ``e^-|q|`` never overflows."""
@@ -64,7 +64,7 @@ def _sigmoid(q: float) -> float:
     return t if q >= 0.0 else -t
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, error_model="numpy", parallel=True)
 def rlnn_step(
     wa: np.ndarray,
     wc: np.ndarray,
@@ -164,7 +164,7 @@ def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
     return actor + 2 * hidden_units + cols_c + critic
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rlnn_finger(
     f,
     wa,
@@ -324,7 +324,7 @@ C_NAN_HOLDS, C_FORCE_CLAMPS, C_YIELDS, C_SLEW_LIMITS, C_RANGE_CLAMPS, C_STOPPED 
 N_SAFETY_COUNTS = 6
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _max(a: float, b: float) -> float:
     """np.maximum(a, b), bit for bit: NaN if either is, b when they are equal (0.0
     and -0.0 too)."""
@@ -333,7 +333,7 @@ def _max(a: float, b: float) -> float:
     return b
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _min(a: float, b: float) -> float:
     """np.minimum(a, b), bit for bit: NaN if either is, b when they are equal."""
     if a < b or a != a:
@@ -341,13 +341,13 @@ def _min(a: float, b: float) -> float:
     return b
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _clip(a: float, lo: float, hi: float) -> float:
     """np.clip(a, lo, hi) as np.minimum(np.maximum(a, lo), hi)."""
     return _min(_max(a, lo), hi)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sign(a: float) -> float:
     """np.sign: 0.0 for both zeros, NaN for NaN."""
     if a > 0.0:
@@ -359,7 +359,7 @@ def _sign(a: float) -> float:
     return a  # NaN
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def safety_apply(
     mode: np.ndarray,
     setpoint_mm: np.ndarray,
@@ -523,7 +523,7 @@ N_CONTROLLER_OUT = 11
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", parallel=True)
 def controller_inputs(
     position: np.ndarray,
     force: np.ndarray,
@@ -545,40 +545,101 @@ def controller_inputs(
     error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
     it learns from. Writes ``out`` (``N_INPUT_ROWS`` rows). Returns how many fingers
     had a non-finite measurement."""
-    rlnn = (flags & CF_RLNN) != 0
-    residual = (flags & CF_RESIDUAL) != 0
+    n = position.shape[0]
     held = 0
-    for f in range(position.shape[0]):
-        x = position[f]
-        force_f = force[f]
-        if not (math.isfinite(x) and math.isfinite(force_f)):
-            x = last_good_position[f]
-            force_f = last_good_force[f]
-            held += 1
-        prev = prev_position[f]
-        if math.isnan(prev):  # before the first period
-            prev = x
-        v = c[C_FILTER] * velocity[f] + c[C_ONE_MINUS_FILTER] * (x - prev) / c[C_DT]
-        error = x_ref[f] - x
-        df = force_f - prev_force[f]
-        out[I_X, f] = x
-        out[I_F, f] = force_f
-        out[I_V, f] = v
-        out[I_ERROR, f] = error
-        out[I_DF, f] = df
-        if rlnn:
-            xb[f, 0] = (x - 50.0) / 50.0
-            xb[f, 1] = v / 100.0
-            xb[f, 2] = force_f * c[C_INV_INPUT_FORCE]
-            xb[f, 3] = df * 2.0
-            xb[f, 4] = error / 20.0
-            xb[f, 5] = v_ref[f] / 100.0
-            xb[f, 6] = last_offset[f] / 5.0
-            out[I_OUTCOME, f] = (df if residual else force_f) / c[C_SCALE]
+    if n >= PARALLEL_MIN_FINGERS:
+        for f in prange(n):
+            held += _controller_inputs_finger(
+                f,
+                position,
+                force,
+                last_good_position,
+                last_good_force,
+                prev_position,
+                velocity,
+                prev_force,
+                x_ref,
+                v_ref,
+                last_offset,
+                c,
+                flags,
+                out,
+                xb,
+            )
+    else:
+        for f in range(n):
+            held += _controller_inputs_finger(
+                f,
+                position,
+                force,
+                last_good_position,
+                last_good_force,
+                prev_position,
+                velocity,
+                prev_force,
+                x_ref,
+                v_ref,
+                last_offset,
+                c,
+                flags,
+                out,
+                xb,
+            )
     return held
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
+def _controller_inputs_finger(
+    f,
+    position,
+    force,
+    last_good_position,
+    last_good_force,
+    prev_position,
+    velocity,
+    prev_force,
+    x_ref,
+    v_ref,
+    last_offset,
+    c,
+    flags,
+    out,
+    xb,
+):
+    """``controller_inputs`` for finger ``f``: 1 if its measurement is not finite."""
+    rlnn = (flags & CF_RLNN) != 0
+    residual = (flags & CF_RESIDUAL) != 0
+    held = 0
+    x = position[f]
+    force_f = force[f]
+    if not (math.isfinite(x) and math.isfinite(force_f)):
+        x = last_good_position[f]
+        force_f = last_good_force[f]
+        held = 1
+    prev = prev_position[f]
+    if math.isnan(prev):  # before the first period
+        prev = x
+    v = c[C_FILTER] * velocity[f] + c[C_ONE_MINUS_FILTER] * (x - prev) / c[C_DT]
+    error = x_ref[f] - x
+    df = force_f - prev_force[f]
+    out[I_X, f] = x
+    out[I_F, f] = force_f
+    out[I_V, f] = v
+    out[I_ERROR, f] = error
+    out[I_DF, f] = df
+    if rlnn:
+        xb[f, 0] = (x - 50.0) / 50.0
+        xb[f, 1] = v / 100.0
+        xb[f, 2] = force_f * c[C_INV_INPUT_FORCE]
+        xb[f, 3] = df * 2.0
+        xb[f, 4] = error / 20.0
+        xb[f, 5] = v_ref[f] / 100.0
+        xb[f, 6] = last_offset[f] / 5.0
+        out[I_OUTCOME, f] = (df if residual else force_f) / c[C_SCALE]
+    return held
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
 def controller_output(
     inputs: np.ndarray,
     prev_velocity: np.ndarray,
@@ -608,6 +669,81 @@ def controller_output(
     Writes ``out`` (``N_CONTROLLER_OUT`` rows: the PID's new state among them) and
     ``case_out``. Returns how many fingers have a non-finite setpoint or assistance.
     """
+    n = inputs.shape[1]
+    bad = 0
+    if n >= PARALLEL_MIN_FINGERS:
+        for f in prange(n):
+            bad += _controller_output_finger(
+                f,
+                inputs,
+                prev_velocity,
+                x_ref,
+                v_ref,
+                sensitivity,
+                passive,
+                u,
+                online_error,
+                rlnn_k,
+                force_target,
+                pid_integral,
+                pid_derivative,
+                pid_prev_measured,
+                pid_offset,
+                c,
+                flags,
+                out,
+                case_out,
+            )
+    else:
+        for f in range(n):
+            bad += _controller_output_finger(
+                f,
+                inputs,
+                prev_velocity,
+                x_ref,
+                v_ref,
+                sensitivity,
+                passive,
+                u,
+                online_error,
+                rlnn_k,
+                force_target,
+                pid_integral,
+                pid_derivative,
+                pid_prev_measured,
+                pid_offset,
+                c,
+                flags,
+                out,
+                case_out,
+            )
+    return bad
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _controller_output_finger(
+    f,
+    inputs,
+    prev_velocity,
+    x_ref,
+    v_ref,
+    sensitivity,
+    passive,
+    u,
+    online_error,
+    rlnn_k,
+    force_target,
+    pid_integral,
+    pid_derivative,
+    pid_prev_measured,
+    pid_offset,
+    c,
+    flags,
+    out,
+    case_out,
+):
+    """``controller_output`` for finger ``f``: 1 if its setpoint or assistance is not
+    finite."""
     rlnn = (flags & CF_RLNN) != 0
     residual = (flags & CF_RESIDUAL) != 0
     targeted = (flags & CF_FORCE_TARGET) != 0
@@ -616,107 +752,106 @@ def controller_output(
     governor = c[C_GOVERNOR]
     scale = c[C_SCALE]
     bad = 0
-    for f in range(inputs.shape[1]):
-        x = inputs[I_X, f]
-        force = inputs[I_F, f]
-        v = inputs[I_V, f]
-        error = inputs[I_ERROR, f]
-        vr = v_ref[f]
-        # The patient's force: the RLNN's estimate as far as its online error allows.
-        if rlnn:
-            e = online_error[f]
-            if math.isnan(e):
-                e = math.inf
-            elif math.isinf(e):
-                e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
-            trust = _min(1.0, _max(0.0, (rlnn_k[K_DISTRUST] - e) / rlnn_k[K_TRUST_SPAN]))
-            estimate = force + scale * u[f] if residual else scale * u[f]
-            patient = trust * estimate + (1.0 - trust) * force
-        else:
-            trust = 0.0
-            estimate = force
-            patient = force
-        # The robot force the finger needs.
-        if targeted:
-            desired = force_target[f]
-            case = _SUPPLY
-        else:
-            moving = abs(vr) > c[C_MOTION_THRESHOLD]
-            direction = _sign(vr) if moving else _sign(error)
-            if constant:
-                if flags & CF_UNIT_CONSTANT_STIFFNESS:
-                    spring = error
-                else:
-                    spring = c[C_CONSTANT_STIFFNESS] * error
-                desired = c[C_CONSTANT_ASSIST] * direction + spring
-                desired = _min(c[C_MAX_FORCE], _max(-c[C_MAX_FORCE], desired))
-                case = _TRACK
+    x = inputs[I_X, f]
+    force = inputs[I_F, f]
+    v = inputs[I_V, f]
+    error = inputs[I_ERROR, f]
+    vr = v_ref[f]
+    # The patient's force: the RLNN's estimate as far as its online error allows.
+    if rlnn:
+        e = online_error[f]
+        if math.isnan(e):
+            e = math.inf
+        elif math.isinf(e):
+            e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
+        trust = _min(1.0, _max(0.0, (rlnn_k[K_DISTRUST] - e) / rlnn_k[K_TRUST_SPAN]))
+        estimate = force + scale * u[f] if residual else scale * u[f]
+        patient = trust * estimate + (1.0 - trust) * force
+    else:
+        trust = 0.0
+        estimate = force
+        patient = force
+    # The robot force the finger needs.
+    if targeted:
+        desired = force_target[f]
+        case = _SUPPLY
+    else:
+        moving = abs(vr) > c[C_MOTION_THRESHOLD]
+        direction = _sign(vr) if moving else _sign(error)
+        if constant:
+            if flags & CF_UNIT_CONSTANT_STIFFNESS:
+                spring = error
             else:
-                desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
-        # The robot force now, and as the patient's estimated force leaves it.
-        acceleration = (v - prev_velocity[f]) * c[C_INV_DT]
-        # The slide model m a + F_c tanh(v / v_s) + b v (Controller.robot_force_estimate).
-        smooth = math.tanh(v * c[C_INV_FRICTION_VELOCITY])
-        slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth + c[C_SLIDE_DAMPING] * v
-        robot_now = slide - force
-        robot_est = -patient if targeted else slide - patient
-        reference = desired
-        hold = False
-        freeze = False
-        if rlnn and trust > 0.0:
-            # The governor: the force handed to the PID leads the anticipated one by at
-            # most ``governor_n`` (and the integral waits while it limits).
-            lead = _min(governor, _max(-governor, desired - robot_est))
-            reference = robot_est + lead
-            freeze = abs(lead) >= governor
-            if hold_on:
-                measured = -force if targeted else robot_now
-                hold = abs(desired - measured) < c[C_HOLD_BAND] and abs(v) < c[C_HOLD_VELOCITY]
-        # The PID force loop (core.pid.PID.update).
-        pid_error = reference - robot_est
-        prev = pid_prev_measured[f]
-        if math.isnan(prev):
-            prev = robot_est
-        derivative = c[C_PID_FILTER] * pid_derivative[f] + c[C_PID_ONE_MINUS_FILTER] * (
-            prev - robot_est
-        )
-        offset = pid_offset[f]
-        integral = pid_integral[f]
-        limit = c[C_PID_LIMIT]
-        ilimit = c[C_PID_INTEGRAL_LIMIT]
-        grown = _min(_max(integral + c[C_KI] * pid_error, -ilimit), ilimit)
-        into_clamp = abs(offset) >= limit and pid_error * offset > 0
-        new_integral = integral if (into_clamp or freeze) else grown
-        rate = c[C_KP] * pid_error + new_integral + c[C_KD] * derivative
-        if hold:
-            new_integral = 0.0
-            rate = 0.0
-        new_offset = _min(_max(offset + rate, -limit), limit)
-        setpoint = x + v * c[C_LEAD_S] + new_offset
-        speed = c[C_MAX_SPEED]
-        # PASSIVE: position control along the CPM profile.
-        if passive[f]:
-            setpoint = x_ref[f]
-            speed = c[C_CPM_SPEED]
-            desired = 0.0
-        if not (math.isfinite(setpoint) and math.isfinite(desired)):
-            bad += 1
-        out[CO_DESIRED, f] = desired
-        out[CO_ROBOT_NOW, f] = robot_now
-        out[CO_ESTIMATE, f] = estimate
-        out[CO_SETPOINT, f] = setpoint
-        out[CO_SPEED, f] = speed
-        out[CO_LAST_OFFSET, f] = setpoint - x
-        out[CO_OFFSET, f] = new_offset
-        out[CO_INTEGRAL, f] = new_integral
-        out[CO_DERIVATIVE, f] = derivative
-        out[CO_PREV_MEASURED, f] = robot_est
-        out[CO_RATE, f] = rate
-        case_out[f] = case
+                spring = c[C_CONSTANT_STIFFNESS] * error
+            desired = c[C_CONSTANT_ASSIST] * direction + spring
+            desired = _min(c[C_MAX_FORCE], _max(-c[C_MAX_FORCE], desired))
+            case = _TRACK
+        else:
+            desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
+    # The robot force now, and as the patient's estimated force leaves it.
+    acceleration = (v - prev_velocity[f]) * c[C_INV_DT]
+    # The slide model m a + F_c tanh(v / v_s) + b v (Controller.robot_force_estimate).
+    smooth = math.tanh(v * c[C_INV_FRICTION_VELOCITY])
+    slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth + c[C_SLIDE_DAMPING] * v
+    robot_now = slide - force
+    robot_est = -patient if targeted else slide - patient
+    reference = desired
+    hold = False
+    freeze = False
+    if rlnn and trust > 0.0:
+        # The governor: the force handed to the PID leads the anticipated one by at
+        # most ``governor_n`` (and the integral waits while it limits).
+        lead = _min(governor, _max(-governor, desired - robot_est))
+        reference = robot_est + lead
+        freeze = abs(lead) >= governor
+        if hold_on:
+            measured = -force if targeted else robot_now
+            hold = abs(desired - measured) < c[C_HOLD_BAND] and abs(v) < c[C_HOLD_VELOCITY]
+    # The PID force loop (core.pid.PID.update).
+    pid_error = reference - robot_est
+    prev = pid_prev_measured[f]
+    if math.isnan(prev):
+        prev = robot_est
+    derivative = c[C_PID_FILTER] * pid_derivative[f] + c[C_PID_ONE_MINUS_FILTER] * (
+        prev - robot_est
+    )
+    offset = pid_offset[f]
+    integral = pid_integral[f]
+    limit = c[C_PID_LIMIT]
+    ilimit = c[C_PID_INTEGRAL_LIMIT]
+    grown = _min(_max(integral + c[C_KI] * pid_error, -ilimit), ilimit)
+    into_clamp = abs(offset) >= limit and pid_error * offset > 0
+    new_integral = integral if (into_clamp or freeze) else grown
+    rate = c[C_KP] * pid_error + new_integral + c[C_KD] * derivative
+    if hold:
+        new_integral = 0.0
+        rate = 0.0
+    new_offset = _min(_max(offset + rate, -limit), limit)
+    setpoint = x + v * c[C_LEAD_S] + new_offset
+    speed = c[C_MAX_SPEED]
+    # PASSIVE: position control along the CPM profile.
+    if passive[f]:
+        setpoint = x_ref[f]
+        speed = c[C_CPM_SPEED]
+        desired = 0.0
+    if not (math.isfinite(setpoint) and math.isfinite(desired)):
+        bad = 1
+    out[CO_DESIRED, f] = desired
+    out[CO_ROBOT_NOW, f] = robot_now
+    out[CO_ESTIMATE, f] = estimate
+    out[CO_SETPOINT, f] = setpoint
+    out[CO_SPEED, f] = speed
+    out[CO_LAST_OFFSET, f] = setpoint - x
+    out[CO_OFFSET, f] = new_offset
+    out[CO_INTEGRAL, f] = new_integral
+    out[CO_DERIVATIVE, f] = derivative
+    out[CO_PREV_MEASURED, f] = robot_est
+    out[CO_RATE, f] = rate
+    case_out[f] = case
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def controller_step(
     position: np.ndarray,
     force: np.ndarray,
@@ -825,7 +960,7 @@ def controller_step(
     return held, bad, finite
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
     abs_error = abs(error)
@@ -856,7 +991,7 @@ def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     return help_, case
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def controller_commanded(
     setpoint_mm: np.ndarray,
     position_now: np.ndarray,
@@ -884,7 +1019,7 @@ def controller_commanded(
         integral_out[f] = integral
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def grasp_release(
     t: np.ndarray,
     lo: float,
@@ -901,7 +1036,7 @@ def grasp_release(
         v_out[i] = peak_speed * math.sin(phase)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def cpm(
     t: np.ndarray,
     lo: float,
@@ -924,7 +1059,7 @@ def cpm(
         x_out[i] = lo + span * frac
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _nan_to_num(a: float) -> float:
     """np.nan_to_num: NaN 0, infinities the largest finite values."""
     if math.isnan(a):
@@ -934,7 +1069,7 @@ def _nan_to_num(a: float) -> float:
     return a
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def metrics_update(
     position: np.ndarray,
     target: np.ndarray,

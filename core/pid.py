@@ -17,6 +17,9 @@ grows further into a clamped offset; the engine also hands back the offset the s
 stage let through (``limit``). Two optional masks act on chosen loops for one sample:
 ``hold`` rests them (their offset stays, their integral clears), ``freeze`` keeps their
 integral where it was (conditional integration).
+
+The per-period update is inside the controller's kernel (``core.kernels``); this
+class holds the gains and the loops' state.
 """
 
 from __future__ import annotations
@@ -24,9 +27,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from core.fastnp import all_finite as _finite
-from core.fastnp import count_nonzero as _count
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,8 @@ class PIDConfig:
 
 
 class PID:
-    """``n`` independent admittance PID loops; ``offset`` is their output, mm."""
+    """The state of ``n`` independent admittance PID loops (``offset`` is their output,
+    mm) and their per-sample gains."""
 
     def __init__(self, cfg: PIDConfig, n: int, period_s: float) -> None:
         self.cfg = cfg
@@ -66,66 +67,6 @@ class PID:
         self.prev_measured = np.full(n, np.nan)
         self.offset = np.zeros(n)
         self.rate = np.zeros(n)
-        self._derive()
-
-    def _derive(self) -> None:
-        """The settings as 0-d arrays (numpy combines them faster than Python floats)."""
-        cfg = self.cfg
-        self._k_p = np.array(self.kp)
-        self._k_i = np.array(self.ki)
-        self._k_d = np.array(self.kd)
-        a = cfg.derivative_filter
-        self._k_filter = np.array(a)
-        self._k_one_minus_filter = np.array(1.0 - a)
-        self._k_lim = np.array(cfg.output_limit_mm)
-        self._k_neg_lim = np.array(-cfg.output_limit_mm)
-        self._k_ilim = np.array(cfg.integral_limit_mm)
-        self._k_neg_ilim = np.array(-cfg.integral_limit_mm)
-
-    def update(
-        self,
-        error: np.ndarray,
-        measured: np.ndarray,
-        hold: np.ndarray | None = None,
-        freeze: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """One sample: returns the new setpoint offset in mm. Where ``freeze`` (bool)
-        the integral keeps its value; where ``hold`` (bool) the offset stays and the
-        integral clears: the loop rests."""
-        prev = self.prev_measured
-        if not _finite(prev):
-            prev = np.where(np.isnan(prev), measured, prev)
-        self.derivative = self._k_filter * self.derivative + self._k_one_minus_filter * (
-            prev - measured
-        )
-        self.prev_measured = measured
-        at_limit = np.abs(self.offset) >= self._k_lim
-        prev_integral = self.integral
-        grown = np.minimum(
-            np.maximum(self.integral + self._k_i * error, self._k_neg_ilim), self._k_ilim
-        )
-        if _count(at_limit):
-            into_clamp = at_limit & (error * self.offset > 0)
-            self.integral = np.where(into_clamp, self.integral, grown)
-        else:
-            self.integral = grown
-        if freeze is not None and _count(freeze):
-            self.integral = np.where(freeze, prev_integral, self.integral)
-        self.rate = self._k_p * error + self.integral + self._k_d * self.derivative
-        if hold is not None and _count(hold):
-            self.integral = np.where(hold, 0.0, self.integral)
-            self.rate = np.where(hold, 0.0, self.rate)
-        self.offset = np.minimum(np.maximum(self.offset + self.rate, self._k_neg_lim), self._k_lim)
-        return self.offset
-
-    def limit(self, offset: np.ndarray) -> None:
-        """The offset actually commanded: where the safety stage cut it, follow it."""
-        cut = np.abs(offset) < np.abs(self.offset)
-        if not _count(cut):
-            self.offset = self.offset.copy()
-            return
-        self.offset = np.where(cut, offset, self.offset)
-        self.integral = np.where(cut & (self.integral * self.offset > 0), 0.0, self.integral)
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         m = np.ones_like(self.integral, dtype=bool) if mask is None else mask

@@ -64,7 +64,7 @@ O_X, O_V, O_REF, O_REF_RATE, O_MOTOR, O_FATIGUE, O_FINGER, O_ACTIVE, O_RESIST = 
 N_OUT = 9
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):
     """The patient model of ``patient.py`` for finger ``f`` at time ``t``: (total,
     active, resist)."""
@@ -85,7 +85,7 @@ def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):
     return total, active, resist
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, error_model="numpy", parallel=True)
 def integrate(
     x0: np.ndarray,
     v0: np.ndarray,
@@ -164,7 +164,7 @@ def integrate(
             )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _integrate_finger(
     f,
     x0,
@@ -298,7 +298,7 @@ def _integrate_finger(
     out[O_RESIST, f] = resist
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def measure(
     x: np.ndarray,
     finger: np.ndarray,
