@@ -279,6 +279,14 @@ def batch(
     sessions: Annotated[int, typer.Option(help="Sessions per patient.", min=1, max=10000)] = 1,
     duration: Annotated[float, typer.Option(help="Session length, s.", min=0.01)] = 60.0,
     seed: Annotated[int, typer.Option(help="Seed of the batch.", min=0)] = 1,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            help="CPU threads for a batch of 40+ sessions (default: all); same results.",
+            min=1,
+            max=1024,
+        ),
+    ] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON summary per session.")
     ] = False,
@@ -292,7 +300,12 @@ def batch(
     with progress_bar(f"{len(params)} sessions") as bar:
         task = bar.add_task("batch", total=100)
         result = run_many(
-            params, config, duration, seed, lambda k, n: bar.update(task, completed=100 * k / n)
+            params,
+            config,
+            duration,
+            seed,
+            lambda k, n: bar.update(task, completed=100 * k / n),
+            threads=threads,
         )
     summaries = [
         result.summary(i, SessionInfo(p.name, seed, str(controller), "sim"))

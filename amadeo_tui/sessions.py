@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core import kernels
 from core.controllers import ControllerConfig, ControllerKind
 from core.device import Device
 from core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
@@ -224,10 +225,14 @@ def run_many(
     duration_s: float,
     seed: int,
     progress: Callable[[int, int], None] | None = None,
+    threads: int | None = None,
 ) -> BatchResult:
-    """Many sim sessions at once, vectorised over sessions and fingers."""
+    """Many sim sessions at once, vectorised over sessions and fingers. From 40
+    sessions on the kernels share the fingers among ``threads`` CPU threads (None:
+    all numba may use); the results do not depend on it."""
     device = build_batch(patients, config, seed)
-    return run_batch(device, config, duration_s, np.random.default_rng([seed, 1]), progress)
+    with kernels.threads(threads):
+        return run_batch(device, config, duration_s, np.random.default_rng([seed, 1]), progress)
 
 
 def software_version() -> str:

@@ -14,7 +14,8 @@ Rows:
   the PID controller; and the whole ``Loop.period`` (with metrics) for the RLNN;
 * ``--device sim`` throughput: one 100 Hz session (``build_session`` + ``Session.run``)
   and its speed against real time;
-* a vectorised batch (``run_many``, presets cycled): finger-steps per second.
+* a vectorised batch (``run_many``, presets cycled): finger-steps per second, on one
+  thread and on all the CPUs numba may use.
 
 Benchmarks are never run by the tests.
 """
@@ -32,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from amadeo_tui.sessions import SessionRequest, build_session, run_many  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
+from core import kernels  # noqa: E402
 from core.controllers import ControllerConfig, ControllerKind  # noqa: E402
 from core.engine import Session  # noqa: E402
 from emulator.patient import PRESETS, preset  # noqa: E402
@@ -96,10 +98,12 @@ def sim_session_wall(kind: ControllerKind, duration_s: float) -> float:
     return time.perf_counter() - start
 
 
-def batch_wall(sessions: int, duration_s: float, kind: ControllerKind) -> float:
+def batch_wall(
+    sessions: int, duration_s: float, kind: ControllerKind, threads: int | None = None
+) -> float:
     patients = [preset(PRESETS[i % len(PRESETS)]) for i in range(sessions)]
     start = time.perf_counter()
-    run_many(patients, ControllerConfig(kind=kind), duration_s, seed=1)
+    run_many(patients, ControllerConfig(kind=kind), duration_s, seed=1, threads=threads)
     return time.perf_counter() - start
 
 
@@ -141,14 +145,19 @@ def main() -> None:
             f"{sim_s / wall:.0f}x real time | {round(sim_s / 0.01)} periods |",
             flush=True,
         )
+    batch_wall(batch_n, 0.1, ControllerKind.RLNN)  # the thread pool starts
     for kind in (ControllerKind.RLNN, ControllerKind.PID):
-        wall = batch_wall(batch_n, batch_s, kind)
-        steps = round(batch_s / 0.01) * batch_n * 5
-        print(
-            f"| batch {kind.value}, {batch_n} sessions x {batch_s:g} s | "
-            f"{steps / wall:.3g} finger-steps/s ({wall:.2f} s wall) | {steps} finger-steps |",
-            flush=True,
-        )
+        for threads in (1, None):
+            with kernels.threads(threads) as used:
+                pass
+            wall = batch_wall(batch_n, batch_s, kind, threads)
+            steps = round(batch_s / 0.01) * batch_n * 5
+            print(
+                f"| batch {kind.value}, {batch_n} sessions x {batch_s:g} s, {used} thread"
+                f"{'s' if used > 1 else ''} | {steps / wall:.3g} finger-steps/s "
+                f"({wall:.2f} s wall) | {steps} finger-steps |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

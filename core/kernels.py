@@ -13,15 +13,39 @@ or among a hundred sessions).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+from collections.abc import Iterator
 
-import numpy as np
-from numba import njit, prange
+# Threads waiting for work in a batch yield their CPU instead of spinning: on a busy
+# machine (two cores, another process running) spinning threads made a batch 40x
+# slower. Set before numba starts its threads (an explicit setting is kept).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 PARALLEL_MIN_FINGERS = 200
 """From this many fingers (40 sessions) on, the kernels that allow it share the fingers
 among the CPU's threads (numba's prange): the batch case. Below it they run on the
 calling thread alone, as the real-time loop needs."""
+
+
+@contextlib.contextmanager
+def threads(count: int | None) -> Iterator[int]:
+    """Let the kernels use ``count`` threads for a batch (None: every CPU numba may
+    use, ``numba.config.NUMBA_NUM_THREADS``) while the block runs; yields the count."""
+    most = numba.config.NUMBA_NUM_THREADS
+    wanted = most if count is None else max(1, min(count, most))
+    previous = numba.get_num_threads()
+    numba.set_num_threads(wanted)
+    try:
+        yield wanted
+    finally:
+        numba.set_num_threads(previous)
+
 
 # Indices into the RLNN kernel's constants (``rlnn_constants``).
 K_ONE_MINUS_G = 0
@@ -523,71 +547,6 @@ N_CONTROLLER_OUT = 11
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def controller_inputs(
-    position: np.ndarray,
-    force: np.ndarray,
-    last_good_position: np.ndarray,
-    last_good_force: np.ndarray,
-    prev_position: np.ndarray,
-    velocity: np.ndarray,
-    prev_force: np.ndarray,
-    x_ref: np.ndarray,
-    v_ref: np.ndarray,
-    last_offset: np.ndarray,
-    c: np.ndarray,
-    flags: int,
-    out: np.ndarray,
-    xb: np.ndarray,
-) -> int:
-    """The first part of ``Controller.step``, per finger: the measurement (the last
-    finite one where a value is not finite), the filtered velocity, the tracking
-    error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
-    it learns from. Writes ``out`` (``N_INPUT_ROWS`` rows). Returns how many fingers
-    had a non-finite measurement."""
-    n = position.shape[0]
-    held = 0
-    if n >= PARALLEL_MIN_FINGERS:
-        for f in prange(n):
-            held += _controller_inputs_finger(
-                f,
-                position,
-                force,
-                last_good_position,
-                last_good_force,
-                prev_position,
-                velocity,
-                prev_force,
-                x_ref,
-                v_ref,
-                last_offset,
-                c,
-                flags,
-                out,
-                xb,
-            )
-    else:
-        for f in range(n):
-            held += _controller_inputs_finger(
-                f,
-                position,
-                force,
-                last_good_position,
-                last_good_force,
-                prev_position,
-                velocity,
-                prev_force,
-                x_ref,
-                v_ref,
-                last_offset,
-                c,
-                flags,
-                out,
-                xb,
-            )
-    return held
-
-
 @njit(cache=True, error_model="numpy", inline="always")
 def _controller_inputs_finger(
     f,
@@ -606,7 +565,11 @@ def _controller_inputs_finger(
     out,
     xb,
 ):
-    """``controller_inputs`` for finger ``f``: 1 if its measurement is not finite."""
+    """The first part of ``Controller.step`` for finger ``f``: the measurement (the last
+    finite one where a value is not finite), the filtered velocity, the tracking
+    error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
+    it learns from. Writes ``out`` (``N_INPUT_ROWS`` rows). Returns 1 if its
+    measurement is not finite, else 0."""
     rlnn = (flags & CF_RLNN) != 0
     residual = (flags & CF_RESIDUAL) != 0
     held = 0
@@ -639,87 +602,6 @@ def _controller_inputs_finger(
     return held
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def controller_output(
-    inputs: np.ndarray,
-    prev_velocity: np.ndarray,
-    x_ref: np.ndarray,
-    v_ref: np.ndarray,
-    sensitivity: np.ndarray,
-    passive: np.ndarray,
-    u: np.ndarray,
-    online_error: np.ndarray,
-    rlnn_k: np.ndarray,
-    force_target: np.ndarray,
-    pid_integral: np.ndarray,
-    pid_derivative: np.ndarray,
-    pid_prev_measured: np.ndarray,
-    pid_offset: np.ndarray,
-    c: np.ndarray,
-    flags: int,
-    out: np.ndarray,
-    case_out: np.ndarray,
-) -> int:
-    """The rest of ``Controller.step`` after the RLNN, per finger: the patient's force
-    (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
-    standard protocol's, or a force target), the robot-force estimate, the RLNN's
-    governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
-    control. ``passive`` is per finger.
-
-    Writes ``out`` (``N_CONTROLLER_OUT`` rows: the PID's new state among them) and
-    ``case_out``. Returns how many fingers have a non-finite setpoint or assistance.
-    """
-    n = inputs.shape[1]
-    bad = 0
-    if n >= PARALLEL_MIN_FINGERS:
-        for f in prange(n):
-            bad += _controller_output_finger(
-                f,
-                inputs,
-                prev_velocity,
-                x_ref,
-                v_ref,
-                sensitivity,
-                passive,
-                u,
-                online_error,
-                rlnn_k,
-                force_target,
-                pid_integral,
-                pid_derivative,
-                pid_prev_measured,
-                pid_offset,
-                c,
-                flags,
-                out,
-                case_out,
-            )
-    else:
-        for f in range(n):
-            bad += _controller_output_finger(
-                f,
-                inputs,
-                prev_velocity,
-                x_ref,
-                v_ref,
-                sensitivity,
-                passive,
-                u,
-                online_error,
-                rlnn_k,
-                force_target,
-                pid_integral,
-                pid_derivative,
-                pid_prev_measured,
-                pid_offset,
-                c,
-                flags,
-                out,
-                case_out,
-            )
-    return bad
-
-
 @njit(cache=True, error_model="numpy", inline="always")
 def _controller_output_finger(
     f,
@@ -742,8 +624,15 @@ def _controller_output_finger(
     out,
     case_out,
 ):
-    """``controller_output`` for finger ``f``: 1 if its setpoint or assistance is not
-    finite."""
+    """The rest of ``Controller.step`` after the RLNN for finger ``f``: the patient's force
+    (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
+    standard protocol's, or a force target), the robot-force estimate, the RLNN's
+    governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
+    control. ``passive`` is per finger.
+
+    Writes ``out`` (``N_CONTROLLER_OUT`` rows: the PID's new state among them) and
+    ``case_out``. Returns 1 if its setpoint or assistance is not finite, else 0.
+    """
     rlnn = (flags & CF_RLNN) != 0
     residual = (flags & CF_RESIDUAL) != 0
     targeted = (flags & CF_FORCE_TARGET) != 0
@@ -851,7 +740,7 @@ def _controller_output_finger(
     return bad
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", parallel=True)
 def controller_step(
     position: np.ndarray,
     force: np.ndarray,
@@ -893,71 +782,144 @@ def controller_step(
     converged_out: np.ndarray,
     rlnn_scratch: np.ndarray,
 ) -> tuple[int, int, bool]:
-    """One ``Controller.step`` in one call: ``controller_inputs``, then (with the
-    RLNN, ``flags & CF_RLNN``) ``rlnn_step``, then ``controller_output``. Returns the
-    three's counts: fingers with a non-finite measurement, fingers with a non-finite
-    setpoint or assistance, and whether the RLNN's weights are all finite."""
-    held = controller_inputs(
-        position,
-        force,
-        last_good_position,
-        last_good_force,
-        prev_position,
-        velocity,
-        prev_force,
-        x_ref,
-        v_ref,
-        last_offset,
-        c,
-        flags,
-        inputs,
-        xb,
-    )
-    finite = True
+    """One ``Controller.step`` in one pass over the fingers: per finger the
+    measurement, velocity and inputs (``_controller_inputs_finger``), then (with the
+    RLNN, ``flags & CF_RLNN``) the RLNN's period (``_rlnn_finger``), then the
+    assistance, PID and setpoints (``_controller_output_finger``). From
+    ``PARALLEL_MIN_FINGERS`` on the fingers are shared among threads. Returns how many
+    fingers had a non-finite measurement, how many a non-finite setpoint or
+    assistance, and whether the RLNN's weights are all finite."""
+    n = position.shape[0]
+    rlnn = (flags & CF_RLNN) != 0
     u = rlnn_out[OUT_U]
-    error = online_error
-    if flags & CF_RLNN:
-        finite = rlnn_step(
-            wa,
-            wc,
-            ta,
-            tc,
-            u_prev,
-            j_prev,
-            have_prev,
-            online_error,
-            converged,
-            learning_rate,
-            rk,
-            xb,
-            inputs[I_OUTCOME],
-            rlnn_flags,
-            rlnn_out,
-            converged_out,
-            rlnn_scratch,
-        )
-        error = rlnn_out[OUT_ERROR]
-    bad = controller_output(
-        inputs,
-        prev_velocity,
-        x_ref,
-        v_ref,
-        sensitivity,
-        passive,
-        u,
-        error,
-        rk,
-        force_target,
-        pid_integral,
-        pid_derivative,
-        pid_prev_measured,
-        pid_offset,
-        c,
-        flags,
-        out,
-        case_out,
-    )
-    return held, bad, finite
+    error = rlnn_out[OUT_ERROR] if rlnn else online_error
+    outcome = inputs[I_OUTCOME]
+    held = 0
+    bad = 0
+    nonfinite = 0
+    if n >= PARALLEL_MIN_FINGERS:
+        for f in prange(n):
+            held += _controller_inputs_finger(
+                f,
+                position,
+                force,
+                last_good_position,
+                last_good_force,
+                prev_position,
+                velocity,
+                prev_force,
+                x_ref,
+                v_ref,
+                last_offset,
+                c,
+                flags,
+                inputs,
+                xb,
+            )
+            if rlnn:
+                nonfinite += _rlnn_finger(
+                    f,
+                    wa,
+                    wc,
+                    ta,
+                    tc,
+                    u_prev,
+                    j_prev,
+                    have_prev,
+                    online_error,
+                    converged,
+                    learning_rate,
+                    rk,
+                    xb,
+                    outcome,
+                    rlnn_flags,
+                    rlnn_out,
+                    converged_out,
+                    rlnn_scratch,
+                )
+            bad += _controller_output_finger(
+                f,
+                inputs,
+                prev_velocity,
+                x_ref,
+                v_ref,
+                sensitivity,
+                passive,
+                u,
+                error,
+                rk,
+                force_target,
+                pid_integral,
+                pid_derivative,
+                pid_prev_measured,
+                pid_offset,
+                c,
+                flags,
+                out,
+                case_out,
+            )
+    else:
+        for f in range(n):
+            held += _controller_inputs_finger(
+                f,
+                position,
+                force,
+                last_good_position,
+                last_good_force,
+                prev_position,
+                velocity,
+                prev_force,
+                x_ref,
+                v_ref,
+                last_offset,
+                c,
+                flags,
+                inputs,
+                xb,
+            )
+            if rlnn:
+                nonfinite += _rlnn_finger(
+                    f,
+                    wa,
+                    wc,
+                    ta,
+                    tc,
+                    u_prev,
+                    j_prev,
+                    have_prev,
+                    online_error,
+                    converged,
+                    learning_rate,
+                    rk,
+                    xb,
+                    outcome,
+                    rlnn_flags,
+                    rlnn_out,
+                    converged_out,
+                    rlnn_scratch,
+                )
+            bad += _controller_output_finger(
+                f,
+                inputs,
+                prev_velocity,
+                x_ref,
+                v_ref,
+                sensitivity,
+                passive,
+                u,
+                error,
+                rk,
+                force_target,
+                pid_integral,
+                pid_derivative,
+                pid_prev_measured,
+                pid_offset,
+                c,
+                flags,
+                out,
+                case_out,
+            )
+    return held, bad, nonfinite == 0
 
 
 @njit(cache=True, error_model="numpy", inline="always")
