@@ -269,7 +269,9 @@ def attach_recorder(
     session: Session, req: SessionRequest, folder: Path, patient_id: str
 ) -> Recorder:
     """Record ``session`` into ``folder/<UTC time>_<patient>.mcap`` (created 0640, never
-    over an existing file). A folder that cannot be made or written is a SetupError."""
+    over an existing file). A folder that cannot be made or written is a SetupError.
+    A ``sim`` session (faster than real time) is recorded whole: the loop waits for
+    the writer rather than drop a period; a real-time one never waits."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -277,7 +279,11 @@ def attach_recorder(
     start = time.time()
     path = new_recording_path(folder, session.info.patient, start)
     try:
-        recorder = Recorder(path, session_metadata(req, session, patient_id, start))
+        recorder = Recorder(
+            path,
+            session_metadata(req, session, patient_id, start),
+            lossless=session.device.url == "sim",
+        )
     except RecordingError as exc:
         raise SetupError(str(exc)) from exc
     session.recorder = recorder

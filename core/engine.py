@@ -102,6 +102,19 @@ class BatchDevice(Protocol):
         ...
 
 
+def warm_up(config: ControllerConfig, period_s: float) -> None:
+    """Run two periods of a throwaway loop of ``config``, so the compiled kernels a
+    session's loop calls are loaded (or, on a machine's first run, compiled) before its
+    device's clock starts: a real-time session's first period is then as quick as the
+    rest. Touches nothing of any other loop."""
+    loop = Loop(config, 1, period_s, np.random.default_rng(0))
+    position = np.full(N_FINGERS, 20.0)
+    force = np.zeros(N_FINGERS)
+    for k in range(2):
+        (_, _, setpoint, _), _ = loop.period(k * period_s, position, force)
+        position = setpoint
+
+
 class Loop:
     """One control period, the same for a single session and a batch: controller, then
     the safety stage (always last), then the measures."""
@@ -297,6 +310,7 @@ class Session:
         device = self.device
         recorder = self.recorder
         try:
+            warm_up(self.config, self.loop.controller.period_s)
             state = device.start()
             first = state.seq
             if recorder is not None:

@@ -229,6 +229,13 @@ def new_recording_path(folder: Path, patient: str, now: float) -> Path:
     return path
 
 
+LOSSLESS_QUEUE = 256
+"""Most periods a lossless recorder queues (about 0.1 s of the writer's work)."""
+
+_FLUSH_CHECK_ITEMS = 64
+"""While draining a backlog the writer checks every this many items whether a chunk is due."""
+
+
 class Recorder:
     """Records one session to ``path``. ``step`` and ``event`` are for the control
     thread (they only enqueue); everything else happens in the writer thread."""
@@ -243,8 +250,17 @@ class Recorder:
         poll_s: float = 0.005,
         wall_clock: Callable[[], float] = time.time,
         open_file: Callable[[Path], IO[bytes]] = create_exclusive,
+        lossless: bool = False,
     ) -> None:
+        """``lossless``: when the queue is full, ``step`` waits for the writer instead of
+        dropping the period: for a session faster than real time (the ``sim`` device),
+        which nothing waits on; its queue holds at most ``LOSSLESS_QUEUE`` periods, so
+        what a killed session has not written is a fraction of a second. A real-time
+        session drops and counts (the default)."""
         self.path = path
+        self.lossless = lossless
+        if lossless:
+            queue_size = min(queue_size, LOSSLESS_QUEUE)
         self.metadata = metadata
         self.flush_s = flush_s
         self.poll_s = poll_s
@@ -288,12 +304,17 @@ class Recorder:
             self.path.unlink(missing_ok=True)
 
     def step(self, record: StepRecord) -> bool:
-        """Enqueue one period (never blocks). False if it was dropped (queue full)."""
+        """Enqueue one period (never blocks unless ``lossless``). False if it was
+        dropped (queue full)."""
         if self._gone:
             return True  # the writer failed (reported as the error): nothing to queue for
         if len(self._queue) >= self._queue_size:
-            self.stats.dropped += 1
-            return False
+            if self.lossless:
+                while len(self._queue) >= self._queue_size and not self._gone:
+                    time.sleep(self.poll_s)  # the writer catches up
+            else:
+                self.stats.dropped += 1
+                return False
         self._queue.append(("step", record, self.wall_clock()))
         return True
 
@@ -362,8 +383,23 @@ class Recorder:
         queue = self._queue
         while True:
             closing = self._closing  # read before draining: what follows is all queued
+            drained = 0
             while queue:
                 kind, item, wall = queue.popleft()
+                drained += 1
+                if (
+                    writer is not None
+                    and drained % _FLUSH_CHECK_ITEMS == 0
+                    and time.monotonic() - last_flush >= self.flush_s
+                ):
+                    # A backlog (a session faster than the writer) still completes a
+                    # chunk every flush_s: a killed session loses at most that much.
+                    try:
+                        writer.flush()
+                    except (OSError, ValueError) as exc:
+                        self._fail(exc)
+                        writer = None
+                    last_flush = time.monotonic()
                 if writer is None:
                     continue  # failed: drain and discard, the session goes on
                 try:

@@ -320,6 +320,18 @@ class Emulator:
         )
 
 
+def warm_up(emulator: Emulator) -> None:
+    """Run two periods of a throwaway copy of ``emulator`` (its patients, exercise and
+    period; its own seed), so the compiled physics, exercise and sensor kernels are
+    loaded (or, on a machine's first run, compiled) before a real-time device's clock
+    starts. ``emulator`` itself is not touched."""
+    em = Emulator(emulator.patient.params, emulator.intention, seed=0, period_s=emulator.period_s)
+    for mode in (Mode.ACTIVE, Mode.IDLE):
+        em.receive(np.array([int(mode)]), np.array([0]), em.x + 1.0, np.full(em.n, 5.0))
+        em.advance()
+        em.measured()
+
+
 class SimulatedDevice:
     """One emulated Amadeo stepped synchronously: the ``sim`` device URL."""
 

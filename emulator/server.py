@@ -45,7 +45,7 @@ from core.protocol import (
     encode_state,
     next_seq,
 )
-from emulator.device import Emulator
+from emulator.device import Emulator, warm_up
 
 DEFAULT_PORT = 47200
 WATCHDOG_S = 0.050
@@ -104,6 +104,7 @@ class EmulatorServer:
         server in a process of its own, not in a thread beside the host's loop)."""
         if emulator.n_sessions != 1:
             raise ValueError("an EmulatorServer serves exactly one emulated device")
+        warm_up(emulator)  # the kernels are ready before the first deadline
         self.emulator = emulator
         self.period_s = emulator.period_s
         # At long periods a host answering once per period would trip 50 ms: the
