@@ -235,6 +235,8 @@ class Controller:
             np.zeros((0, 0)),
         )
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
+        batch = self.n >= kernels.PARALLEL_MIN_FINGERS  # threads share the fingers
+        self._step_kernel = kernels.controller_step_batch if batch else kernels.controller_step
         self._no_passive = np.zeros(self.n, dtype=bool)
         self._all_passive = np.ones(self.n, dtype=bool)
 
@@ -427,7 +429,7 @@ class Controller:
         else:
             rl_state, rl_flags = self._no_rlnn, 0
             rl_out, converged, scratch = self._no_rlnn_out
-        held, bad_out, finite = kernels.controller_step(
+        held, bad_out, finite = self._step_kernel(
             position,
             force,
             self.last_good_position,

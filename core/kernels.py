@@ -16,7 +16,9 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-from collections.abc import Iterator
+import types
+from collections.abc import Callable, Iterator
+from typing import Any
 
 # Threads waiting for work in a batch yield their CPU instead of spinning: on a busy
 # machine (two cores, another process running) spinning threads made a batch 40x
@@ -28,9 +30,23 @@ import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
 PARALLEL_MIN_FINGERS = 200
-"""From this many fingers (40 sessions) on, the kernels that allow it share the fingers
-among the CPU's threads (numba's prange): the batch case. Below it they run on the
-calling thread alone, as the real-time loop needs."""
+"""From this many fingers (40 sessions) on, callers use the ``*_batch`` kernels, which
+share the fingers among the CPU's threads (numba's prange): the batch case. Below it
+they use the plain ones, on the calling thread alone, as the real-time loop needs."""
+
+
+def serial_and_batch(fn: Callable[..., Any]) -> tuple[Any, Any]:
+    """Two compiled kernels from one function whose finger loop is a ``prange``: the
+    plain one (``prange`` is ``range``: the calling thread alone) and the batch one
+    (``parallel=True``: the fingers shared among threads). Each compiles on its first
+    call, so a single session never pays for the batch variant. The batch variant is a
+    copy of ``fn`` under its own name, so numba caches the two apart."""
+    twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_batch")
+    twin.__qualname__ = fn.__qualname__ + "_batch"
+    twin.__doc__ = fn.__doc__
+    serial = njit(cache=True, error_model="numpy")(fn)
+    batch = njit(cache=True, error_model="numpy", parallel=True)(twin)
+    return serial, batch
 
 
 @contextlib.contextmanager
@@ -88,8 +104,7 @@ def _sigmoid(q: float) -> float:
     return t if q >= 0.0 else -t
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def rlnn_step(
+def _rlnn_step(
     wa: np.ndarray,
     wc: np.ndarray,
     ta: np.ndarray,
@@ -132,51 +147,31 @@ def rlnn_step(
     """
     n, cols_a = xb.shape
     nonfinite = 0
-    if n >= PARALLEL_MIN_FINGERS:
-        for f in prange(n):
-            nonfinite += _rlnn_finger(
-                f,
-                wa,
-                wc,
-                ta,
-                tc,
-                u_prev,
-                j_prev,
-                have_prev,
-                error,
-                converged,
-                learning_rate,
-                k,
-                xb,
-                outcome,
-                flags,
-                out,
-                converged_out,
-                scratch,
-            )
-    else:
-        for f in range(n):
-            nonfinite += _rlnn_finger(
-                f,
-                wa,
-                wc,
-                ta,
-                tc,
-                u_prev,
-                j_prev,
-                have_prev,
-                error,
-                converged,
-                learning_rate,
-                k,
-                xb,
-                outcome,
-                flags,
-                out,
-                converged_out,
-                scratch,
-            )
+    for f in prange(n):
+        nonfinite += _rlnn_finger(
+            f,
+            wa,
+            wc,
+            ta,
+            tc,
+            u_prev,
+            j_prev,
+            have_prev,
+            error,
+            converged,
+            learning_rate,
+            k,
+            xb,
+            outcome,
+            flags,
+            out,
+            converged_out,
+            scratch,
+        )
     return nonfinite == 0
+
+
+rlnn_step, rlnn_step_batch = serial_and_batch(_rlnn_step)
 
 
 def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
@@ -740,8 +735,7 @@ def _controller_output_finger(
     return bad
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def controller_step(
+def _controller_step(
     position: np.ndarray,
     force: np.ndarray,
     last_good_position: np.ndarray,
@@ -785,8 +779,8 @@ def controller_step(
     """One ``Controller.step`` in one pass over the fingers: per finger the
     measurement, velocity and inputs (``_controller_inputs_finger``), then (with the
     RLNN, ``flags & CF_RLNN``) the RLNN's period (``_rlnn_finger``), then the
-    assistance, PID and setpoints (``_controller_output_finger``). From
-    ``PARALLEL_MIN_FINGERS`` on the fingers are shared among threads. Returns how many
+    assistance, PID and setpoints (``_controller_output_finger``); ``_batch``
+    shares the fingers among threads (``serial_and_batch``). Returns how many
     fingers had a non-finite measurement, how many a non-finite setpoint or
     assistance, and whether the RLNN's weights are all finite."""
     n = position.shape[0]
@@ -797,129 +791,70 @@ def controller_step(
     held = 0
     bad = 0
     nonfinite = 0
-    if n >= PARALLEL_MIN_FINGERS:
-        for f in prange(n):
-            held += _controller_inputs_finger(
+    for f in prange(n):
+        held += _controller_inputs_finger(
+            f,
+            position,
+            force,
+            last_good_position,
+            last_good_force,
+            prev_position,
+            velocity,
+            prev_force,
+            x_ref,
+            v_ref,
+            last_offset,
+            c,
+            flags,
+            inputs,
+            xb,
+        )
+        if rlnn:
+            nonfinite += _rlnn_finger(
                 f,
-                position,
-                force,
-                last_good_position,
-                last_good_force,
-                prev_position,
-                velocity,
-                prev_force,
-                x_ref,
-                v_ref,
-                last_offset,
-                c,
-                flags,
-                inputs,
-                xb,
-            )
-            if rlnn:
-                nonfinite += _rlnn_finger(
-                    f,
-                    wa,
-                    wc,
-                    ta,
-                    tc,
-                    u_prev,
-                    j_prev,
-                    have_prev,
-                    online_error,
-                    converged,
-                    learning_rate,
-                    rk,
-                    xb,
-                    outcome,
-                    rlnn_flags,
-                    rlnn_out,
-                    converged_out,
-                    rlnn_scratch,
-                )
-            bad += _controller_output_finger(
-                f,
-                inputs,
-                prev_velocity,
-                x_ref,
-                v_ref,
-                sensitivity,
-                passive,
-                u,
-                error,
+                wa,
+                wc,
+                ta,
+                tc,
+                u_prev,
+                j_prev,
+                have_prev,
+                online_error,
+                converged,
+                learning_rate,
                 rk,
-                force_target,
-                pid_integral,
-                pid_derivative,
-                pid_prev_measured,
-                pid_offset,
-                c,
-                flags,
-                out,
-                case_out,
-            )
-    else:
-        for f in range(n):
-            held += _controller_inputs_finger(
-                f,
-                position,
-                force,
-                last_good_position,
-                last_good_force,
-                prev_position,
-                velocity,
-                prev_force,
-                x_ref,
-                v_ref,
-                last_offset,
-                c,
-                flags,
-                inputs,
                 xb,
+                outcome,
+                rlnn_flags,
+                rlnn_out,
+                converged_out,
+                rlnn_scratch,
             )
-            if rlnn:
-                nonfinite += _rlnn_finger(
-                    f,
-                    wa,
-                    wc,
-                    ta,
-                    tc,
-                    u_prev,
-                    j_prev,
-                    have_prev,
-                    online_error,
-                    converged,
-                    learning_rate,
-                    rk,
-                    xb,
-                    outcome,
-                    rlnn_flags,
-                    rlnn_out,
-                    converged_out,
-                    rlnn_scratch,
-                )
-            bad += _controller_output_finger(
-                f,
-                inputs,
-                prev_velocity,
-                x_ref,
-                v_ref,
-                sensitivity,
-                passive,
-                u,
-                error,
-                rk,
-                force_target,
-                pid_integral,
-                pid_derivative,
-                pid_prev_measured,
-                pid_offset,
-                c,
-                flags,
-                out,
-                case_out,
-            )
+        bad += _controller_output_finger(
+            f,
+            inputs,
+            prev_velocity,
+            x_ref,
+            v_ref,
+            sensitivity,
+            passive,
+            u,
+            error,
+            rk,
+            force_target,
+            pid_integral,
+            pid_derivative,
+            pid_prev_measured,
+            pid_offset,
+            c,
+            flags,
+            out,
+            case_out,
+        )
     return held, bad, nonfinite == 0
+
+
+controller_step, controller_step_batch = serial_and_batch(_controller_step)
 
 
 @njit(cache=True, error_model="numpy", inline="always")

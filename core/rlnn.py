@@ -179,6 +179,9 @@ class RLNN:
         self._xb = _ones_column(n, i + 1)  # actor input and bias
         self._ta = _packed(n, h, i + 1)
         self._tc = _packed(n, h, i + 2)  # one period ahead (core.kernels.rlnn_step)
+        self._kernel = (
+            kernels.rlnn_step_batch if n >= kernels.PARALLEL_MIN_FINGERS else kernels.rlnn_step
+        )
         self.scratch = np.empty((n, kernels.rlnn_scratch_width(h, i)))
         """The kernel's work space, a row per finger (made once: a block this large made
         each period costs its page faults)."""
@@ -446,7 +449,7 @@ class RLNN:
             self._v_x_in[...] = x
         out = np.empty((kernels.N_OUT, self.n))
         converged = np.empty(self.n, dtype=bool)
-        finite = kernels.rlnn_step(
+        finite = self._kernel(
             *self.kernel_state(),
             self._xb,
             np.asarray(outcome, dtype=float),

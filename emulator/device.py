@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.fastnp import count_nonzero as _count
+from core.kernels import PARALLEL_MIN_FINGERS
 from core.protocol import (
     DEFAULT_PERIOD_S,
     N_FINGERS,
@@ -111,6 +112,9 @@ class Emulator:
         self._resist = np.zeros(n)
         self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
         self._each_finger = np.arange(n)
+        # From 40 sessions on the physics shares the slides among threads.
+        many = n >= PARALLEL_MIN_FINGERS
+        self._integrate = kernels.integrate_batch if many else kernels.integrate
         self._stop_weights = 1 << (3 + np.arange(N_FINGERS))
         self._physics(0)  # what the force sensor measures at the start
 
@@ -190,7 +194,7 @@ class Emulator:
             times.append(times[-1] + integ.h)
         x_int, v_int, shape, at = self._intentions(times)
         out = np.empty((kernels.N_OUT, self.n))
-        kernels.integrate(
+        self._integrate(
             self.x,
             self.v,
             self.ref,

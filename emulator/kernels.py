@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from core.kernels import PARALLEL_MIN_FINGERS, _max, _min, _sign
+from core.kernels import _max, _min, _sign, serial_and_batch
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0
@@ -85,8 +85,7 @@ def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):
     return total, active, resist
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def integrate(
+def _integrate(
     x0: np.ndarray,
     v0: np.ndarray,
     ref0: np.ndarray,
@@ -116,52 +115,31 @@ def integrate(
     forces.
     """
     n = x0.shape[0]
-    if n >= PARALLEL_MIN_FINGERS:
-        for f in prange(n):
-            _integrate_finger(
-                f,
-                x0,
-                v0,
-                ref0,
-                ref_rate0,
-                fatigue0,
-                powered,
-                setpoint,
-                reach,
-                x_int,
-                v_int,
-                shape,
-                at,
-                times,
-                p,
-                k,
-                substeps,
-                flags,
-                out,
-            )
-    else:
-        for f in range(n):
-            _integrate_finger(
-                f,
-                x0,
-                v0,
-                ref0,
-                ref_rate0,
-                fatigue0,
-                powered,
-                setpoint,
-                reach,
-                x_int,
-                v_int,
-                shape,
-                at,
-                times,
-                p,
-                k,
-                substeps,
-                flags,
-                out,
-            )
+    for f in prange(n):
+        _integrate_finger(
+            f,
+            x0,
+            v0,
+            ref0,
+            ref_rate0,
+            fatigue0,
+            powered,
+            setpoint,
+            reach,
+            x_int,
+            v_int,
+            shape,
+            at,
+            times,
+            p,
+            k,
+            substeps,
+            flags,
+            out,
+        )
+
+
+integrate, integrate_batch = serial_and_batch(_integrate)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
