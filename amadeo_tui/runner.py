@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from amadeo_tui.cpus import keep_to_control
-from core.engine import Session, StepRecord
+from core.engine import Session, StepRecord, warm_up
 from core.protocol import N_FINGERS, Mode
 from core.rlnn import RLNNConfig
 
@@ -621,6 +621,9 @@ def _serve_runner(
         "reset": runner.reset,
         "configure": configure,
     }
+    send_frame()  # the console draws at once; then the kernels load while it is read
+    session = runner.session
+    warm_up(session.config, session.period_s)
     next_frame = time.monotonic()
     try:
         while True:

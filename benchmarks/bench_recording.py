@@ -8,9 +8,12 @@ Run from the repository root::
 
 Every session is a moderate patient (seed 1), controller rlnn, ACTIVE mode, learning
 online, 100 Hz, built with ``build_session`` as ``amadeo run`` builds it. Real-time
-sessions use ``device="emulator"``: the bundled ``EmulatorServer`` in a thread of this
-process, over UDP on loopback, so the control thread, the device thread and the
-recorder's writer thread share one interpreter. Recordings go to a temporary folder.
+sessions use ``device="emulator"``: the bundled ``EmulatorServer``, in a process of its
+own (since the console's issue), over UDP on loopback; the control thread and the
+recorder's writer thread share one interpreter. The device's cycle success is out of
+reach there and shows as nan. A ``sim`` session's recorder is lossless (the loop waits
+for the writer when its queue is full), so its ``_record`` time includes that wait.
+Recordings go to a temporary folder.
 Measured:
 
 * **recording cost on the control thread**: the time spent in ``Session._record`` each
@@ -141,7 +144,10 @@ class Run:
 
     @property
     def success_pct(self) -> float:
-        assert self.server is not None
+        """The device's cycle success, NaN where its statistics are out of reach (the
+        bundled emulator runs in a process of its own)."""
+        if self.server is None:
+            return float("nan")
         return 100.0 * self.server["answered_in_time"] / max(1.0, self.server["states_sent"])
 
     def reaction_ms(self, p: str) -> float:
@@ -387,7 +393,9 @@ def main() -> None:
     ref99, ref_ok = base.reaction_ms("p99"), base.success_pct
     for r in (real, *slows):
         bound = max(ref99 * P99_FACTOR, ref99 + P99_SLACK_MS)
-        ok = r.reaction_ms("p99") <= bound and r.success_pct >= ref_ok - SUCCESS_SLACK_PCT
+        ok = r.reaction_ms("p99") <= bound and not (
+            r.success_pct < ref_ok - SUCCESS_SLACK_PCT  # False when either is NaN
+        )
         print(
             f"- step timing unchanged, {r.name}: {'met' if ok else 'NOT met'} (reaction p99 "
             f"{r.reaction_ms('p99'):.3f} ms vs {ref99:.3f} ms without recording, bound "

@@ -310,7 +310,7 @@ class Session:
         device = self.device
         recorder = self.recorder
         try:
-            warm_up(self.config, self.loop.controller.period_s)
+            warm_up(self.config, self.period_s)
             state = device.start()
             first = state.seq
             if recorder is not None:
