@@ -152,9 +152,9 @@ def _at_two(exercise: object, t_lead: float, t: float) -> tuple[tuple[float, flo
 class Controller:
     """One controller for ``n_sessions`` sessions of five fingers.
 
-    The per-period work is vectorised over all ``n`` fingers and skips, with the same
-    results, what cannot change them this period (a NaN path when everything is
-    finite, a mode's branch no session is in); every array it hands out is new.
+    The per-period work is one call of the compiled ``core.kernels.controller_step``
+    over all ``n`` fingers (threaded from ``PARALLEL_MIN_FINGERS`` on); the NaN guard's
+    rare path is numpy. Every array it hands out is new each period.
     """
 
     def __init__(
@@ -189,7 +189,7 @@ class Controller:
         self._ref_t: tuple[float, float, tuple[object, ...]] | None = None
         self._ref_active: tuple[tuple[float, float], ...] | None = None
         self._ref_passive: tuple[tuple[float, float], ...] | None = None
-        # Per finger: its session, and the index of the two exercise instants.
+        # Per finger: its session.
         self._session_of = np.repeat(np.arange(n_sessions), N_FINGERS)
         if self.rlnn is not None:
             assert self.rlnn.input_buffer.shape[1] == N_INPUTS

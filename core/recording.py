@@ -394,11 +394,7 @@ class Recorder:
                 ):
                     # A backlog (a session faster than the writer) still completes a
                     # chunk every flush_s: a killed session loses at most that much.
-                    try:
-                        writer.flush()
-                    except (OSError, ValueError) as exc:
-                        self._fail(exc)
-                        writer = None
+                    writer = self._flush(writer)
                     last_flush = time.monotonic()
                 if writer is None:
                     continue  # failed: drain and discard, the session goes on
@@ -420,13 +416,18 @@ class Recorder:
                         self._fail(exc)
                 return
             if writer is not None and time.monotonic() - last_flush >= self.flush_s:
-                try:
-                    writer.flush()
-                except (OSError, ValueError) as exc:
-                    self._fail(exc)
-                    writer = None
+                writer = self._flush(writer)
                 last_flush = time.monotonic()
             time.sleep(self.poll_s)
+
+    def _flush(self, writer: Writer) -> Writer | None:
+        """Complete the chunk; None (and the failure reported) if the sink failed."""
+        try:
+            writer.flush()
+        except (OSError, ValueError) as exc:
+            self._fail(exc)
+            return None
+        return writer
 
     def _fail(self, exc: Exception) -> None:
         if self.stats.error is None:
