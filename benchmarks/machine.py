@@ -6,11 +6,12 @@ import datetime
 import os
 import platform
 
+import numba
 import numpy as np
 
 
 def machine() -> list[str]:
-    """Date, CPU and core count, OS, Python and numpy."""
+    """Date, CPU and core count, OS, Python, numpy and numba."""
     cpu = platform.processor()
     try:
         with open("/proc/cpuinfo") as fh:
@@ -23,5 +24,5 @@ def machine() -> list[str]:
         f"date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
         f"machine: {cpu or platform.machine()}, {cores} cores (nproc), {platform.system()} "
         f"{platform.release()}",
-        f"python {platform.python_version()}, numpy {np.__version__}",
+        f"python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}",
     ]
