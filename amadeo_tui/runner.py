@@ -623,7 +623,8 @@ def _serve_runner(
     }
     send_frame()  # the console draws at once; then the kernels load while it is read
     session = runner.session
-    warm_up(session.config, session.period_s)
+    with contextlib.suppress(Exception):  # a failure here fails the start, which says why
+        warm_up(session.config, session.period_s)
     next_frame = time.monotonic()
     try:
         while True:

@@ -271,7 +271,8 @@ def attach_recorder(
     """Record ``session`` into ``folder/<UTC time>_<patient>.mcap`` (created 0640, never
     over an existing file). A folder that cannot be made or written is a SetupError.
     A ``sim`` session (faster than real time) is recorded whole: the loop waits for
-    the writer rather than drop a period; a real-time one never waits."""
+    the writer rather than drop a period or an event (up to 5 s, for a hung sink); a
+    real-time one never waits."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -406,6 +406,8 @@ class Controller:
         n = self.n
         position = np.asarray(position, dtype=float)
         force = np.asarray(force, dtype=float)
+        if position.shape != (n,) or force.shape != (n,):
+            raise ValueError(f"the controller needs {n} positions and forces")
         count, mask = self._passive()
         if self._exercise_key() is None:
             x_ref, v_ref = self.reference(t + self.lead_s)
@@ -416,6 +418,8 @@ class Controller:
         flags = self._flags
         if force_target is not None:
             force_target = np.asarray(force_target, dtype=float)
+            if force_target.shape != (n,):
+                raise ValueError(f"the controller needs {n} force targets")
             flags |= kernels.CF_FORCE_TARGET
         pid = self.pid
         inputs = np.empty((kernels.N_INPUT_ROWS, n))

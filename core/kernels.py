@@ -35,6 +35,21 @@ share the fingers among the CPU's threads (numba's prange): the batch case. Belo
 they use the plain ones, on the calling thread alone, as the real-time loop needs."""
 
 
+def kernel(**options: Any) -> Callable[[Callable[..., Any]], Any]:
+    """numba's ``njit`` as every kernel here uses it: numpy's error model, and compiled
+    code cached next to the sources (or in numba's user-wide cache). Where no cache
+    location can be written (a read-only install without a writable home), the kernel
+    still works: it compiles on each start instead of failing the import."""
+
+    def wrap(fn: Callable[..., Any]) -> Any:
+        try:
+            return njit(cache=True, error_model="numpy", **options)(fn)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return njit(cache=False, error_model="numpy", **options)(fn)
+
+    return wrap
+
+
 def serial_and_batch(fn: Callable[..., Any]) -> tuple[Any, Any]:
     """Two compiled kernels from one function whose finger loop is a ``prange``: the
     plain one (``prange`` is ``range``: the calling thread alone) and the batch one
@@ -44,9 +59,7 @@ def serial_and_batch(fn: Callable[..., Any]) -> tuple[Any, Any]:
     twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_batch")
     twin.__qualname__ = fn.__qualname__ + "_batch"
     twin.__doc__ = fn.__doc__
-    serial = njit(cache=True, error_model="numpy")(fn)
-    batch = njit(cache=True, error_model="numpy", parallel=True)(twin)
-    return serial, batch
+    return kernel()(fn), kernel(parallel=True)(twin)
 
 
 @contextlib.contextmanager
@@ -95,7 +108,7 @@ N_OUT = 7
 _MAX_FLOAT = np.finfo(np.float64).max
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _sigmoid(q: float) -> float:
     """The bipolar sigmoid ``(1 - e^-q) / (1 + e^-q)`` (the paper's eq. 15, equal to
     ``tanh(q / 2)``), evaluated on ``|q|`` so ``e^-|q|`` never overflows."""
@@ -183,7 +196,7 @@ def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
     return actor + 2 * hidden_units + cols_c + critic
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _rlnn_finger(
     f,
     wa,
@@ -343,7 +356,7 @@ C_NAN_HOLDS, C_FORCE_CLAMPS, C_YIELDS, C_SLEW_LIMITS, C_RANGE_CLAMPS, C_STOPPED 
 N_SAFETY_COUNTS = 6
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _max(a: float, b: float) -> float:
     """np.maximum(a, b), bit for bit: NaN if either is, b when they are equal (0.0
     and -0.0 too)."""
@@ -352,7 +365,7 @@ def _max(a: float, b: float) -> float:
     return b
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _min(a: float, b: float) -> float:
     """np.minimum(a, b), bit for bit: NaN if either is, b when they are equal."""
     if a < b or a != a:
@@ -360,13 +373,13 @@ def _min(a: float, b: float) -> float:
     return b
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _clip(a: float, lo: float, hi: float) -> float:
     """np.clip(a, lo, hi) as np.minimum(np.maximum(a, lo), hi)."""
     return _min(_max(a, lo), hi)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _sign(a: float) -> float:
     """np.sign: 0.0 for both zeros, NaN for NaN."""
     if a > 0.0:
@@ -378,7 +391,7 @@ def _sign(a: float) -> float:
     return a  # NaN
 
 
-@njit(cache=True, error_model="numpy")
+@kernel()
 def safety_apply(
     mode: np.ndarray,
     setpoint_mm: np.ndarray,
@@ -542,7 +555,7 @@ N_CONTROLLER_OUT = 11
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _controller_inputs_finger(
     f,
     position,
@@ -597,7 +610,7 @@ def _controller_inputs_finger(
     return held
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _controller_output_finger(
     f,
     inputs,
@@ -857,7 +870,7 @@ def _controller_step(
 controller_step, controller_step_batch = serial_and_batch(_controller_step)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
     abs_error = abs(error)
@@ -888,7 +901,7 @@ def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     return help_, case
 
 
-@njit(cache=True, error_model="numpy")
+@kernel()
 def controller_commanded(
     setpoint_mm: np.ndarray,
     position_now: np.ndarray,
@@ -916,7 +929,7 @@ def controller_commanded(
         integral_out[f] = integral
 
 
-@njit(cache=True, error_model="numpy")
+@kernel()
 def grasp_release(
     t: np.ndarray,
     lo: float,
@@ -933,7 +946,7 @@ def grasp_release(
         v_out[i] = peak_speed * math.sin(phase)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel()
 def cpm(
     t: np.ndarray,
     lo: float,
@@ -956,7 +969,7 @@ def cpm(
         x_out[i] = lo + span * frac
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _nan_to_num(a: float) -> float:
     """np.nan_to_num: NaN 0, infinities the largest finite values."""
     if math.isnan(a):
@@ -966,7 +979,7 @@ def _nan_to_num(a: float) -> float:
     return a
 
 
-@njit(cache=True, error_model="numpy")
+@kernel()
 def metrics_update(
     position: np.ndarray,
     target: np.ndarray,

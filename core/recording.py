@@ -232,6 +232,9 @@ def new_recording_path(folder: Path, patient: str, now: float) -> Path:
 LOSSLESS_QUEUE = 256
 """Most periods a lossless recorder queues (about 0.1 s of the writer's work)."""
 
+LOSSLESS_WAIT_S = 5.0
+"""Longest a lossless recorder waits for room before it drops (and counts) an item."""
+
 _FLUSH_CHECK_ITEMS = 64
 """While draining a backlog the writer checks every this many items whether a chunk is due."""
 
@@ -308,23 +311,34 @@ class Recorder:
         dropped (queue full)."""
         if self._gone:
             return True  # the writer failed (reported as the error): nothing to queue for
-        if len(self._queue) >= self._queue_size:
-            if self.lossless:
-                while len(self._queue) >= self._queue_size and not self._gone:
-                    time.sleep(self.poll_s)  # the writer catches up
-            else:
-                self.stats.dropped += 1
-                return False
+        if not self._room():
+            self.stats.dropped += 1
+            return False
         self._queue.append(("step", record, self.wall_clock()))
         return True
 
     def event(self, t: float, level: int, message: str) -> bool:
         if self._gone:
             return True
-        if len(self._queue) >= self._queue_size:
+        if not self._room():
             self.stats.dropped_events += 1
             return False
         self._queue.append(("event", Event(t, level, message), self.wall_clock()))
+        return True
+
+    def _room(self) -> bool:
+        """Is there room in the queue? A lossless recorder waits for the writer, at most
+        ``LOSSLESS_WAIT_S`` (a writer stuck in a hung sink never stops the loop for
+        good: past that the item is dropped and counted)."""
+        if len(self._queue) < self._queue_size:
+            return True
+        if not self.lossless:
+            return False
+        give_up = time.monotonic() + LOSSLESS_WAIT_S
+        while len(self._queue) >= self._queue_size and not self._gone:
+            if time.monotonic() > give_up:
+                return False
+            time.sleep(self.poll_s)  # the writer catches up
         return True
 
     def close(self, attachments: list[tuple[str, bytes]] | None = None) -> RecordingStats:

@@ -124,18 +124,27 @@ class SafetyStage:
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
         stop = self.stop_latched.copy()  # one reading, whatever another thread does
+        sessions = (self.n_sessions,)
+        n = self.n_sessions * N_FINGERS
+        mode = np.asarray(mode, dtype=np.int64)
+        per_finger = [
+            np.asarray(a, dtype=float) for a in (setpoint_mm, speed_cm_s, position_mm, force_n)
+        ]
+        held = None if hold is None else np.asarray(hold, dtype=bool)
+        # The kernel reads as many values as there are fingers: a short array is refused.
+        if mode.shape != sessions or (held is not None and held.shape != sessions):
+            raise ValueError(f"the safety stage needs {sessions[0]} session values")
+        idle = stop if held is None else stop | held
+        if any(a.shape != (n,) for a in per_finger):
+            raise ValueError(f"the safety stage needs {n} values per finger input")
         mode_out = np.empty(self.n_sessions, dtype=np.int64)
         flags = np.empty(self.n_sessions, dtype=np.int64)
-        n = self.n_sessions * N_FINGERS
         setpoint = np.empty(n)
         speed = np.empty(n)
         kernels.safety_apply(
-            np.asarray(mode, dtype=np.int64),
-            np.asarray(setpoint_mm, dtype=float),
-            np.asarray(speed_cm_s, dtype=float),
-            np.asarray(position_mm, dtype=float),
-            np.asarray(force_n, dtype=float),
-            stop if hold is None else stop | hold,
+            mode,
+            *per_finger,
+            idle,
             stop,
             self.last_position,
             self.last_offset,

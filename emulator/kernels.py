@@ -12,9 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from core.kernels import _max, _min, _sign, serial_and_batch
+from core.kernels import _max, _min, _sign, kernel, serial_and_batch
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0
@@ -64,7 +64,7 @@ O_X, O_V, O_REF, O_REF_RATE, O_MOTOR, O_FATIGUE, O_FINGER, O_ACTIVE, O_RESIST = 
 N_OUT = 9
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):
     """The patient model of ``patient.py`` for finger ``f`` at time ``t``: (total,
     active, resist)."""
@@ -142,7 +142,7 @@ def _integrate(
 integrate, integrate_batch = serial_and_batch(_integrate)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _integrate_finger(
     f,
     x0,
@@ -276,7 +276,7 @@ def _integrate_finger(
     out[O_RESIST, f] = resist
 
 
-@njit(cache=True, error_model="numpy")
+@kernel()
 def measure(
     x: np.ndarray,
     finger: np.ndarray,

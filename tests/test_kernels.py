@@ -987,3 +987,29 @@ def test_assert_same_sees_one_ulp_and_a_dtype() -> None:
         assert_same(np.array([1.0, 2.0]), np.array([1.0, np.nextafter(2.0, 3.0)]), "ulp")
     with pytest.raises(AssertionError):
         assert_same(np.array([1, 2], dtype=np.int64), np.array([1, 2], dtype=np.int32), "dtype")
+
+
+def test_a_kernel_compiles_uncached_where_no_cache_can_be_written(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Where numba finds no writable cache location it refuses cache=True at decoration
+    # ("no locator available"): the kernel must still be made, uncached.
+    import core.kernels as kernels_module
+
+    real = kernels_module.njit
+
+    def no_cache_dir(**options: object) -> object:
+        if options.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available")
+        return real(**options)
+
+    monkeypatch.setattr(kernels_module, "njit", no_cache_dir)
+
+    def double(a: np.ndarray) -> None:
+        for i in range(a.shape[0]):
+            a[i] *= 2.0
+
+    compiled = kernels_module.kernel()(double)
+    values = np.array([1.0, -3.0])
+    compiled(values)
+    assert values.tolist() == [2.0, -6.0]

@@ -21,6 +21,7 @@ import pytest
 from mcap.reader import make_reader
 
 from amadeo_tui.sessions import SessionRequest, attach_recorder, build_session
+from core import recording as recording_module
 from core.engine import Session, Summary
 from core.recording import (
     COMMAND,
@@ -391,3 +392,62 @@ def test_non_finite_values_are_json_null_and_the_report_stays_finite(tmp_path: P
     for f in rep.fingers:
         values = [v for v in vars(f).values() if isinstance(v, float)]
         assert all(np.isfinite(values)), f
+
+
+def test_a_lossless_recorder_keeps_every_period_and_event_through_a_slow_sink(
+    tmp_path: Path,
+) -> None:
+    # The sim device's recorder: the loop waits for the writer instead of dropping.
+    req = SessionRequest(patient="moderate", duration_s=2.0, seed=4)
+    session, _ = build_session(req)
+    sink = SlowFile()
+    recorder = Recorder(
+        tmp_path / "slow.mcap",
+        {"patient": "moderate"},
+        queue_size=10,
+        lossless=True,
+        open_file=lambda _: sink,
+    )
+    session.recorder = recorder
+    for rec in session.steps():
+        recorder.event(rec.t, WARNING, "probe")  # an event every period, beside its step
+    stats = recorder.stats
+    assert stats.dropped == 0 and stats.dropped_events == 0
+    assert stats.messages[STATE] == session.summary().steps == 200
+
+
+class HungSink(io.RawIOBase):
+    """A sink whose writes never return until released (a hung network mount)."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        self.release.wait()
+        return len(data)
+
+    def tell(self) -> int:
+        return 0
+
+
+def test_a_lossless_recorder_never_waits_for_good_on_a_hung_sink(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(recording_module, "LOSSLESS_WAIT_S", 0.05)
+    sink = HungSink()
+    recorder = Recorder(
+        tmp_path / "hung.mcap", {}, queue_size=4, lossless=True, open_file=lambda _: sink
+    ).start()
+    session, _ = build_session(SessionRequest(patient="mild", duration_s=0.5, seed=1))
+    records = list(session.steps())  # unrecorded: the records to put
+    try:
+        put = [recorder.step(r) for r in records]
+        # The writer is stuck in its first write: 4 records fit, the rest are dropped
+        # after the bounded wait, and counted.
+        assert put.count(True) <= 4 + 1 and recorder.stats.dropped == put.count(False) > 0
+    finally:
+        sink.release.set()
+        recorder.close()

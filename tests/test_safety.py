@@ -163,3 +163,28 @@ def test_a_command_outside_the_protocol_cannot_be_built(bad: dict[str, object]) 
     fields.update(bad)
     with pytest.raises(ValueError):
         Command(**fields)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("short", ["mode", "setpoint", "speed", "position", "force", "hold"])
+def test_a_short_input_is_refused_not_read_past(short: str) -> None:
+    # The kernel reads as many values as there are fingers: a short array must not be
+    # completed from whatever memory follows it.
+    stage = SafetyStage(SafetyConfig(), 2, 0.01)
+    args = {
+        "mode": np.array([2, 2]),
+        "setpoint": np.full(10, 30.0),
+        "speed": np.full(10, 5.0),
+        "position": np.full(10, 29.0),
+        "force": np.zeros(10),
+        "hold": np.zeros(2, dtype=bool),
+    }
+    args[short] = args[short][:-1]
+    with pytest.raises(ValueError, match="the safety stage needs"):
+        stage.apply(
+            args["mode"],
+            args["setpoint"],
+            args["speed"],
+            args["position"],
+            args["force"],
+            args["hold"],
+        )
