@@ -484,7 +484,7 @@ def safety_apply(
         last_offset[f] = 0.0 if mode_out[s] == mode_idle else ranged - anchor
 
 
-# The controller's constants (``Controller.kernel_constants``).
+# The controller's constants (``Controller._kernel_constants``).
 (
     C_FILTER,
     C_ONE_MINUS_FILTER,

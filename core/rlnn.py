@@ -50,10 +50,6 @@ WEIGHT_FORMAT = 1
 _BOTH_TURNS = kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN | kernels.F_NEXT_CRITIC_TURN
 
 
-_ONE = np.array(1.0)
-_ZERO = np.array(0.0)
-
-
 class WeightsFileError(ValueError):
     """A weights file that cannot be read or does not fit the networks."""
 
@@ -198,8 +194,7 @@ class RLNN:
         self.initial = self.weights()
 
     def _derive(self) -> None:
-        """The constants of the update: the kernel's, and the trust's as 0-d arrays
-        (numpy combines those with arrays faster than Python floats)."""
+        """The kernel's constants and flags for the settings in use."""
         cfg = self.cfg
         g = cfg.prediction_discount
         k = np.zeros(kernels.N_CONSTANTS)
@@ -223,8 +218,6 @@ class RLNN:
         self._flags = (kernels.F_LEARNING if cfg.learning else 0) | (
             kernels.F_ADAPTIVE if cfg.adaptive_learning_rate else 0
         )
-        self._k_distrust = np.array(hi)
-        self._k_trust_span = np.array(hi - cfg.preset_error)
 
     def _make_views(self) -> None:
         """(Re)build every view of the buffers."""
@@ -236,7 +229,6 @@ class RLNN:
         self._v_wa_flat = self._wa.reshape(-1)
         self._v_wc_flat = self._wc.reshape(-1)
         self._v_x_in = self._xb[:, :N_INPUTS]
-        self._v_x_columns = [self._v_x_in[:, k] for k in range(N_INPUTS)]
 
     def __getstate__(self) -> dict[str, object]:
         return {k: v for k, v in self.__dict__.items() if k[:3] != "_v_"}
@@ -423,20 +415,10 @@ class RLNN:
 
     # -- forward --------------------------------------------------------------
     @property
-    def kernel_constants(self) -> np.ndarray:
-        """The constants of the kernels (``core.kernels.K_*``), for the settings in use."""
-        return self._k
-
-    @property
     def input_buffer(self) -> np.ndarray:
         """(n, N_INPUTS) view the caller may fill with the actor's inputs and pass to
         ``step`` (saves a copy)."""
         return self._v_x_in
-
-    @property
-    def input_columns(self) -> list[np.ndarray]:
-        """The columns of ``input_buffer``, one (n,) view per input."""
-        return self._v_x_columns
 
     # -- one period -----------------------------------------------------------
     def step(self, x: np.ndarray, outcome: np.ndarray) -> np.ndarray:
@@ -511,14 +493,6 @@ class RLNN:
         self.steps += 1
         if self.steps % self.cfg.snapshot_steps == 0 and finite:
             self.snapshot()
-
-    @property
-    def trust(self) -> np.ndarray:
-        """How far the controller relies on each finger's estimate, 0-1: fully once the
-        online error is at the preset, not at all above ``distrust_factor`` times it."""
-        e = self.error if _finite(self.error) else np.nan_to_num(self.error, nan=np.inf)
-        # np.clip(x, 0, 1), bit for bit.
-        return np.minimum(_ONE, np.maximum(_ZERO, (self._k_distrust - e) / self._k_trust_span))
 
     def finite_fingers(self) -> np.ndarray:
         ok = np.isfinite(self.wa1).all(axis=(1, 2)) & np.isfinite(self.wa2).all(axis=1)

@@ -29,13 +29,12 @@ from core.protocol import (
     Status,
 )
 from emulator import kernels
-from emulator.patient import PatientModel, PatientParams
+from emulator.patient import PatientModel, PatientParams, effort_shape
 from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
 _ZERO = np.array(0.0)
 _TEN = np.array(10.0)
-_FIFTH = np.array(0.2)
 _TRAVEL = np.array(TRAVEL_MM)
 _IDLE = np.array(int(Mode.IDLE), dtype=np.int64)
 _NONE = np.array(0, dtype=np.int64)
@@ -241,7 +240,7 @@ class Emulator:
             v_int = np.empty((len(times), self.n))
             for row, t in enumerate(since[:, 0]):
                 x_int[row], v_int[row] = self.intention(t - pat.delay)
-        return x_int, v_int, np.tanh(v_int * _FIFTH), self._each_finger
+        return x_int, v_int, effort_shape(v_int), self._each_finger
 
     def apply_pending(self) -> None:
         """At a period boundary: apply the newest command received, and the latches."""

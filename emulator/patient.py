@@ -225,6 +225,11 @@ assert sorted([row for row, _ in _KERNEL_ROWS] + list(_DERIVED_ROWS)) == list(
 )
 
 
+def effort_shape(v_int: np.ndarray) -> np.ndarray:
+    """``tanh(v_int / 5 mm/s)``: how much of ``effort_n`` an intended speed draws."""
+    return np.tanh(v_int * _FIFTH)
+
+
 class PatientModel:
     """The patients of ``n_sessions`` sessions, vectorised over all their fingers.
 
@@ -300,7 +305,7 @@ class PatientModel:
         times = t - self._delays
         x_u, v_u = intention(times.reshape(-1))
         x_u, v_u = x_u.reshape(times.shape), v_u.reshape(times.shape)
-        return x_u, v_u, np.tanh(v_u * _FIFTH), self._delay_of
+        return x_u, v_u, effort_shape(v_u), self._delay_of
 
     @property
     def strength_cap(self) -> np.ndarray:
