@@ -901,6 +901,10 @@ def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     return help_, case
 
 
+CUT_TOLERANCE_MM = 1e-9
+"""How much the safety stage must shorten the PID's offset to count as a cut, mm."""
+
+
 @kernel()
 def controller_commanded(
     setpoint_mm: np.ndarray,
@@ -920,7 +924,10 @@ def controller_commanded(
         commanded = offset - velocity[f] * lead_s
         pid = pid_offset[f]
         integral = pid_integral[f]
-        if abs(commanded) < abs(pid):
+        # A cut, not rounding: a setpoint passed unchanged differs from the PID's
+        # offset only by rounding, and must not count as one (it would clear the
+        # integral at random).
+        if abs(commanded) < abs(pid) - CUT_TOLERANCE_MM:
             pid = commanded
             if integral * pid > 0:
                 integral = 0.0

@@ -27,8 +27,9 @@ Learning, every period (eqs. 6, 8-9, 12-13, 17-20):
   recent error; learning stops while the recent error (1 s average of ``U``) is below
   the preset error and resumes when it exceeds ``resume_factor`` times the preset.
 
-The weights of the last step on which every value was finite are kept; a finger whose
-networks produce a NaN or infinity is restored from them.
+Every ``snapshot_steps`` periods each finger whose weights, ``u`` and ``J`` are all
+finite keeps its weights as good ones; a finger whose networks produce a NaN or
+infinity is restored from its last good weights.
 """
 
 from __future__ import annotations
@@ -354,15 +355,27 @@ class RLNN:
             "wc2": self.wc2.copy(),
         }
 
-    def snapshot(self) -> None:
-        self._good = self.weights()
+    def snapshot(self, mask: np.ndarray | None = None) -> None:
+        """Keep the weights as the good ones: every finger's, or those in ``mask``."""
+        if mask is None:
+            self.good_wa, self.good_wc = self._wa.copy(), self._wc.copy()
+        else:
+            self.good_wa[mask] = self._wa[mask]
+            self.good_wc[mask] = self._wc[mask]
+
+    def good_weights(self) -> dict[str, np.ndarray]:
+        """The last good weights (copies), named as ``weights`` names them."""
+        h, i = self.cfg.hidden_units, N_INPUTS
+        wa1, wa2 = _layers(self.good_wa, h, i + 1)
+        wc1, wc2 = _layers(self.good_wc, h, i + 2)
+        return {"wa1": wa1.copy(), "wa2": wa2.copy(), "wc1": wc1.copy(), "wc2": wc2.copy()}
 
     def restore(self, mask: np.ndarray) -> None:
         """Put back the last good weights of the fingers in ``mask`` and clear their traces."""
-        for name, good in self._good.items():
-            getattr(self, name)[mask] = good[mask]
-        for tr in (self.trace_a1, self.trace_a2, self.trace_c1, self.trace_c2):
-            tr[mask] = 0.0
+        self._wa[mask] = self.good_wa[mask]
+        self._wc[mask] = self.good_wc[mask]
+        self._ta[mask] = 0.0
+        self._tc[mask] = 0.0
         self.have_prev[mask] = False
         self._all_prev = False
         self.u[mask] = 0.0
@@ -476,7 +489,8 @@ class RLNN:
 
     def commit(self, out: np.ndarray, converged: np.ndarray, finite: bool) -> None:
         """Take the kernel's period: its outputs (``out``, ``converged``) become the
-        state, and every ``snapshot_steps`` periods finite weights the good ones."""
+        state, and every ``snapshot_steps`` periods each finger's finite weights its good
+        ones."""
         self.u, self.j, self.td_error = (
             out[kernels.OUT_U],
             out[kernels.OUT_J],
@@ -491,8 +505,9 @@ class RLNN:
             self._all_prev = True
         self.step_finite = finite
         self.steps += 1
-        if self.steps % self.cfg.snapshot_steps == 0 and finite:
-            self.snapshot()
+        if self.steps % self.cfg.snapshot_steps == 0:
+            # Each finger whose weights, u and J are all finite keeps them as good.
+            self.snapshot(None if finite else self.finite_fingers())
 
     def finite_fingers(self) -> np.ndarray:
         ok = np.isfinite(self.wa1).all(axis=(1, 2)) & np.isfinite(self.wa2).all(axis=1)

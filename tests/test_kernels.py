@@ -25,6 +25,7 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
+from core import kernels
 from core.aan import AANConfig
 from core.controllers import Controller, ControllerConfig, ControllerKind
 from core.exercise import ExerciseConfig
@@ -555,9 +556,13 @@ class RefRLNN:
         self.u, self.j, self.td_error, self.miss = u, j, delta, miss
         self.have_prev = np.ones(n, dtype=bool)
         self.steps += 1
-        finite = all(np.isfinite(w).all() for w in self.weights().values())
-        if self.steps % cfg.snapshot_steps == 0 and finite:
-            self.good = self.weights()
+        if self.steps % cfg.snapshot_steps == 0:  # per finger (since the fused loop)
+            weights = self.weights()
+            ok = np.isfinite(self.u) & np.isfinite(self.j)
+            for w in weights.values():
+                ok &= np.isfinite(w.reshape(n, -1)).all(axis=1)
+            for k, w in weights.items():
+                self.good[k][ok] = w[ok]
         return u
 
 
@@ -877,7 +882,8 @@ class RefController:
     def commanded(self, setpoint: np.ndarray) -> None:
         """PID.limit: where the safety stage cut the offset, the PID follows it."""
         commanded = setpoint - self.position_now - self.velocity * self.lead
-        cut = np.abs(commanded) < np.abs(self.offset)
+        # The tolerance came after 2d95fbf: rounding is not a cut.
+        cut = np.abs(commanded) < np.abs(self.offset) - kernels.CUT_TOLERANCE_MM
         self.offset = np.where(cut, commanded, self.offset)
         self.integral = np.where(cut & (self.integral * self.offset > 0), 0.0, self.integral)
         if cut.any():
@@ -978,6 +984,31 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
     if cfg.kind == ControllerKind.PID:
         expected |= {f"case {c}" for c in (TRACK, SUPPLY, FRICTION, ADEQUATE)}
     assert expected <= ref.seen, expected - ref.seen
+
+
+def test_an_unchanged_setpoint_is_not_a_cut() -> None:
+    """The PID follows the safety stage only where it shortened the offset: a setpoint
+    passed through unchanged (equal to the PID's offset but for rounding) keeps the
+    integral; a real cut takes the offset and clears an integral pushing the same way."""
+    n_sessions = 40
+    n = n_sessions * F
+    ctrl = Controller(CONTROLLER_CASES["pid"], n_sessions, 0.010, np.random.default_rng(0))
+    rng = np.random.default_rng(5)
+    ctrl.position_now = rng.uniform(0.0, 100.0, n)
+    ctrl.velocity = rng.normal(0.0, 30.0, n)
+    offset = rng.normal(0.0, 3.0, n)
+    integral = 0.01 * offset  # the same sign as the offset everywhere
+    setpoint = ctrl.position_now + ctrl.velocity * ctrl.lead_s + offset
+    rounded = setpoint - ctrl.position_now - ctrl.velocity * ctrl.lead_s
+    assert np.count_nonzero(np.abs(rounded) < np.abs(offset)) > n // 10  # rounding bites
+    ctrl.pid.offset, ctrl.pid.integral = offset.copy(), integral.copy()
+    ctrl.commanded(setpoint)
+    assert_same(ctrl.pid.offset, offset, "offset after an unchanged setpoint")
+    assert_same(ctrl.pid.integral, integral, "integral after an unchanged setpoint")
+    halfway = ctrl.position_now + ctrl.velocity * ctrl.lead_s + 0.5 * offset
+    ctrl.commanded(halfway)
+    np.testing.assert_allclose(ctrl.pid.offset, 0.5 * offset, rtol=1e-9, atol=1e-12)
+    assert np.all(ctrl.pid.integral == 0.0)
 
 
 def test_assert_same_sees_one_ulp_and_a_dtype() -> None:

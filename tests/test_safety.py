@@ -107,7 +107,7 @@ def test_nan_weights_are_replaced_by_the_last_good_ones() -> None:
     x, f = np.full(5, 30.0), np.zeros(5)
     for k in range(150):
         loop.period(k * 0.01, x, f)
-    good = loop.controller.rlnn._good["wa1"].copy()  # noqa: SLF001
+    good = loop.controller.rlnn.good_weights()["wa1"]
     loop.controller.rlnn.wa1[2, 0, 0] = np.nan
     _, internals = loop.period(1.5, x, f)
     assert internals.nan_recovered.tolist() == [False, False, True, False, False]
