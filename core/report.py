@@ -1,9 +1,12 @@
 """The clinical report of a recorded session: the measures the paper names as its next
 step, per finger, from a recording alone (vectorised over the whole session).
 
-* active ROM: the range the finger moved through by itself: the 2nd to 98th percentile
-  of its position over the moving periods (over 2 mm/s) of ACTIVE mode in which the
-  patient did positive work on the slide, at least as much as the robot, mm;
+* active ROM: the range the finger moved through by itself, both ways: over the moving
+  periods (over 2 mm/s) of ACTIVE mode in which the patient did positive work on the
+  slide, at least as much as the robot, the 2nd to 98th percentile of its position
+  while grasping and while releasing, and the overlap of the two, mm (a passive
+  spring does positive work only toward its rest, one way at each position: it adds
+  no range);
 * peak grasp and peak extension force: the largest measured force each way, N;
 * mean assistance: mean |estimated robot force|, N;
 * active participation: patient's positive work / (patient's + robot's), 0-1;
@@ -143,7 +146,13 @@ def report(rec: Recording) -> SessionReport:
     patient_power = s.force * s.velocity
     moving = active[:, None] & (np.abs(s.velocity) > 2.0)
     own = moving & (patient_power > 0.0) & (patient_power >= robot_power)
-    lo, hi = _own_range(s.position, own)
+    # Both ways: a passive spring does positive work only toward its rest, one way at
+    # each position; the patient's own range is where the patient moves the slide both
+    # ways (grasping and releasing).
+    lo_g, hi_g = _own_range(s.position, own & (s.velocity > 0.0))
+    lo_r, hi_r = _own_range(s.position, own & (s.velocity < 0.0))
+    lo, hi = np.maximum(lo_g, lo_r), np.minimum(hi_g, hi_r)
+    hi = np.maximum(hi, lo)  # no overlap: no own range
     robot_work = (np.maximum(0.0, robot_power) * dt * 1e-3).sum(axis=0)
     patient_work = (np.maximum(0.0, patient_power) * dt * 1e-3).sum(axis=0)
     total = robot_work + patient_work

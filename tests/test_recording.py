@@ -157,7 +157,9 @@ def test_reports_are_repeatable_and_tell_patients_apart(tmp_path: Path) -> None:
     rom = {
         r["patient"]: np.mean([f["active_rom_mm"] for f in r["fingers"]]) for r in (healthy, severe)
     }
-    assert rom["healthy"] > rom["severe"] + 1.0  # a small difference: see the README
+    # The severe hand cannot move the slide against its friction (1-1.2 N of strength):
+    # it has no range of its own. The passive spring's one-way work does not count.
+    assert rom["healthy"] > 70.0 and rom["severe"] < 10.0
     for h, s in zip(healthy["fingers"], severe["fingers"], strict=True):
         assert h["participation"] > s["participation"] + 0.3
         assert h["active_rom_mm"] > 60.0
