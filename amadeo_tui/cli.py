@@ -202,11 +202,7 @@ def run(
         session.reset()
     with progress_bar("session") as bar:
         task = bar.add_task("run", total=session.n_steps)
-        every = max(1, session.n_steps // 200)
-        for k, _rec in enumerate(session.steps(), start=1):
-            if k % every == 0:
-                bar.update(task, completed=k)
-    summary = session.summary()
+        summary = session.run(lambda done, _total: bar.update(task, completed=done))
     if save_weights is not None:
         if session.controller.rlnn is None:
             fail("--save-weights needs --controller rlnn")

@@ -371,10 +371,45 @@ class Session:
         rl = self.controller.rlnn
         return [] if rl is None else [(name, rl.to_bytes({"patient": self.info.patient}))]
 
-    def run(self) -> Summary:
-        for _ in self.steps():
-            pass
+    def run(self, progress: Callable[[int, int], None] | None = None) -> Summary:
+        """Run the whole session and return its summary; ``progress(periods done,
+        periods)`` now and then. A session nothing else watches (no recorder, not
+        paused or latched) on a device that can run the loop itself (the ``sim``
+        device: ``emulator.closed_loop``) runs there in compiled code, the same
+        periods bit for bit; any other runs period by period (``steps``)."""
+        fast = getattr(self.device, "run_closed_loop", None)
+        quiet = self.recorder is None and not self.paused and not self._reset_next
+        if (
+            fast is not None
+            and quiet
+            and self.steps_done == 0
+            and self._closed_loop(fast, progress)
+        ):
+            return self.summary()
+        every = max(1, self.n_steps // 200)
+        for k, _ in enumerate(self.steps(), start=1):
+            if progress is not None and k % every == 0:
+                progress(k, self.n_steps)
         return self.summary()
+
+    def _closed_loop(
+        self, fast: Callable[..., bool], progress: Callable[[int, int], None] | None
+    ) -> bool:
+        """``run`` on the device's own loop; False (nothing done) where it cannot."""
+        n = self.n_steps
+        seq = self.safety.seq
+        tell = None if progress is None else (lambda k: progress(k, n))
+        try:
+            if not fast(self.loop, n, self.safety.count_commands(n), tell):
+                self.safety.seq = seq  # no command went
+                return False
+        except BaseException:
+            self.device.close()
+            raise
+        self.device.close()
+        self.steps_done = self.periods_elapsed = n
+        self.t = (n - 1) * self.period_s
+        return True
 
     def summary(self) -> Summary:
         c = self.safety.counts
@@ -440,6 +475,10 @@ def run_batch(
     period = device.period_s
     n_steps = round(duration_s / period)
     loop = Loop(config, device.n_sessions, period, rng)
+    fast = getattr(device, "run_closed_loop", None)
+    tell = None if progress is None else (lambda k: progress(k, n_steps))
+    if fast is not None and fast(loop, n_steps, tell):
+        return BatchResult(n_steps, period, loop)  # the device ran the loop itself
     position, force = device.start()
     every = max(1, n_steps // 100)
     for k in range(n_steps):

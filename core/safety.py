@@ -30,6 +30,7 @@ from core.protocol import (
     N_FINGERS,
     POSITION_MAX_MM,
     POSITION_MIN_MM,
+    SEQ_MODULUS,
     VELOCITY_MAX_CM_S,
     Command,
     Flag,
@@ -173,6 +174,21 @@ class SafetyStage:
             range_clamps=int(c[kernels.C_RANGE_CLAMPS]),
             stopped_commands=int(c[kernels.C_STOPPED]),
         )
+
+    @property
+    def seq(self) -> int:
+        """The seq of the last COMMAND ``command`` made (0: none yet)."""
+        return self._seq
+
+    @seq.setter
+    def seq(self, value: int) -> None:
+        self._seq = value
+
+    def count_commands(self, count: int) -> int:
+        """Move the sequence on as ``count`` calls of ``command`` would (for a loop
+        that ran them in compiled code); returns the last one's seq."""
+        self._seq = (self._seq + count) % SEQ_MODULUS
+        return self._seq
 
     def command(
         self,

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
 from core.fastnp import count_nonzero as _count
@@ -29,8 +31,12 @@ from core.protocol import (
     Status,
 )
 from emulator import kernels
+from emulator.closed_loop import run_closed_loop, unsupported
 from emulator.patient import PatientModel, PatientParams, effort_shape
 from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams
+
+if TYPE_CHECKING:
+    from core.engine import Loop
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
 _ZERO = np.array(0.0)
@@ -376,6 +382,26 @@ class SimulatedDevice:
     def start(self) -> State:
         return self._state()
 
+    def run_closed_loop(
+        self,
+        loop: Loop,
+        n_steps: int,
+        last_seq: int,
+        progress: Callable[[int], None] | None = None,
+    ) -> bool:
+        """Start, and run a whole session of ``loop`` in compiled code
+        (``emulator.closed_loop``): the STATEs and COMMANDs of ``n_steps`` periods, as
+        ``start``, ``send`` and ``receive`` would pass them, the last COMMAND's seq
+        ``last_seq``. False (nothing done) where the closed loop cannot run."""
+        em = self.emulator
+        if unsupported(loop, em) is not None:
+            return False
+        state = self.start()
+        run_closed_loop(loop, em, n_steps, state.position, state.force, progress=progress)
+        self._seq += n_steps
+        em.applied_seq[0] = last_seq
+        return True
+
     def send(self, command: Command) -> None:
         em = self.emulator
         em.receive(
@@ -429,6 +455,20 @@ class BatchSimulator:
         em.receive(mode, flags, setpoint_mm, speed_cm_s)
         em.advance()
         return em.measured()
+
+    def run_closed_loop(
+        self, loop: Loop, n_steps: int, progress: Callable[[int], None] | None = None
+    ) -> bool:
+        """Start, and run ``n_steps`` periods of ``loop`` in compiled code
+        (``emulator.closed_loop``), from 40 sessions on shared among numba's threads.
+        False (nothing done) where the closed loop cannot run."""
+        em = self.emulator
+        if unsupported(loop, em) is not None:
+            return False
+        position, force = self.start()
+        groups = numba.get_num_threads() if em.n >= PARALLEL_MIN_FINGERS else 1
+        run_closed_loop(loop, em, n_steps, position, force, groups=groups, progress=progress)
+        return True
 
 
 __all__ = ["BatchSimulator", "Emulator", "SimulatedDevice", "Truth"]

@@ -1,0 +1,582 @@
+"""A whole sim session (or batch) in compiled code: the engine's loop and the emulator.
+
+``core.engine`` runs a period as a few kernel calls with Python between them: the
+controller, the NaN guard, the safety stage, the PID's anti-windup, the measures, then
+the emulated device's command handling, physics and sensors. Against the in-process
+emulator nothing in between needs Python, so ``run_closed_loop`` runs many periods
+in one call of ``closed_loop``, which calls the same kernels in the same order
+(``core.kernels.controller_step``, ``safety_apply``, ``controller_commanded``,
+``metrics_update``; ``emulator.kernels.integrate`` and ``measure``). The NaN guard,
+the RLNN's bookkeeping, the convergence watch, the exercise targets and the
+emulator's command handling are written here once more per finger, with numpy's
+arithmetic (``test_closed_loop`` checks every session and batch against the engine's
+loop bit for bit, NaN recoveries included).
+
+What cannot change during a run is what makes it possible: no recorder, no link, no
+knob or mode change, no latch (protective stop, SAFE, hold). The engine uses it for a
+``sim`` session's ``Session.run`` and for ``run_batch``, and falls back to the
+period-by-period loop otherwise.
+
+The patient's intention and the sensor noise do not depend on the loop: each block of
+periods draws them first, with the emulator's own code and random generator, in the
+same order as period by period (``rng.normal(size=(k, n))`` gives the stream that k
+draws of n give). Batches share the sessions among threads (whole sessions, for the
+whole block: no thread waits on another within a block).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import prange
+
+from core import kernels as ck
+from core.exercise import ContinuousPassiveMotion, GraspRelease
+from core.kernels import _sign, kernel, serial_and_batch
+from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
+from emulator import kernels as ek
+
+if TYPE_CHECKING:
+    from core.engine import Loop
+    from emulator.device import Emulator
+
+# Rows of the per-finger state block (float64).
+(
+    R_MEAS_X,
+    R_MEAS_F,
+    R_LGP,
+    R_LGF,
+    R_PREV_X,
+    R_VEL,
+    R_PREV_F,
+    R_PREV_V,
+    R_LAST_OFFSET,
+    R_POS_NOW,
+    R_SENS,
+    R_PID_I,
+    R_PID_D,
+    R_PID_PREV,
+    R_PID_OFFSET,
+    R_PID_RATE,
+    R_U,
+    R_J,
+    R_DELTA,
+    R_MISS,
+    R_CRITIC_ERROR,
+    R_ERROR,
+    R_LR,
+    R_S_LAST_POS,
+    R_S_LAST_OFFSET,
+    R_SQ,
+    R_ASSIST,
+    R_ROBOT_W,
+    R_PATIENT_W,
+    R_PEAK,
+    R_BELOW,
+    R_FIRST,
+    R_X,
+    R_V,
+    R_REF,
+    R_REF_RATE,
+    R_MOTOR,
+    R_FATIGUE,
+    R_FINGER,
+    R_ACTIVE,
+    R_RESIST,
+    R_SETPOINT,
+    R_SPEED,
+) = range(43)
+N_ROWS = 43
+# Rows of the boolean block.
+B_HAVE_PREV, B_CONVERGED, B_PASSIVE = range(3)
+N_BOOL_ROWS = 3
+
+# Float settings (``kf``).
+(
+    KF_PERIOD,
+    KF_LEAD,
+    KF_K_SERVO,
+    KF_FRICTION,
+    KF_MOTION_THRESHOLD,
+    KF_MAX_SPEED,
+    KF_PRESET,
+    KF_HOLD_S,
+    KF_H,
+    KF_POS_RES,
+    KF_FORCE_RES,
+    KF_METRICS_DT,
+) = range(12)
+N_KF = 12
+# Integer settings (``ki``).
+(
+    KI_K0,
+    KI_PERIODS,
+    KI_SUBSTEPS,
+    KI_CTRL_FLAGS,
+    KI_RL_FLAGS,
+    KI_RL_STEPS,
+    KI_TURN,
+    KI_SNAPSHOT,
+    KI_PATIENT_FLAGS,
+    KI_RLNN,
+    KI_ADAPTIVE,
+) = range(11)
+N_KI = 11
+# Exercise constants (``ex``): GraspRelease's, then ContinuousPassiveMotion's.
+N_EX = 8
+
+_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), 4  # Flag.STOP, never set here
+_BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
+
+
+@kernel(inline="always")
+def _grasp(t, ex):
+    """``GraspRelease.at``."""
+    phase = ex[3] * (t if t > 0.0 else 0.0)
+    return ex[0] + ex[1] * (1.0 - math.cos(phase)), ex[2] * math.sin(phase)
+
+
+@kernel(inline="always")
+def _cpm(t, ex):
+    """``ContinuousPassiveMotion.at``."""
+    lo, span, speed, period = ex[4], ex[5], ex[6], ex[7]
+    phase = ((t if t > 0.0 else 0.0) % period) / period
+    if phase < 0.5:
+        return lo + span * (2.0 * phase), speed
+    return lo + span * (2.0 - 2.0 * phase), -speed
+
+
+@kernel(inline="always")
+def _finger_finite(f, wa, wc, u, j):
+    """``RLNN.finite_fingers`` for finger ``f``."""
+    if not (math.isfinite(u[f]) and math.isfinite(j[f])):
+        return False
+    for c in range(wa.shape[1]):
+        if not math.isfinite(wa[f, c]):
+            return False
+    for c in range(wc.shape[1]):  # noqa: SIM110 (numba: no generators)
+        if not math.isfinite(wc[f, c]):
+            return False
+    return True
+
+
+@kernel()
+def _chunk(
+    fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p, at,
+    x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki,
+):  # fmt: skip
+    """The periods of one group of whole sessions (every array holds their fingers)."""
+    n = fs.shape[1]
+    ns = em_mode.shape[0]
+    rlnn = ki[KI_RLNN] != 0
+    substeps = ki[KI_SUBSTEPS]
+    period = kf[KF_PERIOD]
+    lead = kf[KF_LEAD]
+    # Rows as arrays.
+    meas_x, meas_f = fs[R_MEAS_X], fs[R_MEAS_F]
+    lgp, lgf, prev_x, vel = fs[R_LGP], fs[R_LGF], fs[R_PREV_X], fs[R_VEL]
+    prev_f, prev_v, last_offset, pos_now = (
+        fs[R_PREV_F],
+        fs[R_PREV_V],
+        fs[R_LAST_OFFSET],
+        fs[R_POS_NOW],
+    )
+    pid_i, pid_d, pid_prev, pid_off, pid_rate = (
+        fs[R_PID_I], fs[R_PID_D], fs[R_PID_PREV], fs[R_PID_OFFSET], fs[R_PID_RATE],
+    )  # fmt: skip
+    u, j, error, lr = fs[R_U], fs[R_J], fs[R_ERROR], fs[R_LR]
+    have_prev, converged, passive = fb[B_HAVE_PREV], fb[B_CONVERGED], fb[B_PASSIVE]
+    s_last_pos, s_last_offset = fs[R_S_LAST_POS], fs[R_S_LAST_OFFSET]
+    below, first = fs[R_BELOW], fs[R_FIRST]
+    x, v, ref, ref_rate = fs[R_X], fs[R_V], fs[R_REF], fs[R_REF_RATE]
+    fatigue, finger = fs[R_FATIGUE], fs[R_FINGER]
+    em_setpoint, em_speed = fs[R_SETPOINT], fs[R_SPEED]
+    # The period's work space.
+    x_ref = np.empty(n)
+    v_ref = np.empty(n)
+    target = np.empty(n)
+    none = np.empty(0)
+    inputs = np.empty((ck.N_INPUT_ROWS, n))
+    out = np.empty((ck.N_CONTROLLER_OUT, n))
+    case = np.empty(n, dtype=np.int8)
+    rl_out = np.empty((ck.N_OUT, n))
+    conv_out = np.empty(n, dtype=np.bool_)
+    bad = np.empty(n, dtype=np.bool_)
+    mode_out = np.empty(ns, dtype=np.int64)
+    flags_out = np.empty(ns, dtype=np.int64)
+    safe_sp = np.empty(n)
+    safe_speed = np.empty(n)
+    no_session = np.zeros(ns, dtype=np.bool_)
+    powered = np.empty(n, dtype=np.bool_)
+    reach = np.empty(n)
+    eo = np.empty((ek.N_OUT, n))
+    any_passive = False
+    for f in range(n):
+        any_passive = any_passive or passive[f]
+    for i in range(ki[KI_PERIODS]):
+        t = (ki[KI_K0] + i) * period
+        # The exercise at t + lead (the controller's aim) and at t (the measures').
+        xa_l, va_l = _grasp(t + lead, ex)
+        xa, _ = _grasp(t, ex)
+        xp_l, vp_l, xp = xa_l, va_l, xa
+        if any_passive:
+            xp_l, vp_l = _cpm(t + lead, ex)
+            xp, _ = _cpm(t, ex)
+        for f in range(n):
+            if passive[f]:
+                x_ref[f], v_ref[f], target[f] = xp_l, vp_l, xp
+            else:
+                x_ref[f], v_ref[f], target[f] = xa_l, va_l, xa
+        # RLNN.kernel_flags.
+        steps = ki[KI_RL_STEPS] + i
+        turn = ki[KI_TURN]
+        rl_flags = ki[KI_RL_FLAGS]
+        if turn == 0:
+            rl_flags |= _BOTH_TURNS
+        else:
+            rl_flags |= ck.F_CRITIC_TURN if (steps // turn) % 2 == 1 else ck.F_ACTOR_TURN
+            if ((steps + 1) // turn) % 2 == 1:
+                rl_flags |= ck.F_NEXT_CRITIC_TURN
+        held, bad_out, finite = ck.controller_step(
+            meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, prev_v, last_offset, x_ref,
+            v_ref, fs[R_SENS], passive, none, pid_i, pid_d, pid_prev, pid_off, c,
+            ki[KI_CTRL_FLAGS], inputs, out, case, wa, wc, ta, tc, u, j, have_prev, error,
+            converged, lr, rk, xb, rl_flags, rl_out, conv_out, scratch,
+        )  # fmt: skip
+        if rlnn:  # RLNN.commit
+            for f in range(n):
+                u[f] = rl_out[ck.OUT_U, f]
+                j[f] = rl_out[ck.OUT_J, f]
+                fs[R_DELTA, f] = rl_out[ck.OUT_DELTA, f]
+                fs[R_MISS, f] = rl_out[ck.OUT_MISS, f]
+                fs[R_CRITIC_ERROR, f] = rl_out[ck.OUT_CRITIC_ERROR, f]
+                error[f] = rl_out[ck.OUT_ERROR, f]
+                converged[f] = conv_out[f]
+                if ki[KI_ADAPTIVE]:
+                    lr[f] = rl_out[ck.OUT_LR, f]
+                have_prev[f] = True
+            if (steps + 1) % ki[KI_SNAPSHOT] == 0:
+                for f in range(n):
+                    if _finger_finite(f, wa, wc, u, j):
+                        good_wa[f] = wa[f]
+                        good_wc[f] = wc[f]
+        for f in range(n):  # the controller's and the PID's new state
+            lgp[f] = prev_x[f] = inputs[ck.I_X, f]
+            lgf[f] = prev_f[f] = inputs[ck.I_F, f]
+            vel[f] = prev_v[f] = inputs[ck.I_V, f]
+            last_offset[f] = out[ck.CO_LAST_OFFSET, f]
+            pid_off[f] = out[ck.CO_OFFSET, f]
+            pid_i[f] = out[ck.CO_INTEGRAL, f]
+            pid_d[f] = out[ck.CO_DERIVATIVE, f]
+            pid_prev[f] = out[ck.CO_PREV_MEASURED, f]
+            pid_rate[f] = out[ck.CO_RATE, f]
+        setpoint, speed = out[ck.CO_SETPOINT], out[ck.CO_SPEED]
+        if held or bad_out or not finite:  # the NaN guard (Controller.step)
+            any_bad = False
+            for f in range(n):
+                ok = math.isfinite(setpoint[f]) and math.isfinite(out[ck.CO_DESIRED, f])
+                if held:
+                    ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
+                if rlnn:
+                    ok = ok and _finger_finite(f, wa, wc, u, j)
+                bad[f] = not ok
+                any_bad = any_bad or not ok
+            if any_bad:
+                for f in range(n):
+                    xf = inputs[ck.I_X, f]
+                    if bad[f]:
+                        if abs(v_ref[f]) > kf[KF_MOTION_THRESHOLD]:
+                            direction = _sign(v_ref[f])
+                        else:
+                            direction = _sign(x_ref[f] - xf)
+                        friction = kf[KF_FRICTION] * direction
+                        setpoint[f] = xf + friction / kf[KF_K_SERVO]
+                        speed[f] = kf[KF_MAX_SPEED]
+                        pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
+                        pid_prev[f] = np.nan
+                        if rlnn:  # RLNN.restore
+                            wa[f] = good_wa[f]
+                            wc[f] = good_wc[f]
+                            ta[f] = 0.0
+                            tc[f] = 0.0
+                            have_prev[f] = False
+                            u[f] = j[f] = 0.0
+                        events[i, f] = 1
+                    last_offset[f] = setpoint[f] - xf
+        for f in range(n):
+            pos_now[f] = inputs[ck.I_X, f]
+        ck.safety_apply(
+            ctrl_mode, setpoint, speed, meas_x, meas_f, no_session, no_session,
+            s_last_pos, s_last_offset, sk, N_FINGERS, _IDLE, _ACTIVE, _STOP, mode_out,
+            flags_out, safe_sp, safe_speed, counts,
+        )  # fmt: skip
+        ck.controller_commanded(
+            safe_sp, pos_now, vel, pid_off, pid_i, lead, last_offset, pid_off, pid_i
+        )
+        # Loop.account: the measures.
+        ck.metrics_update(
+            meas_x, target, vel, meas_f, out[ck.CO_ROBOT_NOW], kf[KF_METRICS_DT],
+            fs[R_SQ], fs[R_ASSIST], fs[R_ROBOT_W], fs[R_PATIENT_W], fs[R_PEAK],
+        )  # fmt: skip
+        if rlnn:  # ConvergenceWatch.update
+            for f in range(n):
+                if error[f] < kf[KF_PRESET]:
+                    if math.isnan(below[f]):
+                        below[f] = t
+                    if t - below[f] >= kf[KF_HOLD_S] and math.isnan(first[f]):
+                        first[f] = below[f]
+                else:
+                    below[f] = np.nan
+        # The device: a period of physics under the command applied at its start.
+        n_on = 0
+        for f in range(n):
+            powered[f] = em_mode[f // N_FINGERS] != _IDLE
+            n_on += 1 if powered[f] else 0
+            reach[f] = em_speed[f] * kf[KF_H]
+        flags = ki[KI_PATIENT_FLAGS]
+        if n_on:
+            flags |= ek.F_ANY_ON | (ek.F_ALL_ON if n_on == n else 0)
+        row = i * substeps
+        ek.integrate(
+            x, v, ref, ref_rate, fatigue, powered, em_setpoint, reach,
+            x_int[row : row + substeps + 1], v_int[row : row + substeps + 1],
+            shape[row : row + substeps + 1], at, times[row : row + substeps + 1], p, slk,
+            substeps, flags, eo,
+        )  # fmt: skip
+        for f in range(n):
+            x[f] = eo[ek.O_X, f]
+            v[f] = eo[ek.O_V, f]
+            ref[f] = eo[ek.O_REF, f]
+            ref_rate[f] = eo[ek.O_REF_RATE, f]
+            fs[R_MOTOR, f] = eo[ek.O_MOTOR, f]
+            fatigue[f] = eo[ek.O_FATIGUE, f]
+            finger[f] = eo[ek.O_FINGER, f]
+            fs[R_ACTIVE, f] = eo[ek.O_ACTIVE, f]
+            fs[R_RESIST, f] = eo[ek.O_RESIST, f]
+        # Emulator.apply_pending: the command answering this period's STATE.
+        for s in range(ns):
+            if mode_out[s] != _IDLE and em_mode[s] == _IDLE:
+                for f in range(s * N_FINGERS, (s + 1) * N_FINGERS):
+                    ref[f] = x[f]
+            em_mode[s] = mode_out[s]
+        for f in range(n):
+            em_setpoint[f] = safe_sp[f]
+            em_speed[f] = safe_speed[f] * 10.0
+        # The next STATE's measurement.
+        ek.measure(x, finger, noise[i], kf[KF_POS_RES], kf[KF_FORCE_RES], meas_x, meas_f)
+
+
+def _closed_loop(
+    bounds, fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p,
+    at, x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki,
+):  # fmt: skip
+    """``ki[KI_PERIODS]`` periods of every session; ``bounds`` (groups + 1,) divides
+    the sessions into groups run apart (on threads, in the ``_batch`` variant)."""
+    rlnn = ki[KI_RLNN] != 0
+    for g in prange(bounds.shape[0] - 1):
+        s0, s1 = bounds[g], bounds[g + 1]
+        f0, f1 = s0 * N_FINGERS, s1 * N_FINGERS
+        r0, r1 = (f0, f1) if rlnn else (0, 0)
+        # The group's own contiguous copies (the kernels run faster on them).
+        g_fs = np.ascontiguousarray(fs[:, f0:f1])
+        g_fb = np.ascontiguousarray(fb[:, f0:f1])
+        g_events = np.ascontiguousarray(events[:, f0:f1])
+        _chunk(
+            g_fs, g_fb, ctrl_mode[s0:s1], em_mode[s0:s1], wa[r0:r1], wc[r0:r1],
+            ta[r0:r1], tc[r0:r1], good_wa[r0:r1], good_wc[r0:r1], xb[r0:r1],
+            scratch[r0:r1], np.ascontiguousarray(p[:, f0:f1]), at[f0:f1], x_int, v_int,
+            shape, times, np.ascontiguousarray(noise[:, f0:f1]), g_events, counts[g], c,
+            rk, sk, slk, ex, kf, ki,
+        )  # fmt: skip
+        fs[:, f0:f1] = g_fs
+        fb[:, f0:f1] = g_fb
+        events[:, f0:f1] = g_events
+
+
+closed_loop, closed_loop_batch = serial_and_batch(_closed_loop)
+
+
+def _fields(loop: Loop, em: Emulator) -> list[tuple[int, object, str]]:
+    """The state block's rows: (row, owner, attribute)."""
+    ctrl, pid, rl, safety = loop.controller, loop.controller.pid, loop.controller.rlnn, loop.safety
+    metrics, watch, pat = loop.metrics, loop.convergence, em.patient
+    rows = [
+        (R_LGP, ctrl, "last_good_position"),
+        (R_LGF, ctrl, "last_good_force"),
+        (R_PREV_X, ctrl, "prev_position"),
+        (R_VEL, ctrl, "velocity"),
+        (R_PREV_F, ctrl, "prev_force"),
+        (R_PREV_V, ctrl, "prev_velocity"),
+        (R_LAST_OFFSET, ctrl, "last_offset"),
+        (R_POS_NOW, ctrl, "position_now"),
+        (R_SENS, ctrl, "sensitivity"),
+        (R_PID_I, pid, "integral"),
+        (R_PID_D, pid, "derivative"),
+        (R_PID_PREV, pid, "prev_measured"),
+        (R_PID_OFFSET, pid, "offset"),
+        (R_PID_RATE, pid, "rate"),
+        (R_S_LAST_POS, safety, "last_position"),
+        (R_S_LAST_OFFSET, safety, "last_offset"),
+        (R_SQ, metrics, "sq_error"),
+        (R_ASSIST, metrics, "assist_abs"),
+        (R_ROBOT_W, metrics, "robot_work"),
+        (R_PATIENT_W, metrics, "patient_work"),
+        (R_PEAK, metrics, "peak_force"),
+        (R_BELOW, watch, "below_since"),
+        (R_FIRST, watch, "first"),
+        (R_X, em, "x"),
+        (R_V, em, "v"),
+        (R_REF, em, "ref"),
+        (R_REF_RATE, em, "ref_rate"),
+        (R_MOTOR, em, "motor"),
+        (R_FATIGUE, pat, "fatigue"),
+        (R_FINGER, em, "_finger"),
+        (R_ACTIVE, em, "_active"),
+        (R_RESIST, em, "_resist"),
+        (R_SETPOINT, em, "setpoint"),
+        (R_SPEED, em, "speed_mm_s"),
+    ]
+    if rl is not None:
+        rows += [
+            (R_U, rl, "u"),
+            (R_J, rl, "j"),
+            (R_DELTA, rl, "td_error"),
+            (R_MISS, rl, "miss"),
+            (R_CRITIC_ERROR, rl, "critic_error"),
+            (R_ERROR, rl, "error"),
+            (R_LR, rl, "learning_rate"),
+        ]
+    return rows
+
+
+def unsupported(loop: Loop, em: Emulator) -> str | None:
+    """Why ``run_closed_loop`` cannot run this loop on this emulator now (None: it can)."""
+    ctrl = loop.controller
+    if type(ctrl.active_exercise) is not GraspRelease:
+        return "an active exercise of another kind"
+    if type(ctrl.passive_exercise) is not ContinuousPassiveMotion:
+        return "a passive exercise of another kind"
+    if em.n != ctrl.n:
+        return "a loop and an emulator of different sizes"
+    if em._pending is not None:  # noqa: SLF001
+        return "a command pending at the device"
+    if em.safe.any() or em.stopped.any() or loop.safety.stop_latched.any():
+        return "a latch (SAFE, STOPPED or the protective stop)"
+    return None
+
+
+def run_closed_loop(
+    loop: Loop,
+    em: Emulator,
+    n_steps: int,
+    position: np.ndarray,
+    force: np.ndarray,
+    *,
+    k0: int = 0,
+    groups: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Run periods ``k0`` to ``k0 + n_steps - 1`` of ``loop`` against ``em`` from the
+    measurement (``position``, ``force``), as ``Loop.period`` and the emulator's
+    ``receive``, ``advance`` and ``measured`` would one by one (``unsupported`` says
+    when it cannot). ``groups``: how many groups of sessions run apart (on threads
+    from two groups on). ``progress(periods done)`` is called after each block of
+    periods (a simulated second). Returns the last measurement."""
+    why = unsupported(loop, em)
+    if why is not None:
+        raise ValueError(f"the closed loop cannot run: {why}")
+    ctrl, rl, safety = loop.controller, loop.controller.rlnn, loop.safety
+    n, ns = ctrl.n, ctrl.n_sessions
+    fields = _fields(loop, em)
+    fs = np.zeros((N_ROWS, n))
+    for row, owner, name in fields:
+        fs[row] = getattr(owner, name)
+    fs[R_MEAS_X], fs[R_MEAS_F] = position, force
+    fb = np.zeros((N_BOOL_ROWS, n), dtype=bool)
+    count, mask = ctrl._passive()  # noqa: SLF001
+    fb[B_PASSIVE] = ctrl._passive_fingers(count, mask)  # noqa: SLF001
+    if rl is not None:
+        fb[B_HAVE_PREV], fb[B_CONVERGED] = rl.have_prev, rl.converged
+        nets = (rl._wa, rl._wc, rl._ta, rl._tc, rl.good_wa, rl.good_wc, rl._xb, rl.scratch)  # noqa: SLF001
+        rk, rl_flags = rl._k, rl._flags  # noqa: SLF001
+    else:
+        empty = np.zeros((0, 0))
+        nets = (empty,) * 6 + (ctrl._xb, empty)  # noqa: SLF001
+        rk, rl_flags = np.zeros(ck.N_CONSTANTS), 0
+    ctrl_mode = ctrl.mode.copy()
+    em_mode = em.mode.copy()
+    ex = np.array(ctrl.active_exercise._constants + ctrl.passive_exercise._constants)  # noqa: SLF001
+    assert ex.shape == (N_EX,)
+    slide, integ = em.slide, em.integrator
+    kf = np.zeros(N_KF)
+    kf[KF_PERIOD] = ctrl.period_s
+    kf[KF_LEAD] = ctrl.lead_s
+    kf[KF_K_SERVO] = ctrl.k_servo
+    kf[KF_FRICTION] = ctrl.cfg.aan.friction_compensation_n
+    kf[KF_MOTION_THRESHOLD] = ctrl.cfg.aan.motion_threshold_mm_s
+    kf[KF_MAX_SPEED] = VELOCITY_MAX_CM_S
+    kf[KF_PRESET] = rl.cfg.preset_error if rl is not None else 0.0
+    kf[KF_HOLD_S] = loop.convergence.hold_s
+    kf[KF_H] = integ.h
+    kf[KF_POS_RES] = slide.position_resolution_mm
+    kf[KF_FORCE_RES] = slide.force_resolution_n
+    kf[KF_METRICS_DT] = loop.metrics.period_s
+    ki = np.zeros(N_KI, dtype=np.int64)
+    ki[KI_SUBSTEPS] = slide.substeps
+    ki[KI_CTRL_FLAGS] = ctrl._flags  # noqa: SLF001
+    ki[KI_RL_FLAGS] = rl_flags
+    ki[KI_TURN] = rl.cfg.turn_steps if rl is not None else 0
+    ki[KI_SNAPSHOT] = rl.cfg.snapshot_steps if rl is not None else 1
+    ki[KI_PATIENT_FLAGS] = em.patient.kernel_flags
+    ki[KI_RLNN] = rl is not None
+    ki[KI_ADAPTIVE] = rl is not None and rl.cfg.adaptive_learning_rate
+    groups = max(1, min(groups, ns))
+    bounds = np.linspace(0, ns, groups + 1).round().astype(np.int64)
+    run = closed_loop_batch if groups > 1 else closed_loop
+    counts = np.zeros((groups, ck.N_SAFETY_COUNTS), dtype=np.int64)
+    block = max(1, round(1.0 / ctrl.period_s))
+    substeps, h = slide.substeps, integ.h
+    done = 0
+    while done < n_steps:
+        k = min(block, n_steps - done)
+        ki[KI_K0] = k0 + done
+        ki[KI_PERIODS] = k
+        ki[KI_RL_STEPS] = rl.steps if rl is not None else 0
+        # The times of the block's sub-steps, accumulated as the emulator does.
+        times = [em.t]
+        for _ in range(k * substeps):
+            times.append(times[-1] + h)
+        x_int, v_int, shape, at = em._intentions(times)  # noqa: SLF001
+        noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
+        events = np.zeros((k, n), dtype=np.uint8)
+        run(
+            bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
+            np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
+            noise, events, counts, ctrl._k, rk, safety._k, integ.kernel_constants, ex, kf, ki,  # noqa: SLF001
+        )  # fmt: skip
+        em.t = times[-1]
+        em.commands_applied += k
+        if rl is not None:
+            rl.steps += k
+        loop.metrics.steps += k
+        for period, finger in zip(*np.nonzero(events), strict=True):
+            ctrl.events.append(
+                ((k0 + done + int(period)) * ctrl.period_s, int(finger), "nan_recovery")
+            )
+        done += k
+        if progress is not None:
+            progress(done)
+    # Hand the state back: each object gets its rows (as new arrays, as a period does).
+    for row, owner, name in fields:
+        setattr(owner, name, fs[row].copy())
+    em.mode = em_mode
+    safety._counts += counts.sum(axis=0)  # noqa: SLF001
+    ctrl._ref_t = None  # noqa: SLF001  (the exercise cache: recomputed when asked)
+    if rl is not None:
+        rl.have_prev, rl.converged = fb[B_HAVE_PREV].copy(), fb[B_CONVERGED].copy()
+        rl._all_prev = bool(rl.have_prev.all())  # noqa: SLF001
+        rl.step_finite = rl.all_finite()
+    return fs[R_MEAS_X].copy(), fs[R_MEAS_F].copy()
