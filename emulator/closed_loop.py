@@ -43,6 +43,10 @@ if TYPE_CHECKING:
     from core.engine import Loop
     from emulator.device import Emulator
 
+GROUP_SESSIONS = 8
+"""Sessions in one group at most: 40 fingers of RLNN state (about 6 kB each: weights,
+traces, good weights, work space) stay within a core's level-2 cache for a block."""
+
 # Rows of the per-finger state block (float64).
 (
     R_MEAS_X,
@@ -125,6 +129,17 @@ N_KF = 12
     KI_ADAPTIVE,
 ) = range(11)
 N_KI = 11
+# Rows of the float work space (``wf``): single rows, then blocks.
+W_XREF, W_VREF, W_TARGET, W_SAFE_SP, W_SAFE_SPEED, W_REACH = range(6)
+W_INPUTS = 6
+W_OUT = W_INPUTS + ck.N_INPUT_ROWS
+W_RL = W_OUT + ck.N_CONTROLLER_OUT
+W_EO = W_RL + ck.N_OUT
+N_WORK = W_EO + ek.N_OUT
+# Rows of the boolean work space (``wb``).
+WB_CONVERGED, WB_BAD, WB_POWERED = range(3)
+N_BOOL_WORK = 3
+
 # Exercise constants (``ex``): GraspRelease's, then ContinuousPassiveMotion's.
 N_EX = 8
 
@@ -163,12 +178,21 @@ def _finger_finite(f, wa, wc, u, j):
     return True
 
 
+@kernel(inline="always")
+def _copy_row(src, dst, f):
+    """``dst[f] = src[f]`` (element by element: no temporary array)."""
+    for c in range(src.shape[1]):
+        dst[f, c] = src[f, c]
+
+
 @kernel()
 def _chunk(
     fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p, at,
-    x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki,
+    x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf, wb,
+    case, ws, no_session,
 ):  # fmt: skip
-    """The periods of one group of whole sessions (every array holds their fingers)."""
+    """The periods of one group of whole sessions (every array holds their fingers;
+    ``wf``, ``wb``, ``case``, ``ws`` and ``no_session`` are work space)."""
     n = fs.shape[1]
     ns = em_mode.shape[0]
     rlnn = ki[KI_RLNN] != 0
@@ -195,24 +219,15 @@ def _chunk(
     fatigue, finger = fs[R_FATIGUE], fs[R_FINGER]
     em_setpoint, em_speed = fs[R_SETPOINT], fs[R_SPEED]
     # The period's work space.
-    x_ref = np.empty(n)
-    v_ref = np.empty(n)
-    target = np.empty(n)
-    none = np.empty(0)
-    inputs = np.empty((ck.N_INPUT_ROWS, n))
-    out = np.empty((ck.N_CONTROLLER_OUT, n))
-    case = np.empty(n, dtype=np.int8)
-    rl_out = np.empty((ck.N_OUT, n))
-    conv_out = np.empty(n, dtype=np.bool_)
-    bad = np.empty(n, dtype=np.bool_)
-    mode_out = np.empty(ns, dtype=np.int64)
-    flags_out = np.empty(ns, dtype=np.int64)
-    safe_sp = np.empty(n)
-    safe_speed = np.empty(n)
-    no_session = np.zeros(ns, dtype=np.bool_)
-    powered = np.empty(n, dtype=np.bool_)
-    reach = np.empty(n)
-    eo = np.empty((ek.N_OUT, n))
+    x_ref, v_ref, target = wf[W_XREF], wf[W_VREF], wf[W_TARGET]
+    safe_sp, safe_speed, reach = wf[W_SAFE_SP], wf[W_SAFE_SPEED], wf[W_REACH]
+    inputs = wf[W_INPUTS : W_INPUTS + ck.N_INPUT_ROWS]
+    out = wf[W_OUT : W_OUT + ck.N_CONTROLLER_OUT]
+    rl_out = wf[W_RL : W_RL + ck.N_OUT]
+    eo = wf[W_EO : W_EO + ek.N_OUT]
+    conv_out, bad, powered = wb[WB_CONVERGED], wb[WB_BAD], wb[WB_POWERED]
+    mode_out, flags_out = ws[0], ws[1]
+    none = wf[0, :0]
     any_passive = False
     for f in range(n):
         any_passive = any_passive or passive[f]
@@ -261,8 +276,8 @@ def _chunk(
             if (steps + 1) % ki[KI_SNAPSHOT] == 0:
                 for f in range(n):
                     if _finger_finite(f, wa, wc, u, j):
-                        good_wa[f] = wa[f]
-                        good_wc[f] = wc[f]
+                        _copy_row(wa, good_wa, f)
+                        _copy_row(wc, good_wc, f)
         for f in range(n):  # the controller's and the PID's new state
             lgp[f] = prev_x[f] = inputs[ck.I_X, f]
             lgf[f] = prev_f[f] = inputs[ck.I_F, f]
@@ -298,10 +313,10 @@ def _chunk(
                         pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
                         pid_prev[f] = np.nan
                         if rlnn:  # RLNN.restore
-                            wa[f] = good_wa[f]
-                            wc[f] = good_wc[f]
-                            ta[f] = 0.0
-                            tc[f] = 0.0
+                            _copy_row(good_wa, wa, f)
+                            _copy_row(good_wc, wc, f)
+                            ta[f, :] = 0.0
+                            tc[f, :] = 0.0
                             have_prev[f] = False
                             u[f] = j[f] = 0.0
                         events[i, f] = 1
@@ -371,7 +386,8 @@ def _chunk(
 
 def _closed_loop(
     bounds, fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p,
-    at, x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki,
+    at, x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf,
+    wb, case, ws, no_session,
 ):  # fmt: skip
     """``ki[KI_PERIODS]`` periods of every session; ``bounds`` (groups + 1,) divides
     the sessions into groups run apart (on threads, in the ``_batch`` variant)."""
@@ -380,20 +396,13 @@ def _closed_loop(
         s0, s1 = bounds[g], bounds[g + 1]
         f0, f1 = s0 * N_FINGERS, s1 * N_FINGERS
         r0, r1 = (f0, f1) if rlnn else (0, 0)
-        # The group's own contiguous copies (the kernels run faster on them).
-        g_fs = np.ascontiguousarray(fs[:, f0:f1])
-        g_fb = np.ascontiguousarray(fb[:, f0:f1])
-        g_events = np.ascontiguousarray(events[:, f0:f1])
         _chunk(
-            g_fs, g_fb, ctrl_mode[s0:s1], em_mode[s0:s1], wa[r0:r1], wc[r0:r1],
-            ta[r0:r1], tc[r0:r1], good_wa[r0:r1], good_wc[r0:r1], xb[r0:r1],
-            scratch[r0:r1], np.ascontiguousarray(p[:, f0:f1]), at[f0:f1], x_int, v_int,
-            shape, times, np.ascontiguousarray(noise[:, f0:f1]), g_events, counts[g], c,
-            rk, sk, slk, ex, kf, ki,
+            fs[:, f0:f1], fb[:, f0:f1], ctrl_mode[s0:s1], em_mode[s0:s1], wa[r0:r1],
+            wc[r0:r1], ta[r0:r1], tc[r0:r1], good_wa[r0:r1], good_wc[r0:r1], xb[r0:r1],
+            scratch[r0:r1], p[:, f0:f1], at[f0:f1], x_int, v_int, shape, times,
+            noise[:, f0:f1], events[:, f0:f1], counts[g], c, rk, sk, slk, ex, kf, ki,
+            wf[:, f0:f1], wb[:, f0:f1], case[f0:f1], ws[:, s0:s1], no_session[s0:s1],
         )  # fmt: skip
-        fs[:, f0:f1] = g_fs
-        fb[:, f0:f1] = g_fb
-        events[:, f0:f1] = g_events
 
 
 closed_loop, closed_loop_batch = serial_and_batch(_closed_loop)
@@ -476,14 +485,15 @@ def run_closed_loop(
     force: np.ndarray,
     *,
     k0: int = 0,
-    groups: int = 1,
+    threads: int = 1,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run periods ``k0`` to ``k0 + n_steps - 1`` of ``loop`` against ``em`` from the
     measurement (``position``, ``force``), as ``Loop.period`` and the emulator's
     ``receive``, ``advance`` and ``measured`` would one by one (``unsupported`` says
-    when it cannot). ``groups``: how many groups of sessions run apart (on threads
-    from two groups on). ``progress(periods done)`` is called after each block of
+    when it cannot). ``threads``: how many threads share the sessions (in groups of
+    at most ``GROUP_SESSIONS``, each run through a whole block of periods while its
+    state stays in the CPU's cache). ``progress(periods done)`` is called after each block of
     periods (a simulated second). Returns the last measurement."""
     why = unsupported(loop, em)
     if why is not None:
@@ -533,11 +543,20 @@ def run_closed_loop(
     ki[KI_PATIENT_FLAGS] = em.patient.kernel_flags
     ki[KI_RLNN] = rl is not None
     ki[KI_ADAPTIVE] = rl is not None and rl.cfg.adaptive_learning_rate
-    groups = max(1, min(groups, ns))
+    threads = max(1, threads)
+    groups = min(ns, -(-ns // GROUP_SESSIONS))
+    groups = min(ns, -(-groups // threads) * threads)  # the threads share them evenly
     bounds = np.linspace(0, ns, groups + 1).round().astype(np.int64)
-    run = closed_loop_batch if groups > 1 else closed_loop
+    run = closed_loop_batch if threads > 1 else closed_loop
     counts = np.zeros((groups, ck.N_SAFETY_COUNTS), dtype=np.int64)
     block = max(1, round(1.0 / ctrl.period_s))
+    work = (
+        np.zeros((N_WORK, n)),
+        np.zeros((N_BOOL_WORK, n), dtype=bool),
+        np.zeros(n, dtype=np.int8),
+        np.zeros((2, ns), dtype=np.int64),
+        np.zeros(ns, dtype=bool),  # no session is held or stopped
+    )
     substeps, h = slide.substeps, integ.h
     done = 0
     while done < n_steps:
@@ -556,6 +575,7 @@ def run_closed_loop(
             bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
             np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
             noise, events, counts, ctrl._k, rk, safety._k, integ.kernel_constants, ex, kf, ki,  # noqa: SLF001
+            *work,
         )  # fmt: skip
         em.t = times[-1]
         em.commands_applied += k

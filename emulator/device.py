@@ -466,8 +466,8 @@ class BatchSimulator:
         if unsupported(loop, em) is not None:
             return False
         position, force = self.start()
-        groups = numba.get_num_threads() if em.n >= PARALLEL_MIN_FINGERS else 1
-        run_closed_loop(loop, em, n_steps, position, force, groups=groups, progress=progress)
+        threads = numba.get_num_threads() if em.n >= PARALLEL_MIN_FINGERS else 1
+        run_closed_loop(loop, em, n_steps, position, force, threads=threads, progress=progress)
         return True
 
 
