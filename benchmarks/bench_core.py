@@ -7,11 +7,14 @@ Run from the repository root::
 
 Rows:
 
-* one controller step for one session of five fingers, as ``core.engine.Loop.period``
-  makes it: ``Controller.step`` + ``SafetyStage.apply`` + ``Controller.commanded``,
-  timed call by call in a closed loop against the emulator (a moderate patient, the
-  RLNN learning online), median and p99 over many calls after a warm-up; the same for
-  the PID controller; and the whole ``Loop.period`` (with metrics) for the RLNN;
+* one controller step for one session of five fingers, as the engine makes it in real
+  time: ``core.engine.Loop.command`` (the controller's step, the safety stage and the
+  PID's anti-windup, one kernel call and the Python around it), timed call by call in
+  a closed loop against the emulator (a moderate patient, the RLNN learning online),
+  median and p99 over many calls after a warm-up; the same for the PID controller; and
+  the whole ``Loop.period`` (with the measures) for the RLNN. A ``sim`` session runs
+  the same work in compiled code (``emulator.closed_loop``): its figure is the next
+  row's;
 * ``--device sim`` throughput: one 100 Hz session (``build_session`` + ``Session.run``)
   and its speed against real time;
 * a vectorised batch (``run_many``, presets cycled): finger-steps per second, on one
@@ -49,13 +52,14 @@ def closed_loop_session(kind: ControllerKind, duration_s: float) -> Session:
 def time_closed_loop(part: str, kind: ControllerKind, calls: int, warmup: int) -> np.ndarray:
     """Run a closed-loop sim session and time one part of each period, ns:
 
-    * ``controller``: step + safety + commanded (what Loop.period does for control);
+    * ``controller``: ``Loop.command``, the command's half of a period (the controller's
+      step, the safety stage, the PID's anti-windup: one kernel call);
     * ``period``: the engine's whole Loop.period (controller, safety, metrics);
     * ``device``: one SimulatedDevice send + receive (Emulator.receive + advance + STATE).
     """
     session = closed_loop_session(kind, (calls + warmup + 10) * 0.01)
     loop, device = session.loop, session.device
-    ctrl, safety = loop.controller, loop.safety
+    safety = loop.safety
     clock = time.perf_counter_ns
     out = np.empty(calls)
     state = device.start()
@@ -64,15 +68,7 @@ def time_closed_loop(part: str, kind: ControllerKind, calls: int, warmup: int) -
         t = (state.device_time_us - t0) * 1e-6
         start = clock()
         if part == "controller":
-            proposal, _ = ctrl.step(t, state.position, state.force)
-            safe = safety.apply(
-                proposal.mode,
-                proposal.setpoint_mm,
-                proposal.speed_cm_s,
-                state.position,
-                state.force,
-            )
-            ctrl.commanded(safe[2])
+            safe, _ = loop.command(t, state.position, state.force)
         else:
             safe, _ = loop.period(t, state.position, state.force)
         stop = clock()
@@ -131,8 +127,8 @@ def main() -> None:
     print("| benchmark | result | size |")
     print("|---|---|---|")
     rows = [
-        ("controller step rlnn (step+safety, 5 fingers)", "controller", ControllerKind.RLNN),
-        ("controller step pid (step+safety, 5 fingers)", "controller", ControllerKind.PID),
+        ("controller step rlnn (Loop.command, 5 fingers)", "controller", ControllerKind.RLNN),
+        ("controller step pid (Loop.command, 5 fingers)", "controller", ControllerKind.PID),
         ("Loop.period rlnn (incl. metrics, 5 fingers)", "period", ControllerKind.RLNN),
         ("emulator exchange (sim device, 2 substeps)", "device", ControllerKind.RLNN),
     ]

@@ -35,22 +35,41 @@ from core.safety import SafetyConfig
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
 # The kernel's row numbers, as module globals (faster to read than kernels.*).
 _I_X, _I_F, _I_V = kernels.I_X, kernels.I_F, kernels.I_V
-_CO_DESIRED, _CO_ROBOT_NOW, _CO_ESTIMATE = (
-    kernels.CO_DESIRED,
-    kernels.CO_ROBOT_NOW,
-    kernels.CO_ESTIMATE,
+assert kernels.B_INPUTS == 0  # the inputs' rows are the block's first
+_B_X_REF, _B_V_REF = kernels.B_X_REF, kernels.B_V_REF
+_B_OUT, _B_RLNN = kernels.B_OUT, kernels.B_RLNN
+# The outputs' rows in the controller step's block.
+(
+    _DESIRED,
+    _ROBOT_NOW,
+    _ESTIMATE,
+    _SETPOINT,
+    _SPEED,
+    _LAST_OFFSET,
+    _OFFSET,
+    _INTEGRAL,
+    _DERIVATIVE,
+    _PREV_MEASURED,
+    _RATE,
+) = (
+    _B_OUT + row
+    for row in (
+        kernels.CO_DESIRED,
+        kernels.CO_ROBOT_NOW,
+        kernels.CO_ESTIMATE,
+        kernels.CO_SETPOINT,
+        kernels.CO_SPEED,
+        kernels.CO_LAST_OFFSET,
+        kernels.CO_OFFSET,
+        kernels.CO_INTEGRAL,
+        kernels.CO_DERIVATIVE,
+        kernels.CO_PREV_MEASURED,
+        kernels.CO_RATE,
+    )
 )
-_CO_SETPOINT, _CO_SPEED, _CO_LAST_OFFSET = (
-    kernels.CO_SETPOINT,
-    kernels.CO_SPEED,
-    kernels.CO_LAST_OFFSET,
-)
-_CO_OFFSET, _CO_INTEGRAL, _CO_DERIVATIVE = (
-    kernels.CO_OFFSET,
-    kernels.CO_INTEGRAL,
-    kernels.CO_DERIVATIVE,
-)
-_CO_PREV_MEASURED, _CO_RATE = kernels.CO_PREV_MEASURED, kernels.CO_RATE
+_F64 = np.dtype(np.float64)
+_NO_TARGET = (0.0, 0.0)  # an exercise no finger follows now
+_NO_TARGETS = _NO_TARGET * 2
 
 
 class ControllerKind(StrEnum):
@@ -140,13 +159,20 @@ def _filled(n: int, value: float) -> np.ndarray:
     return out
 
 
-def _at_two(exercise: object, t_lead: float, t: float) -> tuple[tuple[float, float], ...]:
-    """An elementwise exercise's target at two times: ((x, v), (x, v))."""
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only copy of ``a``."""
+    out = a.copy()
+    out.flags.writeable = False
+    return out
+
+
+def _at_one(exercise: object, t: float) -> tuple[float, float]:
+    """An elementwise exercise's target at one time: (x, v)."""
     at = getattr(exercise, "at", None)
     if at is not None:
-        return at(t_lead), at(t)
-    x, v = exercise(np.array([t_lead, t]))  # type: ignore[operator]
-    return (float(x[0]), float(v[0])), (float(x[1]), float(v[1]))
+        return at(t)  # type: ignore[no-any-return]
+    x, v = exercise(np.array([t]))  # type: ignore[operator]
+    return float(x[0]), float(v[0])
 
 
 class Controller:
@@ -171,6 +197,9 @@ class Controller:
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
         self.mode = np.full(n_sessions, int(cfg.mode), dtype=np.int64)
+        """Per session (set with ``set_mode``)."""
+        self._passive_now: tuple[int, np.ndarray | None] | None = None
+        self._mode_now = _frozen(self.mode)  # the proposals' (read-only) copy
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
         self.pid = PID(cfg.pid, n, period_s)
         self.rlnn = RLNN(cfg.rlnn, n, period_s, rng) if cfg.kind == ControllerKind.RLNN else None
@@ -185,10 +214,6 @@ class Controller:
         self.position_now = np.full(n, 50.0)
         self.events: list[tuple[float, int, str]] = []
         self.lead_s = cfg.lead_periods * period_s
-        # The exercise at the two instants of the last period (t + lead, t).
-        self._ref_t: tuple[float, float, tuple[object, ...]] | None = None
-        self._ref_active: tuple[tuple[float, float], ...] | None = None
-        self._ref_passive: tuple[tuple[float, float], ...] | None = None
         # Per finger: its session.
         self._session_of = np.repeat(np.arange(n_sessions), N_FINGERS)
         if self.rlnn is not None:
@@ -229,15 +254,16 @@ class Controller:
             np.zeros(0),
             np.zeros(kernels.N_CONSTANTS),
         )
-        self._no_rlnn_out = (
-            np.zeros((kernels.N_OUT, 0)),
-            np.zeros(0, dtype=bool),
-            np.zeros((0, 0)),
-        )
+        self._no_rlnn_out = (np.zeros(0, dtype=bool), np.zeros((0, 0)))
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
         batch = self.n >= kernels.PARALLEL_MIN_FINGERS  # threads share the fingers
         self._step_kernel = kernels.controller_step_batch if batch else kernels.controller_step
+        self.serial = not batch
+        """Is the step the calling thread's alone (``core.kernels.command_step`` can
+        follow it with the safety stage in the same call)?"""
         self._no_passive = np.zeros(self.n, dtype=bool)
+        self._none_bad = np.zeros(self.n, dtype=bool)
+        self._none_bad.flags.writeable = False
         self._all_passive = np.ones(self.n, dtype=bool)
 
     def _kernel_constants(self) -> np.ndarray:
@@ -292,70 +318,80 @@ class Controller:
         self.sensitivity[session * N_FINGERS + finger] = value
 
     def set_mode(self, mode: Mode, session: int | None = None) -> None:
+        """Set the mode (``mode`` is changed only here)."""
         if session is None:
             self.mode[:] = int(mode)
         else:
             self.mode[session] = int(mode)
+        self._passive_now = None
+        self._mode_now = _frozen(self.mode)
+
+    @property
+    def proposal_mode(self) -> np.ndarray:
+        """The mode the next proposal carries, per session (read-only)."""
+        return self._mode_now
 
     def _passive(self) -> tuple[int, np.ndarray | None]:
-        """How many sessions are PASSIVE, and (only if some but not all) the finger mask."""
-        passive = self.mode == _PASSIVE
-        count = _count(passive)
-        if count == 0 or count == self.n_sessions:
-            return count, None
-        return count, passive[self._session_of]
+        """How many sessions are PASSIVE, and (only if some but not all) the finger mask
+        (kept until the mode changes)."""
+        if self._passive_now is None:
+            passive = self.mode == _PASSIVE
+            count = _count(passive)
+            mask = None if count in (0, self.n_sessions) else passive[self._session_of]
+            self._passive_now = (count, mask)
+        return self._passive_now
+
+    @property
+    def active_exercise(self) -> object:
+        """What ACTIVE sessions are asked to do (``GraspRelease`` unless replaced)."""
+        return self._active_exercise
+
+    @active_exercise.setter
+    def active_exercise(self, exercise: object) -> None:
+        self._active_exercise = exercise
+        self._key = self._exercise_key()
+
+    @property
+    def passive_exercise(self) -> object:
+        """What PASSIVE sessions are moved through (``ContinuousPassiveMotion``)."""
+        return self._passive_exercise
+
+    @passive_exercise.setter
+    def passive_exercise(self, exercise: object) -> None:
+        self._passive_exercise = exercise
+        self._key = self._exercise_key()
 
     def _exercise_key(self) -> tuple[object, ...] | None:
         """What the exercise values depend on besides time (None: do not keep them)."""
-        active, passive = self.active_exercise, self.passive_exercise
+        active = getattr(self, "_active_exercise", None)
+        passive = getattr(self, "_passive_exercise", None)
         if not (getattr(active, "elementwise", False) and getattr(passive, "elementwise", False)):
             return None
         return (active, passive)
 
-    def _exercise(self, t_lead: float, t: float, active: bool, passive: bool) -> None:
-        """The exercises at ``t_lead`` and ``t`` (index 0 and 1), kept for ``reference``:
-        per exercise, ((x, v) at t_lead, (x, v) at t), the same for every finger."""
-        key = self._exercise_key()
-        self._ref_t = None if key is None else (t_lead, t, key)
-        self._ref_active = _at_two(self.active_exercise, t_lead, t) if active else None
-        self._ref_passive = _at_two(self.passive_exercise, t_lead, t) if passive else None
-
-    def _targets(
-        self, which: int, count: int, mask: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The per-finger target of the exercise computed at instant ``which``."""
-        n = self.n
-        if count == 0:
-            xa, va = self._ref_active[which]  # type: ignore[index]
-            return _filled(n, xa), _filled(n, va)
-        xp, vp = self._ref_passive[which]  # type: ignore[index]
-        if mask is None:
-            return _filled(n, xp), _filled(n, vp)
-        xa, va = self._ref_active[which]  # type: ignore[index]
-        return np.where(mask, xp, xa), np.where(mask, vp, va)
+    def _at(self, t: float, active: bool, passive: bool) -> tuple[float, ...]:
+        """The active and the passive exercise's target at ``t`` (the same for every
+        finger), ``(x, v, x, v)``; zeros for one no session follows now."""
+        xa, va = _at_one(self.active_exercise, t) if active else _NO_TARGET
+        xp, vp = _at_one(self.passive_exercise, t) if passive else _NO_TARGET
+        return xa, va, xp, vp
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The exercise target at time t for every finger (per its session's mode)."""
         count, mask = self._passive()
-        need_active = count < self.n_sessions
-        need_passive = count > 0
-        key = self._exercise_key()
-        if key is None:
+        if self._key is None:
             # An exercise of another kind: evaluated finger by finger, as it asks.
-            xa, va = self.active_exercise(np.full(self.n, t))
-            xp, vp = self.passive_exercise(np.full(self.n, t))
+            xa, va = self.active_exercise(np.full(self.n, t))  # type: ignore[operator]
+            xp, vp = self.passive_exercise(np.full(self.n, t))  # type: ignore[operator]
             passive = np.repeat(self.mode == Mode.PASSIVE, N_FINGERS)
             return np.where(passive, xp, xa), np.where(passive, vp, va)
-        cached = self._ref_t
-        if (
-            cached is None
-            or cached[1] != t
-            or cached[2] != key
-            or (need_active and self._ref_active is None)
-            or (need_passive and self._ref_passive is None)
-        ):
-            self._exercise(t, t, need_active, need_passive)
-        return self._targets(1, count, mask)
+        n = self.n
+        xa, va, xp, vp = self._at(t, count < self.n_sessions, count > 0)
+        if count == 0:
+            return _filled(n, xa), _filled(n, va)
+        if mask is None:
+            return _filled(n, xp), _filled(n, vp)
+        return np.where(mask, xp, xa), np.where(mask, vp, va)
 
     def robot_force_estimate(
         self, velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray
@@ -389,7 +425,12 @@ class Controller:
             out[1],
             out[2],
         )
-        self.last_offset, pid.offset, pid.integral = out[0], out[1], out[2]
+        self.commanded_result(out)
+
+    def commanded_result(self, out: np.ndarray) -> None:
+        """Take ``core.kernels.controller_commanded``'s block (3, n): the last offset, the
+        PID's offset and its integral."""
+        self.last_offset, self.pid.offset, self.pid.integral = out
 
     # -- one period -------------------------------------------------------------
     def step(
@@ -402,38 +443,51 @@ class Controller:
         """One period. ``force_target`` (N, per finger) replaces the AAN: the loop then
         regulates the force each finger receives from its slide (``-force``), as in
         the force-control experiments (step response, training)."""
-        cfg = self.cfg
+        args, period = self.step_args(t, position, force, force_target)
+        return self.step_result(period, *self._step_kernel(*args))
+
+    def step_args(
+        self,
+        t: float,
+        position: np.ndarray,
+        force: np.ndarray,
+        force_target: np.ndarray | None = None,
+    ) -> tuple[tuple[object, ...], tuple[object, ...]]:
+        """``step``'s first half: the arguments of ``core.kernels.controller_step`` (the
+        engine may hand them to ``core.kernels.command_step``), and what
+        ``step_result`` needs of this period."""
         n = self.n
-        position = np.asarray(position, dtype=float)
-        force = np.asarray(force, dtype=float)
+        if type(position) is not np.ndarray or position.dtype is not _F64:
+            position = np.asarray(position, dtype=float)
+        if type(force) is not np.ndarray or force.dtype is not _F64:
+            force = np.asarray(force, dtype=float)
         if position.shape != (n,) or force.shape != (n,):
             raise ValueError(f"the controller needs {n} positions and forces")
         count, mask = self._passive()
-        if self._exercise_key() is None:
-            x_ref, v_ref = self.reference(t + self.lead_s)
-        else:
-            self._exercise(t + self.lead_s, t, count < self.n_sessions, count > 0)
-            x_ref, v_ref = self._targets(0, count, mask)
-        rl = self.rlnn
+        block = np.empty((kernels.N_STEP_ROWS, n))
         flags = self._flags
+        targets = _NO_TARGETS
+        if self._key is None:
+            block[_B_X_REF], block[_B_V_REF] = self.reference(t + self.lead_s)
+            flags |= kernels.CF_TARGETS_GIVEN
+        else:
+            targets = self._at(t + self.lead_s, count < self.n_sessions, count > 0)
+        rl = self.rlnn
         if force_target is not None:
             force_target = np.asarray(force_target, dtype=float)
             if force_target.shape != (n,):
                 raise ValueError(f"the controller needs {n} force targets")
             flags |= kernels.CF_FORCE_TARGET
         pid = self.pid
-        inputs = np.empty((kernels.N_INPUT_ROWS, n))
-        out = np.empty((kernels.N_CONTROLLER_OUT, n))
         case = np.empty(n, dtype=np.int8)
         if rl is not None:
             rl_state, rl_flags = rl.kernel_state(), rl.kernel_flags()
-            rl_out = np.empty((kernels.N_OUT, n))
             converged = np.empty(n, dtype=bool)
             scratch = rl.scratch
         else:
             rl_state, rl_flags = self._no_rlnn, 0
-            rl_out, converged, scratch = self._no_rlnn_out
-        held, bad_out, finite = self._step_kernel(
+            converged, scratch = self._no_rlnn_out
+        args = (
             position,
             force,
             self.last_good_position,
@@ -443,8 +497,7 @@ class Controller:
             self.prev_force,
             self.prev_velocity,
             self.last_offset,
-            x_ref,
-            v_ref,
+            *targets,
             self.sensitivity,
             self._passive_fingers(count, mask),
             self._none if force_target is None else force_target,
@@ -454,28 +507,36 @@ class Controller:
             pid.offset,
             self._k,
             flags,
-            inputs,
-            out,
+            block,
             case,
             *rl_state,
             self._xb,
             rl_flags,
-            rl_out,
             converged,
             scratch,
         )
+        return args, (t, position, force, block, case, converged)
+
+    def step_result(
+        self, period: tuple[object, ...], held: int, bad_out: int, finite: bool
+    ) -> tuple[Proposal, Internals]:
+        """``step``'s second half, from what the kernel returned: the new state, the NaN
+        guard, the proposal and the internals."""
+        t, position, force, block, case, converged = period
+        cfg, n, rl, pid = self.cfg, self.n, self.rlnn, self.pid
+        x_ref, v_ref = block[_B_X_REF], block[_B_V_REF]
         if rl is not None:
-            rl.commit(rl_out, converged, finite)
-        x, f, v = inputs[_I_X], inputs[_I_F], inputs[_I_V]
+            rl.commit(block[_B_RLNN:], converged, finite)
+        x, f, v = block[_I_X], block[_I_F], block[_I_V]  # the inputs' rows come first
         self.last_good_position = self.prev_position = x
         self.last_good_force = self.prev_force = f
         self.velocity = self.prev_velocity = v
-        desired, robot_now = out[_CO_DESIRED], out[_CO_ROBOT_NOW]
-        estimate, setpoint, speed = out[_CO_ESTIMATE], out[_CO_SETPOINT], out[_CO_SPEED]
-        self.last_offset = out[_CO_LAST_OFFSET]
-        pid.offset = offset = out[_CO_OFFSET]
-        pid.integral, pid.derivative = out[_CO_INTEGRAL], out[_CO_DERIVATIVE]
-        pid.prev_measured, pid.rate = out[_CO_PREV_MEASURED], out[_CO_RATE]
+        desired, robot_now = block[_DESIRED], block[_ROBOT_NOW]
+        estimate, setpoint, speed = block[_ESTIMATE], block[_SETPOINT], block[_SPEED]
+        self.last_offset = block[_LAST_OFFSET]
+        pid.offset = offset = block[_OFFSET]
+        pid.integral, pid.derivative = block[_INTEGRAL], block[_DERIVATIVE]
+        pid.prev_measured, pid.rate = block[_PREV_MEASURED], block[_RATE]
         if rl is not None:
             extra = (estimate, rl.j, rl.td_error, rl.learning_rate, rl.error)
         else:
@@ -485,7 +546,7 @@ class Controller:
 
         # NaN guard: drop the finger to friction compensation, restore its weights.
         if finite_in is None and not bad_out and finite:
-            bad = np.zeros(n, dtype=bool)
+            bad = self._none_bad  # read-only: the same (all False) array each period
         else:
             ok = np.isfinite(setpoint) & np.isfinite(desired)
             bad = ~(ok if finite_in is None else finite_in & ok)
@@ -504,20 +565,6 @@ class Controller:
                     self.events.append((t, int(i), "nan_recovery"))
                 self.last_offset = setpoint - x
         self.position_now = x
-        proposal = Proposal(self.mode.copy(), setpoint, speed)
-        internals = Internals(
-            target_mm=x_ref,
-            target_velocity_mm_s=v_ref,
-            velocity_mm_s=v,
-            desired_assist_n=desired,
-            robot_force_n=robot_now,
-            aan_case=case,
-            pid_output_mm=offset,
-            rlnn_force_n=extra[0],
-            critic_j=extra[1],
-            td_error=extra[2],
-            learning_rate=extra[3],
-            online_error=extra[4],
-            nan_recovered=bad,
-        )
-        return proposal, internals
+        # (Positional: the fields in Internals' order, quicker than keywords.)
+        internals = Internals(x_ref, v_ref, v, desired, robot_now, case, offset, *extra, bad)
+        return Proposal(self._mode_now, setpoint, speed), internals

@@ -18,6 +18,7 @@ import numpy as np
 from core.controllers import Controller, ControllerConfig, Internals
 from core.device import Device
 from core.fastnp import count_nonzero as _count
+from core.kernels import command_step
 from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import FINGERS, N_FINGERS, Command, Mode, State, seq_diff
@@ -138,10 +139,32 @@ class Loop:
     def command(
         self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
-        """The period's first half: controller and safety stage, what the device needs."""
-        ctrl = self.controller
-        proposal, internals = ctrl.step(t, position, force)
-        safe = self.safety.apply(
+        """The period's first half: controller and safety stage, what the device needs.
+
+        For one session (the controller's kernel on the calling thread) the step, the
+        safety stage and the PID's anti-windup are one kernel call
+        (``core.kernels.command_step``), the same kernels in the same order; a period
+        whose NaN guard acts, and a batch, take them one by one."""
+        ctrl, safety = self.controller, self.safety
+        if not ctrl.serial:
+            proposal, internals = ctrl.step(t, position, force)
+            safe = safety.apply(
+                proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
+            )
+            ctrl.commanded(safe[2])
+            return safe, internals
+        args, period = ctrl.step_args(t, position, force)
+        safety_args, modes, safe_block = safety.kernel_args(ctrl.proposal_mode, hold)
+        commanded = np.empty((3, ctrl.n))
+        held, bad_out, finite, done = command_step(*args, *safety_args, ctrl.lead_s, commanded)
+        proposal, internals = ctrl.step_result(period, held, bad_out, finite)
+        if done:
+            ctrl.commanded_result(commanded)
+            mode, flags = modes
+            setpoint, speed = safe_block
+            return (mode, flags, setpoint, speed), internals
+        position, force = period[1], period[2]  # as the controller checked them
+        safe = safety.apply(
             proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
         )
         ctrl.commanded(safe[2])
@@ -153,7 +176,7 @@ class Loop:
         """The period's second half, once the command has gone: the measures. Returns
         the exercise target at ``t``."""
         ctrl = self.controller
-        target, _ = ctrl.reference(t)  # computed along with the step (no cos/sin again)
+        target, _ = ctrl.reference(t)
         self.metrics.update(
             position, target, internals.velocity_mm_s, force, internals.robot_force_n
         )

@@ -537,6 +537,7 @@ CF_HOLD = 16
 CF_UNIT_STIFFNESS = 32
 CF_UNIT_RAMP = 64
 CF_UNIT_CONSTANT_STIFFNESS = 128
+CF_TARGETS_GIVEN = 256
 
 # Rows of the controller's input block (``controller_inputs``).
 I_X, I_F, I_V, I_ERROR, I_DF, I_OUTCOME = range(6)
@@ -557,6 +558,14 @@ N_INPUT_ROWS = 6
     CO_RATE,
 ) = range(11)
 N_CONTROLLER_OUT = 11
+
+# Rows of ``controller_step``'s block: its inputs, the targets, its outputs, the RLNN's.
+B_INPUTS = 0
+B_X_REF = N_INPUT_ROWS
+B_V_REF = B_X_REF + 1
+B_OUT = B_V_REF + 1
+B_RLNN = B_OUT + N_CONTROLLER_OUT
+N_STEP_ROWS = B_RLNN + N_OUT
 
 # AAN cases (core.aan.AANCase).
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
@@ -765,8 +774,10 @@ def _controller_step(
     prev_force: np.ndarray,
     prev_velocity: np.ndarray,
     last_offset: np.ndarray,
-    x_ref: np.ndarray,
-    v_ref: np.ndarray,
+    active_x: float,
+    active_v: float,
+    passive_x: float,
+    passive_v: float,
     sensitivity: np.ndarray,
     passive: np.ndarray,
     force_target: np.ndarray,
@@ -776,8 +787,7 @@ def _controller_step(
     pid_offset: np.ndarray,
     c: np.ndarray,
     flags: int,
-    inputs: np.ndarray,
-    out: np.ndarray,
+    block: np.ndarray,
     case_out: np.ndarray,
     wa: np.ndarray,
     wc: np.ndarray,
@@ -792,26 +802,46 @@ def _controller_step(
     rk: np.ndarray,
     xb: np.ndarray,
     rlnn_flags: int,
-    rlnn_out: np.ndarray,
     converged_out: np.ndarray,
     rlnn_scratch: np.ndarray,
 ) -> tuple[int, int, bool]:
-    """One ``Controller.step`` in one pass over the fingers: per finger the
-    measurement, velocity and inputs (``_controller_inputs_finger``), then (with the
-    RLNN, ``flags & CF_RLNN``) the RLNN's period (``_rlnn_finger``), then the
-    assistance, PID and setpoints (``_controller_output_finger``); ``_batch``
-    shares the fingers among threads (``serial_and_batch``). Returns how many
-    fingers had a non-finite measurement, how many a non-finite setpoint or
-    assistance, and whether the RLNN's weights are all finite."""
+    """One ``Controller.step`` in one pass over the fingers: per finger its target (the
+    active exercise's ``active_x``, ``active_v`` or, where ``passive``, the passive
+    one's), the measurement, velocity and inputs (``_controller_inputs_finger``), then
+    (with the RLNN, ``flags & CF_RLNN``) the RLNN's period (``_rlnn_finger``), then the
+    assistance, PID and setpoints (``_controller_output_finger``); ``_batch`` shares
+    the fingers among threads (``serial_and_batch``). With ``CF_TARGETS_GIVEN`` the
+    targets are those the caller wrote into ``block`` (an exercise that is not the
+    same for every finger).
+
+    Writes ``block`` (``N_STEP_ROWS`` rows: the inputs at ``B_INPUTS``, the targets at
+    ``B_X_REF`` and ``B_V_REF``, the outputs at ``B_OUT``, the RLNN's at ``B_RLNN``)
+    and ``case_out``. Returns how many fingers had a non-finite measurement, how many
+    a non-finite setpoint or assistance, and whether the RLNN's weights are all
+    finite."""
     n = position.shape[0]
     rlnn = (flags & CF_RLNN) != 0
+    inputs = block[B_INPUTS : B_INPUTS + N_INPUT_ROWS]
+    x_ref = block[B_X_REF]
+    v_ref = block[B_V_REF]
+    out = block[B_OUT : B_OUT + N_CONTROLLER_OUT]
+    rlnn_out = block[B_RLNN : B_RLNN + N_OUT]
     u = rlnn_out[OUT_U]
     error = rlnn_out[OUT_ERROR] if rlnn else online_error
     outcome = inputs[I_OUTCOME]
     held = 0
     bad = 0
     nonfinite = 0
+    given = (flags & CF_TARGETS_GIVEN) != 0
     for f in prange(n):
+        if given:
+            pass  # the caller wrote them
+        elif passive[f]:
+            x_ref[f] = passive_x
+            v_ref[f] = passive_v
+        else:
+            x_ref[f] = active_x
+            v_ref[f] = active_v
         held += _controller_inputs_finger(
             f,
             position,
@@ -875,6 +905,48 @@ def _controller_step(
 
 
 controller_step, controller_step_batch = serial_and_batch(_controller_step)
+
+
+@kernel()
+def command_step(
+    position, force, last_good_position, last_good_force, prev_position, velocity,
+    prev_force, prev_velocity, last_offset, active_x, active_v, passive_x, passive_v,
+    sensitivity, passive, force_target, pid_integral, pid_derivative, pid_prev_measured,
+    pid_offset, c, flags, block, case_out, wa, wc, ta, tc, u_prev, j_prev, have_prev,
+    online_error, converged, learning_rate, rk, xb, rlnn_flags, converged_out,
+    rlnn_scratch, mode, idle, stop_latched, last_position, safety_last_offset, sk,
+    fingers, mode_idle, mode_active, flag_stop, modes_out, safe_out, counts, lead_s,
+    commanded_out,
+):  # fmt: skip
+    """A real-time period's command in one call (``core.engine.Loop.command``): the
+    controller's step (``controller_step``, its arguments first), then, unless a
+    measurement, a setpoint or a weight is not finite (the controller's NaN guard must
+    come first, in ``Controller.step_result``), the safety stage on its proposal
+    (``safety_apply``: ``modes_out`` rows mode and flags, ``safe_out`` rows setpoint
+    and speed) and the PID's anti-windup on what it let through
+    (``controller_commanded`` into ``commanded_out``). Returns the step's three
+    results and whether the safety stage ran."""
+    held, bad_out, finite = controller_step(
+        position, force, last_good_position, last_good_force, prev_position, velocity,
+        prev_force, prev_velocity, last_offset, active_x, active_v, passive_x, passive_v,
+        sensitivity, passive, force_target, pid_integral, pid_derivative,
+        pid_prev_measured, pid_offset, c, flags, block, case_out, wa, wc, ta, tc, u_prev,
+        j_prev, have_prev, online_error, converged, learning_rate, rk, xb, rlnn_flags,
+        converged_out, rlnn_scratch,
+    )  # fmt: skip
+    if held or bad_out or not finite:
+        return held, bad_out, finite, False
+    safety_apply(
+        mode, block[B_OUT + CO_SETPOINT], block[B_OUT + CO_SPEED], position, force, idle,
+        stop_latched, last_position, safety_last_offset, sk, fingers, mode_idle,
+        mode_active, flag_stop, modes_out[0], modes_out[1], safe_out[0], safe_out[1], counts,
+    )  # fmt: skip
+    controller_commanded(
+        safe_out[0], block[B_INPUTS + I_X], block[B_INPUTS + I_V], block[B_OUT + CO_OFFSET],
+        block[B_OUT + CO_INTEGRAL], lead_s, commanded_out[0], commanded_out[1],
+        commanded_out[2],
+    )  # fmt: skip
+    return held, bad_out, finite, True
 
 
 @kernel(inline="always")

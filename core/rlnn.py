@@ -491,15 +491,13 @@ class RLNN:
         """Take the kernel's period: its outputs (``out``, ``converged``) become the
         state, and every ``snapshot_steps`` periods each finger's finite weights its good
         ones."""
-        self.u, self.j, self.td_error = (
-            out[kernels.OUT_U],
-            out[kernels.OUT_J],
-            out[kernels.OUT_DELTA],
-        )
-        self.miss, self.critic_error = out[kernels.OUT_MISS], out[kernels.OUT_CRITIC_ERROR]
-        self.error, self.converged = out[kernels.OUT_ERROR], converged
+        # The rows in their order (kernels.OUT_U, ..., OUT_LR): unpacked at once.
+        self.u, self.j, self.td_error, self.miss, self.critic_error, self.error, rate = out[
+            : kernels.N_OUT
+        ]
+        self.converged = converged
         if self.cfg.adaptive_learning_rate:
-            self.learning_rate = out[kernels.OUT_LR]
+            self.learning_rate = rate
         if not self._all_prev:
             self.have_prev[:] = True
             self._all_prev = True

@@ -41,6 +41,18 @@ from core.protocol import (
 _IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
 
 
+_INT, _FLOAT, _BOOL = np.dtype(np.int64), np.dtype(np.float64), np.dtype(bool)
+
+
+def _vector(a: object, dtype: np.dtype, length: int, what: str) -> np.ndarray:
+    """``a`` as a 1-D array of ``dtype`` and ``length`` (as it is, if it is one)."""
+    if type(a) is not np.ndarray or a.dtype is not dtype:
+        a = np.asarray(a, dtype=dtype)
+    if a.shape != (length,):
+        raise ValueError(f"the safety stage needs {length} {what}")
+    return a
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     max_force_n: float = 20.0
@@ -83,6 +95,7 @@ class SafetyStage:
         self.n_sessions = n_sessions
         n = n_sessions * N_FINGERS
         self.period_s = period_s
+        self._n = n
         self.last_position = np.full(n, np.nan)
         self.last_offset = np.zeros(n)
         self.stop_latched = np.zeros(n_sessions, dtype=bool)
@@ -125,26 +138,24 @@ class SafetyStage:
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
         stop = self.stop_latched.copy()  # one reading, whatever another thread does
-        sessions = (self.n_sessions,)
-        n = self.n_sessions * N_FINGERS
-        mode = np.asarray(mode, dtype=np.int64)
-        per_finger = [
-            np.asarray(a, dtype=float) for a in (setpoint_mm, speed_cm_s, position_mm, force_n)
-        ]
-        held = None if hold is None else np.asarray(hold, dtype=bool)
+        ns, n = self.n_sessions, self._n
         # The kernel reads as many values as there are fingers: a short array is refused.
-        if mode.shape != sessions or (held is not None and held.shape != sessions):
-            raise ValueError(f"the safety stage needs {sessions[0]} session values")
-        idle = stop if held is None else stop | held
-        if any(a.shape != (n,) for a in per_finger):
-            raise ValueError(f"the safety stage needs {n} values per finger input")
+        mode = _vector(mode, _INT, ns, "session values")
+        setpoint_mm = _vector(setpoint_mm, _FLOAT, n, "values per finger input")
+        speed_cm_s = _vector(speed_cm_s, _FLOAT, n, "values per finger input")
+        position_mm = _vector(position_mm, _FLOAT, n, "values per finger input")
+        force_n = _vector(force_n, _FLOAT, n, "values per finger input")
+        idle = stop if hold is None else stop | _vector(hold, _BOOL, ns, "session values")
         mode_out = np.empty(self.n_sessions, dtype=np.int64)
         flags = np.empty(self.n_sessions, dtype=np.int64)
         setpoint = np.empty(n)
         speed = np.empty(n)
         kernels.safety_apply(
             mode,
-            *per_finger,
+            setpoint_mm,
+            speed_cm_s,
+            position_mm,
+            force_n,
             idle,
             stop,
             self.last_position,
@@ -161,6 +172,37 @@ class SafetyStage:
             self._counts,
         )
         return mode_out, flags, setpoint, speed
+
+    def kernel_args(
+        self, mode: np.ndarray, hold: np.ndarray | None = None
+    ) -> tuple[tuple[object, ...], np.ndarray, np.ndarray]:
+        """For ``core.kernels.command_step``, which runs this stage's kernel on the
+        controller's proposal in the same call (``apply``'s work, the proposal's
+        setpoint and speed and the measurement being the controller's own, already
+        checked): its arguments, and the blocks it writes, ``modes`` (mode, flags) and
+        ``safe`` (setpoint, speed), rows that are ``apply``'s results."""
+        stop = self.stop_latched.copy()  # one reading, whatever another thread does
+        ns = self.n_sessions
+        mode = _vector(mode, _INT, ns, "session values")
+        idle = stop if hold is None else stop | _vector(hold, _BOOL, ns, "session values")
+        modes = np.empty((2, ns), dtype=np.int64)
+        safe = np.empty((2, self._n))
+        args = (
+            mode,
+            idle,
+            stop,
+            self.last_position,
+            self.last_offset,
+            self._k,
+            N_FINGERS,
+            _IDLE,
+            _ACTIVE,
+            _STOP,
+            modes,
+            safe,
+            self._counts,
+        )
+        return args, modes, safe
 
     @property
     def counts(self) -> SafetyCounts:

@@ -130,11 +130,10 @@ N_KF = 12
 ) = range(11)
 N_KI = 11
 # Rows of the float work space (``wf``): single rows, then blocks.
-W_XREF, W_VREF, W_TARGET, W_SAFE_SP, W_SAFE_SPEED, W_REACH = range(6)
-W_INPUTS = 6
-W_OUT = W_INPUTS + ck.N_INPUT_ROWS
-W_RL = W_OUT + ck.N_CONTROLLER_OUT
-W_EO = W_RL + ck.N_OUT
+# The controller step's block first (``core.kernels.B_*`` rows), then these.
+W_TARGET = ck.N_STEP_ROWS
+W_SAFE_SP, W_SAFE_SPEED, W_REACH = W_TARGET + 1, W_TARGET + 2, W_TARGET + 3
+W_EO = W_TARGET + 4
 N_WORK = W_EO + ek.N_OUT
 # Rows of the boolean work space (``wb``).
 WB_CONVERGED, WB_BAD, WB_POWERED = range(3)
@@ -219,11 +218,13 @@ def _chunk(
     fatigue, finger = fs[R_FATIGUE], fs[R_FINGER]
     em_setpoint, em_speed = fs[R_SETPOINT], fs[R_SPEED]
     # The period's work space.
-    x_ref, v_ref, target = wf[W_XREF], wf[W_VREF], wf[W_TARGET]
+    block = wf[: ck.N_STEP_ROWS]
+    inputs = block[ck.B_INPUTS : ck.B_INPUTS + ck.N_INPUT_ROWS]
+    x_ref, v_ref = block[ck.B_X_REF], block[ck.B_V_REF]
+    out = block[ck.B_OUT : ck.B_OUT + ck.N_CONTROLLER_OUT]
+    rl_out = block[ck.B_RLNN : ck.B_RLNN + ck.N_OUT]
+    target = wf[W_TARGET]
     safe_sp, safe_speed, reach = wf[W_SAFE_SP], wf[W_SAFE_SPEED], wf[W_REACH]
-    inputs = wf[W_INPUTS : W_INPUTS + ck.N_INPUT_ROWS]
-    out = wf[W_OUT : W_OUT + ck.N_CONTROLLER_OUT]
-    rl_out = wf[W_RL : W_RL + ck.N_OUT]
     eo = wf[W_EO : W_EO + ek.N_OUT]
     conv_out, bad, powered = wb[WB_CONVERGED], wb[WB_BAD], wb[WB_POWERED]
     mode_out, flags_out = ws[0], ws[1]
@@ -241,10 +242,7 @@ def _chunk(
             xp_l, vp_l = _cpm(t + lead, ex)
             xp, _ = _cpm(t, ex)
         for f in range(n):
-            if passive[f]:
-                x_ref[f], v_ref[f], target[f] = xp_l, vp_l, xp
-            else:
-                x_ref[f], v_ref[f], target[f] = xa_l, va_l, xa
+            target[f] = xp if passive[f] else xa
         # RLNN.kernel_flags.
         steps = ki[KI_RL_STEPS] + i
         turn = ki[KI_TURN]
@@ -256,10 +254,10 @@ def _chunk(
             if ((steps + 1) // turn) % 2 == 1:
                 rl_flags |= ck.F_NEXT_CRITIC_TURN
         held, bad_out, finite = ck.controller_step(
-            meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, prev_v, last_offset, x_ref,
-            v_ref, fs[R_SENS], passive, none, pid_i, pid_d, pid_prev, pid_off, c,
-            ki[KI_CTRL_FLAGS], inputs, out, case, wa, wc, ta, tc, u, j, have_prev, error,
-            converged, lr, rk, xb, rl_flags, rl_out, conv_out, scratch,
+            meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, prev_v, last_offset, xa_l,
+            va_l, xp_l, vp_l, fs[R_SENS], passive, none, pid_i, pid_d, pid_prev, pid_off,
+            c, ki[KI_CTRL_FLAGS], block, case, wa, wc, ta, tc, u, j, have_prev, error,
+            converged, lr, rk, xb, rl_flags, conv_out, scratch,
         )  # fmt: skip
         if rlnn:  # RLNN.commit
             for f in range(n):
@@ -594,7 +592,6 @@ def run_closed_loop(
         setattr(owner, name, fs[row].copy())
     em.mode = em_mode
     safety._counts += counts.sum(axis=0)  # noqa: SLF001
-    ctrl._ref_t = None  # noqa: SLF001  (the exercise cache: recomputed when asked)
     if rl is not None:
         rl.have_prev, rl.converged = fb[B_HAVE_PREV].copy(), fb[B_CONVERGED].copy()
         rl._all_prev = bool(rl.have_prev.all())  # noqa: SLF001
