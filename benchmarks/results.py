@@ -1,6 +1,6 @@
 """Reproduce every result the README quotes (issue 2's "must show"), as markdown tables.
 
-    .venv/bin/python benchmarks/results.py            # all of it, ~3 minutes on 2 cores
+    .venv/bin/python benchmarks/results.py            # all of it, ~10 s on 2 cores (kernels compiled)
     .venv/bin/python benchmarks/results.py --skip-step  # without the 150-epoch training
 
 Everything is seeded (seed 1) and runs on the bundled emulator.
