@@ -134,6 +134,19 @@ class Proposal(NamedTuple):
     speed_cm_s: np.ndarray  # (n,)
 
 
+class Period(NamedTuple):
+    """What ``Controller.step_result`` needs of its period's ``step_args``."""
+
+    t: float
+    position: np.ndarray
+    force: np.ndarray
+    block: np.ndarray
+    case: np.ndarray
+    converged: np.ndarray
+    mode: np.ndarray
+    """The sessions' modes the period ran with (read-only)."""
+
+
 class Internals(NamedTuple):
     """Per finger controller internals of one period (all shape (n,); immutable)."""
 
@@ -159,13 +172,6 @@ def _filled(n: int, value: float) -> np.ndarray:
     return out
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
-    """A read-only copy of ``a``."""
-    out = a.copy()
-    out.flags.writeable = False
-    return out
-
-
 def _at_one(exercise: object, t: float) -> tuple[float, float]:
     """An elementwise exercise's target at one time: (x, v)."""
     at = getattr(exercise, "at", None)
@@ -180,7 +186,8 @@ class Controller:
 
     The per-period work is one call of the compiled ``core.kernels.controller_step``
     over all ``n`` fingers (threaded from ``PARALLEL_MIN_FINGERS`` on); the NaN guard's
-    rare path is numpy. Every array it hands out is new each period.
+    rare path is numpy. Every array it hands out is new each period, or read-only (a
+    proposal's modes, a period's all-False ``nan_recovered``).
     """
 
     def __init__(
@@ -196,10 +203,7 @@ class Controller:
         self.period_s = period_s
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
-        self.mode = np.full(n_sessions, int(cfg.mode), dtype=np.int64)
-        """Per session (set with ``set_mode``)."""
-        self._passive_now: tuple[int, np.ndarray | None] | None = None
-        self._mode_now = _frozen(self.mode)  # the proposals' (read-only) copy
+        self._set_modes(np.full(n_sessions, int(cfg.mode), dtype=np.int64))
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
         self.pid = PID(cfg.pid, n, period_s)
         self.rlnn = RLNN(cfg.rlnn, n, period_s, rng) if cfg.kind == ControllerKind.RLNN else None
@@ -318,28 +322,32 @@ class Controller:
         self.sensitivity[session * N_FINGERS + finger] = value
 
     def set_mode(self, mode: Mode, session: int | None = None) -> None:
-        """Set the mode (``mode`` is changed only here)."""
+        modes = self.mode.copy()
         if session is None:
-            self.mode[:] = int(mode)
+            modes[:] = int(mode)
         else:
-            self.mode[session] = int(mode)
-        self._passive_now = None
-        self._mode_now = _frozen(self.mode)
+            modes[session] = int(mode)
+        self._set_modes(modes)
+
+    def _set_modes(self, modes: np.ndarray) -> None:
+        """``mode`` (read-only: a new array at each change, which the proposals carry)
+        and what a period needs of it, published together in one assignment, so a
+        period reads a mode and its PASSIVE mask that belong together."""
+        modes.flags.writeable = False
+        passive = modes == _PASSIVE
+        count = _count(passive)
+        mask = None if count in (0, self.n_sessions) else passive[self._session_of]
+        self._modes = (modes, count, mask)
 
     @property
-    def proposal_mode(self) -> np.ndarray:
-        """The mode the next proposal carries, per session (read-only)."""
-        return self._mode_now
+    def mode(self) -> np.ndarray:
+        """Per session (read-only; ``set_mode`` changes it)."""
+        return self._modes[0]
 
     def _passive(self) -> tuple[int, np.ndarray | None]:
-        """How many sessions are PASSIVE, and (only if some but not all) the finger mask
-        (kept until the mode changes)."""
-        if self._passive_now is None:
-            passive = self.mode == _PASSIVE
-            count = _count(passive)
-            mask = None if count in (0, self.n_sessions) else passive[self._session_of]
-            self._passive_now = (count, mask)
-        return self._passive_now
+        """How many sessions are PASSIVE, and (only if some but not all) the finger mask."""
+        _, count, mask = self._modes
+        return count, mask
 
     @property
     def active_exercise(self) -> object:
@@ -452,7 +460,7 @@ class Controller:
         position: np.ndarray,
         force: np.ndarray,
         force_target: np.ndarray | None = None,
-    ) -> tuple[tuple[object, ...], tuple[object, ...]]:
+    ) -> tuple[tuple[object, ...], Period]:
         """``step``'s first half: the arguments of ``core.kernels.controller_step`` (the
         engine may hand them to ``core.kernels.command_step``), and what
         ``step_result`` needs of this period."""
@@ -463,7 +471,7 @@ class Controller:
             force = np.asarray(force, dtype=float)
         if position.shape != (n,) or force.shape != (n,):
             raise ValueError(f"the controller needs {n} positions and forces")
-        count, mask = self._passive()
+        modes, count, mask = self._modes  # one reading
         block = np.empty((kernels.N_STEP_ROWS, n))
         flags = self._flags
         targets = _NO_TARGETS
@@ -515,14 +523,14 @@ class Controller:
             converged,
             scratch,
         )
-        return args, (t, position, force, block, case, converged)
+        return args, Period(t, position, force, block, case, converged, modes)
 
     def step_result(
-        self, period: tuple[object, ...], held: int, bad_out: int, finite: bool
+        self, period: Period, held: int, bad_out: int, finite: bool
     ) -> tuple[Proposal, Internals]:
         """``step``'s second half, from what the kernel returned: the new state, the NaN
         guard, the proposal and the internals."""
-        t, position, force, block, case, converged = period
+        t, position, force, block, case, converged, modes = period
         cfg, n, rl, pid = self.cfg, self.n, self.rlnn, self.pid
         x_ref, v_ref = block[_B_X_REF], block[_B_V_REF]
         if rl is not None:
@@ -567,4 +575,4 @@ class Controller:
         self.position_now = x
         # (Positional: the fields in Internals' order, quicker than keywords.)
         internals = Internals(x_ref, v_ref, v, desired, robot_now, case, offset, *extra, bad)
-        return Proposal(self._mode_now, setpoint, speed), internals
+        return Proposal(modes, setpoint, speed), internals

@@ -107,13 +107,17 @@ def warm_up(config: ControllerConfig, period_s: float) -> None:
     """Run two periods of a throwaway loop of ``config``, so the compiled kernels a
     session's loop calls are loaded (or, on a machine's first run, compiled) before its
     device's clock starts: a real-time session's first period is then as quick as the
-    rest. Touches nothing of any other loop."""
+    rest; a third period, with a non-finite force, takes the NaN guard's path (the
+    kernels one by one), so a session's first NaN does not compile on its control
+    thread either. Touches nothing of any other loop."""
     loop = Loop(config, 1, period_s, np.random.default_rng(0))
     position = np.full(N_FINGERS, 20.0)
     force = np.zeros(N_FINGERS)
     for k in range(2):
         (_, _, setpoint, _), _ = loop.period(k * period_s, position, force)
         position = setpoint
+    # A non-finite force: the NaN guard's path (its kernels one by one).
+    loop.period(2 * period_s, position, np.full(N_FINGERS, np.nan))
 
 
 class Loop:
@@ -154,7 +158,7 @@ class Loop:
             ctrl.commanded(safe[2])
             return safe, internals
         args, period = ctrl.step_args(t, position, force)
-        safety_args, modes, safe_block = safety.kernel_args(ctrl.proposal_mode, hold)
+        safety_args, modes, safe_block = safety.kernel_args(period.mode, hold)
         commanded = np.empty((3, ctrl.n))
         held, bad_out, finite, done = command_step(*args, *safety_args, ctrl.lead_s, commanded)
         proposal, internals = ctrl.step_result(period, held, bad_out, finite)
@@ -163,7 +167,7 @@ class Loop:
             mode, flags = modes
             setpoint, speed = safe_block
             return (mode, flags, setpoint, speed), internals
-        position, force = period[1], period[2]  # as the controller checked them
+        position, force = period.position, period.force  # as the controller checked them
         safe = safety.apply(
             proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
         )

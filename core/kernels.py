@@ -44,8 +44,10 @@ def kernel(**options: Any) -> Callable[[Callable[..., Any]], Any]:
     A kernel never makes an array (its callers hand it every array it writes), so it
     is compiled without numba's reference counting (``_nrt=False``), except the
     threaded ``parallel=True`` ones: every array handed to an inlined helper cost an
-    atomic increment and decrement per finger, which made a 500-finger PID step 3.4x
-    slower (258 against 68 µs, measured)."""
+    atomic increment and decrement per finger, which made the serial controller step
+    of 500 fingers (the closed loop's, a batch's group after group) 3.4x slower for the
+    PID (258 against 68 µs, measured). numba's cache does not look at these options:
+    after changing them, delete the ``*.nbi``/``*.nbc`` files in ``__pycache__``."""
     options.setdefault("_nrt", bool(options.get("parallel", False)))
 
     def wrap(fn: Callable[..., Any]) -> Any:

@@ -108,6 +108,8 @@ class RLNNConfig:
             raise ValueError("need 0 <= trace_decay <= 1 and 0 <= discount < 1")
         if self.turn_steps < 0:
             raise ValueError("turn_steps must be >= 0")
+        if self.snapshot_steps < 1:
+            raise ValueError("snapshot_steps must be >= 1")
 
 
 def bipolar_sigmoid(q: np.ndarray) -> np.ndarray:
@@ -317,8 +319,6 @@ class RLNN:
         self.j = np.zeros(n)
         self.have_prev = np.zeros(n, dtype=bool)
         self._all_prev = False
-        self.step_finite = True
-        """After the last ``step``: were every weight, ``u`` and ``J`` finite?"""
         self.td_error = np.zeros(n)
         self.miss = np.zeros(n)
         self.critic_error = np.zeros(n)
@@ -501,7 +501,6 @@ class RLNN:
         if not self._all_prev:
             self.have_prev[:] = True
             self._all_prev = True
-        self.step_finite = finite
         self.steps += 1
         if self.steps % self.cfg.snapshot_steps == 0:
             # Each finger whose weights, u and J are all finite keeps them as good.

@@ -36,7 +36,7 @@ from numba import prange
 from core import kernels as ck
 from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.kernels import _sign, kernel, serial_and_batch
-from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
+from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Flag, Mode
 from emulator import kernels as ek
 
 if TYPE_CHECKING:
@@ -142,7 +142,7 @@ N_BOOL_WORK = 3
 # Exercise constants (``ex``): GraspRelease's, then ContinuousPassiveMotion's.
 N_EX = 8
 
-_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), 4  # Flag.STOP, never set here
+_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)  # STOP: never set here
 _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
 
 
@@ -557,37 +557,56 @@ def run_closed_loop(
     )
     substeps, h = slide.substeps, integ.h
     done = 0
-    while done < n_steps:
-        k = min(block, n_steps - done)
-        ki[KI_K0] = k0 + done
-        ki[KI_PERIODS] = k
-        ki[KI_RL_STEPS] = rl.steps if rl is not None else 0
-        # The times of the block's sub-steps, accumulated as the emulator does.
-        times = [em.t]
-        for _ in range(k * substeps):
-            times.append(times[-1] + h)
-        x_int, v_int, shape, at = em._intentions(times)  # noqa: SLF001
-        noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
-        events = np.zeros((k, n), dtype=np.uint8)
-        run(
-            bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
-            np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
-            noise, events, counts, ctrl._k, rk, safety._k, integ.kernel_constants, ex, kf, ki,  # noqa: SLF001
-            *work,
-        )  # fmt: skip
-        em.t = times[-1]
-        em.commands_applied += k
-        if rl is not None:
-            rl.steps += k
-        loop.metrics.steps += k
-        for period, finger in zip(*np.nonzero(events), strict=True):
-            ctrl.events.append(
-                ((k0 + done + int(period)) * ctrl.period_s, int(finger), "nan_recovery")
-            )
-        done += k
-        if progress is not None:
-            progress(done)
-    # Hand the state back: each object gets its rows (as new arrays, as a period does).
+    try:
+        while done < n_steps:
+            k = min(block, n_steps - done)
+            ki[KI_K0] = k0 + done
+            ki[KI_PERIODS] = k
+            ki[KI_RL_STEPS] = rl.steps if rl is not None else 0
+            # The times of the block's sub-steps, accumulated as the emulator does.
+            times = [em.t]
+            for _ in range(k * substeps):
+                times.append(times[-1] + h)
+            x_int, v_int, shape, at = em._intentions(times)  # noqa: SLF001
+            noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
+            events = np.zeros((k, n), dtype=np.uint8)
+            run(
+                bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
+                np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
+                noise, events, counts, ctrl._k, rk, safety._k, integ.kernel_constants, ex, kf, ki,  # noqa: SLF001
+                *work,
+            )  # fmt: skip
+            em.t = times[-1]
+            em.commands_applied += k
+            if rl is not None:
+                rl.steps += k
+            loop.metrics.steps += k
+            for period, finger in zip(*np.nonzero(events), strict=True):
+                ctrl.events.append(
+                    ((k0 + done + int(period)) * ctrl.period_s, int(finger), "nan_recovery")
+                )
+            done += k
+            if progress is not None:
+                progress(done)
+    finally:
+        # Hand the state back, also after an exception between blocks (the blocks run
+        # so far are then all the objects have seen): each object gets its rows, as
+        # new arrays, as a period does.
+        _hand_back(loop, em, fields, fs, fb, em_mode, counts)
+    return fs[R_MEAS_X].copy(), fs[R_MEAS_F].copy()
+
+
+def _hand_back(
+    loop: Loop,
+    em: Emulator,
+    fields: list[tuple[int, object, str]],
+    fs: np.ndarray,
+    fb: np.ndarray,
+    em_mode: np.ndarray,
+    counts: np.ndarray,
+) -> None:
+    """``run_closed_loop``'s state blocks back into the objects."""
+    ctrl, rl, safety = loop.controller, loop.controller.rlnn, loop.safety
     for row, owner, name in fields:
         setattr(owner, name, fs[row].copy())
     em.mode = em_mode
@@ -595,5 +614,3 @@ def run_closed_loop(
     if rl is not None:
         rl.have_prev, rl.converged = fb[B_HAVE_PREV].copy(), fb[B_CONVERGED].copy()
         rl._all_prev = bool(rl.have_prev.all())  # noqa: SLF001
-        rl.step_finite = rl.all_finite()
-    return fs[R_MEAS_X].copy(), fs[R_MEAS_F].copy()

@@ -394,8 +394,8 @@ class SimulatedDevice:
         ``start``, ``send`` and ``receive`` would pass them, the last COMMAND's seq
         ``last_seq``. False (nothing done) where the closed loop cannot run."""
         em = self.emulator
-        if unsupported(loop, em) is not None:
-            return False
+        if n_steps < 1 or self.keep_truth or unsupported(loop, em) is not None:
+            return False  # (the truth is kept STATE by STATE)
         state = self.start()
         run_closed_loop(loop, em, n_steps, state.position, state.force, progress=progress)
         self._seq += n_steps
@@ -463,7 +463,7 @@ class BatchSimulator:
         (``emulator.closed_loop``), from 40 sessions on shared among numba's threads.
         False (nothing done) where the closed loop cannot run."""
         em = self.emulator
-        if unsupported(loop, em) is not None:
+        if n_steps < 1 or unsupported(loop, em) is not None:
             return False
         position, force = self.start()
         threads = numba.get_num_threads() if em.n >= PARALLEL_MIN_FINGERS else 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,6 +62,7 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
             "prev_velocity",
             "last_offset",
             "position_now",
+            "sensitivity",
         )
     }
     state |= {f"pid.{k}": getattr(pid, k) for k in ("integral", "derivative", "offset", "rate")}
@@ -76,6 +78,8 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
     state["convergence.below_since"] = loop.convergence.below_since
     for k in ("x", "v", "ref", "ref_rate", "motor", "setpoint", "speed_mm_s", "mode", "t"):
         state[f"emulator.{k}"] = np.asarray(getattr(em, k))
+    for k in ("_finger", "_active", "_resist"):
+        state[f"emulator.{k}"] = np.asarray(getattr(em, k))
     state["emulator.fatigue"] = em.patient.fatigue
     state["emulator.commands_applied"] = em.commands_applied
     state["emulator.rng"] = np.array([str(em.rng.bit_generator.state)])
@@ -87,7 +91,8 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
             state[f"rlnn.{k}"] = getattr(rl, k)
         for k, w in rl.weights().items():
             state[f"rlnn.{k}"] = w
-        state["rlnn.traces"] = np.concatenate([rl.trace_a1.ravel(), rl.trace_c2.ravel()])
+        for k in ("_ta", "_tc", "_xb"):  # traces, and the last inputs
+            state[f"rlnn.{k}"] = getattr(rl, k)
         state["rlnn.steps"] = np.array(rl.steps)
     return state
 
@@ -163,8 +168,21 @@ def check(a: Session, b: Session) -> None:
             rlnn=RLNNConfig(preset_error=0.05, resume_factor=1.5, snapshot_steps=30),
             duration_s=4.0,
         ),
+        SessionRequest(controller=ControllerKind.RLNN, duration_s=0.004),  # no period at all
+        SessionRequest(controller=ControllerKind.RLNN, duration_s=0.73, period_s=0.020),
     ],
-    ids=["rlnn", "pid-spastic", "constant", "passive", "4ms", "knobs", "adaptive", "converging"],
+    ids=[
+        "rlnn",
+        "pid-spastic",
+        "constant",
+        "passive",
+        "4ms",
+        "knobs",
+        "adaptive",
+        "converging",
+        "empty",
+        "under-a-block",
+    ],
 )
 def test_a_sim_session_runs_the_same_in_one_go(req: SessionRequest) -> None:
     a, b = run_both(req)
@@ -172,6 +190,16 @@ def test_a_sim_session_runs_the_same_in_one_go(req: SessionRequest) -> None:
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered")
+def test_loaded_weights_run_the_same_in_one_go(tmp_path: Path) -> None:
+    trained, _ = build_session(SessionRequest(duration_s=3.0, seed=5))
+    trained.run()
+    assert trained.controller.rlnn is not None
+    path = tmp_path / "weights.npz"
+    trained.controller.rlnn.save(path)
+    a, b = run_both(SessionRequest(duration_s=3.0, weights=path))
+    check(a, b)
+
+
 def test_nan_recoveries_are_the_same_in_one_go() -> None:
     """Weights so large that the updates overflow: the NaN guard drops finger 1 to
     friction compensation and restores its weights, again and again. Finger 3's
@@ -237,6 +265,7 @@ def batch_both(
         (3, ControllerKind.PID, None),
         (48, ControllerKind.RLNN, 1),  # 240 fingers: the batch kernels' path
         (48, ControllerKind.RLNN, None),  # ... and the sessions shared among threads
+        (9, ControllerKind.RLNN, None),  # two groups of sessions, 5 and 4
     ],
 )
 def test_a_batch_runs_the_same_in_one_go(
@@ -247,6 +276,29 @@ def test_a_batch_runs_the_same_in_one_go(
         info = SessionInfo(PRESETS[i % len(PRESETS)], 3, kind.value, "sim")
         assert a.summary(i, info) == b.summary(i, info)
     assert_same_state(state_arrays(a.loop, plain.emulator), state_arrays(b.loop, fused.emulator))
+
+
+def test_a_batch_of_mixed_modes_runs_the_same_in_one_go() -> None:
+    """Sessions PASSIVE and ACTIVE side by side (``Controller.set_mode`` per session):
+    the period-by-period batch loop (as ``run_batch`` steps it) against the closed loop."""
+    patients = [preset(PRESETS[i % len(PRESETS)]) for i in range(12)]
+    config = ControllerConfig()
+    runs = []
+    for fused in (False, True):
+        device = build_batch(patients, config, 4)
+        loop = Loop(config, len(patients), device.period_s, np.random.default_rng([4, 1]))
+        for session in (1, 2, 7):
+            loop.controller.set_mode(Mode.PASSIVE, session=session)
+        n_steps = 150
+        if fused:
+            assert device.run_closed_loop(loop, n_steps)
+        else:
+            position, force = device.start()
+            for k in range(n_steps):
+                (mode, flags, setpoint, speed), _ = loop.period(k * 0.01, position, force)
+                position, force = device.exchange(mode, flags, setpoint, speed)
+        runs.append(state_arrays(loop, device.emulator))
+    assert_same_state(*runs)
 
 
 def test_a_batch_reports_progress_per_simulated_second() -> None:
