@@ -606,7 +606,7 @@ def _hand_back(
     counts: np.ndarray,
 ) -> None:
     """``run_closed_loop``'s state blocks back into the objects."""
-    ctrl, rl, safety = loop.controller, loop.controller.rlnn, loop.safety
+    rl, safety = loop.controller.rlnn, loop.safety
     for row, owner, name in fields:
         setattr(owner, name, fs[row].copy())
     em.mode = em_mode
