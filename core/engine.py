@@ -15,6 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
+from core.collector import quiet_collector
 from core.controllers import Controller, ControllerConfig, Internals
 from core.device import Device
 from core.fastnp import count_nonzero as _count
@@ -109,7 +110,8 @@ def warm_up(config: ControllerConfig, period_s: float) -> None:
     device's clock starts: a real-time session's first period is then as quick as the
     rest; a third period, with a non-finite force, takes the NaN guard's path (the
     kernels one by one), so a session's first NaN does not compile on its control
-    thread either. Touches nothing of any other loop."""
+    thread either. Then the garbage collector is quieted (``core.collector``).
+    Touches nothing of any other loop."""
     loop = Loop(config, 1, period_s, np.random.default_rng(0))
     position = np.full(N_FINGERS, 20.0)
     force = np.zeros(N_FINGERS)
@@ -118,6 +120,7 @@ def warm_up(config: ControllerConfig, period_s: float) -> None:
         position = setpoint
     # A non-finite force: the NaN guard's path (its kernels one by one).
     loop.period(2 * period_s, position, np.full(N_FINGERS, np.nan))
+    quiet_collector()  # no full garbage collection in the session's middle
 
 
 class Loop:

@@ -137,15 +137,13 @@ class SafetyStage:
         """Make a proposal safe. Returns (mode, flags, setpoint mm, speed cm/s).
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
-        stop = self.stop_latched.copy()  # one reading, whatever another thread does
-        ns, n = self.n_sessions, self._n
+        n = self._n
+        mode, idle, stop = self._sessions(mode, hold)
         # The kernel reads as many values as there are fingers: a short array is refused.
-        mode = _vector(mode, _INT, ns, "session values")
         setpoint_mm = _vector(setpoint_mm, _FLOAT, n, "values per finger input")
         speed_cm_s = _vector(speed_cm_s, _FLOAT, n, "values per finger input")
         position_mm = _vector(position_mm, _FLOAT, n, "values per finger input")
         force_n = _vector(force_n, _FLOAT, n, "values per finger input")
-        idle = stop if hold is None else stop | _vector(hold, _BOOL, ns, "session values")
         mode_out = np.empty(self.n_sessions, dtype=np.int64)
         flags = np.empty(self.n_sessions, dtype=np.int64)
         setpoint = np.empty(n)
@@ -158,13 +156,7 @@ class SafetyStage:
             force_n,
             idle,
             stop,
-            self.last_position,
-            self.last_offset,
-            self._k,
-            N_FINGERS,
-            _IDLE,
-            _ACTIVE,
-            _STOP,
+            *self._own(),
             mode_out,
             flags,
             setpoint,
@@ -181,16 +173,25 @@ class SafetyStage:
         setpoint and speed and the measurement being the controller's own, already
         checked): its arguments, and the blocks it writes, ``modes`` (mode, flags) and
         ``safe`` (setpoint, speed), rows that are ``apply``'s results."""
+        mode, idle, stop = self._sessions(mode, hold)
+        modes = np.empty((2, self.n_sessions), dtype=np.int64)
+        safe = np.empty((2, self._n))
+        return (mode, idle, stop, *self._own(), modes, safe, self._counts), modes, safe
+
+    def _sessions(
+        self, mode: np.ndarray, hold: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The kernel's per-session inputs: the proposal's modes, the sessions commanded
+        IDLE (stopped or on hold), those with the protective stop (STOP flag)."""
         stop = self.stop_latched.copy()  # one reading, whatever another thread does
         ns = self.n_sessions
         mode = _vector(mode, _INT, ns, "session values")
         idle = stop if hold is None else stop | _vector(hold, _BOOL, ns, "session values")
-        modes = np.empty((2, ns), dtype=np.int64)
-        safe = np.empty((2, self._n))
-        args = (
-            mode,
-            idle,
-            stop,
+        return mode, idle, stop
+
+    def _own(self) -> tuple[object, ...]:
+        """The kernel's arguments of the stage itself: its state, constants, the modes."""
+        return (
             self.last_position,
             self.last_offset,
             self._k,
@@ -198,11 +199,7 @@ class SafetyStage:
             _IDLE,
             _ACTIVE,
             _STOP,
-            modes,
-            safe,
-            self._counts,
         )
-        return args, modes, safe
 
     @property
     def counts(self) -> SafetyCounts:

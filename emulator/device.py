@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
+from core.collector import quiet_collector
 from core.fastnp import count_nonzero as _count
 from core.kernels import PARALLEL_MIN_FINGERS
 from core.protocol import (
@@ -333,12 +334,14 @@ def warm_up(emulator: Emulator) -> None:
     """Run two periods of a throwaway copy of ``emulator`` (its patients, exercise and
     period; its own seed), so the compiled physics, exercise and sensor kernels are
     loaded (or, on a machine's first run, compiled) before a real-time device's clock
-    starts. ``emulator`` itself is not touched."""
+    starts; then the garbage collector is quieted (``core.collector``). ``emulator``
+    itself is not touched."""
     em = Emulator(emulator.patient.params, emulator.intention, seed=0, period_s=emulator.period_s)
     for mode in (Mode.ACTIVE, Mode.IDLE):
         em.receive(np.array([int(mode)]), np.array([0]), em.x + 1.0, np.full(em.n, 5.0))
         em.advance()
         em.measured()
+    quiet_collector()  # no full garbage collection between two deadlines
 
 
 class SimulatedDevice:

@@ -5,6 +5,7 @@ real-time link tests check the same behaviour end to end."""
 
 from __future__ import annotations
 
+import gc
 import socket
 import time
 from collections.abc import Iterator
@@ -13,8 +14,13 @@ import numpy as np
 import pytest
 
 from amadeo_tui.sessions import SessionRequest, emulator_for
+from core.controllers import ControllerConfig
+from core.engine import warm_up
 from core.link import LinkConfig, LinkError, LinkLost, UdpDevice
 from core.protocol import Command, Mode, State, decode_command, encode_command, encode_state
+from emulator.device import Emulator
+from emulator.device import warm_up as warm_up_device
+from emulator.patient import preset
 from emulator.server import EmulatorServer
 
 
@@ -207,3 +213,17 @@ def test_a_slow_host_has_not_lost_the_link(sink: socket.socket) -> None:
     got = link.receive()
     assert got.seq == 7 and not link.lost and link.events == []
     link.close()
+
+
+def test_warm_up_freezes_the_objects_so_far_for_the_collector() -> None:
+    """A full garbage collection after the kernels are compiled scans some 340,000
+    objects (about 250 ms): the warm-ups before a real-time clock collect once and
+    freeze what is left, so later collections leave those objects alone."""
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    warm_up(ControllerConfig(), 0.01)
+    frozen = gc.get_freeze_count()
+    assert frozen > 1000
+    em = Emulator([preset("mild")], lambda t: (t * 0.0, t * 0.0), seed=0)
+    warm_up_device(em)
+    assert gc.get_freeze_count() >= frozen
