@@ -141,22 +141,29 @@ def test_a_flood_of_bad_datagrams_changes_nothing(rig: Callable[..., LinkRig]) -
     done = threading.Event()
 
     def fire() -> None:
-        # Both floods over 20 s, in bursts of 50 each way every 10 ms.
-        for i in range(0, n, 50):
+        # Both floods over 20 s, in bursts of 50 each way every 10 ms, on absolute
+        # deadlines: the flood ends at 20.5 s of the 25 s session however long the
+        # bursts take (a fixed sleep after each burst let a slow run inject its last
+        # bursts after the session had closed its socket, uncounted).
+        start = time.monotonic()
+        for burst, i in enumerate(range(0, n, 50)):
+            time.sleep(max(0.0, start + burst * 0.010 - time.monotonic()))
             for a, b in zip(to_device[i : i + 50], to_host[i : i + 50], strict=True):
                 r.proxy.inject_to_device(a)
                 r.proxy.inject_to_host(b)
-            time.sleep(0.009)
         done.set()
 
     records: list[StepRecord] = []
     firing = threading.Thread(target=fire)
+    flood_done_at = None
     for rec in r.session.steps():
         if rec.t == pytest.approx(0.5):
             firing.start()
+        if flood_done_at is None and done.is_set():
+            flood_done_at = rec.t
         records.append(rec)
     firing.join()
-    assert done.is_set()
+    assert flood_done_at is not None and flood_done_at < 24.0  # all of it while running
     summary = r.session.summary()
     assert_never_older(records)
     got_device = r.server.stats.rejects
