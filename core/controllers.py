@@ -357,7 +357,7 @@ class Controller:
     @active_exercise.setter
     def active_exercise(self, exercise: object) -> None:
         self._active_exercise = exercise
-        self._key = self._exercise_key()
+        self._elementwise = self._both_elementwise()
 
     @property
     def passive_exercise(self) -> object:
@@ -367,15 +367,16 @@ class Controller:
     @passive_exercise.setter
     def passive_exercise(self, exercise: object) -> None:
         self._passive_exercise = exercise
-        self._key = self._exercise_key()
+        self._elementwise = self._both_elementwise()
 
-    def _exercise_key(self) -> tuple[object, ...] | None:
-        """What the exercise values depend on besides time (None: do not keep them)."""
+    def _both_elementwise(self) -> bool:
+        """Do both exercises map each time to the same target for every finger (then a
+        period evaluates each once, not finger by finger)?"""
         active = getattr(self, "_active_exercise", None)
         passive = getattr(self, "_passive_exercise", None)
-        if not (getattr(active, "elementwise", False) and getattr(passive, "elementwise", False)):
-            return None
-        return (active, passive)
+        return bool(
+            getattr(active, "elementwise", False) and getattr(passive, "elementwise", False)
+        )
 
     def _at(self, t: float, active: bool, passive: bool) -> tuple[float, ...]:
         """The active and the passive exercise's target at ``t`` (the same for every
@@ -387,7 +388,7 @@ class Controller:
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The exercise target at time t for every finger (per its session's mode)."""
         count, mask = self._passive()
-        if self._key is None:
+        if not self._elementwise:
             # An exercise of another kind: evaluated finger by finger, as it asks.
             xa, va = self.active_exercise(np.full(self.n, t))  # type: ignore[operator]
             xp, vp = self.passive_exercise(np.full(self.n, t))  # type: ignore[operator]
@@ -475,7 +476,7 @@ class Controller:
         block = np.empty((kernels.N_STEP_ROWS, n))
         flags = self._flags
         targets = _NO_TARGETS
-        if self._key is None:
+        if not self._elementwise:
             block[_B_X_REF], block[_B_V_REF] = self.reference(t + self.lead_s)
             flags |= kernels.CF_TARGETS_GIVEN
         else:

@@ -153,24 +153,20 @@ class Loop:
         (``core.kernels.command_step``), the same kernels in the same order; a period
         whose NaN guard acts, and a batch, take them one by one."""
         ctrl, safety = self.controller, self.safety
-        if not ctrl.serial:
+        if ctrl.serial:
+            args, period = ctrl.step_args(t, position, force)
+            safety_args, modes, safe_block = safety.kernel_args(period.mode, hold)
+            commanded = np.empty((3, ctrl.n))
+            held, bad_out, finite, done = command_step(*args, *safety_args, ctrl.lead_s, commanded)
+            proposal, internals = ctrl.step_result(period, held, bad_out, finite)
+            if done:
+                ctrl.commanded_result(commanded)
+                mode, flags = modes
+                setpoint, speed = safe_block
+                return (mode, flags, setpoint, speed), internals
+            position, force = period.position, period.force  # as the controller checked them
+        else:
             proposal, internals = ctrl.step(t, position, force)
-            safe = safety.apply(
-                proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
-            )
-            ctrl.commanded(safe[2])
-            return safe, internals
-        args, period = ctrl.step_args(t, position, force)
-        safety_args, modes, safe_block = safety.kernel_args(period.mode, hold)
-        commanded = np.empty((3, ctrl.n))
-        held, bad_out, finite, done = command_step(*args, *safety_args, ctrl.lead_s, commanded)
-        proposal, internals = ctrl.step_result(period, held, bad_out, finite)
-        if done:
-            ctrl.commanded_result(commanded)
-            mode, flags = modes
-            setpoint, speed = safe_block
-            return (mode, flags, setpoint, speed), internals
-        position, force = period.position, period.force  # as the controller checked them
         safe = safety.apply(
             proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
         )
@@ -427,16 +423,15 @@ class Session:
     ) -> bool:
         """``run`` on the device's own loop; False (nothing done) where it cannot."""
         n = self.n_steps
-        seq = self.safety.seq
         tell = None if progress is None else (lambda k: progress(k, n))
         try:
-            if not fast(self.loop, n, self.safety.count_commands(n), tell):
-                self.safety.seq = seq  # no command went
+            if not fast(self.loop, n, self.safety.seq_after(n), tell):
                 return False
         except BaseException:
             self.device.close()
             raise
         self.device.close()
+        self.safety.count_commands(n)
         self.steps_done = self.periods_elapsed = n
         self.t = (n - 1) * self.period_s
         return True

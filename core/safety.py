@@ -219,15 +219,14 @@ class SafetyStage:
         """The seq of the last COMMAND ``command`` made (0: none yet)."""
         return self._seq
 
-    @seq.setter
-    def seq(self, value: int) -> None:
-        self._seq = value
+    def seq_after(self, count: int) -> int:
+        """The seq of the last of ``count`` more COMMANDs ``command`` would make."""
+        return (self._seq + count) % SEQ_MODULUS
 
-    def count_commands(self, count: int) -> int:
+    def count_commands(self, count: int) -> None:
         """Move the sequence on as ``count`` calls of ``command`` would (for a loop
-        that ran them in compiled code); returns the last one's seq."""
-        self._seq = (self._seq + count) % SEQ_MODULUS
-        return self._seq
+        that ran them in compiled code)."""
+        self._seq = self.seq_after(count)
 
     def command(
         self,
