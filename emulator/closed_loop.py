@@ -33,10 +33,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import prange
 
+from core import command_kernels as cmd
 from core import kernels as ck
 from core.exercise import ContinuousPassiveMotion, GraspRelease
-from core.kernels import _sign, kernel, serial_and_batch
-from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Flag, Mode
+from core.kernels import kernel, serial_and_batch
+from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from emulator import kernels as ek
 
 if TYPE_CHECKING:
@@ -47,10 +48,11 @@ GROUP_SESSIONS = 8
 """Sessions in one group at most: 40 fingers of RLNN state (about 6 kB each: weights,
 traces, good weights, work space) stay within a core's level-2 cache for a block."""
 
-# Rows of the per-finger state block (float64).
+# Rows of the per-finger state block (float64): the measurement, the controller's
+# state block (``core.command_kernels.ST_*``, rows R_LGP to R_LR), then the rest.
+R_MEAS_X, R_MEAS_F = range(2)
+R_CTRL = 2
 (
-    R_MEAS_X,
-    R_MEAS_F,
     R_LGP,
     R_LGF,
     R_PREV_X,
@@ -72,6 +74,8 @@ traces, good weights, work space) stay within a core's level-2 cache for a block
     R_CRITIC_ERROR,
     R_ERROR,
     R_LR,
+) = range(R_CTRL, R_CTRL + cmd.N_STATE)
+(
     R_S_LAST_POS,
     R_S_LAST_OFFSET,
     R_SQ,
@@ -92,43 +96,43 @@ traces, good weights, work space) stay within a core's level-2 cache for a block
     R_RESIST,
     R_SETPOINT,
     R_SPEED,
-) = range(43)
-N_ROWS = 43
-# Rows of the boolean block.
-B_HAVE_PREV, B_CONVERGED, B_PASSIVE = range(3)
+) = range(R_CTRL + cmd.N_STATE, R_CTRL + cmd.N_STATE + 20)
+N_ROWS = R_SPEED + 1
+assert (R_U - R_CTRL, R_LR - R_CTRL) == (cmd.ST_U, cmd.ST_LR)
+# Rows of the boolean block: the RLNN's boolean state block, then the PASSIVE mask.
+B_HAVE_PREV, B_CONVERGED, B_PASSIVE = cmd.SB_HAVE_PREV, cmd.SB_CONVERGED, cmd.N_BOOL_STATE
 N_BOOL_ROWS = 3
 
-# Float settings (``kf``).
+# Float settings (``kf``): ``core.command_kernels``' period settings first.
+KF_LEAD, KF_K_SERVO, KF_FRICTION = cmd.P_LEAD, cmd.P_K_SERVO, cmd.P_FRICTION
+KF_MOTION_THRESHOLD, KF_MAX_SPEED = cmd.P_MOTION_THRESHOLD, cmd.P_MAX_SPEED
 (
     KF_PERIOD,
-    KF_LEAD,
-    KF_K_SERVO,
-    KF_FRICTION,
-    KF_MOTION_THRESHOLD,
-    KF_MAX_SPEED,
     KF_PRESET,
     KF_HOLD_S,
     KF_H,
     KF_POS_RES,
     KF_FORCE_RES,
     KF_METRICS_DT,
-) = range(12)
-N_KF = 12
-# Integer settings (``ki``).
+) = range(cmd.N_PERIOD_FLOATS, cmd.N_PERIOD_FLOATS + 7)
+N_KF = KF_METRICS_DT + 1
+# Integer settings (``ki``): ``core.command_kernels``' RLNN settings first.
+KI_RL_FLAGS, KI_TURN, KI_SNAPSHOT, KI_ADAPTIVE = (
+    cmd.RI_FLAGS,
+    cmd.RI_TURN,
+    cmd.RI_SNAPSHOT,
+    cmd.RI_ADAPTIVE,
+)
 (
     KI_K0,
     KI_PERIODS,
     KI_SUBSTEPS,
     KI_CTRL_FLAGS,
-    KI_RL_FLAGS,
     KI_RL_STEPS,
-    KI_TURN,
-    KI_SNAPSHOT,
     KI_PATIENT_FLAGS,
     KI_RLNN,
-    KI_ADAPTIVE,
-) = range(11)
-N_KI = 11
+) = range(cmd.N_RLNN_INTS, cmd.N_RLNN_INTS + 7)
+N_KI = KI_RLNN + 1
 # Rows of the float work space (``wf``): single rows, then blocks.
 # The controller step's block first (``core.kernels.B_*`` rows), then these.
 W_TARGET = ck.N_STEP_ROWS
@@ -139,49 +143,7 @@ N_WORK = W_EO + ek.N_OUT
 WB_CONVERGED, WB_BAD, WB_POWERED = range(3)
 N_BOOL_WORK = 3
 
-# Exercise constants (``ex``): GraspRelease's, then ContinuousPassiveMotion's.
-N_EX = 8
-
-_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)  # STOP: never set here
-_BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
-
-
-@kernel(inline="always")
-def _grasp(t, ex):
-    """``GraspRelease.at``."""
-    phase = ex[3] * (t if t > 0.0 else 0.0)
-    return ex[0] + ex[1] * (1.0 - math.cos(phase)), ex[2] * math.sin(phase)
-
-
-@kernel(inline="always")
-def _cpm(t, ex):
-    """``ContinuousPassiveMotion.at``."""
-    lo, span, speed, period = ex[4], ex[5], ex[6], ex[7]
-    phase = ((t if t > 0.0 else 0.0) % period) / period
-    if phase < 0.5:
-        return lo + span * (2.0 * phase), speed
-    return lo + span * (2.0 - 2.0 * phase), -speed
-
-
-@kernel(inline="always")
-def _finger_finite(f, wa, wc, u, j):
-    """``RLNN.finite_fingers`` for finger ``f``."""
-    if not (math.isfinite(u[f]) and math.isfinite(j[f])):
-        return False
-    for c in range(wa.shape[1]):
-        if not math.isfinite(wa[f, c]):
-            return False
-    for c in range(wc.shape[1]):  # noqa: SIM110 (numba: no generators)
-        if not math.isfinite(wc[f, c]):
-            return False
-    return True
-
-
-@kernel(inline="always")
-def _copy_row(src, dst, f):
-    """``dst[f] = src[f]`` (element by element: no temporary array)."""
-    for c in range(src.shape[1]):
-        dst[f, c] = src[f, c]
+_IDLE = int(Mode.IDLE)
 
 
 @kernel()
@@ -199,18 +161,8 @@ def _chunk(
     period = kf[KF_PERIOD]
     lead = kf[KF_LEAD]
     # Rows as arrays.
-    meas_x, meas_f = fs[R_MEAS_X], fs[R_MEAS_F]
-    lgp, lgf, prev_x, vel = fs[R_LGP], fs[R_LGF], fs[R_PREV_X], fs[R_VEL]
-    prev_f, prev_v, last_offset, pos_now = (
-        fs[R_PREV_F],
-        fs[R_PREV_V],
-        fs[R_LAST_OFFSET],
-        fs[R_POS_NOW],
-    )
-    pid_i, pid_d, pid_prev, pid_off, pid_rate = (
-        fs[R_PID_I], fs[R_PID_D], fs[R_PID_PREV], fs[R_PID_OFFSET], fs[R_PID_RATE],
-    )  # fmt: skip
-    u, j, error, lr = fs[R_U], fs[R_J], fs[R_ERROR], fs[R_LR]
+    meas_x, meas_f, vel = fs[R_MEAS_X], fs[R_MEAS_F], fs[R_VEL]
+    error = fs[R_ERROR]
     have_prev, converged, passive = fb[B_HAVE_PREV], fb[B_CONVERGED], fb[B_PASSIVE]
     s_last_pos, s_last_offset = fs[R_S_LAST_POS], fs[R_S_LAST_OFFSET]
     below, first = fs[R_BELOW], fs[R_FIRST]
@@ -219,116 +171,35 @@ def _chunk(
     em_setpoint, em_speed = fs[R_SETPOINT], fs[R_SPEED]
     # The period's work space.
     block = wf[: ck.N_STEP_ROWS]
-    inputs = block[ck.B_INPUTS : ck.B_INPUTS + ck.N_INPUT_ROWS]
-    x_ref, v_ref = block[ck.B_X_REF], block[ck.B_V_REF]
     out = block[ck.B_OUT : ck.B_OUT + ck.N_CONTROLLER_OUT]
-    rl_out = block[ck.B_RLNN : ck.B_RLNN + ck.N_OUT]
     target = wf[W_TARGET]
     safe_sp, safe_speed, reach = wf[W_SAFE_SP], wf[W_SAFE_SPEED], wf[W_REACH]
     eo = wf[W_EO : W_EO + ek.N_OUT]
     conv_out, bad, powered = wb[WB_CONVERGED], wb[WB_BAD], wb[WB_POWERED]
     mode_out, flags_out = ws[0], ws[1]
-    none = wf[0, :0]
     any_passive = False
     for f in range(n):
         any_passive = any_passive or passive[f]
     for i in range(ki[KI_PERIODS]):
         t = (ki[KI_K0] + i) * period
-        # The exercise at t + lead (the controller's aim) and at t (the measures').
-        xa_l, va_l = _grasp(t + lead, ex)
-        xa, _ = _grasp(t, ex)
-        xp_l, vp_l, xp = xa_l, va_l, xa
+        # The exercise at t (the measures'; the controller aims at t + lead).
+        xa, _ = cmd.grasp_at(t, ex)
+        xp = xa
         if any_passive:
-            xp_l, vp_l = _cpm(t + lead, ex)
-            xp, _ = _cpm(t, ex)
+            xp, _ = cmd.cpm_at(t, ex)
         for f in range(n):
             target[f] = xp if passive[f] else xa
-        # RLNN.kernel_flags.
-        steps = ki[KI_RL_STEPS] + i
-        turn = ki[KI_TURN]
-        rl_flags = ki[KI_RL_FLAGS]
-        if turn == 0:
-            rl_flags |= _BOTH_TURNS
-        else:
-            rl_flags |= ck.F_CRITIC_TURN if (steps // turn) % 2 == 1 else ck.F_ACTOR_TURN
-            if ((steps + 1) // turn) % 2 == 1:
-                rl_flags |= ck.F_NEXT_CRITIC_TURN
-        held, bad_out, finite = ck.controller_step(
-            meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, prev_v, last_offset, xa_l,
-            va_l, xp_l, vp_l, fs[R_SENS], passive, none, pid_i, pid_d, pid_prev, pid_off,
-            c, ki[KI_CTRL_FLAGS], block, case, wa, wc, ta, tc, u, j, have_prev, error,
-            converged, lr, rk, xb, rl_flags, conv_out, scratch,
-        )  # fmt: skip
-        if rlnn:  # RLNN.commit
-            for f in range(n):
-                u[f] = rl_out[ck.OUT_U, f]
-                j[f] = rl_out[ck.OUT_J, f]
-                fs[R_DELTA, f] = rl_out[ck.OUT_DELTA, f]
-                fs[R_MISS, f] = rl_out[ck.OUT_MISS, f]
-                fs[R_CRITIC_ERROR, f] = rl_out[ck.OUT_CRITIC_ERROR, f]
-                error[f] = rl_out[ck.OUT_ERROR, f]
-                converged[f] = conv_out[f]
-                if ki[KI_ADAPTIVE]:
-                    lr[f] = rl_out[ck.OUT_LR, f]
-                have_prev[f] = True
-            if (steps + 1) % ki[KI_SNAPSHOT] == 0:
-                for f in range(n):
-                    if _finger_finite(f, wa, wc, u, j):
-                        _copy_row(wa, good_wa, f)
-                        _copy_row(wc, good_wc, f)
-        for f in range(n):  # the controller's and the PID's new state
-            lgp[f] = prev_x[f] = inputs[ck.I_X, f]
-            lgf[f] = prev_f[f] = inputs[ck.I_F, f]
-            vel[f] = prev_v[f] = inputs[ck.I_V, f]
-            last_offset[f] = out[ck.CO_LAST_OFFSET, f]
-            pid_off[f] = out[ck.CO_OFFSET, f]
-            pid_i[f] = out[ck.CO_INTEGRAL, f]
-            pid_d[f] = out[ck.CO_DERIVATIVE, f]
-            pid_prev[f] = out[ck.CO_PREV_MEASURED, f]
-            pid_rate[f] = out[ck.CO_RATE, f]
-        setpoint, speed = out[ck.CO_SETPOINT], out[ck.CO_SPEED]
-        if held or bad_out or not finite:  # the NaN guard (Controller.step)
-            any_bad = False
-            for f in range(n):
-                ok = math.isfinite(setpoint[f]) and math.isfinite(out[ck.CO_DESIRED, f])
-                if held:
-                    ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
-                if rlnn:
-                    ok = ok and _finger_finite(f, wa, wc, u, j)
-                bad[f] = not ok
-                any_bad = any_bad or not ok
-            if any_bad:
-                for f in range(n):
-                    xf = inputs[ck.I_X, f]
-                    if bad[f]:
-                        if abs(v_ref[f]) > kf[KF_MOTION_THRESHOLD]:
-                            direction = _sign(v_ref[f])
-                        else:
-                            direction = _sign(x_ref[f] - xf)
-                        friction = kf[KF_FRICTION] * direction
-                        setpoint[f] = xf + friction / kf[KF_K_SERVO]
-                        speed[f] = kf[KF_MAX_SPEED]
-                        pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
-                        pid_prev[f] = np.nan
-                        if rlnn:  # RLNN.restore
-                            _copy_row(good_wa, wa, f)
-                            _copy_row(good_wc, wc, f)
-                            ta[f, :] = 0.0
-                            tc[f, :] = 0.0
-                            have_prev[f] = False
-                            u[f] = j[f] = 0.0
-                        events[i, f] = 1
-                    last_offset[f] = setpoint[f] - xf
-        for f in range(n):
-            pos_now[f] = inputs[ck.I_X, f]
-        ck.safety_apply(
-            ctrl_mode, setpoint, speed, meas_x, meas_f, no_session, no_session,
-            s_last_pos, s_last_offset, sk, N_FINGERS, _IDLE, _ACTIVE, _STOP, mode_out,
+        n_bad = cmd.command_period(
+            t + lead, ki[KI_RL_STEPS] + i, meas_x, meas_f, fs[R_CTRL : R_CTRL + cmd.N_STATE],
+            have_prev, converged, passive, any_passive, ex, c, ki[KI_CTRL_FLAGS], rk, ki, kf,
+            block, case, conv_out, bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch,
+            ctrl_mode, no_session, no_session, s_last_pos, s_last_offset, sk, mode_out,
             flags_out, safe_sp, safe_speed, counts,
         )  # fmt: skip
-        ck.controller_commanded(
-            safe_sp, pos_now, vel, pid_off, pid_i, lead, last_offset, pid_off, pid_i
-        )
+        if n_bad:
+            for f in range(n):
+                if bad[f]:
+                    events[i, f] = 1
         # Loop.account: the measures.
         ck.metrics_update(
             meas_x, target, vel, meas_f, out[ck.CO_ROBOT_NOW], kf[KF_METRICS_DT],
@@ -517,7 +388,7 @@ def run_closed_loop(
     ctrl_mode = ctrl.mode.copy()
     em_mode = em.mode.copy()
     ex = np.array(ctrl.active_exercise._constants + ctrl.passive_exercise._constants)  # noqa: SLF001
-    assert ex.shape == (N_EX,)
+    assert ex.shape == (cmd.N_EX,)
     slide, integ = em.slide, em.integrator
     kf = np.zeros(N_KF)
     kf[KF_PERIOD] = ctrl.period_s
