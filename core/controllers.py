@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from core import command_kernels as cmd
 from core import kernels
 from core.aan import AANConfig, motion_direction
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
@@ -30,7 +31,8 @@ from core.fastnp import count_nonzero as _count
 from core.pid import PID, PIDConfig
 from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from core.rlnn import N_INPUTS, RLNN, RLNNConfig
-from core.safety import SafetyConfig
+from core.safety import SafetyConfig, SafetyStage
+from core.state_rows import row
 
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
 # The kernel's row numbers, as module globals (faster to read than kernels.*).
@@ -70,6 +72,20 @@ _B_OUT, _B_RLNN = kernels.B_OUT, kernels.B_RLNN
 _F64 = np.dtype(np.float64)
 _NO_TARGET = (0.0, 0.0)  # an exercise no finger follows now
 _NO_TARGETS = _NO_TARGET * 2
+# The state block's rows a period's block fills (``step_result``), and from which rows.
+_STATE_ROWS = np.array(
+    [
+        *(cmd.ST_LGP, cmd.ST_PREV_X, cmd.ST_LGF, cmd.ST_PREV_F, cmd.ST_VEL, cmd.ST_PREV_V),
+        *(cmd.ST_LAST_OFFSET, cmd.ST_PID_OFFSET, cmd.ST_PID_I, cmd.ST_PID_D),
+        *(cmd.ST_PID_PREV, cmd.ST_PID_RATE),
+    ]
+)
+_STATE_SOURCES = np.array(
+    [
+        *(_I_X, _I_X, _I_F, _I_F, _I_V, _I_V),
+        *(_LAST_OFFSET, _OFFSET, _INTEGRAL, _DERIVATIVE, _PREV_MEASURED, _RATE),
+    ]
+)
 
 
 class ControllerKind(StrEnum):
@@ -147,22 +163,80 @@ class Period(NamedTuple):
     """The sessions' modes the period ran with (read-only)."""
 
 
-class Internals(NamedTuple):
-    """Per finger controller internals of one period (all shape (n,); immutable)."""
+class _BlockRow:
+    """An ``Internals`` field: a row of the period's block."""
 
-    target_mm: np.ndarray
-    target_velocity_mm_s: np.ndarray
-    velocity_mm_s: np.ndarray
-    desired_assist_n: np.ndarray
-    robot_force_n: np.ndarray
-    aan_case: np.ndarray
-    pid_output_mm: np.ndarray
-    rlnn_force_n: np.ndarray
-    critic_j: np.ndarray
-    td_error: np.ndarray
-    learning_rate: np.ndarray
-    online_error: np.ndarray
-    nan_recovered: np.ndarray
+    def __init__(self, index: int, doc: str) -> None:
+        self.index = index
+        self.__doc__ = doc
+
+    def __get__(self, obj: Internals, owner: type | None = None) -> np.ndarray:
+        return obj._block[self.index]  # noqa: SLF001
+
+
+class _LearningRow(_BlockRow):
+    """An ``Internals`` field of the RLNN's: zeros for a controller without one."""
+
+    def __get__(self, obj: Internals, owner: type | None = None) -> np.ndarray:
+        zeros = obj._zeros  # noqa: SLF001
+        return obj._block[self.index] if zeros is None else zeros  # noqa: SLF001
+
+
+class Internals:
+    """Per finger controller internals of one period (all shape (n,)): rows of the
+    period's block, new each period (or, for a controller without the RLNN, its
+    learning fields, a shared read-only array of zeros). Nothing writes them once the
+    period is over."""
+
+    __slots__ = ("_block", "aan_case", "nan_recovered", "_zeros")
+    FIELDS = (
+        "target_mm",
+        "target_velocity_mm_s",
+        "velocity_mm_s",
+        "desired_assist_n",
+        "robot_force_n",
+        "aan_case",
+        "pid_output_mm",
+        "rlnn_force_n",
+        "critic_j",
+        "td_error",
+        "learning_rate",
+        "online_error",
+        "nan_recovered",
+    )
+
+    def __init__(
+        self,
+        block: np.ndarray,
+        aan_case: np.ndarray,
+        nan_recovered: np.ndarray,
+        zeros: np.ndarray | None,
+    ) -> None:
+        self._block = block
+        self.aan_case = aan_case
+        self.nan_recovered = nan_recovered
+        self._zeros = zeros
+
+    target_mm = _BlockRow(_B_X_REF, "The exercise's target at the aim, mm.")
+    target_velocity_mm_s = _BlockRow(_B_V_REF, "The target's velocity, mm/s.")
+    velocity_mm_s = _BlockRow(_I_V, "The filtered velocity, mm/s.")
+    desired_assist_n = _BlockRow(_DESIRED, "The desired robot force, N.")
+    robot_force_n = _BlockRow(_ROBOT_NOW, "The estimated robot force now, N.")
+    pid_output_mm = _BlockRow(_OFFSET, "The PID's offset, mm.")
+    critic_j = _LearningRow(_B_RLNN + kernels.OUT_J, "The critic's J.")
+    td_error = _LearningRow(_B_RLNN + kernels.OUT_DELTA, "The TD error.")
+    learning_rate = _LearningRow(_B_RLNN + kernels.OUT_LR, "The learning rate.")
+    online_error = _LearningRow(_B_RLNN + kernels.OUT_ERROR, "The online error.")
+
+    @property
+    def rlnn_force_n(self) -> np.ndarray:
+        """The RLNN's force estimate, N (without the RLNN: the measured force)."""
+        return self._block[_ESTIMATE if self._zeros is None else _I_F]
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def _filled(n: int, value: float) -> np.ndarray:
@@ -187,8 +261,19 @@ class Controller:
     The per-period work is one call of the compiled ``core.kernels.controller_step``
     over all ``n`` fingers (threaded from ``PARALLEL_MIN_FINGERS`` on); the NaN guard's
     rare path is numpy. Every array it hands out is new each period, or read-only (a
-    proposal's modes, a period's all-False ``nan_recovered``).
+    proposal's modes, a period's all-False ``nan_recovered``). The per-finger state is
+    the rows of the state block (``core.state_rows``: live views, updated in place).
     """
+
+    last_good_position = row(cmd.ST_LGP, "Per finger: the last finite position, mm.")
+    last_good_force = row(cmd.ST_LGF, "Per finger: the last finite force, N.")
+    prev_position = row(cmd.ST_PREV_X, "Per finger: last period's position, mm (NaN: none).")
+    velocity = row(cmd.ST_VEL, "Per finger: the filtered velocity, mm/s.")
+    prev_force = row(cmd.ST_PREV_F, "Per finger: last period's force, N.")
+    prev_velocity = row(cmd.ST_PREV_V, "Per finger: last period's velocity, mm/s.")
+    last_offset = row(cmd.ST_LAST_OFFSET, "Per finger: the last command's offset, mm.")
+    position_now = row(cmd.ST_POS_NOW, "Per finger: this period's position, mm.")
+    sensitivity = row(cmd.ST_SENS, "Per finger, 0-1: how much of the need is given.")
 
     def __init__(
         self,
@@ -204,18 +289,21 @@ class Controller:
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
         self._set_modes(np.full(n_sessions, int(cfg.mode), dtype=np.int64))
+        self._rows = np.zeros((cmd.N_STATE, n))
+        """The state block (``core.command_kernels.ST_*``): the controller's vectors,
+        its PID's and its RLNN's, which a real-time period updates in place."""
+        self._bool_rows = np.zeros((cmd.N_BOOL_STATE, n), dtype=bool)
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
-        self.pid = PID(cfg.pid, n, period_s)
-        self.rlnn = RLNN(cfg.rlnn, n, period_s, rng) if cfg.kind == ControllerKind.RLNN else None
+        self.pid = PID(cfg.pid, n, period_s, self._rows[cmd.ST_PID : cmd.ST_PID + cmd.N_PID])
+        self.rlnn = (
+            RLNN(cfg.rlnn, n, period_s, rng, self._rows[cmd.ST_RLNN :], self._bool_rows)
+            if cfg.kind == ControllerKind.RLNN
+            else None
+        )
         self.k_servo = cfg.safety.servo_stiffness_n_per_mm
-        self.velocity = np.zeros(n)
-        self.prev_velocity = np.zeros(n)
-        self.prev_position = np.full(n, np.nan)
-        self.prev_force = np.zeros(n)
-        self.last_good_position = np.full(n, 50.0)
-        self.last_good_force = np.zeros(n)
-        self.last_offset = np.zeros(n)
-        self.position_now = np.full(n, 50.0)
+        self.prev_position = np.nan
+        self.last_good_position = 50.0
+        self.position_now = 50.0
         self.events: list[tuple[float, int, str]] = []
         self.lead_s = cfg.lead_periods * period_s
         # Per finger: its session.
@@ -263,12 +351,28 @@ class Controller:
         batch = self.n >= kernels.PARALLEL_MIN_FINGERS  # threads share the fingers
         self._step_kernel = kernels.controller_step_batch if batch else kernels.controller_step
         self.serial = not batch
-        """Is the step the calling thread's alone (``core.kernels.command_step`` can
-        follow it with the safety stage in the same call)?"""
+        """Is the step the calling thread's alone (a real-time period can then be one
+        kernel call, ``command_now``)?"""
         self._no_passive = np.zeros(self.n, dtype=bool)
         self._none_bad = np.zeros(self.n, dtype=bool)
         self._none_bad.flags.writeable = False
         self._all_passive = np.ones(self.n, dtype=bool)
+        self._no_learning = None if self.rlnn is not None else _read_only(np.zeros(self.n))
+        pf = np.zeros(cmd.N_PERIOD_FLOATS)
+        pf[cmd.P_LEAD] = self.lead_s
+        pf[cmd.P_K_SERVO] = self.k_servo
+        pf[cmd.P_FRICTION] = cfg.aan.friction_compensation_n
+        pf[cmd.P_MOTION_THRESHOLD] = cfg.aan.motion_threshold_mm_s
+        pf[cmd.P_MAX_SPEED] = VELOCITY_MAX_CM_S
+        self._pf = pf
+        self._bad_work = np.zeros(self.n, dtype=bool)
+        if self.rlnn is None:
+            ri = np.zeros(cmd.N_RLNN_INTS, dtype=np.int64)
+            ri[cmd.RI_SNAPSHOT] = 1
+            empty = np.zeros((0, 0))
+            no_k = np.zeros(kernels.N_CONSTANTS)
+            self._no_rlnn_fixed = (*(empty,) * 6, self._xb, empty, no_k, ri)
+        self._realtime: tuple[object, ...] | bool | None = None
 
     def _kernel_constants(self) -> np.ndarray:
         """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""
@@ -358,6 +462,7 @@ class Controller:
     def active_exercise(self, exercise: object) -> None:
         self._active_exercise = exercise
         self._elementwise = self._both_elementwise()
+        self._realtime = None
 
     @property
     def passive_exercise(self) -> object:
@@ -368,6 +473,7 @@ class Controller:
     def passive_exercise(self, exercise: object) -> None:
         self._passive_exercise = exercise
         self._elementwise = self._both_elementwise()
+        self._realtime = None
 
     def _both_elementwise(self) -> bool:
         """Do both exercises map each time to the same target for every finger (then a
@@ -419,27 +525,104 @@ class Controller:
 
     def commanded(self, setpoint_mm: np.ndarray) -> None:
         """What the safety stage let through: the PID follows it (anti-windup) and the
-        RLNN sees the command it was under."""
-        n = self.n
-        pid = self.pid
-        out = np.empty((3, n))
+        RLNN sees the command it was under (in place, in the state block)."""
+        st = self._rows
         kernels.controller_commanded(
             np.asarray(setpoint_mm, dtype=float),
-            self.position_now,
-            self.velocity,
-            pid.offset,
-            pid.integral,
+            st[cmd.ST_POS_NOW],
+            st[cmd.ST_VEL],
+            st[cmd.ST_PID_OFFSET],
+            st[cmd.ST_PID_I],
             self.lead_s,
-            out[0],
-            out[1],
-            out[2],
+            st[cmd.ST_LAST_OFFSET],
+            st[cmd.ST_PID_OFFSET],
+            st[cmd.ST_PID_I],
         )
-        self.commanded_result(out)
 
-    def commanded_result(self, out: np.ndarray) -> None:
-        """Take ``core.kernels.controller_commanded``'s block (3, n): the last offset, the
-        PID's offset and its integral."""
-        self.last_offset, self.pid.offset, self.pid.integral = out
+    # -- one real-time period -------------------------------------------------
+    def _prepare_realtime(self) -> tuple[object, ...] | bool:
+        """``core.command_kernels.realtime_command``'s arguments that stay the same from
+        period to period (the controller's; False: its periods take ``step``, as a
+        batch, whose fingers the threads share, and an exercise of another kind do)."""
+        standard = (
+            type(self.active_exercise) is GraspRelease
+            and type(self.passive_exercise) is ContinuousPassiveMotion
+        )
+        if not (self.serial and standard):
+            self._realtime = False
+            return False
+        ex = np.array(self.active_exercise._constants + self.passive_exercise._constants)  # noqa: SLF001
+        assert ex.shape == (cmd.N_EX,)
+        self._realtime = fixed = (
+            self._rows,
+            self._bool_rows,
+            ex,
+            self._k,
+            self._flags,
+            self._pf,
+            np.zeros(self.n, dtype=bool),  # work space: the RLNN's convergence
+            self._bad_work,
+        )
+        return fixed
+
+    def command_now(
+        self,
+        t: float,
+        position: np.ndarray,
+        force: np.ndarray,
+        safety: SafetyStage,
+        hold: np.ndarray | None = None,
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals] | None:
+        """A real-time period's command, ``safety`` last, in one kernel call
+        (``core.command_kernels.realtime_command``: what ``step``, ``safety.apply`` and
+        ``commanded`` do one by one, bit for bit). Returns the safe command (mode,
+        flags, setpoint, speed) and the internals; None if this controller's periods
+        must take ``step`` (``_prepare_realtime``)."""
+        fixed = self._realtime
+        if fixed is None:
+            fixed = self._prepare_realtime()
+        if not fixed:
+            return None
+        n = self.n
+        if type(position) is not np.ndarray or position.dtype is not _F64:
+            position = np.asarray(position, dtype=float)
+        if type(force) is not np.ndarray or force.dtype is not _F64:
+            force = np.asarray(force, dtype=float)
+        if position.shape != (n,) or force.shape != (n,):
+            raise ValueError(f"the controller needs {n} positions and forces")
+        modes, count, mask = self._modes  # one reading
+        mode, idle, stop = safety.sessions(modes, hold)
+        block = np.empty((cmd.N_RT_ROWS, n))
+        case = np.empty(n, dtype=np.int8)
+        modes_out = np.empty((2, self.n_sessions), dtype=np.int64)
+        rl = self.rlnn
+        steps = 0 if rl is None else rl.steps
+        n_bad = cmd.realtime_command(
+            t + self.lead_s,
+            steps,
+            position,
+            force,
+            block,
+            case,
+            modes_out,
+            self._passive_fingers(count, mask),
+            count > 0,
+            mode,
+            idle,
+            stop,
+            *fixed,
+            *(self._no_rlnn_fixed if rl is None else rl.kernel_fixed),
+            *safety.kernel_fixed,
+        )
+        bad = self._none_bad
+        if rl is not None:
+            rl.counted(steps + 1, restored=n_bad > 0)
+        if n_bad:
+            bad = self._bad_work.copy()
+            for i in np.flatnonzero(bad):
+                self.events.append((t, int(i), "nan_recovery"))
+        safe = (modes_out[0], modes_out[1], block[cmd.RT_SAFE_SP], block[cmd.RT_SAFE_SPEED])
+        return safe, Internals(block, case, bad, self._no_learning)
 
     # -- one period -------------------------------------------------------------
     def step(
@@ -462,9 +645,8 @@ class Controller:
         force: np.ndarray,
         force_target: np.ndarray | None = None,
     ) -> tuple[tuple[object, ...], Period]:
-        """``step``'s first half: the arguments of ``core.kernels.controller_step`` (the
-        engine may hand them to ``core.kernels.command_step``), and what
-        ``step_result`` needs of this period."""
+        """``step``'s first half: the arguments of ``core.kernels.controller_step``, and
+        what ``step_result`` needs of this period."""
         n = self.n
         if type(position) is not np.ndarray or position.dtype is not _F64:
             position = np.asarray(position, dtype=float)
@@ -532,48 +714,39 @@ class Controller:
         """``step``'s second half, from what the kernel returned: the new state, the NaN
         guard, the proposal and the internals."""
         t, position, force, block, case, converged, modes = period
-        cfg, n, rl, pid = self.cfg, self.n, self.rlnn, self.pid
-        x_ref, v_ref = block[_B_X_REF], block[_B_V_REF]
+        cfg, rl = self.cfg, self.rlnn
         if rl is not None:
             rl.commit(block[_B_RLNN:], converged, finite)
-        x, f, v = block[_I_X], block[_I_F], block[_I_V]  # the inputs' rows come first
-        self.last_good_position = self.prev_position = x
-        self.last_good_force = self.prev_force = f
-        self.velocity = self.prev_velocity = v
-        desired, robot_now = block[_DESIRED], block[_ROBOT_NOW]
-        estimate, setpoint, speed = block[_ESTIMATE], block[_SETPOINT], block[_SPEED]
-        self.last_offset = block[_LAST_OFFSET]
-        pid.offset = offset = block[_OFFSET]
-        pid.integral, pid.derivative = block[_INTEGRAL], block[_DERIVATIVE]
-        pid.prev_measured, pid.rate = block[_PREV_MEASURED], block[_RATE]
-        if rl is not None:
-            extra = (estimate, rl.j, rl.td_error, rl.learning_rate, rl.error)
-        else:
-            zeros = np.zeros(n)
-            extra = (f, zeros, zeros, zeros, zeros)
+        st = self._rows
+        st[_STATE_ROWS] = block[_STATE_SOURCES]  # the controller's and the PID's state
+        x = block[_I_X]  # the inputs' rows come first
+        setpoint, speed = block[_SETPOINT], block[_SPEED]
         finite_in = None if not held else np.isfinite(position) & np.isfinite(force)
 
         # NaN guard: drop the finger to friction compensation, restore its weights.
         if finite_in is None and not bad_out and finite:
             bad = self._none_bad  # read-only: the same (all False) array each period
         else:
+            desired = block[_DESIRED]
             ok = np.isfinite(setpoint) & np.isfinite(desired)
             bad = ~(ok if finite_in is None else finite_in & ok)
             if rl is not None:
                 bad |= ~rl.finite_fingers()
             if bad.any():
+                x_ref, v_ref = block[_B_X_REF], block[_B_V_REF]
                 direction = motion_direction(x, x_ref, v_ref, cfg.aan)
                 friction = cfg.aan.friction_compensation_n * direction
-                desired = np.where(bad, friction, desired)
+                desired[...] = np.where(bad, friction, desired)
                 setpoint = np.where(bad, x + friction / self.k_servo, setpoint)
                 speed = np.where(bad, VELOCITY_MAX_CM_S, speed)
                 self.pid.reset(bad)
+                block[_OFFSET, bad] = 0.0  # the period's PID output, as reset
                 if rl is not None:
                     rl.restore(bad)
+                    block[_B_RLNN + kernels.OUT_J, bad] = 0.0  # the period's J, as restored
                 for i in np.flatnonzero(bad):
                     self.events.append((t, int(i), "nan_recovery"))
                 self.last_offset = setpoint - x
         self.position_now = x
-        # (Positional: the fields in Internals' order, quicker than keywords.)
-        internals = Internals(x_ref, v_ref, v, desired, robot_now, case, offset, *extra, bad)
+        internals = Internals(block, case, bad, self._no_learning)
         return Proposal(modes, setpoint, speed), internals

@@ -19,7 +19,6 @@ from core.collector import quiet_collector
 from core.controllers import Controller, ControllerConfig, Internals
 from core.device import Device
 from core.fastnp import count_nonzero as _count
-from core.kernels import command_step
 from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import FINGERS, N_FINGERS, Command, Mode, State, seq_diff
@@ -108,9 +107,8 @@ def warm_up(config: ControllerConfig, period_s: float) -> None:
     """Run two periods of a throwaway loop of ``config``, so the compiled kernels a
     session's loop calls are loaded (or, on a machine's first run, compiled) before its
     device's clock starts: a real-time session's first period is then as quick as the
-    rest; a third period, with a non-finite force, takes the NaN guard's path (the
-    kernels one by one), so a session's first NaN does not compile on its control
-    thread either. Then the garbage collector is quieted (``core.collector``).
+    rest; a third period, with a non-finite force, runs the NaN guard too. Then the
+    garbage collector is quieted (``core.collector``).
     Touches nothing of any other loop."""
     loop = Loop(config, 1, period_s, np.random.default_rng(0))
     position = np.full(N_FINGERS, 20.0)
@@ -118,7 +116,7 @@ def warm_up(config: ControllerConfig, period_s: float) -> None:
     for k in range(2):
         (_, _, setpoint, _), _ = loop.period(k * period_s, position, force)
         position = setpoint
-    # A non-finite force: the NaN guard's path (its kernels one by one).
+    # A non-finite force: the NaN guard.
     loop.period(2 * period_s, position, np.full(N_FINGERS, np.nan))
     quiet_collector()  # no full garbage collection in the session's middle
 
@@ -148,25 +146,16 @@ class Loop:
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
         """The period's first half: controller and safety stage, what the device needs.
 
-        For one session (the controller's kernel on the calling thread) the step, the
-        safety stage and the PID's anti-windup are one kernel call
-        (``core.kernels.command_step``), the same kernels in the same order; a period
-        whose NaN guard acts, and a batch, take them one by one."""
+        For one session with the standard exercises this is one kernel call
+        (``Controller.command_now``: ``core.command_kernels.realtime_command``, the NaN
+        guard included); a batch, and an exercise of another kind, take the controller's
+        step, the safety stage and the PID's anti-windup one by one, the same kernels
+        in the same order."""
         ctrl, safety = self.controller, self.safety
-        if ctrl.serial:
-            args, period = ctrl.step_args(t, position, force)
-            safety_args, modes, safe_block = safety.kernel_args(period.mode, hold)
-            commanded = np.empty((3, ctrl.n))
-            held, bad_out, finite, done = command_step(*args, *safety_args, ctrl.lead_s, commanded)
-            proposal, internals = ctrl.step_result(period, held, bad_out, finite)
-            if done:
-                ctrl.commanded_result(commanded)
-                mode, flags = modes
-                setpoint, speed = safe_block
-                return (mode, flags, setpoint, speed), internals
-            position, force = period.position, period.force  # as the controller checked them
-        else:
-            proposal, internals = ctrl.step(t, position, force)
+        now = ctrl.command_now(t, position, force, safety, hold)
+        if now is not None:
+            return now
+        proposal, internals = ctrl.step(t, position, force)
         safe = safety.apply(
             proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
         )

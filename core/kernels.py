@@ -909,48 +909,6 @@ def _controller_step(
 controller_step, controller_step_batch = serial_and_batch(_controller_step)
 
 
-@kernel()
-def command_step(
-    position, force, last_good_position, last_good_force, prev_position, velocity,
-    prev_force, prev_velocity, last_offset, active_x, active_v, passive_x, passive_v,
-    sensitivity, passive, force_target, pid_integral, pid_derivative, pid_prev_measured,
-    pid_offset, c, flags, block, case_out, wa, wc, ta, tc, u_prev, j_prev, have_prev,
-    online_error, converged, learning_rate, rk, xb, rlnn_flags, converged_out,
-    rlnn_scratch, mode, idle, stop_latched, last_position, safety_last_offset, sk,
-    fingers, mode_idle, mode_active, flag_stop, modes_out, safe_out, counts, lead_s,
-    commanded_out,
-):  # fmt: skip
-    """A real-time period's command in one call (``core.engine.Loop.command``): the
-    controller's step (``controller_step``, its arguments first), then, unless a
-    measurement, a setpoint or a weight is not finite (the controller's NaN guard must
-    come first, in ``Controller.step_result``), the safety stage on its proposal
-    (``safety_apply``: ``modes_out`` rows mode and flags, ``safe_out`` rows setpoint
-    and speed) and the PID's anti-windup on what it let through
-    (``controller_commanded`` into ``commanded_out``). Returns the step's three
-    results and whether the safety stage ran."""
-    held, bad_out, finite = controller_step(
-        position, force, last_good_position, last_good_force, prev_position, velocity,
-        prev_force, prev_velocity, last_offset, active_x, active_v, passive_x, passive_v,
-        sensitivity, passive, force_target, pid_integral, pid_derivative,
-        pid_prev_measured, pid_offset, c, flags, block, case_out, wa, wc, ta, tc, u_prev,
-        j_prev, have_prev, online_error, converged, learning_rate, rk, xb, rlnn_flags,
-        converged_out, rlnn_scratch,
-    )  # fmt: skip
-    if held or bad_out or not finite:
-        return held, bad_out, finite, False
-    safety_apply(
-        mode, block[B_OUT + CO_SETPOINT], block[B_OUT + CO_SPEED], position, force, idle,
-        stop_latched, last_position, safety_last_offset, sk, fingers, mode_idle,
-        mode_active, flag_stop, modes_out[0], modes_out[1], safe_out[0], safe_out[1], counts,
-    )  # fmt: skip
-    controller_commanded(
-        safe_out[0], block[B_INPUTS + I_X], block[B_INPUTS + I_V], block[B_OUT + CO_OFFSET],
-        block[B_OUT + CO_INTEGRAL], lead_s, commanded_out[0], commanded_out[1],
-        commanded_out[2],
-    )  # fmt: skip
-    return held, bad_out, finite, True
-
-
 @kernel(inline="always")
 def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""

@@ -19,7 +19,8 @@ stage let through (``limit``). Two optional masks act on chosen loops for one sa
 integral where it was (conditional integration).
 
 The per-period update is inside the controller's kernel (``core.kernels``); this
-class holds the gains and the loops' state.
+class holds the gains and the loops' state (rows of one block: the controller's state
+block when a controller owns the PID, ``core.state_rows``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from core.state_rows import own_or_given, row
 
 
 @dataclass(frozen=True)
@@ -53,25 +56,30 @@ class PIDConfig:
 
 class PID:
     """The state of ``n`` independent admittance PID loops (``offset`` is their output,
-    mm) and their per-sample gains."""
+    mm) and their per-sample gains. The state is the rows of ``rows`` (``FIELDS``' order,
+    (5, n)): a caller's block, or a new one."""
 
-    def __init__(self, cfg: PIDConfig, n: int, period_s: float) -> None:
+    FIELDS = ("integral", "derivative", "prev_measured", "offset", "rate")
+    integral = row(0, "Per loop: the integral term's accumulated offset rate, mm.")
+    derivative = row(1, "Per loop: the filtered derivative of the measurement, N.")
+    prev_measured = row(2, "Per loop: last sample's measurement, N (NaN: none yet).")
+    offset = row(3, "Per loop: the output, the setpoint's offset, mm.")
+    rate = row(4, "Per loop: last sample's change of the offset, mm.")
+
+    def __init__(
+        self, cfg: PIDConfig, n: int, period_s: float, rows: np.ndarray | None = None
+    ) -> None:
         self.cfg = cfg
         scale = period_s / cfg.nominal_period_s
         # The offset's rate per N must stay the same in mm/s: per-sample gains scale.
         self.kp = cfg.kp_um_per_n * 1e-3 * scale
         self.ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
         self.kd = cfg.kd_um_per_n_per_sample * 1e-3
-        self.integral = np.zeros(n)
-        self.derivative = np.zeros(n)
-        self.prev_measured = np.full(n, np.nan)
-        self.offset = np.zeros(n)
-        self.rate = np.zeros(n)
+        self._rows = own_or_given(rows, len(self.FIELDS), n)
+        self._rows[...] = 0.0
+        self.prev_measured = np.nan
 
     def reset(self, mask: np.ndarray | None = None) -> None:
-        m = np.ones_like(self.integral, dtype=bool) if mask is None else mask
-        self.integral[m] = 0.0
-        self.derivative[m] = 0.0
+        m = slice(None) if mask is None else mask
+        self._rows[:, m] = 0.0
         self.prev_measured[m] = np.nan
-        self.offset[m] = 0.0
-        self.rate[m] = 0.0

@@ -40,8 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core import command_kernels as cmd
 from core import kernels
 from core.fastnp import all_finite as _finite
+from core.state_rows import own_or_given, row
 
 N_INPUTS = 7
 """Actor inputs: position, velocity, force, force change, tracking error, target
@@ -163,13 +165,38 @@ class RLNN:
     ``wa1``, ``wa2``, ``wc1``, ``wc2`` and the traces are views into one buffer per
     network (each finger's two layers side by side, the layout the kernel reads);
     assigning one copies the values in. The per-period work is one call of the
-    compiled ``core.kernels.rlnn_step``; every array it hands out (``u``, ``j``,
-    ``td_error``, ``miss``, ``error``, ``critic_error``) is new each period.
+    compiled ``core.kernels.rlnn_step``. The per-finger state (``u``, ``j``,
+    ``td_error``, ``miss``, ``critic_error``, ``error``, ``learning_rate``; ``have_prev``,
+    ``converged``) is the rows of two blocks, updated in place each period
+    (``core.state_rows``): a caller's (the controller's state block) or new ones.
     """
 
-    def __init__(self, cfg: RLNNConfig, n: int, period_s: float, rng: np.random.Generator) -> None:
+    FIELDS = ("u", "j", "td_error", "miss", "critic_error", "error", "learning_rate")
+    """The float state's rows, in ``core.kernels.OUT_*``'s order."""
+    BOOL_FIELDS = ("have_prev", "converged")
+    u = row(kernels.OUT_U, "Per finger: the actor's force estimate (/ force scale).")
+    j = row(kernels.OUT_J, "Per finger: the critic's J.")
+    td_error = row(kernels.OUT_DELTA, "Per finger: the TD error.")
+    miss = row(kernels.OUT_MISS, "Per finger: the actor's miss.")
+    critic_error = row(kernels.OUT_CRITIC_ERROR, "Per finger: the critic's error.")
+    error = row(kernels.OUT_ERROR, "Per finger: the online error (NaN: none yet).")
+    learning_rate = row(kernels.OUT_LR, "Per finger: the learning rate in use.")
+    have_prev = row(0, "Per finger: has it a previous period to learn from?", "_bool_rows")
+    converged = row(1, "Per finger: has its error fallen below the preset?", "_bool_rows")
+
+    def __init__(
+        self,
+        cfg: RLNNConfig,
+        n: int,
+        period_s: float,
+        rng: np.random.Generator,
+        rows: np.ndarray | None = None,
+        bool_rows: np.ndarray | None = None,
+    ) -> None:
         self.cfg = cfg
         self.n = n
+        self._rows = own_or_given(rows, len(self.FIELDS), n)
+        self._bool_rows = own_or_given(bool_rows, len(self.BOOL_FIELDS), n, bool)
         h, i = cfg.hidden_units, N_INPUTS
         r = cfg.init_range
         # Buffers (the named arrays are views of them, see _make_views).
@@ -178,6 +205,7 @@ class RLNN:
         self._xb = _ones_column(n, i + 1)  # actor input and bias
         self._ta = _packed(n, h, i + 1)
         self._tc = _packed(n, h, i + 2)  # one period ahead (core.kernels.rlnn_step)
+        self.good_wa, self.good_wc = np.empty_like(self._wa), np.empty_like(self._wc)
         self._kernel = (
             kernels.rlnn_step_batch if n >= kernels.PARALLEL_MIN_FINGERS else kernels.rlnn_step
         )
@@ -221,6 +249,24 @@ class RLNN:
         self._flags = (kernels.F_LEARNING if cfg.learning else 0) | (
             kernels.F_ADAPTIVE if cfg.adaptive_learning_rate else 0
         )
+        ri = np.zeros(cmd.N_RLNN_INTS, dtype=np.int64)
+        ri[cmd.RI_FLAGS] = self._flags
+        ri[cmd.RI_TURN] = cfg.turn_steps
+        ri[cmd.RI_SNAPSHOT] = cfg.snapshot_steps
+        ri[cmd.RI_ADAPTIVE] = cfg.adaptive_learning_rate
+        self.kernel_fixed = (
+            self._wa,
+            self._wc,
+            self._ta,
+            self._tc,
+            self.good_wa,
+            self.good_wc,
+            self._xb,
+            self.scratch,
+            k,
+            ri,
+        )
+        """``core.command_kernels.realtime_command``'s arguments of the networks."""
 
     def _make_views(self) -> None:
         """(Re)build every view of the buffers."""
@@ -312,19 +358,13 @@ class RLNN:
         self._v_trace_c2[...] = value
 
     def _alloc_state(self) -> None:
-        n = self.n
         self._ta[...] = 0.0
         self._tc[...] = 0.0
-        self.u = np.zeros(n)
-        self.j = np.zeros(n)
-        self.have_prev = np.zeros(n, dtype=bool)
+        self._rows[...] = 0.0
+        self.error = np.nan
+        self.learning_rate = self.cfg.learning_rate
+        self._bool_rows[...] = False
         self._all_prev = False
-        self.td_error = np.zeros(n)
-        self.miss = np.zeros(n)
-        self.critic_error = np.zeros(n)
-        self.error = np.full(n, np.nan)
-        self.converged = np.zeros(n, dtype=bool)
-        self.learning_rate = np.full(n, self.cfg.learning_rate)
 
     def check_learning(self, cfg: RLNNConfig) -> None:
         """A ValueError unless ``cfg`` differs from the settings in use only in what
@@ -344,7 +384,7 @@ class RLNN:
         self.cfg = cfg
         self._derive()
         if not cfg.adaptive_learning_rate:
-            self.learning_rate = np.full(self.n, cfg.learning_rate)
+            self.learning_rate = cfg.learning_rate
 
     # -- weights --------------------------------------------------------------
     def weights(self) -> dict[str, np.ndarray]:
@@ -358,7 +398,8 @@ class RLNN:
     def snapshot(self, mask: np.ndarray | None = None) -> None:
         """Keep the weights as the good ones: every finger's, or those in ``mask``."""
         if mask is None:
-            self.good_wa, self.good_wc = self._wa.copy(), self._wc.copy()
+            self.good_wa[...] = self._wa
+            self.good_wc[...] = self._wc
         else:
             self.good_wa[mask] = self._wa[mask]
             self.good_wc[mask] = self._wc[mask]
@@ -491,13 +532,10 @@ class RLNN:
         """Take the kernel's period: its outputs (``out``, ``converged``) become the
         state, and every ``snapshot_steps`` periods each finger's finite weights its good
         ones."""
-        # The rows in their order (kernels.OUT_U, ..., OUT_LR): unpacked at once.
-        self.u, self.j, self.td_error, self.miss, self.critic_error, self.error, rate = out[
-            : kernels.N_OUT
-        ]
+        # The rows in their order (kernels.OUT_U, ..., OUT_LR).
+        kept = kernels.N_OUT if self.cfg.adaptive_learning_rate else kernels.OUT_LR
+        self._rows[:kept] = out[:kept]
         self.converged = converged
-        if self.cfg.adaptive_learning_rate:
-            self.learning_rate = rate
         if not self._all_prev:
             self.have_prev[:] = True
             self._all_prev = True
@@ -505,6 +543,12 @@ class RLNN:
         if self.steps % self.cfg.snapshot_steps == 0:
             # Each finger whose weights, u and J are all finite keeps them as good.
             self.snapshot(None if finite else self.finite_fingers())
+
+    def counted(self, steps: int, restored: bool) -> None:
+        """A real-time period ran (``core.command_kernels``, which did ``commit``'s and,
+        where ``restored``, ``restore``'s work in place): ``steps`` periods so far."""
+        self.steps = steps
+        self._all_prev = not restored
 
     def finite_fingers(self) -> np.ndarray:
         ok = np.isfinite(self.wa1).all(axis=(1, 2)) & np.isfinite(self.wa2).all(axis=1)

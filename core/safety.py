@@ -37,6 +37,7 @@ from core.protocol import (
     Mode,
     next_seq,
 )
+from core.state_rows import row
 
 _IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
 
@@ -88,7 +89,11 @@ class SafetyCounts:
 
 
 class SafetyStage:
-    """Vectorised over ``n_sessions`` sessions of five fingers."""
+    """Vectorised over ``n_sessions`` sessions of five fingers. Its per-finger state is
+    two rows of one block (``core.state_rows``: live views, updated in place)."""
+
+    last_position = row(0, "Per finger: the last finite measured position, mm (NaN: none).")
+    last_offset = row(1, "Per finger: the last command's offset from it, mm.")
 
     def __init__(self, cfg: SafetyConfig, n_sessions: int, period_s: float) -> None:
         self.cfg = cfg
@@ -96,8 +101,8 @@ class SafetyStage:
         n = n_sessions * N_FINGERS
         self.period_s = period_s
         self._n = n
-        self.last_position = np.full(n, np.nan)
-        self.last_offset = np.zeros(n)
+        self._rows = np.zeros((2, n))
+        self.last_position = np.nan
         self.stop_latched = np.zeros(n_sessions, dtype=bool)
         self._counts = np.zeros(kernels.N_SAFETY_COUNTS, dtype=np.int64)
         self._seq = 0
@@ -110,6 +115,8 @@ class SafetyStage:
         k[kernels.S_POSITION_MAX] = cfg.position_max_mm
         k[kernels.S_MAX_VELOCITY] = cfg.max_velocity_cm_s
         self._k = k
+        self.kernel_fixed = (self.last_position, self.last_offset, k, self._counts)
+        """``core.command_kernels.realtime_command``'s arguments of the stage."""
 
     def protective_stop(self, sessions: np.ndarray | None = None) -> None:
         """Latch the protective stop (all sessions by default)."""
@@ -138,7 +145,7 @@ class SafetyStage:
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
         n = self._n
-        mode, idle, stop = self._sessions(mode, hold)
+        mode, idle, stop = self.sessions(mode, hold)
         # The kernel reads as many values as there are fingers: a short array is refused.
         setpoint_mm = _vector(setpoint_mm, _FLOAT, n, "values per finger input")
         speed_cm_s = _vector(speed_cm_s, _FLOAT, n, "values per finger input")
@@ -165,20 +172,7 @@ class SafetyStage:
         )
         return mode_out, flags, setpoint, speed
 
-    def kernel_args(
-        self, mode: np.ndarray, hold: np.ndarray | None = None
-    ) -> tuple[tuple[object, ...], np.ndarray, np.ndarray]:
-        """For ``core.kernels.command_step``, which runs this stage's kernel on the
-        controller's proposal in the same call (``apply``'s work, the proposal's
-        setpoint and speed and the measurement being the controller's own, already
-        checked): its arguments, and the blocks it writes, ``modes`` (mode, flags) and
-        ``safe`` (setpoint, speed), rows that are ``apply``'s results."""
-        mode, idle, stop = self._sessions(mode, hold)
-        modes = np.empty((2, self.n_sessions), dtype=np.int64)
-        safe = np.empty((2, self._n))
-        return (mode, idle, stop, *self._own(), modes, safe, self._counts), modes, safe
-
-    def _sessions(
+    def sessions(
         self, mode: np.ndarray, hold: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The kernel's per-session inputs: the proposal's modes, the sessions commanded
