@@ -265,6 +265,18 @@ class Controller:
     the rows of the state block (``core.state_rows``: live views, updated in place).
     """
 
+    FIELDS = (
+        "last_good_position",
+        "last_good_force",
+        "prev_position",
+        "velocity",
+        "prev_force",
+        "prev_velocity",
+        "last_offset",
+        "position_now",
+        "sensitivity",
+    )
+    """The controller's own per-finger state (its PID's and RLNN's: their ``FIELDS``)."""
     last_good_position = row(cmd.ST_LGP, "Per finger: the last finite position, mm.")
     last_good_force = row(cmd.ST_LGF, "Per finger: the last finite force, N.")
     prev_position = row(cmd.ST_PREV_X, "Per finger: last period's position, mm (NaN: none).")
@@ -539,6 +551,16 @@ class Controller:
             st[cmd.ST_PID_I],
         )
 
+    def _measurement(self, position: object, force: object) -> tuple[np.ndarray, np.ndarray]:
+        """The period's measurement as float arrays of ``n`` (as they are, if they are)."""
+        if type(position) is not np.ndarray or position.dtype is not _F64:
+            position = np.asarray(position, dtype=float)
+        if type(force) is not np.ndarray or force.dtype is not _F64:
+            force = np.asarray(force, dtype=float)
+        if position.shape != (self.n,) or force.shape != (self.n,):
+            raise ValueError(f"the controller needs {self.n} positions and forces")
+        return position, force
+
     # -- one real-time period -------------------------------------------------
     def _prepare_realtime(self) -> tuple[object, ...] | bool:
         """``core.command_kernels.realtime_command``'s arguments that stay the same from
@@ -584,12 +606,7 @@ class Controller:
         if not fixed:
             return None
         n = self.n
-        if type(position) is not np.ndarray or position.dtype is not _F64:
-            position = np.asarray(position, dtype=float)
-        if type(force) is not np.ndarray or force.dtype is not _F64:
-            force = np.asarray(force, dtype=float)
-        if position.shape != (n,) or force.shape != (n,):
-            raise ValueError(f"the controller needs {n} positions and forces")
+        position, force = self._measurement(position, force)
         modes, count, mask = self._modes  # one reading
         mode, idle, stop = safety.sessions(modes, hold)
         block = np.empty((cmd.N_RT_ROWS, n))
@@ -648,12 +665,7 @@ class Controller:
         """``step``'s first half: the arguments of ``core.kernels.controller_step``, and
         what ``step_result`` needs of this period."""
         n = self.n
-        if type(position) is not np.ndarray or position.dtype is not _F64:
-            position = np.asarray(position, dtype=float)
-        if type(force) is not np.ndarray or force.dtype is not _F64:
-            force = np.asarray(force, dtype=float)
-        if position.shape != (n,) or force.shape != (n,):
-            raise ValueError(f"the controller needs {n} positions and forces")
+        position, force = self._measurement(position, force)
         modes, count, mask = self._modes  # one reading
         block = np.empty((kernels.N_STEP_ROWS, n))
         flags = self._flags

@@ -17,7 +17,7 @@ import pytest
 
 from amadeo_tui.sessions import SessionRequest, build_batch, build_session
 from core import kernels
-from core.controllers import ControllerConfig, ControllerKind
+from core.controllers import Controller, ControllerConfig, ControllerKind
 from core.engine import BatchResult, Loop, Session, SessionInfo, run_batch
 from core.exercise import GraspRelease
 from core.protocol import Mode
@@ -51,22 +51,8 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
         loop.safety,
         loop.metrics,
     )
-    state: dict[str, object] = {
-        f"controller.{k}": getattr(ctrl, k)
-        for k in (
-            "last_good_position",
-            "last_good_force",
-            "prev_position",
-            "velocity",
-            "prev_force",
-            "prev_velocity",
-            "last_offset",
-            "position_now",
-            "sensitivity",
-        )
-    }
-    state |= {f"pid.{k}": getattr(pid, k) for k in ("integral", "derivative", "offset", "rate")}
-    state["pid.prev_measured"] = pid.prev_measured
+    state: dict[str, object] = {f"controller.{k}": getattr(ctrl, k) for k in Controller.FIELDS}
+    state |= {f"pid.{k}": getattr(pid, k) for k in pid.FIELDS}
     state |= {f"safety.{k}": getattr(safety, k) for k in ("last_position", "last_offset")}
     state["safety.counts"] = np.array(list(vars(safety.counts).values()))
     state |= {

@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from core.controllers import ControllerConfig, ControllerKind, Internals
+from core.controllers import Controller, ControllerConfig, ControllerKind, Internals
 from core.engine import Loop
 from core.exercise import GraspRelease
 from core.protocol import Mode
@@ -47,18 +47,7 @@ def same(a: object, b: object, what: str) -> None:
 
 def state(loop: Loop) -> dict[str, object]:
     ctrl, rl, safety = loop.controller, loop.controller.rlnn, loop.safety
-    names = (
-        "last_good_position",
-        "last_good_force",
-        "prev_position",
-        "velocity",
-        "prev_force",
-        "prev_velocity",
-        "last_offset",
-        "position_now",
-        "sensitivity",
-    )
-    out: dict[str, object] = {f"ctrl.{k}": getattr(ctrl, k) for k in names}
+    out: dict[str, object] = {f"ctrl.{k}": getattr(ctrl, k) for k in Controller.FIELDS}
     out |= {f"pid.{k}": getattr(ctrl.pid, k) for k in ctrl.pid.FIELDS}
     out |= {f"safety.{k}": getattr(safety, k) for k in ("last_position", "last_offset")}
     out["safety.counts"] = np.array(list(vars(safety.counts).values()))
