@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from core import kernels as ck
-from core.kernels import _sign, kernel
+from core.kernels import _sign, kernel, recompile_when_changed
 from core.protocol import N_FINGERS, Flag, Mode
 
 # Rows of the controller's state block: the Controller's, its PID's (``ST_PID`` on,
@@ -260,3 +260,6 @@ def realtime_command(
         s_last_offset, sk, modes_out[0], modes_out[1], block[RT_SAFE_SP],
         block[RT_SAFE_SPEED], counts,
     )  # fmt: skip
+
+
+recompile_when_changed(globals(), ck.__file__)  # the kernels it compiles in

@@ -14,10 +14,12 @@ or among a hundred sessions).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import math
 import os
 import types
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 # Threads waiting for work in a batch yield their CPU instead of spinning: on a busy
@@ -57,6 +59,36 @@ def kernel(**options: Any) -> Callable[[Callable[..., Any]], Any]:
             return njit(cache=False, error_model="numpy", **options)(fn)
 
     return wrap
+
+
+def recompile_when_changed(namespace: dict[str, Any], *sources: str) -> None:
+    """numba tells a stale cached kernel by its own source file only, but a kernel
+    compiles in the kernels it calls from other modules: after a change to those (a
+    safety fix in ``safety_apply``, say) it would go on running their old code. Called
+    at the end of such a module (``namespace``: its globals) with the files it builds
+    on: when they, or the module itself, differ from what its kernels were cached
+    with (a digest of their sources, kept beside the cache), the module's cache is
+    flushed and its kernels compile afresh on their first call."""
+    mine = [
+        d
+        for d in namespace.values()
+        if isinstance(d, numba.core.registry.CPUDispatcher)
+        and d.py_func.__module__ == namespace["__name__"]
+        and isinstance(d._cache, numba.core.caching.FunctionCache)  # noqa: SLF001
+    ]
+    if not mine:
+        return  # no cache (kernel's fallback): always compiled afresh
+    digest = hashlib.sha256(numba.__version__.encode())
+    for path in (namespace["__file__"], *sources):
+        digest.update(Path(path).read_bytes())
+    stamp = Path(mine[0]._cache.cache_path) / (namespace["__name__"] + ".sources")  # noqa: SLF001
+    with contextlib.suppress(OSError):
+        if stamp.read_text() == digest.hexdigest():
+            return
+    for d in mine:
+        d._cache.flush()  # noqa: SLF001
+    with contextlib.suppress(OSError):
+        stamp.write_text(digest.hexdigest())
 
 
 def serial_and_batch(fn: Callable[..., Any]) -> tuple[Any, Any]:

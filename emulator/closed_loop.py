@@ -36,7 +36,7 @@ from numba import prange
 from core import command_kernels as cmd
 from core import kernels as ck
 from core.exercise import ContinuousPassiveMotion, GraspRelease
-from core.kernels import kernel, serial_and_batch
+from core.kernels import kernel, recompile_when_changed, serial_and_batch
 from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from emulator import kernels as ek
 
@@ -485,3 +485,8 @@ def _hand_back(
     if rl is not None:
         rl.have_prev, rl.converged = fb[B_HAVE_PREV].copy(), fb[B_CONVERGED].copy()
         rl._all_prev = bool(rl.have_prev.all())  # noqa: SLF001
+
+
+recompile_when_changed(
+    globals(), ck.__file__, cmd.__file__, ek.__file__
+)  # the kernels it compiles in

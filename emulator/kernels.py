@@ -14,7 +14,8 @@ import math
 import numpy as np
 from numba import prange
 
-from core.kernels import _max, _min, _sign, kernel, serial_and_batch
+from core import kernels as ck
+from core.kernels import _max, _min, _sign, kernel, recompile_when_changed, serial_and_batch
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0
@@ -292,3 +293,6 @@ def measure(
         position_out[f] = np.rint(x[f] / position_resolution) * position_resolution
         force = np.rint((finger[f] + noise[f]) / force_resolution) * force_resolution
         force_out[f] = _min(40.0, _max(-40.0, force))
+
+
+recompile_when_changed(globals(), ck.__file__)  # the kernels it compiles in
