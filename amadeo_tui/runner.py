@@ -624,7 +624,7 @@ def _serve_runner(
     send_frame()  # the console draws at once; then the kernels load while it is read
     session = runner.session
     with contextlib.suppress(Exception):  # a failure here fails the start, which says why
-        warm_up(session.config, session.period_s)
+        warm_up(session.config, session.period_s, not session.controller.one_call)
     next_frame = time.monotonic()
     try:
         while True:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -170,14 +170,18 @@ class _BlockRow:
         self.index = index
         self.__doc__ = doc
 
-    def __get__(self, obj: Internals, owner: type | None = None) -> np.ndarray:
+    def __get__(self, obj: Internals | None, owner: type | None = None) -> Any:
+        if obj is None:
+            return self  # the field itself, read on the class
         return obj._block[self.index]  # noqa: SLF001
 
 
 class _LearningRow(_BlockRow):
     """An ``Internals`` field of the RLNN's: zeros for a controller without one."""
 
-    def __get__(self, obj: Internals, owner: type | None = None) -> np.ndarray:
+    def __get__(self, obj: Internals | None, owner: type | None = None) -> Any:
+        if obj is None:
+            return self
         zeros = obj._zeros  # noqa: SLF001
         return obj._block[self.index] if zeros is None else zeros  # noqa: SLF001
 
@@ -258,11 +262,17 @@ def _at_one(exercise: object, t: float) -> tuple[float, float]:
 class Controller:
     """One controller for ``n_sessions`` sessions of five fingers.
 
-    The per-period work is one call of the compiled ``core.kernels.controller_step``
-    over all ``n`` fingers (threaded from ``PARALLEL_MIN_FINGERS`` on); the NaN guard's
-    rare path is numpy. Every array it hands out is new each period, or read-only (a
-    proposal's modes, a period's all-False ``nan_recovered``). The per-finger state is
-    the rows of the state block (``core.state_rows``: live views, updated in place).
+    A real-time period (``command_now``, the engine's for a serial controller with the
+    standard exercises) is one call of the compiled
+    ``core.command_kernels.realtime_command``, the safety stage included. ``step`` is
+    the one-by-one path (a batch, whose fingers the threads share; a force target; an
+    exercise of another kind): one call of ``core.kernels.controller_step`` over all
+    ``n`` fingers (threaded from ``PARALLEL_MIN_FINGERS`` on), then the NaN guard's rare
+    path in numpy. Every array a period hands out (its proposal or command and its
+    internals) is new each period, or read-only (the modes, an all-False
+    ``nan_recovered``). The per-finger state is the rows of the state block
+    (``core.state_rows``: live views, updated in place), which the PID's and the RLNN's
+    share.
     """
 
     FIELDS = (
@@ -385,6 +395,21 @@ class Controller:
             no_k = np.zeros(kernels.N_CONSTANTS)
             self._no_rlnn_fixed = (*(empty,) * 6, self._xb, empty, no_k, ri)
         self._realtime: tuple[object, ...] | bool | None = None
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """A copy (``copy.deepcopy``, pickle) copies every array apart: the PID and the
+        RLNN get their rows of this controller's state block back."""
+        self.__dict__.update(state)
+        self.pid._rows = self._rows[cmd.ST_PID : cmd.ST_PID + cmd.N_PID]  # noqa: SLF001
+        if self.rlnn is not None:
+            self.rlnn.share_rows(self._rows[cmd.ST_RLNN :], self._bool_rows)
+        self._realtime = None
+
+    @property
+    def one_call(self) -> bool:
+        """Is a real-time period one kernel call (``command_now``), not ``step``?"""
+        fixed = self._realtime
+        return bool(self._prepare_realtime() if fixed is None else fixed)
 
     def _kernel_constants(self) -> np.ndarray:
         """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""

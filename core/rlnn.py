@@ -544,6 +544,11 @@ class RLNN:
             # Each finger whose weights, u and J are all finite keeps them as good.
             self.snapshot(None if finite else self.finite_fingers())
 
+    def share_rows(self, rows: np.ndarray, bool_rows: np.ndarray) -> None:
+        """Keep the state in these blocks from now on (their values are the state's)."""
+        self._rows = own_or_given(rows, len(self.FIELDS), self.n)
+        self._bool_rows = own_or_given(bool_rows, len(self.BOOL_FIELDS), self.n, bool)
+
     def counted(self, steps: int, restored: bool) -> None:
         """A real-time period ran (``core.command_kernels``, which did ``commit``'s and,
         where ``restored``, ``restore``'s work in place): ``steps`` periods so far."""

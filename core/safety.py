@@ -115,8 +115,16 @@ class SafetyStage:
         k[kernels.S_POSITION_MAX] = cfg.position_max_mm
         k[kernels.S_MAX_VELOCITY] = cfg.max_velocity_cm_s
         self._k = k
-        self.kernel_fixed = (self.last_position, self.last_offset, k, self._counts)
+        self._share()
+
+    def _share(self) -> None:
+        self.kernel_fixed = (self.last_position, self.last_offset, self._k, self._counts)
         """``core.command_kernels.realtime_command``'s arguments of the stage."""
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """A copy copies every array apart: the kernel's arguments are this copy's."""
+        self.__dict__.update(state)
+        self._share()
 
     def protective_stop(self, sessions: np.ndarray | None = None) -> None:
         """Latch the protective stop (all sessions by default)."""

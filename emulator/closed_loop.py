@@ -461,8 +461,9 @@ def run_closed_loop(
                 progress(done)
     finally:
         # Hand the state back, also after an exception between blocks (the blocks run
-        # so far are then all the objects have seen): each object gets its rows, as
-        # new arrays, as a period does.
+        # so far are then all the objects have seen): the controller's, PID's, RLNN's
+        # and safety stage's rows are copied into their state blocks, the others are
+        # new arrays, as a period makes them.
         _hand_back(loop, em, fields, fs, fb, em_mode, counts)
     return fs[R_MEAS_X].copy(), fs[R_MEAS_F].copy()
 

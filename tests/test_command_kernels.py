@@ -10,7 +10,9 @@ of state must be the same bits, each period.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -55,8 +57,10 @@ def state(loop: Loop) -> dict[str, object]:
     if rl is not None:
         out |= {f"rl.{k}": getattr(rl, k) for k in (*RLNN.FIELDS, *RLNN.BOOL_FIELDS)}
         out |= {f"rl.{k}": getattr(rl, k) for k in ("wa1", "wa2", "wc1", "wc2")}
-        out |= {f"rl.{k}": getattr(rl, k) for k in ("trace_a1", "trace_c1", "good_wa")}
+        out |= {f"rl.{k}": getattr(rl, k) for k in ("trace_a1", "trace_a2", "trace_c1")}
+        out |= {f"rl.{k}": getattr(rl, k) for k in ("trace_c2", "good_wa", "good_wc")}
         out["rl.steps"] = np.array(rl.steps)
+        out["rl._all_prev"] = np.array(rl._all_prev)  # noqa: SLF001
     return out
 
 
@@ -64,12 +68,17 @@ Event = Callable[[int, Loop, np.ndarray, np.ndarray], object]
 
 
 def run_both(
-    cfg: ControllerConfig, patient: str, periods: int, event: Event | None = None
+    cfg: ControllerConfig,
+    patient: str,
+    periods: int,
+    event: Event | None = None,
+    sessions: int = 1,
 ) -> tuple[Loop, Loop, int]:
     """Both loops through ``periods``; ``event(k, loop, position, force)`` may change a
     loop (called on both) or the measurement (in place) and return a hold."""
-    fast, slow = (Loop(cfg, 1, PERIOD_S, np.random.default_rng(3)) for _ in range(2))
-    em = Emulator([preset(patient)], GraspRelease(cfg.exercise), seed=4, period_s=PERIOD_S)
+    fast, slow = (Loop(cfg, sessions, PERIOD_S, np.random.default_rng(3)) for _ in range(2))
+    patients = [preset(patient)] * sessions
+    em = Emulator(patients, GraspRelease(cfg.exercise), seed=4, period_s=PERIOD_S)
     position, force = em.measured()
     recovered = 0
     for k in range(periods):
@@ -90,7 +99,7 @@ def run_both(
         for name in sa:
             same(sa[name], sb[name], f"{at}: {name}")
         mode, _, setpoint, speed = safe_a
-        em.receive(mode, np.zeros(1, dtype=np.int64), setpoint, speed)
+        em.receive(mode, np.zeros(sessions, dtype=np.int64), setpoint, speed)
         em.advance()
         position, force = em.measured()
     return fast, slow, recovered
@@ -174,3 +183,84 @@ def test_an_exercise_of_another_kind_takes_the_one_by_one_path() -> None:
     assert loop.controller.command_now(0.01, position, np.zeros(5), loop.safety) is None
     safe, _ = loop.command(0.01, position, np.zeros(5))  # the one-by-one path
     assert np.isfinite(safe[2]).all()
+
+
+@pytest.mark.parametrize("kind", [ControllerKind.RLNN, ControllerKind.PID])
+def test_a_small_batch_is_the_same_session_by_session(kind: ControllerKind) -> None:
+    """Three sessions in one serial kernel call: per-session PASSIVE, hold and stop."""
+
+    def event(k: int, loop: Loop, position: np.ndarray, force: np.ndarray) -> object:
+        if k == 30:
+            loop.controller.set_mode(Mode.PASSIVE, session=1)
+        if k == 60:
+            loop.safety.protective_stop(np.array([False, False, True]))
+        if k == 90:
+            loop.safety.reset()
+        if k == 120:
+            position[7] = np.nan  # session 1, finger 2
+        return np.array([k % 50 < 5, False, False])
+
+    fast, _, _ = run_both(ControllerConfig(kind=kind), "moderate", 200, event, sessions=3)
+    assert fast.controller.one_call
+    assert {f for _, f, _ in fast.controller.events} == {7}
+
+
+@pytest.mark.filterwarnings("ignore:invalid value")
+def test_settings_changed_during_a_session_are_the_same() -> None:
+    """New learning settings, new weights, a snapshot, an exercise of another kind
+    and back, a NaN in the very first period."""
+    cfg = ControllerConfig()
+    weights = RLNN(cfg.rlnn, 5, PERIOD_S, np.random.default_rng(9)).weights()
+
+    class Shifted(GraspRelease):
+        pass
+
+    def event(k: int, loop: Loop, position: np.ndarray, force: np.ndarray) -> object:
+        ctrl = loop.controller
+        rl = ctrl.rlnn
+        assert rl is not None
+        if k == 0:
+            force[0] = np.nan
+        if k == 60:
+            rl.set_learning(replace(cfg.rlnn, adaptive_learning_rate=True))
+        if k == 120:
+            rl.set_learning(replace(cfg.rlnn, learning_rate=0.2))
+        if k == 150:
+            rl.set_weights(weights)
+        if k == 180:
+            rl.snapshot()
+        if k == 200:
+            ctrl.active_exercise = Shifted(cfg.exercise)
+        if k == 240:
+            ctrl.active_exercise = GraspRelease(cfg.exercise)
+        return None
+
+    fast, _, _ = run_both(cfg, "mild", 300, event)
+    assert fast.controller.one_call
+    assert (0.0, 0, "nan_recovery") in fast.controller.events
+
+
+def test_a_copied_loop_runs_as_the_original() -> None:
+    """A copy copies every array apart; its PID, RLNN and safety stage still share the
+    state the kernel updates."""
+    loop = Loop(ControllerConfig(), 1, PERIOD_S, np.random.default_rng(0))
+    em = Emulator([preset("moderate")], GraspRelease(loop.controller.cfg.exercise), seed=1)
+    position, force = em.measured()
+    loop.command(0.0, position, force)
+    twin = copy.deepcopy(loop)
+    for k in range(1, 40):
+        safe, _ = loop.command(k * PERIOD_S, position, force)
+        safe_twin, _ = twin.command(k * PERIOD_S, position, force)
+        for a, b in zip(safe, safe_twin, strict=True):
+            same(a, b, f"period {k}")
+        mode, _, setpoint, speed = safe
+        em.receive(mode, np.zeros(1, dtype=np.int64), setpoint, speed)
+        em.advance()
+        position, force = em.measured()
+    for name, value in state(twin).items():
+        same(value, state(loop)[name], name)
+    ctrl = twin.controller
+    assert np.shares_memory(ctrl.pid.integral, ctrl._rows)  # noqa: SLF001
+    assert ctrl.rlnn is not None and np.shares_memory(ctrl.rlnn.u, ctrl._rows)  # noqa: SLF001
+    assert np.shares_memory(twin.safety.kernel_fixed[0], twin.safety._rows)  # noqa: SLF001
+    assert not np.shares_memory(ctrl._rows, loop.controller._rows)  # noqa: SLF001

@@ -19,8 +19,12 @@ the cleared trace and re-poisoned a critic restored after a NaN).
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from collections.abc import Callable
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1044,3 +1048,32 @@ def test_a_kernel_compiles_uncached_where_no_cache_can_be_written(
     values = np.array([1.0, -3.0])
     compiled(values)
     assert values.tolist() == [2.0, -6.0]
+
+
+def test_a_kernel_recompiles_when_a_kernel_it_compiles_in_changes(tmp_path: Path) -> None:
+    """numba checks a cached kernel against its own file only: ``recompile_when_changed``
+    flushes the cache of a module whose kernels call another module's when that one
+    changes (a fix to a kernel the real-time command compiles in must reach it)."""
+    inner = tmp_path / "inner_k.py"
+    outer = tmp_path / "outer_k.py"
+    inner.write_text(
+        "from core.kernels import kernel\n\n@kernel()\ndef f(x):\n    return x * 2.0\n"
+    )
+    outer.write_text(
+        "import inner_k\nfrom core.kernels import kernel, recompile_when_changed\n\n"
+        "@kernel()\ndef g(x):\n    return inner_k.f(x) + 1.0\n\n"
+        "recompile_when_changed(globals(), inner_k.__file__)\n"
+    )
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{root}"}
+
+    def g_of_one() -> str:
+        run = [sys.executable, "-c", "import outer_k; print(outer_k.g(1.0))"]
+        done = subprocess.run(run, env=env, capture_output=True, text=True, check=True)
+        return done.stdout.strip()
+
+    assert g_of_one() == "3.0"
+    assert g_of_one() == "3.0"  # from the cache
+    assert list((tmp_path / "__pycache__").glob("outer_k.g-*.nbc"))
+    inner.write_text(inner.read_text().replace("x * 2.0", "x * 5.0"))  # outer_k unchanged
+    assert g_of_one() == "6.0"
