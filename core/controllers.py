@@ -386,7 +386,8 @@ class Controller:
         pf[cmd.P_FRICTION] = cfg.aan.friction_compensation_n
         pf[cmd.P_MOTION_THRESHOLD] = cfg.aan.motion_threshold_mm_s
         pf[cmd.P_MAX_SPEED] = VELOCITY_MAX_CM_S
-        self._pf = pf
+        self.period_floats = pf
+        """``core.command_kernels``' ``pf``: the period's float settings."""
         self._bad_work = np.zeros(self.n, dtype=bool)
         if self.rlnn is None:
             ri = np.zeros(cmd.N_RLNN_INTS, dtype=np.int64)
@@ -598,19 +599,28 @@ class Controller:
         if not (self.serial and standard):
             self._realtime = False
             return False
-        ex = np.array(self.active_exercise._constants + self.passive_exercise._constants)  # noqa: SLF001
-        assert ex.shape == (cmd.N_EX,)
         self._realtime = fixed = (
             self._rows,
             self._bool_rows,
-            ex,
+            self.exercise_constants(),
             self._k,
             self._flags,
-            self._pf,
+            self.period_floats,
             np.zeros(self.n, dtype=bool),  # work space: the RLNN's convergence
             self._bad_work,
         )
         return fixed
+
+    def exercise_constants(self) -> np.ndarray:
+        """The standard exercises' constants, ``core.command_kernels``' ``ex``."""
+        ex = np.array(self.active_exercise._constants + self.passive_exercise._constants)  # type: ignore[attr-defined]  # noqa: SLF001
+        assert ex.shape == (cmd.N_EX,)
+        return ex
+
+    def network_args(self) -> tuple[object, ...]:
+        """``core.command_kernels``' arguments of the networks, ``wa`` to ``ri`` (empty
+        ones, snapshot interval 1, without the RLNN)."""
+        return self._no_rlnn_fixed if self.rlnn is None else self.rlnn.kernel_fixed
 
     def command_now(
         self,
@@ -653,7 +663,7 @@ class Controller:
             idle,
             stop,
             *fixed,
-            *(self._no_rlnn_fixed if rl is None else rl.kernel_fixed),
+            *self.network_args(),
             *safety.kernel_fixed,
         )
         bad = self._none_bad

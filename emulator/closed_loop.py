@@ -37,7 +37,7 @@ from core import command_kernels as cmd
 from core import kernels as ck
 from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.kernels import kernel, recompile_when_changed, serial_and_batch
-from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
+from core.protocol import N_FINGERS, Mode
 from emulator import kernels as ek
 
 if TYPE_CHECKING:
@@ -103,9 +103,9 @@ assert (R_U - R_CTRL, R_LR - R_CTRL) == (cmd.ST_U, cmd.ST_LR)
 B_HAVE_PREV, B_CONVERGED, B_PASSIVE = cmd.SB_HAVE_PREV, cmd.SB_CONVERGED, cmd.N_BOOL_STATE
 N_BOOL_ROWS = 3
 
-# Float settings (``kf``): ``core.command_kernels``' period settings first.
-KF_LEAD, KF_K_SERVO, KF_FRICTION = cmd.P_LEAD, cmd.P_K_SERVO, cmd.P_FRICTION
-KF_MOTION_THRESHOLD, KF_MAX_SPEED = cmd.P_MOTION_THRESHOLD, cmd.P_MAX_SPEED
+# Float settings (``kf``): the controller's ``period_floats`` first
+# (``core.command_kernels.P_*``), then these.
+KF_LEAD = cmd.P_LEAD
 (
     KF_PERIOD,
     KF_PRESET,
@@ -116,13 +116,8 @@ KF_MOTION_THRESHOLD, KF_MAX_SPEED = cmd.P_MOTION_THRESHOLD, cmd.P_MAX_SPEED
     KF_METRICS_DT,
 ) = range(cmd.N_PERIOD_FLOATS, cmd.N_PERIOD_FLOATS + 7)
 N_KF = KF_METRICS_DT + 1
-# Integer settings (``ki``): ``core.command_kernels``' RLNN settings first.
-KI_RL_FLAGS, KI_TURN, KI_SNAPSHOT, KI_ADAPTIVE = (
-    cmd.RI_FLAGS,
-    cmd.RI_TURN,
-    cmd.RI_SNAPSHOT,
-    cmd.RI_ADAPTIVE,
-)
+# Integer settings (``ki``): the RLNN's (``core.command_kernels.RI_*``, from the
+# controller's ``network_args``) first, then these.
 (
     KI_K0,
     KI_PERIODS,
@@ -379,24 +374,14 @@ def run_closed_loop(
     fb[B_PASSIVE] = ctrl._passive_fingers(count, mask)  # noqa: SLF001
     if rl is not None:
         fb[B_HAVE_PREV], fb[B_CONVERGED] = rl.have_prev, rl.converged
-        nets = (rl._wa, rl._wc, rl._ta, rl._tc, rl.good_wa, rl.good_wc, rl._xb, rl.scratch)  # noqa: SLF001
-        rk, rl_flags = rl._k, rl._flags  # noqa: SLF001
-    else:
-        empty = np.zeros((0, 0))
-        nets = (empty,) * 6 + (ctrl._xb, empty)  # noqa: SLF001
-        rk, rl_flags = np.zeros(ck.N_CONSTANTS), 0
+    *nets, rk, ri = ctrl.network_args()  # wa, ..., scratch; the RLNN's constants, ints
     ctrl_mode = ctrl.mode.copy()
     em_mode = em.mode.copy()
-    ex = np.array(ctrl.active_exercise._constants + ctrl.passive_exercise._constants)  # noqa: SLF001
-    assert ex.shape == (cmd.N_EX,)
+    ex = ctrl.exercise_constants()
     slide, integ = em.slide, em.integrator
     kf = np.zeros(N_KF)
+    kf[: cmd.N_PERIOD_FLOATS] = ctrl.period_floats
     kf[KF_PERIOD] = ctrl.period_s
-    kf[KF_LEAD] = ctrl.lead_s
-    kf[KF_K_SERVO] = ctrl.k_servo
-    kf[KF_FRICTION] = ctrl.cfg.aan.friction_compensation_n
-    kf[KF_MOTION_THRESHOLD] = ctrl.cfg.aan.motion_threshold_mm_s
-    kf[KF_MAX_SPEED] = VELOCITY_MAX_CM_S
     kf[KF_PRESET] = rl.cfg.preset_error if rl is not None else 0.0
     kf[KF_HOLD_S] = loop.convergence.hold_s
     kf[KF_H] = integ.h
@@ -404,14 +389,11 @@ def run_closed_loop(
     kf[KF_FORCE_RES] = slide.force_resolution_n
     kf[KF_METRICS_DT] = loop.metrics.period_s
     ki = np.zeros(N_KI, dtype=np.int64)
+    ki[: cmd.N_RLNN_INTS] = ri
     ki[KI_SUBSTEPS] = slide.substeps
     ki[KI_CTRL_FLAGS] = ctrl._flags  # noqa: SLF001
-    ki[KI_RL_FLAGS] = rl_flags
-    ki[KI_TURN] = rl.cfg.turn_steps if rl is not None else 0
-    ki[KI_SNAPSHOT] = rl.cfg.snapshot_steps if rl is not None else 1
     ki[KI_PATIENT_FLAGS] = em.patient.kernel_flags
     ki[KI_RLNN] = rl is not None
-    ki[KI_ADAPTIVE] = rl is not None and rl.cfg.adaptive_learning_rate
     threads = max(1, threads)
     groups = min(ns, -(-ns // GROUP_SESSIONS))
     groups = min(ns, -(-groups // threads) * threads)  # the threads share them evenly
