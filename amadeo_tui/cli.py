@@ -6,6 +6,7 @@ import contextlib
 import csv
 import json
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -726,6 +727,10 @@ def console_cmd(
             err.print(
                 f"console: {ui.frames} frames, {ui.frame_rate():.1f} frames/s", highlight=False
             )
+    if runner.gone is not None:
+        with contextlib.suppress(OSError):
+            err.print(f"error: {runner.gone}", highlight=False, markup=False, soft_wrap=True)
+        raise typer.Exit(1)
 
 
 @app.command("report")
@@ -816,8 +821,15 @@ def replay_cmd(
         )
 
 
+def _terminate(signum: int, frame: object) -> None:
+    """SIGTERM ends a command as ctrl+c does: a session's device is left IDLE and its
+    recording finished (``Session.steps`` closes both on the way out)."""
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     """Entry point: every known error is one line on stderr and exit code 2."""
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         app()
     except (

@@ -22,9 +22,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from amadeo_tui import lifeline
 from amadeo_tui.cpus import keep_to_control
 from core.engine import Session, StepRecord, warm_up
-from core.protocol import N_FINGERS, Mode
+from core.protocol import N_FINGERS, Flag, Mode
 from core.rlnn import RLNNConfig
 
 if TYPE_CHECKING:
@@ -35,6 +36,10 @@ HISTORY_ROWS = 400
 FRAME_S = 1 / 20
 REFUSED_SHOWN_S = 10.0
 """How long a refused request stays on the alarm line, s."""
+SESSION_GONE = "SESSION GONE: {why}; this console drives nothing"
+STOP_NOT_SENT = "STOP NOT SENT: no session (the device's watchdog frees its motors)"
+"""The alarms of a console whose session process died (the watchdog: protocol v1 has
+the device free its motors 50 ms after the last valid command)."""
 
 
 @dataclass(frozen=True)
@@ -44,7 +49,8 @@ class Snapshot:
     t: float
     duration_s: float
     state: str
-    """ready, running, paused, finished."""
+    """preparing (the kernels load, or compile on a first run), ready, running, paused,
+    finished; gone (the console's view when the session process has died)."""
     mode: Mode
     position: np.ndarray
     force: np.ndarray
@@ -52,7 +58,7 @@ class Snapshot:
     target: np.ndarray
     sensitivity: tuple[float, ...]
     link: str
-    """ok, lost, SAFE, STOPPED."""
+    """ok, lost, SAFE, STOPPED; gone (no session process)."""
     device: str
     loop_hz: float
     loss_pct: float | None
@@ -203,6 +209,11 @@ class SessionRunner:
         self._last: StepRecord | None = None
         self._state = "ready"
         self._period_done = threading.Event()
+        self._abandoned: str | None = None
+        """Why the session was abandoned (its console is gone), once it was."""
+        self.preparing = False
+        """The session process is loading the kernels (compiling them on a machine's
+        first run): shown as the state ``preparing`` until then."""
 
     # -- the UI thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -304,6 +315,20 @@ class SessionRunner:
         if self._thread is not None:
             self._thread.join(timeout)
 
+    def abandon(self, why: str, timeout: float = 1.5) -> None:
+        """The operator's console is gone, and nothing moves without an operator: the
+        protective stop latches at once (the next command is IDLE with STOP), the
+        session ends right after that command with a ``console_lost`` error event, the
+        device is left IDLE and the recording is finished. Waits ``timeout`` at most (a
+        period stuck waiting on a lost link holds the end up until it gives up)."""
+        if self._thread is None or self.finished:
+            return
+        self._stops += 1
+        self._abandoned = why
+        self.session.protective_stop("console gone")
+        self._quit.set()
+        self._thread.join(timeout)
+
     def wait(self, timeout: float | None = None) -> None:
         """Wait for the session to run to its end (it is not stopped)."""
         if self._thread is not None:
@@ -336,7 +361,7 @@ class SessionRunner:
                 while self._requests:
                     self._apply(self._requests.popleft())
                 self._record(rec)
-                if self._quit.is_set():
+                if self._quit.is_set() and self._may_end(rec):
                     break
                 if self.realtime:
                     delay = start + rec.t + session.period_s - self.clock()
@@ -346,6 +371,16 @@ class SessionRunner:
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
             self._state = "finished"
+
+    def _may_end(self, rec: StepRecord) -> bool:
+        """Asked to end: at once, but for an abandoned session, whose last command is
+        the protective stop's (then its error event is the session's last)."""
+        if self._abandoned is None:
+            return True
+        if not rec.command.flags & Flag.STOP:
+            return False
+        self.session.note("console_lost", self._abandoned)
+        return True
 
     def _apply(self, request: Callable[[], None]) -> None:
         """One operator request, on the control thread: a refused one is shown as the
@@ -409,7 +444,7 @@ class SessionRunner:
         return Snapshot(
             t=rec.t if rec is not None else 0.0,
             duration_s=s.duration_s,
-            state=self._state,
+            state="preparing" if self.preparing and self._state == "ready" else self._state,
             mode=Mode(int(ctrl.mode[0])),
             position=rec.state.position if rec is not None else zeros,
             force=rec.state.force if rec is not None else zeros,
@@ -457,7 +492,12 @@ class ProcessRunner:
     console's process only draws, so its frames never hold up the control loop. The
     child sends a frame 20 times a second and takes requests as they come (a protective
     stop is latched when its turn comes: at once, or after a frame that waits at most
-    one period for the quiet part of a period)."""
+    one period for the quiet part of a period).
+
+    The two are tied by a lifeline (``amadeo_tui.lifeline``): if this process dies, the
+    session process sees its pipe close (and gets SIGTERM) and abandons the session
+    (``SessionRunner.abandon``); if the session process dies, the next snapshot says so
+    (``gone``), and a stop that cannot be sent says that too."""
 
     def __init__(
         self,
@@ -465,21 +505,20 @@ class ProcessRunner:
         request: SessionRequest,
         *,
         realtime: bool = False,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        import multiprocessing
-
-        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-        ctx = multiprocessing.get_context(method)
-        self._conn, child = ctx.Pipe()
-        # Not a daemon: it starts the bundled emulator's process itself. It ends when
-        # told to, or when this process is gone (its end of the pipe closes).
-        self._process = ctx.Process(
-            target=_serve_runner, args=(build, request, realtime, child), name="amadeo-session"
+        # Not a daemon: it starts the bundled emulator's process itself.
+        self._process, self._conn = lifeline.start(
+            _serve_runner, (build, request, realtime), "amadeo-session"
         )
-        self._process.start()
-        child.close()
+        self.clock = clock
         self.summary: object | None = None
         self.error: str | None = None
+        self.gone: str | None = None
+        """Why the session process is gone, if it ended without being told to."""
+        self._stop_unsent = False
+        """A protective stop was asked for and could not be sent (no session)."""
+        self._quitting = False
         self._snapshot: Snapshot | None = None
         self._history: History | None = None
         """The session's history, kept up to date from the rows each frame brings."""
@@ -493,13 +532,20 @@ class ProcessRunner:
             self.stop()
             raise RuntimeError(self.error or "the session process stopped while starting")
 
-    def _send(self, *message: object) -> None:
-        with contextlib.suppress(OSError, BrokenPipeError):
+    def _send(self, *message: object) -> bool:
+        """Send a request; False (and the session marked gone) if it cannot go."""
+        if self.gone is not None:
+            return False
+        try:
             self._conn.send(message)
+        except OSError:
+            self._lost()
+            return False
+        return True
 
     def _drain(self) -> None:
         newest: Snapshot | None = None
-        with contextlib.suppress(EOFError, OSError):
+        try:
             while self._conn.poll():
                 kind, value = self._conn.recv()
                 if kind == "frame":
@@ -514,13 +560,30 @@ class ProcessRunner:
                     self.error = value
                 elif kind == "configured":
                     self._configured.append(value)
+        except (EOFError, OSError):
+            self._lost()
+        if self.gone is None and not self._process.is_alive():
+            self._lost()  # dead, though something still held its pipe open
         if newest is not None and self._history is not None:
             self._snapshot = replace(newest, **self._history.fields())
+
+    def _lost(self) -> None:
+        """The session process is gone: unexpectedly, unless it was told to quit."""
+        if self.gone is not None or self._quitting:
+            return
+        self._process.join(timeout=0.05)  # its exit code, if it is ending
+        how = lifeline.exit_description(self._process)
+        self.gone = f"the session process ended ({how})"
 
     def snapshot(self) -> Snapshot:
         self._drain()
         assert self._snapshot is not None
-        return self._snapshot
+        if self.gone is None:
+            return self._snapshot
+        alarms = [SESSION_GONE.format(why=self.gone)]
+        if self._stop_unsent:  # first: the line is as wide as the terminal
+            alarms.insert(0, STOP_NOT_SENT)
+        return replace(self._snapshot, state="gone", link="gone", loop_hz=0.0, alarms=tuple(alarms))
 
     def start(self) -> None:
         self._started = True
@@ -539,21 +602,28 @@ class ProcessRunner:
         """``SessionRunner.configure`` in the session process; its refusal is a
         ValueError here. Waits for the answer (building a session takes a moment)."""
         self._configured.clear()
-        self._send("configure", patient, rlnn)
+        if not self._send("configure", patient, rlnn):
+            raise ValueError(self.gone or "the session process has ended")
         end = time.monotonic() + timeout
         while not self._configured and time.monotonic() < end:
-            if not self._process.is_alive():
-                raise ValueError(self.error or "the session process has ended")
-            if self._conn.poll(0.05):
-                self._drain()
+            self._drain()
+            if self.gone is not None:
+                raise ValueError(self.error or self.gone)
+            self._conn.poll(0.05)
         if not self._configured:
             raise ValueError("the session process did not answer")
         refused = self._configured[-1]
         if refused is not None:
             raise ValueError(refused)
 
-    def protective_stop(self) -> None:
-        self._send("protective_stop")
+    def protective_stop(self) -> bool:
+        """Ask for the protective stop; False if it could not be sent (the snapshot's
+        alarms say so from then on)."""
+        self._drain()
+        if self._send("protective_stop"):
+            return True
+        self._stop_unsent = True
+        return False
 
     def reset(self) -> None:
         self._send("reset")
@@ -570,6 +640,7 @@ class ProcessRunner:
     def stop(self, timeout: float = 10.0) -> None:
         """End the session (device IDLE, recording finished) and wait for its summary."""
         self._send("quit")
+        self._quitting = True
         end = time.monotonic() + timeout
         while self.summary is None and self._process.is_alive() and time.monotonic() < end:
             if self._conn.poll(0.05):
@@ -578,29 +649,71 @@ class ProcessRunner:
         if self._process.is_alive():
             self._process.terminate()
             self._process.join(timeout=3.0)
+        lifeline.release(self._conn)
+
+
+class ConsoleGone(BaseException):
+    """In the session process: SIGTERM, the kernel's word that the console's process
+    died (``lifeline``), or anyone's request to end. A BaseException: no handler of
+    ordinary errors on the way may swallow it."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the end runs to its end
+    raise ConsoleGone(signal.Signals(signum).name)
 
 
 def _serve_runner(
+    conn: Connection,
     build: Callable[[SessionRequest], Session],
     request: SessionRequest,
     realtime: bool,
-    conn: Connection,
 ) -> None:
-    """The session process: build the session, run it, answer the console."""
-    ignore_terminal_signals()
+    """The session process: build the session, run it, answer the console; abandon it
+    (``SessionRunner.abandon``) the moment the console is gone."""
+    signal.signal(signal.SIGTERM, _on_sigterm)
     keep_to_control()
+    runner: SessionRunner | None = None
+    why: str | None = None
     try:
-        runner = SessionRunner(build(request), realtime=realtime, build=build, request=request)
-    except Exception as exc:  # noqa: BLE001 - sent to the console as one line
-        conn.send(("error", str(exc)))
+        try:
+            runner = SessionRunner(build(request), realtime=realtime, build=build, request=request)
+        except Exception as exc:  # noqa: BLE001 - sent to the console as one line
+            conn.send(("error", str(exc)))
+            return
+        _answer(conn, runner)
+    except (EOFError, OSError):
+        why = "its pipe closed"
+    except ConsoleGone as exc:
+        why = str(exc)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if runner is None:
         return
+    if why is not None:
+        runner.abandon(f"the console's process is gone ({why})")
+    runner.stop(timeout=0.5 if why else 5.0)
+    if not runner.started:  # never started: release the device, no empty recording
+        release(runner.session)
+    if why is None:
+        with contextlib.suppress(OSError):
+            conn.send(("frame", _frame(runner, 0)))
+            conn.send(("summary", runner.session.summary() if runner.started else None))
 
+
+def _frame(runner: SessionRunner, since: int) -> tuple[object, ...]:
+    snap, written, rows = runner.frame(since)
+    return pack(snap), written, rows, len(runner.history.ring)
+
+
+def _answer(conn: Connection, runner: SessionRunner) -> None:
+    """Answer the console until it says quit (EOFError or OSError: it is gone)."""
     sent = 0  # history rows the console has
 
     def send_frame() -> None:
         nonlocal sent
-        snap, sent, rows = runner.frame(sent)
-        conn.send(("frame", (pack(snap), sent, rows, len(runner.history.ring))))
+        frame = _frame(runner, sent)
+        sent = int(frame[1])  # type: ignore[call-overload]
+        conn.send(("frame", frame))
 
     def configure(patient: str, rlnn: RLNNConfig) -> None:
         try:
@@ -621,45 +734,28 @@ def _serve_runner(
         "reset": runner.reset,
         "configure": configure,
     }
+    runner.preparing = True
     send_frame()  # the console draws at once; then the kernels load while it is read
     session = runner.session
     with contextlib.suppress(Exception):  # a failure here fails the start, which says why
         warm_up(session.config, session.period_s, not session.controller.one_call)
+    runner.preparing = False
     next_frame = time.monotonic()
-    try:
-        while True:
-            if conn.poll(max(0.0, next_frame - time.monotonic())):
-                kind, *args = conn.recv()
-                if kind == "quit":
-                    break
-                try:
-                    actions[kind](*args)
-                except (KeyError, TypeError, ValueError) as exc:
-                    runner.refused = (time.monotonic(), f"console request {kind!r}: {exc}")
-                continue
-            # The frame (building and pickling it hold the interpreter lock) waits for
-            # the quiet part of a period, after its command has gone out: at most one
-            # period, during which a request (a stop) waits too.
-            runner.after_period()
-            if conn.poll():
-                continue  # a request came meanwhile: it goes first
-            send_frame()
-            next_frame = time.monotonic() + FRAME_S
-    except (EOFError, OSError):
-        pass  # the console is gone: end the session cleanly all the same
-    runner.stop()
-    session = runner.session
-    if not runner.started:  # never started: release the device, no empty recording
-        release(session)
-    with contextlib.suppress(OSError, BrokenPipeError):
+    while True:
+        if conn.poll(max(0.0, next_frame - time.monotonic())):
+            kind, *args = conn.recv()
+            if kind == "quit":
+                return
+            try:
+                actions[kind](*args)
+            except (KeyError, TypeError, ValueError) as exc:
+                runner.refused = (time.monotonic(), f"console request {kind!r}: {exc}")
+            continue
+        # The frame (building and pickling it hold the interpreter lock) waits for
+        # the quiet part of a period, after its command has gone out: at most one
+        # period, during which a request (a stop) waits too.
+        runner.after_period()
+        if conn.poll():
+            continue  # a request came meanwhile: it goes first
         send_frame()
-        conn.send(("summary", runner.session.summary() if runner.started else None))
-
-
-def ignore_terminal_signals() -> None:
-    """For a child process: ctrl+c and a dropped SSH connection (SIGHUP) reach the whole
-    process group; the parent handles them and tells its children to end (or they see
-    its end of the pipe close), so they end cleanly: device IDLE, recording finished."""
-    for name in ("SIGINT", "SIGHUP"):
-        if hasattr(signal, name):
-            signal.signal(getattr(signal, name), signal.SIG_IGN)
+        next_frame = time.monotonic() + FRAME_S

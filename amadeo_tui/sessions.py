@@ -7,7 +7,6 @@ import dataclasses
 import datetime
 import importlib.metadata
 import json
-import multiprocessing
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from amadeo_tui import lifeline
 from core import kernels
 from core.controllers import ControllerConfig, ControllerKind
 from core.device import Device
@@ -82,13 +82,12 @@ def emulator_for(req: SessionRequest, base: ControllerConfig | None = None) -> E
     )
 
 
-def serve_bundled(req: SessionRequest, base: ControllerConfig | None, conn: Connection) -> None:
+def serve_bundled(conn: Connection, req: SessionRequest, base: ControllerConfig | None) -> None:
     """The bundled emulator's process: serve on a free loopback port until told to stop,
-    or until the parent is gone (its end of the pipe closes)."""
+    or until the parent is gone (its end of the pipe closes; the kernel's SIGTERM ends
+    it too: ``amadeo_tui.lifeline``)."""
     from amadeo_tui.cpus import keep_to_rest
-    from amadeo_tui.runner import ignore_terminal_signals
 
-    ignore_terminal_signals()
     keep_to_rest()  # a robot has processors of its own: off the control loop's CPUs
     server = EmulatorServer(
         emulator_for(req, base), ("127.0.0.1", 0), spin_s=STANDALONE_SPIN_S
@@ -107,17 +106,11 @@ class BundledEmulator(UdpDevice):
     def __init__(
         self, req: SessionRequest, base: ControllerConfig | None, config: LinkConfig | None = None
     ) -> None:
-        # fork, where there is one: spawn would re-run the caller's __main__ (a script
-        # without a main guard would start itself again). Called before any thread of
-        # ours runs (build_session comes first), so nothing is held across the fork.
-        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-        ctx = multiprocessing.get_context(method)
-        self._conn, child = ctx.Pipe()
-        self._process = ctx.Process(
-            target=serve_bundled, args=(req, base, child), name="amadeo-emulator", daemon=True
+        # Forked before any thread of ours runs (build_session comes first), so nothing
+        # is held across the fork; it cannot outlive this process (lifeline).
+        self._process, self._conn = lifeline.start(
+            serve_bundled, (req, base), "amadeo-emulator", daemon=True
         )
-        self._process.start()
-        child.close()
         if not self._conn.poll(STARTUP_TIMEOUT_S):
             self._end_process()
             raise SetupError(f"the bundled emulator did not start in {STARTUP_TIMEOUT_S:g} s")
@@ -141,7 +134,7 @@ class BundledEmulator(UdpDevice):
         if self._process.is_alive():
             self._process.terminate()
             self._process.join(timeout=3.0)
-        self._conn.close()
+        lifeline.release(self._conn)
 
 
 def device_for(

@@ -275,9 +275,16 @@ class Session:
         self._recording_alarms: list[str] = []
 
     # -- the operator ------------------------------------------------------------------
-    def protective_stop(self) -> None:
+    def protective_stop(self, why: str = "operator") -> None:
+        """Latch the protective stop: every command from the next one on is IDLE with
+        STOP, until ``reset()``."""
         self.safety.protective_stop()
-        self._event(self.t, "protective_stop", "operator")
+        self._event(self.t, "protective_stop", why)
+
+    def note(self, kind: str, detail: str) -> None:
+        """An event from outside the loop (the console's runner), at the session's
+        time now; recorded at its kind's level (``core.recording.EVENT_LEVELS``)."""
+        self._event(self.t, kind, detail)
 
     def reset(self) -> None:
         """Clear the protective stop here and, with the next command, at the device."""

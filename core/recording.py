@@ -74,6 +74,7 @@ EVENT_LEVELS = {
     "link_gave_up": FATAL,
     "recording_dropped": ERROR,
     "recording_failed": ERROR,
+    "console_lost": ERROR,
 }
 """The level of each session event kind (INFO for the others)."""
 

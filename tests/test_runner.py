@@ -70,7 +70,12 @@ def test_the_session_process_sends_frames_with_their_history() -> None:
     req = SessionRequest(device="sim", patient="mild", duration_s=2.0, seed=4)
     runner = ProcessRunner(build, req, realtime=True)
     try:
-        assert runner.snapshot().state == "ready" and len(runner.snapshot().history_t) == 0
+        # The first frame comes before the kernels are loaded, then it is ready.
+        assert runner.snapshot().state == "preparing" and len(runner.snapshot().history_t) == 0
+        deadline = time.monotonic() + 60
+        while runner.snapshot().state == "preparing" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert runner.snapshot().state == "ready"
         runner.start()
         deadline = time.monotonic() + 20
         while not runner.finished and time.monotonic() < deadline:
