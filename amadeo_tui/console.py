@@ -42,6 +42,10 @@ if TYPE_CHECKING:
 
 FRAME_S = 1 / 20
 FORCE_RANGE_N = 20.0
+ALARM_BACKGROUND = "#b00000"
+ALARM_STYLE = f"bold #ffffff on {ALARM_BACKGROUND}"
+"""Alarms (the alarm line, a link that is not ok): white on dark red, a contrast of
+7.4:1 (WCAG asks 4.5:1), and still red and white in 256 colours."""
 
 KEYS = (
     ("space", "PROTECTIVE STOP (from every screen)"),
@@ -242,9 +246,11 @@ class ConsoleApp(App[None]):
             self.set_interval(FRAME_S, self.refresh_view)
         # Drawn again once laid out (sizes are known then), and on every resize.
         self.call_after_refresh(self.refresh_view)
-        # SIGHUP (the SSH connection dropped) quits like q. Not everywhere (Windows).
-        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-            asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, self.exit)
+        # SIGHUP (the SSH connection dropped) and SIGTERM quit like q. Not everywhere
+        # (Windows).
+        for name in ("SIGHUP", "SIGTERM"):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):
+                asyncio.get_running_loop().add_signal_handler(getattr(signal, name), self.exit)
 
     def on_resize(self) -> None:
         self.call_after_refresh(self.refresh_view)
@@ -277,11 +283,15 @@ class ConsoleApp(App[None]):
         )
         alarm = self._main.query_one("#alarm", Static)
         if s.alarms:
-            self._put("#alarm", Text("ALARM: " + " | ".join(s.alarms), style="bold reverse red"))
-            alarm.add_class("on")
+            self._put("#alarm", Text("ALARM: " + " | ".join(s.alarms), style=ALARM_STYLE))
+            if not alarm.has_class("on"):
+                alarm.add_class("on")
+                alarm.styles.background = ALARM_BACKGROUND  # the whole line, not only the text
         else:
             self._put("#alarm", Text("no alarm", style="dim"))
-            alarm.remove_class("on")
+            if alarm.has_class("on"):
+                alarm.remove_class("on")
+                alarm.styles.clear_rule("background")
         self._put("#bars", self.bars_text(s))
         self._put("#graph", self.graph_text(s))
         self._put("#learning", self.learning_text(s))
@@ -370,14 +380,19 @@ class ConsoleApp(App[None]):
         ui = "" if self.frozen is not None else f"  ui {self.frame_rate(recent=True):.0f} fps"
         if s.recording:
             rec = f"recording {Path(s.recording).name} {s.recording_bytes / 1e6:.1f} MB"
-        link = Text(f"link {s.link}", style="bold" if s.link == "ok" else "bold reverse red")
         return Text.assemble(
             f"{s.device}  ",
-            link,
+            self.link_label(s),
             f"  {s.loop_hz:4.0f} Hz  loss {loss}  rtt {rtt}  {s.t:6.1f} s\n{rec}{ui}",
             no_wrap=True,
             overflow="crop",
         )
+
+    @staticmethod
+    def link_label(s: Snapshot) -> Text:
+        """The status bar's word on the device: bold when all is well, an alarm if not."""
+        label = "NO SESSION" if s.state == "gone" else f"link {s.link}"
+        return Text(label, style="bold" if s.link == "ok" else ALARM_STYLE)
 
     # -- actions ------------------------------------------------------------------------
     def on_knob_changed(self, event: Knob.Changed) -> None:

@@ -252,10 +252,9 @@ class ReplayApp(ConsoleApp, inherit_bindings=False):
 
     def status_text(self, s: Snapshot) -> Text:
         name = Path(s.recording).name if s.recording else "?"
-        link = Text(f"link {s.link}", style="bold" if s.link == "ok" else "bold reverse red")
         return Text.assemble(
             f"{s.device}  ",
-            link,
+            self.link_label(s),
             f"  {s.loop_hz:4.0f} Hz  x{self.replay.speed:g}  {s.t:6.1f} / {s.duration_s:.1f} s\n",
             f"replay of {name} (read-only)",
             no_wrap=True,

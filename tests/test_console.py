@@ -5,6 +5,8 @@ SSH)."""
 from __future__ import annotations
 
 import asyncio
+import html
+import re
 import shutil
 import subprocess
 import time
@@ -16,7 +18,7 @@ import pytest
 from textual.widgets import Input, Static
 
 from amadeo_tui.console import ConsoleApp
-from amadeo_tui.runner import SessionRunner, Snapshot
+from amadeo_tui.runner import SESSION_GONE, STOP_NOT_SENT, SessionRunner, Snapshot
 from amadeo_tui.sessions import SessionRequest, build_session
 from amadeo_tui.settings import SettingsScreen
 from core.engine import SafePolicy, Session
@@ -33,7 +35,7 @@ def frozen_snapshot(**changes: object) -> tuple[SessionRunner, Snapshot]:
     runner.start()
     runner.wait(timeout=60)
     assert runner.finished and session.steps_done == 500
-    snap = replace(runner.snapshot(), loop_hz=100.0, state="running", **changes)
+    snap = replace(runner.snapshot(), **{"loop_hz": 100.0, "state": "running", **changes})
     idle, _ = build_session(SessionRequest(device="sim", duration_s=5.0, seed=1))
     return SessionRunner(idle), snap
 
@@ -41,6 +43,35 @@ def frozen_snapshot(**changes: object) -> tuple[SessionRunner, Snapshot]:
 def app_for(**changes: object) -> ConsoleApp:
     runner, snap = frozen_snapshot(**changes)
     return ConsoleApp(runner, frozen=snap)
+
+
+ALARM_STATES: dict[str, dict[str, object]] = {
+    "link lost": {
+        "link": "lost",
+        "alarms": ("LINK LOST: no STATE from the device",),
+        "device": "udp://10.0.0.2:47200",
+    },
+    "safe": {
+        "link": "SAFE",
+        "alarms": ("DEVICE SAFE: its watchdog latched (press r to reset)",),
+        "device": "udp://10.0.0.2:47200",
+    },
+    "stopped": {"link": "STOPPED", "alarms": ("PROTECTIVE STOP (press r to reset)",)},
+    "session gone": {
+        "state": "gone",
+        "link": "gone",
+        "loop_hz": 0.0,
+        "alarms": (
+            STOP_NOT_SENT,
+            SESSION_GONE.format(why="the session process ended (killed by SIGKILL)"),
+        ),
+    },
+    "recording failed": {
+        "alarms": ("RECORDING FAILED: recording to sessions/x.mcap failed: No space left",),
+        "recording": "sessions/x.mcap",
+    },
+}
+"""Every alarm the console can show, as the snapshot a frozen console draws of it."""
 
 
 class TestScreens:
@@ -57,12 +88,19 @@ class TestScreens:
         assert snap_compare(app_for(mode=Mode.PASSIVE, device_mode=Mode.PASSIVE))
 
     def test_link_lost_alarm(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
-        alarm = ("LINK LOST: no STATE from the device",)
-        assert snap_compare(app_for(link="lost", alarms=alarm, device="udp://10.0.0.2:47200"))
+        assert snap_compare(app_for(**ALARM_STATES["link lost"]))
 
     def test_stopped(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
-        alarm = ("PROTECTIVE STOP (press r to reset)",)
-        assert snap_compare(app_for(link="STOPPED", alarms=alarm))
+        assert snap_compare(app_for(**ALARM_STATES["stopped"]))
+
+    def test_device_safe(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        assert snap_compare(app_for(**ALARM_STATES["safe"]))
+
+    def test_session_gone(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        assert snap_compare(app_for(**ALARM_STATES["session gone"]))
+
+    def test_recording_failed(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        assert snap_compare(app_for(**ALARM_STATES["recording failed"]))
 
     def test_help_screen(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(), press=["question_mark"])
@@ -404,3 +442,73 @@ async def _the_stop_key_works_on_the_settings_screen() -> None:
         assert s.safety.stop_latched.all()
         assert await until(lambda: any(e[1] == "device_stopped" for e in s.events))
         assert field.value == before  # the space went to the stop, not into the field
+
+
+def relative_luminance(hex_colour: str) -> float:
+    """WCAG 2.x relative luminance of ``#rrggbb``."""
+    channels = [int(hex_colour[k : k + 2], 16) / 255 for k in (1, 3, 5)]
+    linear = [c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4 for c in channels]
+    return 0.2126 * linear[0] + 0.7152 * linear[1] + 0.0722 * linear[2]
+
+
+def contrast(a: str, b: str) -> float:
+    """WCAG contrast ratio of two colours, 1-21."""
+    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+def test_the_contrast_formula() -> None:
+    # The WCAG figures: black on white 21:1, a colour on itself 1:1, #777 on white 4.48.
+    assert contrast("#000000", "#ffffff") == pytest.approx(21.0)
+    assert contrast("#ff0000", "#ff0000") == pytest.approx(1.0)
+    assert contrast("#777777", "#ffffff") == pytest.approx(4.48, abs=0.01)
+
+
+def screen_lines(svg: str) -> dict[int, list[tuple[str, str, str]]]:
+    """Per line of a console screenshot (Rich's SVG): (text, colour, background) of
+    each run of text, the colours as the picture draws them."""
+    fills = dict(re.findall(r"\.([\w-]+) \{ fill: (#[0-9a-f]{6})", svg))
+    backgrounds: dict[int, list[tuple[float, float, str]]] = {}
+    height = float(re.search(r'clipPath id="[\w-]+line-1">\s*<rect[^>]* y="([\d.]+)"', svg)[1])
+    top = float(re.search(r'clipPath id="[\w-]+line-0">\s*<rect[^>]* y="([\d.]+)"', svg)[1])
+    step = height - top
+    for fill, x, y, width in re.findall(
+        r'<rect fill="(#[0-9a-f]{6})" x="([\d.]+)" y="([\d.]+)" width="([\d.]+)" height', svg
+    ):
+        line = round((float(y) - top) / step)
+        backgrounds.setdefault(line, []).append((float(x), float(x) + float(width), fill))
+    lines: dict[int, list[tuple[str, str, str]]] = {}
+    for cls, x, text, line in (
+        (m[0], float(m[1]), m[3], int(m[2]))
+        for m in re.findall(
+            r'<text class="([\w-]+)" x="([\d.]+)" y="[\d.]+" textLength="[\d.]+" '
+            r'clip-path="url\(#[\w-]+line-(\d+)\)">([^<]*)</text>',
+            svg,
+        )
+    ):
+        text = html.unescape(text).replace("\xa0", " ")
+        under = [fill for x0, x1, fill in backgrounds.get(line, []) if x0 <= x + 1 < x1]
+        if text.strip() and under:
+            lines.setdefault(line, []).append((text, fills[cls], under[0]))
+    return lines
+
+
+@pytest.mark.parametrize("state", list(ALARM_STATES))
+def test_every_alarm_is_readable(state: str) -> None:
+    """The alarm line, and the status bar's device state, at WCAG AA contrast (4.5:1)
+    in the colours the screenshot draws."""
+    asyncio.run(_every_alarm_is_readable(state))
+
+
+async def _every_alarm_is_readable(state: str) -> None:
+    app = app_for(**ALARM_STATES[state])
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.pause()
+        svg = app.export_screenshot()
+    lines = screen_lines(svg)
+    alarm = lines[1]  # the second line: under the session line
+    assert "ALARM:" in alarm[0][0]
+    status = [run for run in lines[27] if run[0].strip().startswith(("link", "NO SESSION"))]
+    assert status, lines[27]
+    for text, colour, background in alarm + status:
+        assert contrast(colour, background) >= 4.5, (text, colour, background)
