@@ -319,8 +319,10 @@ class SessionRunner:
         """The operator's console is gone, and nothing moves without an operator: the
         protective stop latches at once (the next command is IDLE with STOP), the
         session ends right after that command with a ``console_lost`` error event, the
-        device is left IDLE and the recording is finished. Waits ``timeout`` at most (a
-        period stuck waiting on a lost link holds the end up until it gives up)."""
+        device is left IDLE and the recording is finished. Waits ``timeout`` at most: a
+        control thread stuck waiting for a lost link's next STATE (the link itself sends
+        only IDLE meanwhile) is left behind, and its recording stays readable to its
+        last whole chunk."""
         if self._thread is None or self.finished:
             return
         self._stops += 1
