@@ -24,7 +24,7 @@ from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from core.protocol import N_FINGERS, Mode
 from core.recording import Recorder, RecordingError, new_recording_path
-from core.rlnn import RLNNConfig
+from core.rlnn import RLNNConfig, read_weights
 from emulator.device import BatchSimulator, Emulator, SimulatedDevice
 from emulator.patient import PatientParams, load
 from emulator.server import STANDALONE_SPIN_S, EmulatorServer
@@ -192,6 +192,9 @@ def build_session(
 ) -> tuple[Session, Emulator | None]:
     """A session on the device ``req.device`` names, and the in-process emulator behind
     it (``sim`` only; None for the others)."""
+    if req.weights is not None:
+        # A bad weights file is refused here, before any device starts or records.
+        read_weights(req.weights, controller_config(req, base).rlnn.hidden_units)
     is_url = req.device.startswith("udp://")
     # Built for emulator too: the patient is checked here, with a one-line error.
     emulator = None if is_url else emulator_for(req, base)

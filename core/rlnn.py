@@ -35,8 +35,12 @@ infinity is restored from its last good weights.
 from __future__ import annotations
 
 import io
+import zipfile
+import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -50,11 +54,153 @@ N_INPUTS = 7
 velocity, last setpoint offset (each normalised to about -1..1)."""
 
 WEIGHT_FORMAT = 1
+WEIGHT_NAMES = ("wa1", "wa2", "wc1", "wc2")
+"""The arrays of a weights file (``RLNN.save``), besides ``format`` and ``hidden``."""
+WEIGHT_LIMIT = 1e3
+"""The largest weight magnitude ``check_weights`` accepts.
+
+Learned weights stay near their initial range (``init_range``, 0.5): after ``amadeo
+train`` (285 epochs to the preset error) and after 60 s to 600 s sessions on every
+preset at learning rates 0.05-0.3, the largest was 0.74. A learning rate of 0.5 or more
+diverges: the critic's weights reach 1e74 to 1e308 within 600 s (and the NaN guard's
+"good" weights are those). 1e3 lies three orders of magnitude above the one and seventy
+below the other. A hidden unit of |w| = 1e3 on its inputs of about ±1 is saturated
+(``tanh(500)`` is 1.0 in float64): no gradient brings a weight there. And it is far
+below what overflows: the critic squares J, so one output weight past about 1e154
+overflows within a minute (1e156: 6,857 NaN recoveries in 60 s), while sessions started
+from weights of 1e3 ran 30 min without one."""
 _BOTH_TURNS = kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN | kernels.F_NEXT_CRITIC_TURN
 
 
 class WeightsFileError(ValueError):
-    """A weights file that cannot be read or does not fit the networks."""
+    """A weights file that cannot be read or does not fit the networks (one line)."""
+
+
+def weight_shapes(hidden_units: int) -> dict[str, tuple[int, ...]]:
+    """Each weight array's shape after its first axis (the fingers)."""
+    h, i = hidden_units, N_INPUTS
+    return {"wa1": (h, i + 1), "wa2": (h + 1,), "wc1": (h, i + 2), "wc2": (h + 1,)}
+
+
+def check_weights(weights: Mapping[str, object], hidden_units: int) -> dict[str, np.ndarray]:
+    """The four weight arrays as float64, or a WeightsFileError naming the first that
+    is not real floating-point numbers (complex, text, integers, booleans and objects
+    are refused, never converted), not of the networks' shape, not finite, or beyond
+    ``WEIGHT_LIMIT``. Every array holds the same number of fingers."""
+    checked: dict[str, np.ndarray] = {}
+    fingers: set[int] = set()
+    for name, tail in weight_shapes(hidden_units).items():
+        if name not in weights:
+            raise WeightsFileError(f"the weights {name} are missing")
+        arr = np.asarray(weights[name])
+        if arr.dtype.kind != "f":
+            raise WeightsFileError(
+                f"{name} holds {arr.dtype} values, not real floating-point numbers"
+            )
+        if arr.ndim != 1 + len(tail) or arr.shape[1:] != tail or arr.shape[0] < 1:
+            want = ", ".join(["fingers", *map(str, tail)])
+            raise WeightsFileError(
+                f"{name} has shape {arr.shape}, not ({want}) as networks of "
+                f"{hidden_units} hidden units need"
+            )
+        bad = np.count_nonzero(~np.isfinite(arr))
+        if bad:
+            raise WeightsFileError(f"{name} holds {bad} NaN or infinite values (of {arr.size})")
+        arr = arr.astype(float)
+        peak = float(np.abs(arr).max())
+        if peak > WEIGHT_LIMIT:
+            raise WeightsFileError(
+                f"{name} holds a weight of magnitude {peak:.6g}, beyond the limit "
+                f"{WEIGHT_LIMIT:g} (learned weights stay within about 1): not weights that "
+                "learning made"
+            )
+        fingers.add(arr.shape[0])
+        checked[name] = arr
+    if len(fingers) > 1:
+        counts = ", ".join(f"{k} {v.shape[0]}" for k, v in checked.items())
+        raise WeightsFileError(f"the arrays hold different numbers of fingers ({counts})")
+    return checked
+
+
+_ZIP_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    EOFError,
+    ValueError,
+    OSError,
+    KeyError,
+    NotImplementedError,
+)
+"""What numpy and zipfile raise on a damaged .npz: a truncated or corrupt archive or
+member (NotImplementedError: a flipped byte that names another compression method or
+zip version; found by flipping and cutting 4,000 copies of a trained file)."""
+
+
+def read_weights(source: str | Path | IO[bytes], hidden_units: int) -> dict[str, np.ndarray]:
+    """The weights of a file ``RLNN.save`` wrote, whole and checked (``check_weights``)
+    for networks of ``hidden_units``; a one-line WeightsFileError for anything else: no
+    file, an empty file, an .npy or a text file, a truncated archive, a member that
+    fails its CRC, a missing array, another format or hidden-unit count."""
+    where = _where(source)
+    try:
+        raw = Path(source).read_bytes() if isinstance(source, str | Path) else source.read()
+    except OSError as exc:
+        why = "it is a folder" if isinstance(exc, IsADirectoryError) else exc.strerror or exc
+        raise WeightsFileError(f"cannot read weights file {where}: {why}") from None
+    try:
+        arrays = _npz_arrays(raw)
+    except WeightsFileError as exc:
+        raise WeightsFileError(f"cannot read weights file {where}: {exc}") from None
+    try:
+        for key, want in (("format", WEIGHT_FORMAT), ("hidden", hidden_units)):
+            value = arrays[key]
+            if value.ndim != 0 or value.dtype.kind not in "iu":
+                raise WeightsFileError(
+                    f"its {key} is not a whole number ({value.dtype}, shape {value.shape})"
+                )
+            if key == "format" and int(value) != want:
+                raise WeightsFileError(f"it is of format {int(value)}; this version reads {want}")
+            if key == "hidden" and int(value) != want:
+                raise WeightsFileError(
+                    f"its networks have {int(value)} hidden units; these have {want}"
+                )
+        return check_weights(arrays, hidden_units)
+    except WeightsFileError as exc:
+        raise WeightsFileError(f"weights file {where}: {exc}") from None
+
+
+def _where(source: str | Path | IO[bytes]) -> str:
+    """A weights source, for a message: its path, or where its bytes came from."""
+    return str(source) if isinstance(source, str | Path) else "(in memory)"
+
+
+def _npz_arrays(raw: bytes) -> dict[str, np.ndarray]:
+    """``format``, ``hidden`` and the weights of an .npz file's bytes, every member
+    checked against its CRC."""
+    if not raw:
+        raise WeightsFileError("the file is empty")
+    if raw.startswith(b"\x93NUMPY"):
+        raise WeightsFileError("it is one .npy array, not the .npz file 'amadeo train' writes")
+    if not raw.startswith(b"PK\x03\x04"):
+        raise WeightsFileError("it is not an .npz file (not a zip archive)")
+    try:
+        with np.load(io.BytesIO(raw), allow_pickle=False) as data:
+            damaged = data.zip.testzip()  # reads every member against its CRC
+            names = list(data.files)
+            wanted = ("format", "hidden", *WEIGHT_NAMES)
+            arrays = {} if damaged else {k: data[k] for k in wanted if k in names}
+    except _ZIP_ERRORS as exc:
+        raise WeightsFileError(
+            f"it is truncated or corrupt ({type(exc).__name__}: {exc})"
+        ) from None
+    if damaged is not None:
+        raise WeightsFileError(f"it is corrupt: its member {damaged} fails its CRC check")
+    missing = [k for k in wanted if k not in arrays]
+    if missing:
+        raise WeightsFileError(
+            f"it lacks the array {missing[0]} (it holds: {', '.join(names) or 'nothing'})"
+        )
+    return arrays
 
 
 @dataclass(frozen=True)
@@ -439,33 +585,29 @@ class RLNN:
         self.save(buffer, meta)  # type: ignore[arg-type]
         return buffer.getvalue()
 
-    def set_weights(self, weights: dict[str, np.ndarray]) -> None:
-        """Use these weights (five fingers, repeated over a batch, or all ``n``)."""
-        for name in ("wa1", "wa2", "wc1", "wc2"):
-            arr = np.asarray(weights[name], dtype=float)
-            mine = getattr(self, name)
-            if arr.shape[1:] != mine.shape[1:] or self.n % arr.shape[0] != 0:
-                raise WeightsFileError(
-                    f"weights of shape {arr.shape} do not fit networks of {mine.shape[1:]}"
-                )
-            if not np.all(np.isfinite(arr)):
-                raise WeightsFileError("weights hold non-finite values")
-            mine[...] = np.tile(arr, (self.n // arr.shape[0],) + (1,) * (arr.ndim - 1))
+    def set_weights(self, weights: Mapping[str, object]) -> None:
+        """Use these weights (five fingers, repeated over a batch, or all ``n``), once
+        ``check_weights`` passes them; nothing changes if it does not."""
+        arrays = check_weights(weights, self.cfg.hidden_units)
+        fingers = len(arrays["wa1"])
+        if self.n % fingers != 0:
+            raise WeightsFileError(
+                f"weights of {fingers} fingers do not fit networks of {self.n} fingers"
+            )
+        for name, arr in arrays.items():
+            getattr(self, name)[...] = np.tile(arr, (self.n // fingers,) + (1,) * (arr.ndim - 1))
         self._alloc_state()
         self.snapshot()
         self.initial = self.weights()
 
-    def load(self, path: str | Path) -> None:
-        """Load weights saved by ``save``: five fingers (repeated over a batch) or all ``n``."""
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: np.asarray(data[k], dtype=float) for k in ("wa1", "wa2", "wc1", "wc2")}
-        except (OSError, ValueError, KeyError, EOFError) as exc:
-            raise WeightsFileError(f"cannot read weights file {path}: {exc}") from None
+    def load(self, source: str | Path | IO[bytes]) -> None:
+        """Load weights saved by ``save`` (``read_weights``): five fingers (repeated over
+        a batch) or all ``n``. A bad file changes nothing."""
+        arrays = read_weights(source, self.cfg.hidden_units)
         try:
             self.set_weights(arrays)
         except WeightsFileError as exc:
-            raise WeightsFileError(f"weights file {path}: {exc}") from None
+            raise WeightsFileError(f"weights file {_where(source)}: {exc}") from None
 
     # -- forward --------------------------------------------------------------
     @property
