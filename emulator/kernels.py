@@ -34,6 +34,8 @@ P_TREMOR_AMPLITUDE = 12
 P_TREMOR_PHASE = 13
 P_TREMOR_OMEGA = 14
 N_PATIENT_PARAMS = 15
+FATIGUE_MAX = 0.95
+"""Fatigue never exceeds this: a finger keeps 5 % of its strength, however tired."""
 
 # The slide constants (``slide_constants``).
 S_H = 0
@@ -250,7 +252,7 @@ def _integrate_finger(
         if flags & F_FATIGUE:
             power_w = _max(0.0, active * v_new) * 1e-3
             rate = p[P_FATIGUE_RATE, f] * power_w - fat / p[P_RECOVERY, f]
-            fat = _min(_max(fat + h * rate, 0.0), 0.95)
+            fat = _min(_max(fat + h * rate, 0.0), FATIGUE_MAX)
         x = x_new
         v = v_new
     force, active, resist = _patient(

@@ -20,13 +20,17 @@ Per finger (arrays of shape (n,)), the force on the slide in N (+ = grasping):
 
 Parameter files are TOML (see ``presets/*.toml`` and the README): a ``[patient]``
 table of parameters, each a number (all fingers) or a list of five (thumb .. little).
+Every value lies within its physiological range (``RANGES``), checked for every
+patient (presets, files, and patients made in code), and the name is short text.
 """
 
 from __future__ import annotations
 
 import functools
+import math
+import numbers
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
@@ -49,6 +53,125 @@ _FIFTH = np.array(0.2)
 
 class PatientFileError(ValueError):
     """A patient file that cannot be read or holds an invalid parameter."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The values a patient parameter may take, both ends included."""
+
+    unit: str
+    low: float
+    high: float
+    why: str
+
+    def text(self) -> str:
+        """``0-100 mm``."""
+        return f"{self.low:g}-{self.high:g}{' ' + self.unit if self.unit else ''}"
+
+
+RANGES: dict[str, Range] = {
+    "strength_n": Range("N", 0.0, 100.0, "0 is paralysis; a healthy fingertip presses 30-70 N"),
+    "effort_n": Range(
+        "N", 0.0, 20.0, "a movement's opening push, about the slides' 2 N friction; 10x that"
+    ),
+    "gain_n_per_mm": Range(
+        "N/mm", 0.0, 10.0, "10 N for 1 mm off the intention is stiffer than any voluntary hold"
+    ),
+    "damping_n_s_per_mm": Range(
+        "N s/mm", 0.0, 0.5, "0.5 resists the slides' top speed, 100 mm/s, with 50 N"
+    ),
+    "reaction_delay_s": Range(
+        "s", 0.0, 2.0, "simple reaction times: 0.2 s healthy, up to about 1 s after a stroke"
+    ),
+    "active_rom_min_mm": Range("mm", 0.0, 100.0, "the slide's travel"),
+    "active_rom_max_mm": Range("mm", 0.0, 100.0, "the slide's travel"),
+    "passive_stiffness_n_per_mm": Range(
+        "N/mm", 0.0, 1.0, "relaxed fingers resist 0.01-0.1 N/mm; 1 N/mm is 20 N over 20 mm"
+    ),
+    "rest_position_mm": Range("mm", 0.0, 100.0, "the relaxed finger rests on the slide's travel"),
+    "spasticity_n_s_per_mm": Range(
+        "N s/mm", 0.0, 0.5, "0.5 resists a 40 mm/s stretch with 20 N, the force limit"
+    ),
+    "spastic_threshold_mm_s": Range(
+        "mm/s", 0.0, 200.0, "up to twice the slides' top speed, 100 mm/s (never acting)"
+    ),
+    "tremor_amplitude_n": Range(
+        "N", 0.0, 10.0, "pathological tremor moves a fingertip's force by a few N at most"
+    ),
+    "tremor_frequency_hz": Range(
+        "Hz", 1.0, 20.0, "hand tremors are 3-12 Hz; 20 Hz is below a 20 ms period's Nyquist"
+    ),
+    "fatigue_per_j": Range("1/J", 0.0, 10.0, "at 10 a finger is spent after 0.1 J of work"),
+    "recovery_s": Range("s", 1.0, 3600.0, "from fatigue: seconds to an hour"),
+    "initial_fatigue": Range(
+        "", 0.0, kernels.FATIGUE_MAX, "the share of strength gone; the model tires no further"
+    ),
+}
+"""Each patient parameter's physiological range: unit, lowest, highest, and why."""
+
+NAME_MAX_CHARS = 64
+"""A patient's name is text of 1 to this many characters, without control characters."""
+
+
+def _finger(i: int) -> str:
+    """``the thumb``, ``the index finger``."""
+    return "the thumb" if i == 0 else f"the {FINGERS[i]} finger"
+
+
+def _offenders(values: Sequence[object], unit: str, bad: list[int]) -> str:
+    """``500 mm for every finger``, ``150 N for the ring finger, 200 N for the little
+    finger``, ``'strong' for every finger``."""
+
+    def show(v: object) -> str:
+        if isinstance(v, numbers.Real) and not isinstance(v, bool):
+            return f"{float(v):g}{' ' + unit if unit else ''}"
+        return repr(v)
+
+    if len(bad) == N_FINGERS and len({show(v) for v in values}) == 1:
+        return f"{show(values[0])} for every finger"
+    return ", ".join(f"{show(values[i])} for {_finger(i)}" for i in bad)
+
+
+def check_name(name: object) -> None:
+    """A PatientFileError unless ``name`` is text of 1 to ``NAME_MAX_CHARS`` characters,
+    without control characters (it titles tables and names recordings)."""
+    if not isinstance(name, str):
+        raise PatientFileError(
+            f"name must be text (in quotes), not {name!r} ({type(name).__name__})"
+        )
+    if not name.strip():
+        raise PatientFileError("name is empty")
+    if len(name) > NAME_MAX_CHARS:
+        raise PatientFileError(
+            f"name is {len(name)} characters long, more than the {NAME_MAX_CHARS} allowed"
+        )
+    if not name.isprintable():
+        raise PatientFileError(f"name {name!r} holds a control character (a line break, a tab)")
+
+
+def check_parameter(key: str, values: object) -> tuple[float, ...]:
+    """Five finite numbers within ``RANGES[key]``, as floats; a PatientFileError that
+    names the parameter, the values, the fingers and the range otherwise."""
+    if not isinstance(values, Sequence | np.ndarray) or isinstance(values, str):
+        raise PatientFileError(f"{key}: expected {N_FINGERS} numbers, not {values!r}")
+    if len(values) != N_FINGERS:
+        raise PatientFileError(f"{key}: needs {N_FINGERS} values, got {len(values)}")
+    rng = RANGES[key]
+    bad = [
+        i for i, v in enumerate(values) if isinstance(v, bool) or not isinstance(v, numbers.Real)
+    ]
+    if bad:
+        raise PatientFileError(f"{key} is {_offenders(values, rng.unit, bad)}: not a number")
+    floats = tuple(float(v) for v in values)
+    bad = [i for i, v in enumerate(floats) if not math.isfinite(v)]
+    if bad:
+        raise PatientFileError(f"{key} is {_offenders(floats, rng.unit, bad)}: not a finite number")
+    bad = [i for i, v in enumerate(floats) if not rng.low <= v <= rng.high]
+    if bad:
+        raise PatientFileError(
+            f"{key} is {_offenders(floats, rng.unit, bad)}: outside {rng.text()} ({rng.why})"
+        )
+    return floats
 
 
 @dataclass(frozen=True)
@@ -91,24 +214,21 @@ class PatientParams:
     """Fatigue at the start of the session, 0-1 (a patient who arrives tired)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            if f.name == "name":
-                continue
-            values = getattr(self, f.name)
-            if len(values) != N_FINGERS:
-                raise PatientFileError(f"{f.name}: needs {N_FINGERS} values, got {len(values)}")
-            arr = np.asarray(values, dtype=float)
-            if not np.all(np.isfinite(arr)):
-                raise PatientFileError(f"{f.name}: values must be finite numbers")
-            if f.name != "name" and np.any(arr < 0):
-                raise PatientFileError(f"{f.name}: values must be >= 0, got {list(values)}")
-        if any(v >= 1 for v in self.initial_fatigue):
-            raise PatientFileError("initial_fatigue: values must be below 1")
-        lo, hi = np.asarray(self.active_rom_min_mm), np.asarray(self.active_rom_max_mm)
-        if np.any(lo > hi) or np.any(hi > 100):
-            raise PatientFileError("active range: need 0 <= active_rom_min_mm <= max <= 100")
-        if any(v <= 0 for v in self.recovery_s):
-            raise PatientFileError("recovery_s: values must be > 0")
+        check_name(self.name)
+        for key in RANGES:
+            # Stored as five floats once checked (a file's integers become floats).
+            object.__setattr__(self, key, check_parameter(key, getattr(self, key)))
+        lo, hi = self.active_rom_min_mm, self.active_rom_max_mm
+        bad = [i for i in range(N_FINGERS) if lo[i] > hi[i]]
+        if bad:
+            pairs = [f"{lo[i]:g} > {hi[i]:g} mm" for i in range(N_FINGERS)]
+            if len(bad) == N_FINGERS and len(set(pairs)) == 1:
+                where = f"every finger ({pairs[0]})"
+            else:
+                where = ", ".join(f"{_finger(i)} ({pairs[i]})" for i in bad)
+            raise PatientFileError(
+                f"active range: active_rom_min_mm is above active_rom_max_mm for {where}"
+            )
 
     def array(self, name: str) -> np.ndarray:
         return np.asarray(getattr(self, name), dtype=float)
@@ -126,6 +246,7 @@ def _replace(p: PatientParams, **changes: object) -> PatientParams:
 
 
 PARAMETER_NAMES = tuple(f.name for f in fields(PatientParams) if f.name != "name")
+assert set(PARAMETER_NAMES) == set(RANGES)
 
 
 def from_mapping(
@@ -141,18 +262,12 @@ def from_mapping(
         raise PatientFileError(
             f"unknown parameter {unknown[0]!r} (known: {', '.join(PARAMETER_NAMES)})"
         )
-    values: dict[str, object] = {"name": str(table.get("name", name))}
+    values: dict[str, object] = {"name": table.get("name", name)}
     for key in PARAMETER_NAMES:
         if key in table:
             raw = table[key]
-            if isinstance(raw, bool) or not isinstance(raw, int | float | list):
-                raise PatientFileError(f"{key}: expected a number or a list of {N_FINGERS} numbers")
-            items = raw if isinstance(raw, list) else [raw] * N_FINGERS
-            if len(items) != N_FINGERS:
-                raise PatientFileError(f"{key}: needs {N_FINGERS} values, got {len(items)}")
-            if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in items):
-                raise PatientFileError(f"{key}: every value must be a number")
-            values[key] = tuple(float(v) for v in items)
+            # One value for every finger, or a list of five (PatientParams checks them).
+            values[key] = tuple(raw) if isinstance(raw, list) else (raw,) * N_FINGERS
         elif base is not None:
             values[key] = getattr(base, key)
         else:

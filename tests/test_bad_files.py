@@ -1,11 +1,10 @@
 """Bad files are refused, never half-used: weights, patients and recordings.
 
 Each bad file is given to the real command line (``amadeo run --weights F``, ``run
---patient F.toml``, ``report F`` ...), which must refuse it with one line on stderr that
+--patient F.toml`` ...), which must refuse it with one line on stderr that
 starts with ``error:`` and says why, exit code 2, and no traceback. The cases of one
 kind run in one interpreter (``tests/cli_driver.py``: a process per case costs about a
-second); each case is its own test, and ``test_the_driver_runs_as_a_process_does``
-checks a case of each kind against a process of its own.
+second); each case is its own test.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ import subprocess
 import sys
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,16 @@ import pytest
 
 from amadeo_tui.sessions import SessionRequest, build_session
 from core.rlnn import RLNN, WEIGHT_LIMIT, RLNNConfig, WeightsFileError, read_weights
-from tests.conftest import ROOT
+from emulator.patient import (
+    NAME_MAX_CHARS,
+    PRESETS,
+    RANGES,
+    PatientFileError,
+    PatientParams,
+    load,
+    preset,
+)
+from tests.conftest import EXAMPLES, ROOT
 
 RUN = ("run", "--device", "sim", "--duration", "0.2", "--no-record")
 
@@ -232,3 +240,110 @@ def test_weights_at_the_bound_load_and_past_it_change_nothing(learned: Path) -> 
     with pytest.raises(WeightsFileError, match="beyond the limit"):
         rlnn.set_weights(arrays)
     assert all(np.array_equal(before[k], v) for k, v in rlnn.weights().items())
+
+
+# -- patients --------------------------------------------------------------------------
+
+
+def patient_file(**entries: object) -> str:
+    """A ``[patient]`` table on the moderate preset with these entries (TOML values)."""
+    lines = ["[patient]", 'base = "moderate"']
+    lines += [f"{key} = {json.dumps(value)}" for key, value in entries.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _above(key: str) -> float:
+    return RANGES[key].high * 2 + 1
+
+
+def _below(key: str) -> float:
+    low = RANGES[key].low
+    return low / 2 if low > 0 else -1.0
+
+
+def _range_words(key: str, value: float, fingers: str = "every finger") -> tuple[str, ...]:
+    unit = f" {RANGES[key].unit}" if RANGES[key].unit else ""
+    return (key, f"{value:g}{unit} for {fingers}", f"outside {RANGES[key].text()}")
+
+
+PATIENT_CASES: dict[str, tuple[str, tuple[str, ...]]] = {
+    # name: (the file's text, words the error must hold)
+    "rest 500 mm": (patient_file(rest_position_mm=500), _range_words("rest_position_mm", 500)),
+    "tremor 1e6 N": (
+        patient_file(tremor_amplitude_n=1e6),
+        _range_words("tremor_amplitude_n", 1e6),
+    ),
+    "negative strength": (patient_file(strength_n=-1), _range_words("strength_n", -1)),
+    "one finger's strength": (
+        patient_file(strength_n=[6, 6, 6, 6, 500]),
+        _range_words("strength_n", 500, "the little finger"),
+    ),
+    "name 42": (patient_file(name=42), ("name", "42", "text")),
+    "name empty": (patient_file(name=""), ("name is empty",)),
+    "name too long": (patient_file(name="x" * 65), ("name", "65 characters", "64")),
+    "name with a line break": (patient_file(name="a\nb"), ("name", "control character")),
+    "NaN": (
+        '[patient]\nbase = "moderate"\ngain_n_per_mm = nan\n',
+        ("gain_n_per_mm is nan N/mm for every finger", "finite"),
+    ),
+    "text for a number": (
+        patient_file(effort_n="strong"),
+        ("effort_n is 'strong' for every finger", "not a number"),
+    ),
+    "active range upside down": (
+        patient_file(active_rom_min_mm=80, active_rom_max_mm=20),
+        ("active range", "every finger (80 > 20 mm)"),
+    ),
+    **{
+        f"{key} above": (patient_file(**{key: _above(key)}), _range_words(key, _above(key)))
+        for key in RANGES
+    },
+    **{
+        f"{key} below": (patient_file(**{key: _below(key)}), _range_words(key, _below(key)))
+        for key in RANGES
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def patient_results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Result]]:
+    folder = tmp_path_factory.mktemp("bad-patients")
+    paths = []
+    for k, (text, _) in enumerate(PATIENT_CASES.values()):
+        path = folder / f"patient{k:02d}.toml"
+        path.write_text(text)
+        paths.append(path)
+    results = run_cli([[*RUN, "--patient", str(p)] for p in paths])
+    return dict(zip(PATIENT_CASES, zip(paths, results, strict=True), strict=True))
+
+
+@pytest.mark.parametrize("case", list(PATIENT_CASES))
+def test_an_implausible_patient_is_refused(
+    case: str, patient_results: dict[str, tuple[Path, Result]]
+) -> None:
+    path, result = patient_results[case]
+    assert_refused(result, str(path), *PATIENT_CASES[case][1])
+
+
+@pytest.mark.parametrize(
+    "spec", [*PRESETS, *sorted(str(p) for p in EXAMPLES.glob("*.toml"))], ids=lambda s: Path(s).stem
+)
+def test_every_preset_and_example_patient_is_within_the_ranges(spec: str) -> None:
+    p = load(spec)
+    for key, rng in RANGES.items():
+        assert all(rng.low <= v <= rng.high for v in getattr(p, key)), key
+    assert isinstance(p.name, str) and 0 < len(p.name) <= NAME_MAX_CHARS
+
+
+def test_patients_made_in_code_are_checked_too() -> None:
+    healthy = preset("healthy")
+    assert healthy.scaled(strength_n=2.0).strength_n == (30.0, 30.0, 30.0, 27.0, 24.0)
+    with pytest.raises(
+        PatientFileError, match=r"strength_n is 150 N for the thumb, 150 N for the index finger"
+    ):
+        healthy.scaled(strength_n=10.0)
+    values = {f.name: getattr(healthy, f.name) for f in fields(healthy)}
+    with pytest.raises(PatientFileError, match=r"rest_position_mm is 500 mm for the index finger:"):
+        PatientParams(**{**values, "rest_position_mm": (45.0, 500.0, 45.0, 45.0, 45.0)})
+    with pytest.raises(PatientFileError, match=r"name must be text"):
+        PatientParams(**{**values, "name": 42})

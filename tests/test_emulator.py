@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -15,24 +17,32 @@ def still(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.full(np.shape(t), 50.0), np.zeros(np.shape(t))
 
 
+def beyond(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An intention held past the end stop, at 150 mm."""
+    return np.full(np.shape(t), 150.0), np.zeros(np.shape(t))
+
+
 def constant_finger(force: float) -> PatientParams:
-    """A relaxed finger on a very soft, very long spring: a near-constant push (N)."""
-    k = 0.001  # N/mm: over the 100 mm travel the push changes by 0.1 N at most
+    """A finger that wants to be past the end stop (``beyond``), with the strength for
+    only ``force`` (N): its push is that cap all along the travel, for 10 N/mm times
+    the 50 mm or more it lacks is beyond it (and no spring, tremor or fatigue)."""
     return from_mapping(
         "push",
-        {
-            "base": "flaccid",
-            "passive_stiffness_n_per_mm": k,
-            "rest_position_mm": 50.0 + force / k,
-        },
+        {"strength_n": force, "gain_n_per_mm": 10.0, "passive_stiffness_n_per_mm": 0.0},
         preset("flaccid"),
     )
 
 
 def emulator_with(
-    patient: PatientParams, x0: float = 50.0, seed: int = 1, **slide: float
+    patient: PatientParams,
+    x0: float = 50.0,
+    seed: int = 1,
+    intention: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = still,
+    **slide: float,
 ) -> Emulator:
-    return Emulator([patient], still, seed=seed, initial_position_mm=x0, slide=SlideParams(**slide))
+    return Emulator(
+        [patient], intention, seed=seed, initial_position_mm=x0, slide=SlideParams(**slide)
+    )
 
 
 def idle(em: Emulator, steps: int) -> None:
@@ -42,20 +52,20 @@ def idle(em: Emulator, steps: int) -> None:
 
 
 def test_stiction_holds_a_slide_pushed_below_breakaway() -> None:
-    em = emulator_with(constant_finger(2.2))  # below the 2.4 N static friction
+    em = emulator_with(constant_finger(2.2), intention=beyond)  # below the 2.4 N static friction
     idle(em, 100)
     assert np.allclose(em.x, 50.0)
 
 
 def test_a_push_above_friction_moves_the_slide_to_the_end_stop() -> None:
-    em = emulator_with(constant_finger(3.0))
+    em = emulator_with(constant_finger(3.0), intention=beyond)
     idle(em, 300)
     assert np.allclose(em.x, 100.0)  # hard end stop, not beyond
     assert int(em.status()[0]) >> 3 == 0b11111  # all five end-stop bits
 
 
 def test_the_force_sensor_measures_the_finger_with_noise_and_quantisation() -> None:
-    em = emulator_with(constant_finger(1.0), force_noise_n=0.03)
+    em = emulator_with(constant_finger(1.0), intention=beyond, force_noise_n=0.03)
     samples = np.array([em.measured()[1] for _ in range(2000)])
     assert abs(samples.mean() - 1.0) < 0.01
     assert 0.02 < samples.std() < 0.04

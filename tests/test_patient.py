@@ -43,8 +43,11 @@ def test_example_files_load_and_fill_the_rest_from_their_base() -> None:
         ("name = 'x'", "needs a [patient] table"),
         ("[patient]\nbase='mild'\nstrenght_n = 3", "unknown parameter 'strenght_n'"),
         ("[patient]\nbase='mild'\nstrength_n = [1, 2]", "needs 5 values"),
-        ("[patient]\nbase='mild'\nstrength_n = -1", "must be >= 0"),
-        ("[patient]\nbase='mild'\nstrength_n = 'strong'", "expected a number"),
+        ("[patient]\nbase='mild'\nstrength_n = -1", "outside 0-100 N"),
+        (
+            "[patient]\nbase='mild'\nstrength_n = 'strong'",
+            "'strong' for every finger: not a number",
+        ),
         ("[patient]\nbase='mild'\nstrength_n = nan", "finite"),
         ("[patient]\nbase='mild'\nactive_rom_min_mm = 90\nactive_rom_max_mm = 10", "active range"),
         ("[patient]\nstrength_n = 3", "missing parameter"),
