@@ -46,7 +46,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import StreamReader
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 if TYPE_CHECKING:
@@ -550,78 +550,176 @@ class Recording:
 
 
 _CORRUPT = (McapError, EOFError, ValueError, KeyError, IndexError, TypeError, struct.error, OSError)
-"""What a corrupt or torn file raises while being read (json errors are ValueErrors)."""
+"""What a corrupt or torn file raises while being read."""
+
+_JSON_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
+    "number": ((int, float), "a number"),
+    "integer": ((int,), "a whole number"),
+    "string": ((str,), "text"),
+    "object": ((dict,), "an object"),
+    "array": ((list,), "a list"),
+}
+"""A JSON Schema type: the Python types ``json`` decodes it to, and its name in words."""
 
 
-def _records(path: Path) -> Iterator[object]:
-    with path.open("rb") as fh:
-        yield from StreamReader(fh, skip_magic=False).records
+def _fields(topic: str) -> tuple[tuple[str, tuple[type, ...], int | None, str], ...]:
+    """Each field a message of ``topic`` must have (its JSON Schema in ``SCHEMAS``): name,
+    the Python types JSON decodes it to, for an array its length, and what it is in
+    words."""
+    schema = SCHEMAS[topic][1]
+    props = schema["properties"]
+    assert isinstance(props, dict)
+    out = []
+    for name in schema["required"]:  # type: ignore[attr-defined]
+        types, words = _JSON_TYPES[props[name]["type"]]
+        items = props[name].get("maxItems")
+        out.append((name, types, items, words if items is None else f"a list of {items}"))
+    return tuple(out)
+
+
+_FIELDS = {topic: _fields(topic) for topic in TOPICS}
+
+
+class _File:
+    """The whole records of a recording in file order (``records``), each message of
+    our topics decoded and checked, and how far they got: a torn file (a crash, a full
+    disk) ends at its last whole record."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.channels: dict[int, str] = {}
+        """Channel id -> topic, of the channels read so far."""
+        self.counts: Counter[str] = Counter()
+        """Messages read so far per topic of ours."""
+        self.seen = 0
+        self.complete = False
+        """The footer was read."""
+        self.problem: str | None = None
+        """Why reading stopped early, for a torn file."""
+        self.profile: str | None = None
+        """The header's profile (``amadeo`` for this project's files)."""
+
+    def records(self) -> Iterator[tuple[object, dict[str, Any] | None]]:
+        """Each whole record, with the message it holds if it is one of our topics'
+        (``decode``; None for any other record). Ends with ``check_ours``."""
+        path = self.path
+        try:
+            with path.open("rb") as fh:
+                for record in StreamReader(fh, skip_magic=False).records:
+                    self.seen += 1
+                    msg = None
+                    if isinstance(record, Channel):
+                        self.channels[record.id] = record.topic
+                    elif isinstance(record, Message):
+                        topic = self.channels.get(record.channel_id)
+                        if topic in _FIELDS:
+                            self.counts[topic] += 1
+                            msg = self.decode(topic, self.counts[topic], record.data)
+                    elif isinstance(record, Footer):
+                        self.complete = True
+                    elif isinstance(record, Header):
+                        self.profile = record.profile
+                    yield record, msg
+        except RecordingError:
+            raise  # a message not of ours (an OSError, but no torn record)
+        except FileNotFoundError as exc:
+            raise RecordingError(f"cannot read {path}: no such file") from exc
+        except IsADirectoryError as exc:
+            raise RecordingError(f"cannot read {path}: it is a folder") from exc
+        except PermissionError as exc:
+            raise RecordingError(f"cannot read {path}: permission denied") from exc
+        except _CORRUPT as exc:
+            if self.seen == 0:
+                why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                if path.stat().st_size == 0:
+                    why = "the file is empty"
+                raise RecordingError(f"{path} is not an MCAP recording ({why})") from exc
+            self.problem = (
+                f"stopped at a torn record after {self.seen} records ({type(exc).__name__})"
+            )
+        self.check_ours()
+
+    def decode(self, topic: str, k: int, data: bytes) -> dict[str, Any]:
+        """Message ``k`` (from 1) of one of our topics, decoded and checked against the
+        topic's schema; a one-line RecordingError naming the file, the message and
+        what is wrong otherwise (a file that is not this project's)."""
+        where = f"{self.path}: message {k} of {topic}"
+        try:
+            msg = json.loads(data)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise RecordingError(f"{where} is not JSON ({exc}): not an amadeo recording") from None
+        if not isinstance(msg, dict):
+            raise RecordingError(
+                f"{where} is JSON but not an object ({type(msg).__name__}): not an amadeo recording"
+            )
+        for name, types, items, words in _FIELDS[topic]:
+            if name not in msg:
+                raise RecordingError(f"{where} lacks the field {name!r}: not an amadeo recording")
+            value = msg[name]
+            if type(value) not in types or (items is not None and len(value) != items):
+                raise RecordingError(
+                    f"{where} has {name} = {json.dumps(value)[:40]}, not {words}: "
+                    "not an amadeo recording"
+                )
+        return msg
+
+    def check_ours(self) -> None:
+        """A RecordingError unless the file has the ``/amadeo/state`` channel."""
+        if STATE in self.channels.values():
+            return
+        if self.channels:
+            found = ", ".join(sorted(set(self.channels.values())))
+            raise RecordingError(
+                f"{self.path} is not an amadeo session recording: it has no {STATE} "
+                f"channel (its channels: {found})"
+            )
+        if self.problem and self.profile == PROFILE:
+            raise RecordingError(
+                f"{self.path} is a recording torn before its first whole chunk (it breaks off "
+                f"after {self.seen} record{'s' if self.seen != 1 else ''}): nothing of the "
+                "session in it is readable"
+            )
+        raise RecordingError(f"{self.path} is not an amadeo session recording: it has no channels")
 
 
 def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
     """Read every message of ``topics`` in file order. A torn file (a crash, a full disk)
-    is read up to its last whole record; a file that is not an MCAP recording at all is
-    a one-line ``RecordingError``."""
+    is read up to its last whole record; a file that is not an MCAP recording, or not
+    this project's (no ``/amadeo/state`` channel, a message of ours that is not JSON or
+    lacks a field of its schema), is a one-line ``RecordingError``."""
     messages: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}
     publish: dict[str, list[int]] = {t: [] for t in topics}
     logs: dict[str, list[int]] = {t: [] for t in topics}
     metadata: dict[str, dict[str, str]] = {}
     attachments: dict[str, bytes] = {}
-    channels: dict[int, str] = {}
-    complete, problem, seen = False, None, 0
-    try:
-        for record in _records(path):
-            seen += 1
-            if isinstance(record, Channel):
-                channels[record.id] = record.topic
-            elif isinstance(record, Message):
-                topic = channels.get(record.channel_id)
-                if topic in messages:
-                    messages[topic].append(json.loads(record.data))
-                    publish[topic].append(record.publish_time)
-                    logs[topic].append(record.log_time)
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                attachments[record.name] = bytes(record.data)
-            elif isinstance(record, Footer):
-                complete = True
-    except FileNotFoundError as exc:
-        raise RecordingError(f"cannot read {path}: no such file") from exc
-    except IsADirectoryError as exc:
-        raise RecordingError(f"cannot read {path}: it is a folder") from exc
-    except PermissionError as exc:
-        raise RecordingError(f"cannot read {path}: permission denied") from exc
-    except _CORRUPT as exc:
-        if seen == 0:
-            raise RecordingError(f"{path} is not an MCAP recording ({exc})") from exc
-        problem = f"stopped at a torn record after {seen} records ({type(exc).__name__})"
-    if not channels:
-        raise RecordingError(f"{path} holds no amadeo channels: not a session recording")
-    return Recording(path, messages, publish, metadata, attachments, complete, problem, logs)
+    file = _File(path)
+    for record, msg in file.records():
+        if isinstance(record, Message):
+            topic = file.channels.get(record.channel_id)
+            if msg is not None and topic in messages:
+                messages[topic].append(msg)
+                publish[topic].append(record.publish_time)
+                logs[topic].append(record.log_time)
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Attachment):
+            attachments[record.name] = bytes(record.data)
+    return Recording(
+        path, messages, publish, metadata, attachments, file.complete, file.problem, logs
+    )
 
 
 def recover(source: Path, target: Path) -> tuple[int, bool]:
     """Rewrite ``source`` (a torn or whole recording) into a complete, indexed file at
     ``target`` (never overwritten). Returns (messages kept, whether the source was
     already complete)."""
-    kept: list[object] = []
-    complete = False
-    try:
-        for record in _records(source):
-            if isinstance(record, Footer):
-                complete = True
-            elif isinstance(record, Schema | Channel | Message | Metadata | Attachment):
-                kept.append(record)
-    except FileNotFoundError as exc:
-        raise RecordingError(f"cannot read {source}: no such file") from exc
-    except PermissionError as exc:
-        raise RecordingError(f"cannot read {source}: permission denied") from exc
-    except _CORRUPT as exc:
-        if not kept:
-            raise RecordingError(f"{source} is not an MCAP recording ({exc})") from exc
-    if not any(isinstance(r, Channel) for r in kept):
-        raise RecordingError(f"{source} holds no channels: nothing to recover")
+    file = _File(source)  # every message of ours checked: a foreign file is refused
+    kept = [
+        record
+        for record, _ in file.records()
+        if isinstance(record, Schema | Channel | Message | Metadata | Attachment)
+    ]
+    complete = file.complete
     out = create_exclusive(target)
     messages = 0
     try:

@@ -1,10 +1,11 @@
 """Bad files are refused, never half-used: weights, patients and recordings.
 
 Each bad file is given to the real command line (``amadeo run --weights F``, ``run
---patient F.toml`` ...), which must refuse it with one line on stderr that
+--patient F.toml``, ``report F`` ...), which must refuse it with one line on stderr that
 starts with ``error:`` and says why, exit code 2, and no traceback. The cases of one
 kind run in one interpreter (``tests/cli_driver.py``: a process per case costs about a
-second); each case is its own test.
+second); each case is its own test, and ``test_the_driver_runs_as_a_process_does``
+checks a case of each kind against a process of its own.
 """
 
 from __future__ import annotations
@@ -20,8 +21,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from amadeo_tui.sessions import SessionRequest, build_session
+from core.recording import STATE, Recorder, read_recording, recover
 from core.rlnn import RLNN, WEIGHT_LIMIT, RLNNConfig, WeightsFileError, read_weights
 from emulator.patient import (
     NAME_MAX_CHARS,
@@ -347,3 +351,165 @@ def test_patients_made_in_code_are_checked_too() -> None:
         PatientParams(**{**values, "rest_position_mm": (45.0, 500.0, 45.0, 45.0, 45.0)})
     with pytest.raises(PatientFileError, match=r"name must be text"):
         PatientParams(**{**values, "name": 42})
+
+
+# -- recordings ------------------------------------------------------------------------
+
+
+def mcap_bytes(channels: list[tuple[str, list[bytes]]], profile: str = "ros2") -> bytes:
+    """A whole, valid MCAP file with these channels (JSON encoding) and messages."""
+    buffer = io.BytesIO()
+    writer = Writer(buffer)
+    writer.start(profile=profile, library="tests")
+    for topic, messages in channels:
+        schema = writer.register_schema(f"{topic}.schema", "jsonschema", b"{}")
+        channel = writer.register_channel(topic, "json", schema)
+        for k, data in enumerate(messages):
+            writer.add_message(channel, k * 10_000_000, data, k * 10_000_000, k)
+    writer.finish()
+    return buffer.getvalue()
+
+
+STATE_OK = {
+    "t": 0.0,
+    "device_time_us": 0,
+    "seq": 1,
+    "ack": 0,
+    "status": 0,
+    "mode": 2,
+    "position": [50.0] * 5,
+    "force": [0.0] * 5,
+}
+
+
+def states(*messages: dict[str, object]) -> bytes:
+    return mcap_bytes([(STATE, [json.dumps(m).encode() for m in messages])], profile="amadeo")
+
+
+def torn_in_first_chunk(raw: bytes) -> bytes:
+    """The file cut in the middle of its first chunk."""
+    summary = make_reader(io.BytesIO(raw)).get_summary()
+    assert summary is not None
+    first = min(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    return raw[: first.chunk_start_offset + first.chunk_length // 2]
+
+
+RECORDING_CASES: dict[str, tuple[bytes, tuple[str, ...]]] = {
+    # name: (the file's bytes, words the error must hold)
+    "foreign MCAP (/tf only)": (
+        mcap_bytes([("/tf", [b'{"transforms": []}'] * 20), ("/odom", [b"{}"])]),
+        ("no /amadeo/state channel", "its channels: /odom, /tf"),
+    ),
+    "no channels at all": (mcap_bytes([]), ("no channels",)),
+    "state messages not JSON": (
+        mcap_bytes([(STATE, [b"\x08\x96\x01 protobuf, say"] * 3)]),
+        ("message 1 of /amadeo/state is not JSON",),
+    ),
+    "a later state message not JSON": (
+        mcap_bytes([(STATE, [json.dumps(STATE_OK).encode()] * 4 + [b"{'t': 0}"])]),
+        ("message 5 of /amadeo/state is not JSON",),
+    ),
+    "state message JSON but not an object": (states([1, 2, 3]), ("message 1", "not an object")),  # type: ignore[arg-type]
+    "state message lacking a field": (
+        states(STATE_OK, {k: v for k, v in STATE_OK.items() if k != "force"}),
+        ("message 2 of /amadeo/state lacks the field 'force'",),
+    ),
+    "state message with four positions": (
+        states({**STATE_OK, "position": [50.0] * 4}),
+        ("message 1 of /amadeo/state", "position", "a list of 5"),
+    ),
+    "state message with text for a time": (
+        states({**STATE_OK, "t": "noon"}),
+        ("message 1 of /amadeo/state", 't = "noon"'),
+    ),
+    "ours, torn before its first whole chunk": (
+        torn_in_first_chunk(states(*[STATE_OK] * 50)),
+        ("torn before its first whole chunk", "nothing of the session"),
+    ),
+    "random bytes": (np.random.default_rng(13).bytes(4096), ("not an MCAP recording",)),
+    "empty file": (b"", ("not an MCAP recording", "empty")),
+}
+RECORDING_COMMANDS = {
+    "report": lambda f: ["report", str(f)],
+    "replay": lambda f: ["replay", str(f), "--plot"],
+    "recover": lambda f: ["recover", str(f), str(f.with_suffix(".recovered.mcap"))],
+}
+
+
+@pytest.fixture(scope="module")
+def recording_results(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> dict[tuple[str, str], tuple[Path, Result]]:
+    folder = tmp_path_factory.mktemp("bad-recordings")
+    runs = []
+    for k, (case, (content, _)) in enumerate(RECORDING_CASES.items()):
+        path = folder / f"rec{k:02d}.mcap"
+        path.write_bytes(content)
+        runs += [
+            ((case, command), path, make(path)) for command, make in RECORDING_COMMANDS.items()
+        ]
+    results = run_cli([args for _, _, args in runs])
+    return {key: (path, r) for (key, path, _), r in zip(runs, results, strict=True)}
+
+
+@pytest.mark.parametrize("command", list(RECORDING_COMMANDS))
+@pytest.mark.parametrize("case", list(RECORDING_CASES))
+def test_a_recording_not_of_this_project_is_refused(
+    case: str, command: str, recording_results: dict[tuple[str, str], tuple[Path, Result]]
+) -> None:
+    path, result = recording_results[(case, command)]
+    assert_refused(result, str(path), *RECORDING_CASES[case][1])
+    assert not path.with_suffix(".recovered.mcap").exists()  # recover wrote nothing
+
+
+def test_a_torn_recording_of_ours_is_read_to_its_last_whole_chunk(tmp_path: Path) -> None:
+    """Cut in the middle of a chunk, a recording reads as if cut where that chunk
+    begins: every message of the chunks before, none after (and recover keeps them)."""
+    req = SessionRequest(patient="mild", duration_s=20.0, seed=2)
+    session, _ = build_session(req)
+    session.recorder = Recorder(tmp_path / "whole.mcap", {"patient": "mild"}, flush_s=0.02)
+    session.run()
+    whole_path = session.recorder.path
+    whole = read_recording(whole_path)
+    with whole_path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3, len(chunks)
+    raw = whole_path.read_bytes()
+    for k in (1, len(chunks) // 2, len(chunks) - 1):
+        chunk = chunks[k]
+        torn_path = tmp_path / f"torn{k}.mcap"
+        torn_path.write_bytes(raw[: chunk.chunk_start_offset + chunk.chunk_length // 2])
+        torn = read_recording(torn_path)
+        assert not torn.complete and torn.problem is not None
+        last_whole = chunks[k - 1].message_end_time
+        n = sum(1 for ns in whole.log_ns[STATE] if ns <= last_whole)
+        assert 0 < n < len(whole.messages[STATE])
+        assert torn.messages[STATE] == whole.messages[STATE][:n]
+        fixed = tmp_path / f"fixed{k}.mcap"
+        recover(torn_path, fixed)
+        assert read_recording(fixed).messages[STATE] == torn.messages[STATE]
+
+
+# -- the driver ------------------------------------------------------------------------
+
+
+def test_the_driver_runs_as_a_process_does(weights_files: dict[str, Path], tmp_path: Path) -> None:
+    """A case of each kind, and a good run: the driver's exit code and stderr are a
+    process's own."""
+    patient = tmp_path / "p.toml"
+    patient.write_text(PATIENT_CASES["rest 500 mm"][0])
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(RECORDING_CASES["foreign MCAP (/tf only)"][0])
+    cases = [
+        [*RUN, "--weights", str(weights_files["1e308"])],
+        [*RUN, "--patient", str(patient)],
+        ["report", str(foreign)],
+        [*RUN, "--json"],
+    ]
+    for args, driven in zip(cases, run_cli(cases), strict=True):
+        alone = run_process(args)
+        assert (driven.code, driven.stderr) == (alone.code, alone.stderr), args
+        assert driven.stdout == alone.stdout, args
+    assert driven.code == 0 and json.loads(driven.stdout)["steps"] == 20
