@@ -467,7 +467,8 @@ def test_a_torn_recording_of_ours_is_read_to_its_last_whole_chunk(tmp_path: Path
     begins: every message of the chunks before, none after (and recover keeps them)."""
     req = SessionRequest(patient="mild", duration_s=20.0, seed=2)
     session, _ = build_session(req)
-    session.recorder = Recorder(tmp_path / "whole.mcap", {"patient": "mild"}, flush_s=0.02)
+    # flush_s 0: a chunk at every chance the writer has (many chunks, however fast it is).
+    session.recorder = Recorder(tmp_path / "whole.mcap", {"patient": "mild"}, flush_s=0.0)
     session.run()
     whole_path = session.recorder.path
     whole = read_recording(whole_path)
