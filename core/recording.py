@@ -664,14 +664,16 @@ class _File:
         return msg
 
     def check_ours(self) -> None:
-        """A RecordingError unless the file has the ``/amadeo/state`` channel."""
-        if STATE in self.channels.values():
+        """A RecordingError unless the file has every channel of ``TOPICS`` (a recording
+        registers them all before its first period)."""
+        have = set(self.channels.values())
+        missing = [t for t in TOPICS if t not in have]
+        if not missing:
             return
-        if self.channels:
-            found = ", ".join(sorted(set(self.channels.values())))
+        if have:
             raise RecordingError(
-                f"{self.path} is not an amadeo session recording: it has no {STATE} "
-                f"channel (its channels: {found})"
+                f"{self.path} is not an amadeo session recording: it has no {missing[0]} "
+                f"channel (its channels: {', '.join(sorted(have))})"
             )
         if self.problem and self.profile == PROFILE:
             raise RecordingError(
@@ -685,8 +687,9 @@ class _File:
 def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
     """Read every message of ``topics`` in file order. A torn file (a crash, a full disk)
     is read up to its last whole record; a file that is not an MCAP recording, or not
-    this project's (no ``/amadeo/state`` channel, a message of ours that is not JSON or
-    lacks a field of its schema), is a one-line ``RecordingError``."""
+    this project's (without one of the channels of ``TOPICS``, or with a message of
+    ours that is not JSON or lacks a field of its schema), is a one-line
+    ``RecordingError``."""
     messages: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}
     publish: dict[str, list[int]] = {t: [] for t in topics}
     logs: dict[str, list[int]] = {t: [] for t in topics}

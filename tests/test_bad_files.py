@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from amadeo_tui.sessions import SessionRequest, build_session
-from core.recording import STATE, Recorder, read_recording, recover
+from core.recording import STATE, TOPICS, Recorder, read_recording, recover
 from core.rlnn import RLNN, WEIGHT_LIMIT, RLNNConfig, WeightsFileError, read_weights
 from emulator.patient import (
     NAME_MAX_CHARS,
@@ -382,8 +382,13 @@ STATE_OK = {
 }
 
 
+def ours(state: list[bytes]) -> bytes:
+    """A file with the channels of a recording and these /amadeo/state messages."""
+    return mcap_bytes([(STATE, state), *[(t, []) for t in TOPICS if t != STATE]], "amadeo")
+
+
 def states(*messages: dict[str, object]) -> bytes:
-    return mcap_bytes([(STATE, [json.dumps(m).encode() for m in messages])], profile="amadeo")
+    return ours([json.dumps(m).encode() for m in messages])
 
 
 def torn_in_first_chunk(raw: bytes) -> bytes:
@@ -400,13 +405,17 @@ RECORDING_CASES: dict[str, tuple[bytes, tuple[str, ...]]] = {
         mcap_bytes([("/tf", [b'{"transforms": []}'] * 20), ("/odom", [b"{}"])]),
         ("no /amadeo/state channel", "its channels: /odom, /tf"),
     ),
+    "our state channel only": (
+        mcap_bytes([(STATE, [json.dumps(STATE_OK).encode()])], "amadeo"),
+        ("no /amadeo/command channel", "its channels: /amadeo/state"),
+    ),
     "no channels at all": (mcap_bytes([]), ("no channels",)),
     "state messages not JSON": (
-        mcap_bytes([(STATE, [b"\x08\x96\x01 protobuf, say"] * 3)]),
+        ours([b"\x08\x96\x01 protobuf, say"] * 3),
         ("message 1 of /amadeo/state is not JSON",),
     ),
     "a later state message not JSON": (
-        mcap_bytes([(STATE, [json.dumps(STATE_OK).encode()] * 4 + [b"{'t': 0}"])]),
+        ours([json.dumps(STATE_OK).encode()] * 4 + [b"{'t': 0}"]),
         ("message 5 of /amadeo/state is not JSON",),
     ),
     "state message JSON but not an object": (states([1, 2, 3]), ("message 1", "not an object")),  # type: ignore[arg-type]
