@@ -111,8 +111,9 @@ class Emulator:
         self.applied_seq = np.zeros(self.n_sessions, dtype=np.int64)
         """Per session: seq of the newest command applied (the STATE's ack)."""
         self._pending_seq: np.ndarray | None = None
-        self.exercise_t0 = 0.0
-        """When the present session's exercise began (the patient follows it from there), s."""
+        self.exercise_t0: float | None = 0.0
+        """When the present session's exercise began (the patient follows it from there),
+        s; None while the patient waits for it (``hold_exercise``)."""
         self._finger = np.zeros(n)
         self._active = np.zeros(n)
         self._resist = np.zeros(n)
@@ -152,9 +153,15 @@ class Emulator:
             flags,
         )
 
-    def begin_exercise(self) -> None:
-        """A new session begins: the patient starts the exercise from its beginning."""
-        self.exercise_t0 = self.t
+    def begin_exercise(self, at: float | None = None) -> None:
+        """A new session begins: the patient starts the exercise from its beginning, at
+        ``at`` (s, default now)."""
+        self.exercise_t0 = self.t if at is None else at
+
+    def hold_exercise(self) -> None:
+        """Until ``begin_exercise`` the patient holds the exercise's start, as in its first
+        reaction delay (a device claimed, its session not begun)."""
+        self.exercise_t0 = None
 
     def trip_watchdog(self, sessions: np.ndarray) -> None:
         """Latch SAFE (the device watchdog: no valid command in time)."""
@@ -235,7 +242,9 @@ class Emulator:
         position, velocity and ``tanh(v / 5 mm/s)`` on a grid (len(times), m), and
         each finger's column of it (n,)."""
         pat = self.patient
-        since = np.array(times)[:, None] - self.exercise_t0
+        t0 = self.exercise_t0
+        # Waiting for the exercise, the patient stays at its time 0.
+        since = np.zeros((len(times), 1)) if t0 is None else np.array(times)[:, None] - t0
         if self.n > _FEW_FINGERS and getattr(self.intention, "elementwise", False):
             # The same time gives the same target whatever finger asks (the exercises):
             # evaluated once per distinct reaction delay (for many fingers, it pays).

@@ -19,8 +19,11 @@ UDP socket, as ``../shared/protocol.md`` says the robot's research interface doe
   nothing; a duplicate or older command is counted and never applied.
 
 The physics starts at the first claim (the device "powers up" when a host first talks
-to it) and then runs on, owned or not. Each new owner starts the patient's exercise
-from its beginning (``Emulator.begin_exercise``).
+to it) and then runs on, owned or not. The patient waits for each new owner's session
+(``Emulator.hold_exercise``) and starts the exercise from its beginning at the STATE
+the owner's first ACTIVE or PASSIVE command answers (``Emulator.begin_exercise``): a
+host that measures the device's period first, over STATEs it answers with IDLE, has
+the patient start with its session's first period, as in ``sim``.
 """
 
 from __future__ import annotations
@@ -134,6 +137,10 @@ class EmulatorServer:
         """Why the serving thread stopped, if it stopped by itself."""
         self._last_command_at = 0.0
         self._answered = False
+        self._session_begun = True
+        """Has the owner's session begun (its first ACTIVE or PASSIVE command)?"""
+        self._state_t = 0.0
+        """The emulated time of the newest STATE sent, s."""
         self._start: float | None = None
         self._tick_index = 0
         self._stop = threading.Event()
@@ -227,7 +234,11 @@ class EmulatorServer:
             self._answered = True
             stats.answered_in_time += 1
         self._apply(command)
-        if command.flags:
+        if not self._session_begun and command.mode != Mode.IDLE:
+            self._session_begun = True
+            self.emulator.begin_exercise(self._state_t)
+            self._reintegrate(always=True)  # the period ahead, with the exercise begun
+        elif command.flags:
             self._reintegrate()
 
     def _claim(self, addr: tuple[str, int], now: float) -> None:
@@ -237,22 +248,23 @@ class EmulatorServer:
             return  # the same host back (its ownership lapsed): its seqs go on
         self._last_owner = addr
         self._filter = SeqFilter()
+        self._session_begun = False
+        self.emulator.hold_exercise()
         if self._start is None:
             # The device powers up: the first tick (STATE 1, no physics yet) is now.
             self._start = now
             self._tick_index = 0
-        else:
-            self.emulator.begin_exercise()
 
-    def _reintegrate(self) -> None:
-        """A latch changed during the period integrated ahead: integrate it again from
-        its start with the motors as they are now (a STOP frees them for all of it)."""
+    def _reintegrate(self, always: bool = False) -> None:
+        """A latch changed during the period integrated ahead (or, ``always``, the
+        exercise began): integrate it again from its start with the motors as they are
+        now (a STOP frees them for all of it)."""
         em = self.emulator
         if self._ahead is None:
             return
         checkpoint, motors = self._ahead
         powered = em.powered
-        if np.array_equal(powered, motors):
+        if not always and np.array_equal(powered, motors):
             return
         em.restore(checkpoint)
         em.integrate()
@@ -308,6 +320,7 @@ class EmulatorServer:
                 pass  # the owner's port is gone; its ownership will lapse
         stats.jitter_s[stats.ticks % _JITTER_SAMPLES] = self.clock() - deadline
         stats.ticks += 1
+        self._state_t = em.t
         self._ahead = (em.checkpoint(), em.powered)
         em.integrate()
 

@@ -17,7 +17,15 @@ from amadeo_tui.sessions import SessionRequest, emulator_for
 from core.controllers import ControllerConfig
 from core.engine import warm_up
 from core.link import LinkConfig, LinkError, LinkLost, UdpDevice
-from core.protocol import Command, Mode, State, decode_command, encode_command, encode_state
+from core.protocol import (
+    Command,
+    Mode,
+    State,
+    decode_command,
+    decode_state,
+    encode_command,
+    encode_state,
+)
 from emulator.device import Emulator
 from emulator.device import warm_up as warm_up_device
 from emulator.patient import preset
@@ -227,3 +235,34 @@ def test_warm_up_freezes_the_objects_so_far_for_the_collector() -> None:
     em = Emulator([preset("mild")], lambda t: (t * 0.0, t * 0.0), seed=0)
     warm_up_device(em)
     assert gc.get_freeze_count() >= frozen
+
+
+def idle(seq: int, ack: int = 0) -> bytes:
+    return encode_command(Command(seq, ack, Mode.IDLE, 0, np.full(5, 10.0), np.zeros(5)))
+
+
+def test_the_patient_begins_the_exercise_with_the_owners_session(
+    server: tuple[EmulatorServer, FakeClock], sink: socket.socket
+) -> None:
+    """A host measuring the device's period answers its first STATEs with IDLE: the
+    patient waits, and starts the exercise at the STATE the first ACTIVE command
+    answers (the session's time 0), as in sim; a host back after its ownership lapsed
+    finds the exercise going on."""
+    s, clock = server
+    owner = sink.getsockname()
+    t0 = clock.now
+    s.handle(idle(1), owner, t0)
+    for k in range(1, 26):  # STATEs 1-25, each answered with IDLE
+        s._tick(t0 + (k - 1) * 0.007, t0 + (k - 1) * 0.007)
+        s.handle(idle(k + 1, ack=k), owner, t0 + (k - 1) * 0.007 + 0.001)
+    assert s.emulator.exercise_t0 is None
+    s._tick(t0 + 25 * 0.007, t0 + 25 * 0.007)  # STATE 26, at 175 ms of emulated time
+    sent = decode_state(drain(sink)[-1])
+    assert sent.seq == 26 and sent.device_time_us == 175_000  # type: ignore[union-attr]
+    s.handle(command(27, ack=26), owner, t0 + 25 * 0.007 + 0.001)
+    assert s.emulator.exercise_t0 == pytest.approx(0.175)
+    s.handle(command(28, ack=26), owner, t0 + 25 * 0.007 + 0.002)
+    assert s.emulator.exercise_t0 == pytest.approx(0.175)  # once per session
+    s._watchdog(t0 + 25 * 0.007 + 1.01)  # the ownership lapses; the same host comes back
+    s.handle(command(29), owner, t0 + 25 * 0.007 + 1.02)
+    assert s.emulator.exercise_t0 == pytest.approx(0.175)
