@@ -7,6 +7,10 @@ newer than the newest accepted one: a duplicate or older STATE is counted and ne
 handed to the engine. If STATEs pile up (the host was slow), the newest is answered
 and the others are counted as unanswered.
 
+The device is the clock, and the host checks it (``core.device_clock``): ``start``
+measures the device's period by its own clock over its first STATEs, answering them
+with IDLE, and refuses a session whose period is more than 2 % off.
+
 The host watchdog: with no valid STATE for 100 ms the link is lost. The link raises the
 alarm (an event and ``lost``), sends IDLE commands every 100 ms until STATE resumes,
 and then hands the engine the device's STATE as it is (SAFE, if its own watchdog
@@ -19,6 +23,7 @@ loopback device), never to every interface.
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -30,6 +35,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from core.device import LinkEvent
+from core.device_clock import PERIOD_TOLERANCE, measured_period_s, period_mismatch
 from core.protocol import (
     N_FINGERS,
     Command,
@@ -68,6 +74,14 @@ class LinkConfig:
     """How long to wait for the first STATE, s."""
     give_up_s: float = 10.0
     """A link lost for this long ends the session, s."""
+    measure_s: float = 0.25
+    """``start`` measures the device's period over its first STATEs, until they span this
+    long by the device's clock or this many session periods by seq, s: the start-up
+    delay it adds, for a device of the session's period. Timestamps with 1 ms of
+    random jitter (standard deviation) give the period to 0.26 % (one standard
+    deviation, at 10 ms), against the 2 % tolerance."""
+    period_tolerance: float = PERIOD_TOLERANCE
+    """The device's period may differ from the session's by this share."""
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
@@ -148,9 +162,14 @@ class UdpDevice:
         self._t0 = clock()
         """When the first STATE came (the session's time 0; until then, construction)."""
         self._last_state_at = self._t0
-        self._last_state_time_us: int | None = None
         self._last_state_recv = self._t0
         self._first_seq: int | None = None
+        self.device_period_s: float | None = None
+        """The device's period by its clock, as ``start`` measured it, s."""
+        self._measuring: list[tuple[int, int]] | None = None
+        """While ``start`` measures: (period number, device_time_us) of each STATE."""
+        self._measure_us = round(self.config.measure_s * 1e6)
+        self._measure_periods = max(2, math.ceil(self.config.measure_s / period_s - 1e-9))
         self._newest_ack = 0
         self._sent_at: dict[int, float] = {}
         self._last_idle_at = -np.inf
@@ -179,22 +198,61 @@ class UdpDevice:
         return self._url
 
     def start(self) -> State:
-        """Claim the device: IDLE every 100 ms until its first STATE."""
-        deadline = self.clock() + self.config.connect_timeout_s
-        while True:
-            now = self.clock()
-            if now - self._last_idle_at >= self.config.claim_interval_s:
-                self._send_idle(now)
-            if now >= deadline:
-                self.close()
-                raise LinkError(
-                    f"no STATE from {self._url} within {self.config.connect_timeout_s:g} s: "
-                    "is the device (or 'amadeo emulator') running there?"
-                )
-            state = self._receive(min(deadline, self._last_idle_at + self.config.claim_interval_s))
-            if state is not None:
-                self._last_state_at = self._t0 = self._last_state_recv
-                return state
+        """Claim the device (IDLE every 100 ms until its first STATE), then measure its
+        period by its clock over its first STATEs (``measure_s``), answering each with
+        IDLE; refuse a period more than ``period_tolerance`` off the session's
+        (``LinkError``, one line naming both). The newest STATE is the session's
+        first, which the engine answers."""
+        cfg = self.config
+        deadline = self.clock() + cfg.connect_timeout_s
+        samples: list[tuple[int, int]] = []
+        self._measuring = samples
+        try:
+            while True:
+                now = self.clock()
+                if now - self._last_idle_at >= cfg.claim_interval_s:
+                    self._send_idle(now)
+                if now >= deadline and not samples:
+                    raise LinkError(
+                        f"no STATE from {self._url} within {cfg.connect_timeout_s:g} s: "
+                        "is the device (or 'amadeo emulator') running there?"
+                    )
+                if now >= deadline:
+                    raise LinkError(
+                        f"{self._url} sent {len(samples)} STATEs and then none for "
+                        f"{cfg.connect_timeout_s:g} s: too few to measure its period"
+                    )
+                state = self._receive(min(deadline, self._last_idle_at + cfg.claim_interval_s))
+                if state is None:
+                    continue
+                if self._measured(samples):
+                    break
+                deadline = self._last_state_recv + cfg.connect_timeout_s
+                self._send_idle(self._last_state_recv)  # the answer, before any other
+            self._check_period(samples)
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            self._measuring = None
+        self._last_state_at = self._t0 = self._last_state_recv
+        return state
+
+    def _measured(self, samples: list[tuple[int, int]]) -> bool:
+        """Do the STATEs so far span ``measure_s``, by the device's clock or in session
+        periods by seq (whichever comes first: a slow clock, or a stopped one, ends it
+        too)?"""
+        if len(samples) < 3:
+            return False
+        (k0, us0), (k1, us1) = samples[0], samples[-1]
+        return us1 - us0 >= self._measure_us or k1 - k0 >= self._measure_periods
+
+    def _check_period(self, samples: list[tuple[int, int]]) -> None:
+        periods, times_us = zip(*samples, strict=True)
+        self.device_period_s = measured_period_s(periods, times_us)
+        why = period_mismatch(self.device_period_s, self._period_s, self.config.period_tolerance)
+        if why is not None:
+            raise LinkError(why)
 
     def send(self, command: Command) -> None:
         """Answer the newest STATE with ``command``."""
@@ -329,7 +387,7 @@ class UdpDevice:
         self.counts["states_received"] += 1
         if self._first_seq is None:
             self._first_seq = state.seq
-        self._check_period(state)
+        self._watch_clock(state)
         if seq_newer(state.ack, self._newest_ack):
             self._newest_ack = state.ack
             sent = self._sent_at.pop(state.ack, None)
@@ -337,18 +395,12 @@ class UdpDevice:
                 self.round_trip.add(self.clock() - sent)
         return state
 
-    def _check_period(self, state: State) -> None:
-        """The device is the clock: its period must be the session's."""
-        prev = self._last_state_time_us
-        self._last_state_time_us = state.device_time_us
-        if prev is None or self.counts["states_received"] != 2:
-            return
-        dt = (state.device_time_us - prev) * 1e-6 / max(1, seq_diff(state.seq, self._first_seq))
-        if abs(dt - self._period_s) > 0.25 * self._period_s:
-            raise LinkError(
-                f"the device's period is {dt * 1e3:.3g} ms but the session's is "
-                f"{self._period_s * 1e3:.3g} ms: pass --period-ms {dt * 1e3:.3g}"
-            )
+    def _watch_clock(self, state: State) -> None:
+        """The device is the clock, and the host checks it: each valid STATE goes to
+        ``start``'s measurement while it runs."""
+        assert self._first_seq is not None
+        if self._measuring is not None:
+            self._measuring.append((seq_diff(state.seq, self._first_seq), state.device_time_us))
 
     def _event(self, now: float, kind: str, detail: str) -> None:
         self.events.append((round(now - self._t0, 4), kind, detail))
@@ -386,6 +438,9 @@ class UdpDevice:
             "late": c[Reject.LATE],
             "unanswered": c["unanswered"],
             "loss_pct": round(loss, 3),
+            "device_period_ms": (
+                None if self.device_period_s is None else round(self.device_period_s * 1e3, 4)
+            ),
             "duplicate_pct": round(100.0 * c[Reject.DUPLICATE] / distinct, 3) if distinct else 0.0,
             "late_pct": round(100.0 * c[Reject.LATE] / distinct, 3) if distinct else 0.0,
             "round_trip_ms": self.round_trip.percentiles_ms(),

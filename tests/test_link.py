@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import random
 import socket
 import threading
@@ -282,8 +283,6 @@ def test_run_over_the_emulator_reports_the_link() -> None:
 
     res = amadeo("run", "--device", "emulator", "--duration", "1", "--json")
     assert res.returncode == 0, res.stderr
-    import json
-
     link = json.loads(res.stdout)["link"]
     assert link["states_received"] >= 95 and link["loss_pct"] < 5.0
     assert set(link) >= {
@@ -338,3 +337,41 @@ def test_run_warns_of_a_stopped_device_and_reset_clears_it(
     cleared = amadeo("run", "--device", url, "--duration", "0.5", "--reset", "--json")
     assert cleared.returncode == 0 and "STOPPED" not in cleared.stderr
     assert not r.server.emulator.stopped[0]
+
+
+@pytest.mark.parametrize("host_ms", ["8", "9.9", "10.1", "12"])
+def test_run_refuses_a_period_more_than_2_percent_off_the_devices(host_ms: str) -> None:
+    """The real command against a 10 ms device: 8 and 12 ms are refused in one line
+    naming both periods (exit 2); 9.9 and 10.1 ms run, with no clock event."""
+    from tests.test_cli import amadeo
+
+    server = EmulatorServer(emulator_for(SessionRequest()), ("127.0.0.1", 0)).start()
+    url = f"udp://127.0.0.1:{server.address[1]}"
+    try:
+        res = amadeo(
+            "run",
+            "--device",
+            url,
+            "--period-ms",
+            host_ms,
+            "--duration",
+            "1",
+            "--no-record",
+            "--json",
+        )
+    finally:
+        server.stop()
+    assert "Traceback" not in res.stderr
+    if host_ms in ("8", "12"):
+        assert res.returncode == 2
+        assert res.stderr.strip() == (
+            f"error: the device's period is 10 ms but the session's is {host_ms} ms "
+            "(more than 2 % apart): pass --period-ms 10"
+        )
+        assert server.emulator.exercise_t0 is None  # no ACTIVE command reached it
+    else:
+        assert res.returncode == 0, res.stderr
+        doc = json.loads(res.stdout)
+        assert doc["steps"] == round(1.0 / (float(host_ms) / 1e3))
+        assert doc["link"]["device_period_ms"] == 10.0
+        assert not [e for e in doc["events"] if str(e["event"]).startswith("clock_")]

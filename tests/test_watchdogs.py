@@ -8,6 +8,7 @@ from __future__ import annotations
 import gc
 import socket
 import time
+from collections import deque
 from collections.abc import Iterator
 
 import numpy as np
@@ -266,3 +267,103 @@ def test_the_patient_begins_the_exercise_with_the_owners_session(
     s._watchdog(t0 + 25 * 0.007 + 1.01)  # the ownership lapses; the same host comes back
     s.handle(command(29), owner, t0 + 25 * 0.007 + 1.02)
     assert s.emulator.exercise_t0 == pytest.approx(0.175)
+
+
+# -- the device is the clock, and the host checks it --------------------------------
+
+Arrival = tuple[float, int, int]
+"""A scripted STATE: (host time it arrives, s; seq; device_time_us)."""
+
+
+class ScriptedLink(UdpDevice):
+    """A host link on a fake clock, fed by a scripted device: each wait delivers the
+    next STATE due by its end over a real socket (moving the clock to its arrival) or
+    moves the clock to the end of the wait. The device ignores what the host sends."""
+
+    def __init__(
+        self,
+        device: socket.socket,
+        clock: FakeClock,
+        period_s: float,
+        script: list[Arrival],
+        **config: float,
+    ) -> None:
+        super().__init__(*device.getsockname(), period_s, config=LinkConfig(**config), clock=clock)
+        self.fake = clock
+        self.device = device
+        self.script = deque(script)
+
+    def _receive(self, until: float) -> State | None:
+        if self.script and self.script[0][0] <= until:
+            at, seq, device_us = self.script.popleft()
+            self.fake.now = max(self.fake.now, at)
+            state = State(seq, 0, device_us, 0, Mode.IDLE, np.full(5, 10.0), np.zeros(5))
+            self.device.sendto(encode_state(state), self.address)
+            # On loopback the datagram is there at once (the wait is a real one).
+            return super()._receive(self.fake.now + 1.0)
+        self.fake.now = max(self.fake.now, until)
+        return None
+
+
+def steady(
+    n: int,
+    device_period_us: float,
+    host_period_s: float,
+    t0: float = 1000.0,
+    seq0: int = 1,
+    us0: int = 5_000_000,
+) -> list[Arrival]:
+    """``n`` STATEs of a device that has run for ``us0`` µs, one per ``host_period_s``
+    of the host's clock, stamped ``device_period_us`` apart by the device's."""
+    return [(t0 + k * host_period_s, seq0 + k, us0 + round(k * device_period_us)) for k in range(n)]
+
+
+def commands(sock: socket.socket) -> list[Command]:
+    return [c for c in map(decode_command, drain(sock)) if isinstance(c, Command)]
+
+
+@pytest.mark.parametrize("jitter_us", [0, 1000])
+@pytest.mark.parametrize("host_ms", [8.0, 9.9, 10.1, 12.0])
+def test_the_host_measures_the_devices_period_and_refuses_a_mismatch(
+    sink: socket.socket, host_ms: float, jitter_us: int
+) -> None:
+    """A 10 ms device (its clock's timestamps exact, or jittering by up to 1 ms): the
+    host measures its period over its first 0.25 s, answering with IDLE only, and
+    refuses a session period more than 2 % off in one line naming both."""
+    clock = FakeClock()
+    jitter = np.random.default_rng(13).uniform(-jitter_us, jitter_us, 200).round()
+    script = [
+        (t, seq, us + int(j))
+        for (t, seq, us), j in zip(steady(200, 1e4, 0.01), jitter, strict=True)
+    ]
+    link = ScriptedLink(sink, clock, host_ms / 1e3, script)
+    if host_ms in (8.0, 12.0):
+        with pytest.raises(LinkError) as raised:
+            link.start()
+        message = str(raised.value)
+        assert "\n" not in message
+        assert f"but the session's is {host_ms:g} ms (more than 2 % apart)" in message
+        if not jitter_us:
+            assert message == (
+                f"the device's period is 10 ms but the session's is {host_ms:g} ms "
+                "(more than 2 % apart): pass --period-ms 10"
+            )
+    else:
+        first = link.start()
+        assert link.stats()["device_period_ms"] == pytest.approx(10.0, rel=0.003)
+        # 0.25 s of STATEs (26), each answered with IDLE; the 26th is the session's.
+        assert first.seq == 26 and clock.now == pytest.approx(1000.25)
+        sent = commands(sink)
+        assert [c.ack for c in sent] == list(range(26))
+        assert all(c.mode == Mode.IDLE for c in sent)
+    assert link.device_period_s == pytest.approx(0.010, rel=0.003)
+    link.close()
+
+
+def test_the_period_measurement_refuses_a_device_whose_clock_stands_still(
+    sink: socket.socket,
+) -> None:
+    clock = FakeClock()
+    link = ScriptedLink(sink, clock, 0.01, steady(50, 0.0, 0.01))
+    with pytest.raises(LinkError, match="the device's clock does not advance"):
+        link.start()
