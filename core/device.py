@@ -7,7 +7,8 @@ from typing import Protocol
 from core.protocol import Command, State
 
 LinkEvent = tuple[float, str, str]
-"""(time since the first STATE in s, kind, detail): link_lost, link_recovered."""
+"""(time since the session's first STATE in s, kind, detail): link_lost, link_recovered,
+clock_drift, clock_recovered."""
 
 
 class Device(Protocol):

@@ -258,7 +258,8 @@ class Session:
         self.periods_elapsed = 0
         self.events: list[tuple[float, str, str]] = []
         """Session events: (t, kind, detail), kinds device_safe, device_stopped,
-        reset_sent, resumed, link_lost, link_recovered, link_gave_up."""
+        reset_sent, resumed, link_lost, link_recovered, link_gave_up, clock_drift,
+        clock_recovered (and the operator's)."""
         self.ended: str | None = None
         self.recorder: Recorder | None = None
         """Set before ``steps()`` to record the session (``core.recording``)."""

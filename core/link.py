@@ -9,7 +9,9 @@ and the others are counted as unanswered.
 
 The device is the clock, and the host checks it (``core.device_clock``): ``start``
 measures the device's period by its own clock over its first STATEs, answering them
-with IDLE, and refuses a session whose period is more than 2 % off.
+with IDLE, and refuses a session whose period is more than 2 % off; during the
+session a drift of the device's clock beyond 2 % (its period by its clock, or its rate
+against the host's clock, over windows of about 1 s) is an event, and so is its return.
 
 The host watchdog: with no valid STATE for 100 ms the link is lost. The link raises the
 alarm (an event and ``lost``), sends IDLE commands every 100 ms until STATE resumes,
@@ -35,7 +37,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from core.device import LinkEvent
-from core.device_clock import PERIOD_TOLERANCE, measured_period_s, period_mismatch
+from core.device_clock import PERIOD_TOLERANCE, ClockWatch, measured_period_s, period_mismatch
 from core.protocol import (
     N_FINGERS,
     Command,
@@ -81,7 +83,10 @@ class LinkConfig:
     random jitter (standard deviation) give the period to 0.26 % (one standard
     deviation, at 10 ms), against the 2 % tolerance."""
     period_tolerance: float = PERIOD_TOLERANCE
-    """The device's period may differ from the session's by this share."""
+    """The device's period may differ from the session's by this share, at the start
+    and during the session (and its clock's rate from the host's)."""
+    drift_window_s: float = 1.0
+    """The device's clock is checked over windows of about this long, s."""
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
@@ -170,6 +175,8 @@ class UdpDevice:
         """While ``start`` measures: (period number, device_time_us) of each STATE."""
         self._measure_us = round(self.config.measure_s * 1e6)
         self._measure_periods = max(2, math.ceil(self.config.measure_s / period_s - 1e-9))
+        window = round(self.config.drift_window_s / period_s)
+        self.clock_watch = ClockWatch(period_s, window, self.config.period_tolerance)
         self._newest_ack = 0
         self._sent_at: dict[int, float] = {}
         self._last_idle_at = -np.inf
@@ -329,6 +336,7 @@ class UdpDevice:
                 self.lost = True
                 self.counts["losses"] += 1
                 self.lost_detected_s.append(quiet)
+                self.clock_watch.restart()  # a gap says nothing of the device's clock
                 self._event(now, "link_lost", f"no valid STATE for {quiet * 1e3:.0f} ms")
             if self.lost:
                 if quiet >= cfg.give_up_s:
@@ -354,6 +362,7 @@ class UdpDevice:
         if not select.select([self.sock], [], [], timeout)[0]:
             return None
         newest: State | None = None
+        read_at = self.clock()
         while True:
             try:
                 data, addr = self.sock.recvfrom(_RECV_BYTES)
@@ -361,7 +370,7 @@ class UdpDevice:
                 break
             except OSError:
                 continue  # ICMP port unreachable: the device is not there (yet)
-            state = self._accept(data, addr)
+            state = self._accept(data, addr, read_at)
             if state is not None:
                 if newest is not None:
                     self.counts["unanswered"] += 1
@@ -371,7 +380,7 @@ class UdpDevice:
             self._position = newest.position
         return newest
 
-    def _accept(self, data: bytes, addr: tuple[str, int]) -> State | None:
+    def _accept(self, data: bytes, addr: tuple[str, int], read_at: float) -> State | None:
         self.counts["datagrams"] += 1
         if addr != self.device_address:
             self.rejects[Reject.FOREIGN] += 1
@@ -387,7 +396,7 @@ class UdpDevice:
         self.counts["states_received"] += 1
         if self._first_seq is None:
             self._first_seq = state.seq
-        self._watch_clock(state)
+        self._watch_clock(state, read_at)
         if seq_newer(state.ack, self._newest_ack):
             self._newest_ack = state.ack
             sent = self._sent_at.pop(state.ack, None)
@@ -395,12 +404,16 @@ class UdpDevice:
                 self.round_trip.add(self.clock() - sent)
         return state
 
-    def _watch_clock(self, state: State) -> None:
+    def _watch_clock(self, state: State, read_at: float) -> None:
         """The device is the clock, and the host checks it: each valid STATE goes to
-        ``start``'s measurement while it runs."""
+        ``start``'s measurement (while it runs) and to the clock watch."""
         assert self._first_seq is not None
+        period = seq_diff(state.seq, self._first_seq)
         if self._measuring is not None:
-            self._measuring.append((seq_diff(state.seq, self._first_seq), state.device_time_us))
+            self._measuring.append((period, state.device_time_us))
+        event = self.clock_watch.add(period, state.device_time_us, read_at)
+        if event is not None:
+            self._event(read_at, *event)
 
     def _event(self, now: float, kind: str, detail: str) -> None:
         self.events.append((round(now - self._t0, 4), kind, detail))

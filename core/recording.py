@@ -71,6 +71,7 @@ EVENT_LEVELS = {
     "protective_stop": WARNING,
     "nan_recovery": WARNING,
     "link_lost": ERROR,
+    "clock_drift": WARNING,
     "link_gave_up": FATAL,
     "recording_dropped": ERROR,
     "recording_failed": ERROR,

@@ -375,3 +375,22 @@ def test_run_refuses_a_period_more_than_2_percent_off_the_devices(host_ms: str) 
         assert doc["steps"] == round(1.0 / (float(host_ms) / 1e3))
         assert doc["link"]["device_period_ms"] == 10.0
         assert not [e for e in doc["events"] if str(e["event"]).startswith("clock_")]
+
+
+def test_no_clock_event_and_no_loss_over_loopback(rig: Callable[..., LinkRig]) -> None:
+    """A clean 10 s session over loopback: no clock event, the clock's figures within
+    0.5 %, and the only STATEs lost are periods the device itself was too late to send
+    (none, on a quiet machine). (A host reading late, as on a loaded machine: the
+    injected-clock test in tests/test_watchdogs.py.)"""
+    r = rig(SessionRequest(patient="mild", duration_s=10.0, seed=9))
+    summary = r.session.run()
+    assert not [e for e in summary.events if str(e["event"]).startswith("clock_")]
+    reading = r.device.clock_watch.last
+    assert reading is not None and reading.rate is not None
+    assert reading.period_s == pytest.approx(0.01, rel=0.005)
+    assert reading.rate == pytest.approx(1.0, abs=0.005)
+    link = summary.link
+    assert link is not None and link["losses"] == 0
+    loss = float(link["loss_pct"]) / 100  # type: ignore[arg-type]
+    distinct = int(link["states_received"]) + int(link["late"])  # type: ignore[call-overload]
+    assert round(distinct * loss / (1 - loss)) == r.server.stats.missed_ticks

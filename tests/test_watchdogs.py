@@ -5,17 +5,20 @@ real-time link tests check the same behaviour end to end."""
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import socket
 import time
 from collections import deque
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from amadeo_tui.sessions import SessionRequest, emulator_for
+from amadeo_tui.sessions import SessionRequest, attach_recorder, emulator_for, session_on
 from core.controllers import ControllerConfig
+from core.device import LinkEvent
 from core.engine import warm_up
 from core.link import LinkConfig, LinkError, LinkLost, UdpDevice
 from core.protocol import (
@@ -27,6 +30,7 @@ from core.protocol import (
     encode_command,
     encode_state,
 )
+from core.recording import EVENTS, WARNING, read_recording
 from emulator.device import Emulator
 from emulator.device import warm_up as warm_up_device
 from emulator.patient import preset
@@ -367,3 +371,95 @@ def test_the_period_measurement_refuses_a_device_whose_clock_stands_still(
     link = ScriptedLink(sink, clock, 0.01, steady(50, 0.0, 0.01))
     with pytest.raises(LinkError, match="the device's clock does not advance"):
         link.start()
+
+
+def run_script(link: ScriptedLink) -> list[LinkEvent]:
+    """``start`` and the session's receives until the script ends (or the link gives up)."""
+    link.start()
+    with contextlib.suppress(LinkLost):
+        while link.script:
+            link.receive()
+    link.close()
+    return link.events
+
+
+@pytest.mark.parametrize(
+    ("device_us", "host_s", "figures"),
+    [
+        # Its period (by its clock) goes to 10.3 ms, STATEs coming every 10.3 ms.
+        (10_300, 0.0103, "the device's period is 10.300 ms by its clock, the session's 10 ms"),
+        # Its clock says 10 ms per period, but they come every 10.3 ms by the host's.
+        (10_000, 0.0103, "its clock runs 2.9 % slow against the host's"),
+        # Its clock says 9.7 ms per period, STATEs coming every 10 ms: its period by
+        # its clock is off at once (its rate, a window later).
+        (
+            9_700,
+            0.0100,
+            "the device's period is 9.700 ms by its clock, the session's 10 ms (-3.0 %)",
+        ),
+    ],
+)
+def test_a_drift_of_the_device_clock_is_an_event_and_so_is_its_end(
+    sink: socket.socket, device_us: int, host_s: float, figures: str
+) -> None:
+    """3 s as it should be, 3 s drifting by 3 %, 3 s as it should be again: one
+    clock_drift event (with the figures) within two windows (about 2 s) of the drift,
+    and one clock_recovered within two windows of its end."""
+    clock = FakeClock()
+    first = steady(300, 1e4, 0.01)
+    t, seq, us = first[-1]
+    drifting = steady(300, device_us, host_s, t + host_s, seq + 1, us + device_us)
+    t, seq, us = drifting[-1]
+    back = steady(300, 1e4, 0.01, t + 0.01, seq + 1, us + 10_000)
+    link = ScriptedLink(sink, clock, 0.01, [*first, *drifting, *back])
+    events = run_script(link)
+    assert [kind for _, kind, _ in events] == ["clock_drift", "clock_recovered"]
+    (drift_t, _, drift), (back_t, _, recovered) = events
+    began, ended = 3.0 - 0.25, 3.0 - 0.25 + 300 * host_s  # session time (0 at 0.25 s)
+    assert began < drift_t <= began + 2.1 * 1.03 and ended < back_t <= ended + 2.1 * 1.03
+    assert figures in drift and "more than 2 % off" in drift
+    assert "(+0.0 %)" in recovered and "within 2 % again" in recovered
+
+
+def test_no_clock_event_when_the_host_reads_late(sink: socket.socket) -> None:
+    """A host that reads STATEs late (a busy machine: delays of 0-3 ms, and every
+    second a 60 ms stall after which they come in a burst) sees no drift: each
+    window's least delayed STATE is the one compared."""
+    clock = FakeClock()
+    rng = np.random.default_rng(7)
+    script, free_at = [], 0.0
+    for t, seq, us in steady(1200, 1e4, 0.01):
+        late = rng.exponential(0.001) + (0.060 if seq % 100 == 50 else 0.0)
+        free_at = max(free_at, t + late)  # in order: a stalled host reads them all after
+        script.append((free_at, seq, us))
+    link = ScriptedLink(sink, clock, 0.01, script)
+    assert run_script(link) == []
+    reading = link.clock_watch.last
+    assert reading is not None and reading.rate is not None
+    assert reading.period_s == pytest.approx(0.01) and reading.rate == pytest.approx(1, abs=0.002)
+    assert link.stats()["loss_pct"] == 0.0
+
+
+def test_a_drift_is_a_session_event_and_in_the_recording(
+    sink: socket.socket, tmp_path: Path
+) -> None:
+    """The engine takes the link's clock events as session events, recorded in
+    /amadeo/events (a drift as a warning)."""
+    clock = FakeClock()
+    first = steady(300, 1e4, 0.01)
+    t, seq, us = first[-1]
+    drifting = steady(300, 10_300, 0.0103, t + 0.0103, seq + 1, us + 10_300)
+    t, seq, us = drifting[-1]
+    back = steady(300, 1e4, 0.01, t + 0.01, seq + 1, us + 10_000)
+    link = ScriptedLink(sink, clock, 0.01, [*first, *drifting, *back])
+    req = SessionRequest(duration_s=8.0)
+    session = session_on(link, req)
+    recorder = attach_recorder(session, req, tmp_path, "P-0001")
+    summary = session.run()
+    assert summary.steps == 800 and summary.ended is None
+    kinds = [e["event"] for e in summary.events if e["finger"] is None]
+    assert kinds == ["clock_drift", "clock_recovered"]
+    logged = {e["message"].split(":")[0]: e for e in read_recording(recorder.path).messages[EVENTS]}
+    assert logged["clock_drift"]["level"] == WARNING
+    assert "10.300 ms by its clock" in logged["clock_drift"]["message"]
+    assert "within 2 % again" in logged["clock_recovered"]["message"]
