@@ -40,6 +40,7 @@ from core.device import LinkEvent
 from core.device_clock import PERIOD_TOLERANCE, ClockWatch, measured_period_s, period_mismatch
 from core.protocol import (
     N_FINGERS,
+    OWNERSHIP_LAPSE_S,
     Command,
     Mode,
     Reject,
@@ -54,6 +55,8 @@ from core.protocol import (
 )
 
 _RECV_BYTES = 2048
+PROBE = b"amadeo link probe"
+"""What ``nothing_listens`` sends: no protocol-v1 message (wrong length)."""
 RECEIVE_BUFFER_BYTES = 1 << 20
 _SAMPLES = 1 << 16
 
@@ -87,6 +90,34 @@ class LinkConfig:
     and during the session (and its clock's rate from the host's)."""
     drift_window_s: float = 1.0
     """The device's clock is checked over windows of about this long, s."""
+    probe_s: float = 1.2
+    """With no STATE in ``connect_timeout_s``: how long a probe waits for the port-
+    unreachable that says nothing listens, s (a remote host rate-limits them to about
+    one a second; loopback answers at once)."""
+
+
+def nothing_listens(address: tuple[str, int], local: str, wait_s: float) -> bool:
+    """Does a junk datagram to ``address`` come back port-unreachable within ``wait_s``?
+
+    Linux tells an unconnected UDP socket (the link's) nothing of the ICMP that says
+    no one listens; a connected one of its own gets ``ConnectionRefusedError``. The
+    datagram (too short for any message) is one a protocol-v1 device rejects, counts and
+    otherwise ignores. It goes out a few times: a remote host sends about one ICMP a
+    second, and the claims before may have used it. False also when a reply comes
+    (something listens, whatever it speaks). Other errors (no route) are raised."""
+    tries = 4
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((local, 0))
+        probe.connect(address)
+        for _ in range(tries):
+            try:
+                probe.send(PROBE)
+                if select.select([probe], [], [], wait_s / tries)[0]:
+                    probe.recv(_RECV_BYTES)
+                    return False
+            except ConnectionRefusedError:
+                return True
+    return False
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
@@ -150,6 +181,7 @@ class UdpDevice:
             local = local_address_for(*self.device_address)
         except OSError as exc:
             raise LinkError(f"cannot reach {self._url}: {exc.strerror or exc}") from exc
+        self._local = local
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((local, 0))
         # Room for a burst (a slow period, a flood of junk) so nothing valid is dropped.
@@ -220,10 +252,7 @@ class UdpDevice:
                 if now - self._last_idle_at >= cfg.claim_interval_s:
                     self._send_idle(now)
                 if now >= deadline and not samples:
-                    raise LinkError(
-                        f"no STATE from {self._url} within {cfg.connect_timeout_s:g} s: "
-                        "is the device (or 'amadeo emulator') running there?"
-                    )
+                    raise self._no_state_error()
                 if now >= deadline:
                     raise LinkError(
                         f"{self._url} sent {len(samples)} STATEs and then none for "
@@ -244,6 +273,25 @@ class UdpDevice:
             self._measuring = None
         self._last_state_at = self._t0 = self._last_state_recv
         return state
+
+    def _no_state_error(self) -> LinkError:
+        """Why no STATE came, as far as a probe can tell: nothing listens there, or
+        something does (a device serving another host, or another protocol)."""
+        wait = f"no STATE from {self._url} within {self.config.connect_timeout_s:g} s"
+        try:
+            refused = nothing_listens(self.device_address, self._local, self.config.probe_s)
+        except OSError as exc:
+            return LinkError(f"{wait}: cannot reach it ({exc.strerror or exc})")
+        if refused:
+            return LinkError(
+                f"{wait}: nothing listens at {self._url} (port unreachable): is the device "
+                "(or 'amadeo emulator') running there?"
+            )
+        return LinkError(
+            f"{wait}, though something may listen there: a device serving another host "
+            f"(it takes a new one {OWNERSHIP_LAPSE_S:g} s after its host's last command), "
+            "or something that does not speak protocol v1"
+        )
 
     def _measured(self, samples: list[tuple[int, int]]) -> bool:
         """Do the STATEs so far span ``measure_s``, by the device's clock or in session

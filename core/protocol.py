@@ -29,6 +29,8 @@ FORCE_LIMIT_N = 40.0
 MEASURED_POSITION_RANGE_MM = (-5.0, 105.0)
 DEFAULT_PERIOD_S = 0.010
 PERIOD_RANGE_S = (0.001, 0.050)
+OWNERSHIP_LAPSE_S = 1.0
+"""A device's ownership lapses this long after its owner's last valid command, s."""
 
 
 class Mode(IntEnum):

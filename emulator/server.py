@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.protocol import (
+    OWNERSHIP_LAPSE_S,
     Command,
     Mode,
     Reject,
@@ -53,7 +54,6 @@ from emulator.device import Emulator, warm_up
 DEFAULT_PORT = 47200
 WATCHDOG_S = 0.050
 """The device watchdog: SAFE after this long without a valid command from the owner."""
-OWNERSHIP_LAPSE_S = 1.0
 STANDALONE_SPIN_S = 0.0002
 """How long a server in a process of its own (``amadeo emulator``) polls before each
 deadline rather than sleep through it, s."""

@@ -18,7 +18,7 @@ import pytest
 from amadeo_tui.linkrig import LinkRig, open_rig
 from amadeo_tui.sessions import SessionRequest, build_session, emulator_for, session_on
 from core.engine import SafePolicy, StepRecord, Summary
-from core.link import LinkError, UdpDevice
+from core.link import LinkConfig, LinkError, UdpDevice
 from core.protocol import (
     STATE_STRUCT,
     Command,
@@ -375,6 +375,41 @@ def test_run_refuses_a_period_more_than_2_percent_off_the_devices(host_ms: str) 
         assert doc["steps"] == round(1.0 / (float(host_ms) / 1e3))
         assert doc["link"]["device_period_ms"] == 10.0
         assert not [e for e in doc["events"] if str(e["event"]).startswith("clock_")]
+
+
+def test_no_state_from_a_device_serving_another_host() -> None:
+    """A device owned by another host ignores this one and sends it nothing: the
+    message says it may serve another host (not that nothing listens)."""
+    server = EmulatorServer(emulator_for(SessionRequest()), ("127.0.0.1", 0)).start()
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    done = threading.Event()
+
+    def own() -> None:
+        seq = 0
+        while not done.wait(0.05):
+            seq += 1
+            idle = Command(seq, 0, Mode.IDLE, 0, np.zeros(5), np.zeros(5))
+            other.sendto(encode_command(idle), server.address)
+
+    owner = threading.Thread(target=own)
+    owner.start()
+    try:
+        time.sleep(0.2)
+        assert server.owner == other.getsockname()
+        link = UdpDevice(
+            *server.address, 0.01, config=LinkConfig(connect_timeout_s=0.5, probe_s=0.3)
+        )
+        with pytest.raises(LinkError, match="may listen there: a device serving another host"):
+            link.start()
+        # The claims, the IDLE of the close and the probe, all counted and dropped.
+        assert server.stats.rejects[Reject.FOREIGN] >= link.counts["commands_sent"] + 1
+        assert server.owner == other.getsockname()
+    finally:
+        done.set()
+        owner.join()
+        other.close()
+        server.stop()
 
 
 def test_no_clock_event_and_no_loss_over_loopback(rig: Callable[..., LinkRig]) -> None:

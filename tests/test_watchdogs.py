@@ -20,7 +20,7 @@ from amadeo_tui.sessions import SessionRequest, attach_recorder, emulator_for, s
 from core.controllers import ControllerConfig
 from core.device import LinkEvent
 from core.engine import warm_up
-from core.link import LinkConfig, LinkError, LinkLost, UdpDevice
+from core.link import PROBE, LinkConfig, LinkError, LinkLost, UdpDevice
 from core.protocol import (
     Command,
     Mode,
@@ -174,7 +174,9 @@ def test_claiming_sends_idle_every_100_ms_until_the_timeout(sink: socket.socket)
     link = QuietLink(sink.getsockname(), clock, connect_timeout_s=0.35)
     with pytest.raises(LinkError, match=r"no STATE from udp://127\.0\.0\.1:\d+ within 0\.35 s"):
         link.start()
-    claims = [decode_command(d) for d in drain(sink)]
+    got = drain(sink)
+    assert PROBE in got  # (what asks whether anything listens: tests below)
+    claims = [decode_command(d) for d in got if d != PROBE]
     # At 0, 0.1, 0.2 and 0.3 s; then one IDLE from close (leaving the device IDLE).
     assert len(claims) == 5
     assert [c.seq for c in claims] == [1, 2, 3, 4, 5]  # type: ignore[union-attr]
@@ -438,6 +440,40 @@ def test_no_clock_event_when_the_host_reads_late(sink: socket.socket) -> None:
     assert reading is not None and reading.rate is not None
     assert reading.period_s == pytest.approx(0.01) and reading.rate == pytest.approx(1, abs=0.002)
     assert link.stats()["loss_pct"] == 0.0
+
+
+# -- why no STATE came ---------------------------------------------------------------
+
+
+def test_no_state_and_nothing_listens() -> None:
+    """A port nobody listens on answers the probe with port-unreachable."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()
+    clock = FakeClock()
+    link = QuietLink(free, clock, connect_timeout_s=0.35)
+    with pytest.raises(LinkError) as raised:
+        link.start()
+    assert str(raised.value) == (
+        f"no STATE from udp://127.0.0.1:{free[1]} within 0.35 s: nothing listens at "
+        f"udp://127.0.0.1:{free[1]} (port unreachable): is the device (or 'amadeo "
+        "emulator') running there?"
+    )
+
+
+def test_no_state_but_something_listens(sink: socket.socket) -> None:
+    """Something takes the datagrams and sends no STATE (a device serving another
+    host): the message says so, and that its ownership lapses 1 s after that host's
+    last command."""
+    clock = FakeClock()
+    link = QuietLink(sink.getsockname(), clock, connect_timeout_s=0.35, probe_s=0.2)
+    with pytest.raises(LinkError) as raised:
+        link.start()
+    message = str(raised.value)
+    assert message.startswith(f"no STATE from udp://127.0.0.1:{sink.getsockname()[1]} within")
+    assert "something may listen there: a device serving another host" in message
+    assert "a new one 1 s after its host's last command" in message
+    assert "nothing listens" not in message and "\n" not in message
 
 
 def test_a_drift_is_a_session_event_and_in_the_recording(
