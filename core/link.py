@@ -209,6 +209,9 @@ class UdpDevice:
         self._measure_periods = max(2, math.ceil(self.config.measure_s / period_s - 1e-9))
         window = round(self.config.drift_window_s / period_s)
         self.clock_watch = ClockWatch(period_s, window, self.config.period_tolerance)
+        self._silent_periods = 0
+        """Periods of past link losses that passed on the host's clock beyond the seqs."""
+        self._closed_at: float | None = None
         self._newest_ack = 0
         self._sent_at: dict[int, float] = {}
         self._last_idle_at = -np.inf
@@ -323,6 +326,7 @@ class UdpDevice:
         if self._closed:
             return
         self._closed = True
+        self._closed_at = self.clock()
         try:
             end = self.clock() + 0.2
             self._send_idle(self.clock())
@@ -375,6 +379,7 @@ class UdpDevice:
     # -- receiving --------------------------------------------------------------------
     def _await_state(self) -> State:
         cfg = self.config
+        newest_before = self._filter.newest
         # What is already waiting first: a host that was slow itself has not lost the link.
         state = self._receive(self.clock())
         while state is None:
@@ -398,6 +403,8 @@ class UdpDevice:
         if self.lost:
             self.lost = False
             gap = self._last_state_recv - self._last_state_at
+            step = seq_diff(state.seq, newest_before) if newest_before is not None else 1
+            self._silent_periods += max(0, round(gap / self._period_s) - step)
             self._event(self._last_state_recv, "link_recovered", f"after {gap * 1e3:.0f} ms")
         self._last_state_at = self._last_state_recv
         return state
@@ -479,11 +486,22 @@ class UdpDevice:
         return self.counts["states_received"] + self.counts[Reject.LATE]
 
     def _loss_pct(self) -> float:
-        """The share of the seq span that never came, %."""
+        """The share of the periods since the first STATE whose STATE never came, %.
+
+        The periods are the seq span (newest seq - first seq + 1) and, for each link
+        loss, the periods that passed on the host's clock beyond the seqs: a device that
+        stopped sending (or stopped, or restarted) sent no seqs for them. A loss over
+        adds round(gap / period) - (seq step across it), at least 0; a loss going on
+        adds the whole periods since the last STATE (to the close, once closed). The
+        STATEs that came are the distinct ones (late ones included). Short of a link
+        loss only seqs count, so a clean link gives exactly 0."""
         if self._first_seq is None:
             return 0.0
-        span = seq_diff(self._filter.newest, self._first_seq) + 1
-        return 100.0 * max(0, span - self._distinct()) / span if span else 0.0
+        periods = seq_diff(self._filter.newest, self._first_seq) + 1 + self._silent_periods
+        if self.lost:
+            end = self.clock() if self._closed_at is None else self._closed_at
+            periods += max(0, math.floor((end - self._last_state_at) / self._period_s + 1e-6))
+        return 100.0 * max(0, periods - self._distinct()) / periods if periods > 0 else 0.0
 
     def stats(self) -> dict[str, object]:
         c = self.counts

@@ -442,6 +442,57 @@ def test_no_clock_event_when_the_host_reads_late(sink: socket.socket) -> None:
     assert link.stats()["loss_pct"] == 0.0
 
 
+# -- the loss figure counts the periods the host waited through ---------------------
+
+
+def test_the_loss_counts_the_periods_a_device_stopped_sending(sink: socket.socket) -> None:
+    """3 s of STATEs, then none for 2 s (the device stopped sending; its clock ran on),
+    then 1 s more with its seq going on from where it stopped: 200 of 600 periods had
+    no STATE (the seqs alone would say none)."""
+    clock = FakeClock()
+    before = steady(300, 1e4, 0.01)
+    t, seq, us = before[-1]
+    after = steady(100, 1e4, 0.01, t + 2.01, seq + 1, us + 2_010_000)
+    link = ScriptedLink(sink, clock, 0.01, [*before, *after])
+    events = run_script(link)
+    assert [kind for _, kind, _ in events] == ["link_lost", "link_recovered"]
+    stats = link.stats()
+    assert stats["states_received"] == 400
+    assert stats["loss_pct"] == pytest.approx(100 * 200 / 600, abs=0.001)
+
+
+def test_the_loss_counts_the_outage_the_link_gave_up_on(sink: socket.socket) -> None:
+    """1 s of STATEs and then none: the link gives up after 2 s, and 200 of the 300
+    periods since the first STATE had none (the figure was 0.0 % before)."""
+    clock = FakeClock()
+    link = ScriptedLink(sink, clock, 0.01, steady(100, 1e4, 0.01), give_up_s=2.0)
+    link.start()
+    with pytest.raises(LinkLost):
+        while True:
+            link.receive()
+    assert clock.now == pytest.approx(1000.99 + 2.0)
+    link.close()  # (it waits 0.2 s for the device to say IDLE: not counted)
+    assert link.stats()["loss_pct"] == pytest.approx(100 * 200 / 300, abs=0.001)
+
+
+def test_the_loss_of_a_cut_link_is_counted_once(sink: socket.socket) -> None:
+    """A device that went on sending while 50 of its STATEs were lost (a cut of 0.5 s):
+    the seqs count them, the gap adds nothing: 50 of 400."""
+    clock = FakeClock()
+    script = [a for a in steady(400, 1e4, 0.01) if not 200 < a[1] <= 250]
+    link = ScriptedLink(sink, clock, 0.01, script)
+    events = run_script(link)
+    assert [kind for _, kind, _ in events] == ["link_lost", "link_recovered"]
+    assert link.stats()["loss_pct"] == 12.5
+
+
+def test_a_clean_link_loses_nothing(sink: socket.socket) -> None:
+    clock = FakeClock()
+    link = ScriptedLink(sink, clock, 0.01, steady(1000, 1e4, 0.01))
+    assert run_script(link) == []
+    assert link.stats()["loss_pct"] == 0.0
+
+
 # -- why no STATE came ---------------------------------------------------------------
 
 
