@@ -7,6 +7,12 @@ newer than the newest accepted one: a duplicate or older STATE is counted and ne
 handed to the engine. If STATEs pile up (the host was slow), the newest is answered
 and the others are counted as unanswered.
 
+The device is the clock, and the host checks it (``core.device_clock``): ``start``
+measures the device's period by its own clock over its first STATEs, answering them
+with IDLE, and refuses a session whose period is more than 2 % off; during the
+session a drift of the device's clock beyond 2 % (its period by its clock, or its rate
+against the host's clock, over windows of about 1 s) is an event, and so is its return.
+
 The host watchdog: with no valid STATE for 100 ms the link is lost. The link raises the
 alarm (an event and ``lost``), sends IDLE commands every 100 ms until STATE resumes,
 and then hands the engine the device's STATE as it is (SAFE, if its own watchdog
@@ -19,6 +25,7 @@ loopback device), never to every interface.
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -30,8 +37,10 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from core.device import LinkEvent
+from core.device_clock import PERIOD_TOLERANCE, ClockWatch, measured_period_s, period_mismatch
 from core.protocol import (
     N_FINGERS,
+    OWNERSHIP_LAPSE_S,
     Command,
     Mode,
     Reject,
@@ -46,6 +55,8 @@ from core.protocol import (
 )
 
 _RECV_BYTES = 2048
+PROBE = b"amadeo link probe"
+"""What ``nothing_listens`` sends: no protocol-v1 message (wrong length)."""
 RECEIVE_BUFFER_BYTES = 1 << 20
 _SAMPLES = 1 << 16
 
@@ -68,6 +79,45 @@ class LinkConfig:
     """How long to wait for the first STATE, s."""
     give_up_s: float = 10.0
     """A link lost for this long ends the session, s."""
+    measure_s: float = 0.25
+    """``start`` measures the device's period over its first STATEs, until they span this
+    long by the device's clock or this many session periods by seq, s: the start-up
+    delay it adds, for a device of the session's period. Timestamps with 1 ms of
+    random jitter (standard deviation) give the period to 0.26 % (one standard
+    deviation, at 10 ms), against the 2 % tolerance."""
+    period_tolerance: float = PERIOD_TOLERANCE
+    """The device's period may differ from the session's by this share, at the start
+    and during the session (and its clock's rate from the host's)."""
+    drift_window_s: float = 1.0
+    """The device's clock is checked over windows of about this long, s."""
+    probe_s: float = 1.2
+    """With no STATE in ``connect_timeout_s``: how long a probe waits for the port-
+    unreachable that says nothing listens, s (a remote host rate-limits them to about
+    one a second; loopback answers at once)."""
+
+
+def nothing_listens(address: tuple[str, int], local: str, wait_s: float) -> bool:
+    """Does a junk datagram to ``address`` come back port-unreachable within ``wait_s``?
+
+    Linux tells an unconnected UDP socket (the link's) nothing of the ICMP that says
+    no one listens; a connected one of its own gets ``ConnectionRefusedError``. The
+    datagram (too short for any message) is one a protocol-v1 device rejects, counts and
+    otherwise ignores. It goes out a few times: a remote host sends about one ICMP a
+    second, and the claims before may have used it. False also when a reply comes
+    (something listens, whatever it speaks). Other errors (no route) are raised."""
+    tries = 4
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((local, 0))
+        probe.connect(address)
+        for _ in range(tries):
+            try:
+                probe.send(PROBE)
+                if select.select([probe], [], [], wait_s / tries)[0]:
+                    probe.recv(_RECV_BYTES)
+                    return False
+            except ConnectionRefusedError:
+                return True
+    return False
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
@@ -131,6 +181,7 @@ class UdpDevice:
             local = local_address_for(*self.device_address)
         except OSError as exc:
             raise LinkError(f"cannot reach {self._url}: {exc.strerror or exc}") from exc
+        self._local = local
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((local, 0))
         # Room for a burst (a slow period, a flood of junk) so nothing valid is dropped.
@@ -148,9 +199,19 @@ class UdpDevice:
         self._t0 = clock()
         """When the first STATE came (the session's time 0; until then, construction)."""
         self._last_state_at = self._t0
-        self._last_state_time_us: int | None = None
         self._last_state_recv = self._t0
         self._first_seq: int | None = None
+        self.device_period_s: float | None = None
+        """The device's period by its clock, as ``start`` measured it, s."""
+        self._measuring: list[tuple[int, int]] | None = None
+        """While ``start`` measures: (period number, device_time_us) of each STATE."""
+        self._measure_us = round(self.config.measure_s * 1e6)
+        self._measure_periods = max(2, math.ceil(self.config.measure_s / period_s - 1e-9))
+        window = round(self.config.drift_window_s / period_s)
+        self.clock_watch = ClockWatch(period_s, window, self.config.period_tolerance)
+        self._silent_periods = 0
+        """Periods of past link losses that passed on the host's clock beyond the seqs."""
+        self._closed_at: float | None = None
         self._newest_ack = 0
         self._sent_at: dict[int, float] = {}
         self._last_idle_at = -np.inf
@@ -179,22 +240,77 @@ class UdpDevice:
         return self._url
 
     def start(self) -> State:
-        """Claim the device: IDLE every 100 ms until its first STATE."""
-        deadline = self.clock() + self.config.connect_timeout_s
-        while True:
-            now = self.clock()
-            if now - self._last_idle_at >= self.config.claim_interval_s:
-                self._send_idle(now)
-            if now >= deadline:
-                self.close()
-                raise LinkError(
-                    f"no STATE from {self._url} within {self.config.connect_timeout_s:g} s: "
-                    "is the device (or 'amadeo emulator') running there?"
-                )
-            state = self._receive(min(deadline, self._last_idle_at + self.config.claim_interval_s))
-            if state is not None:
-                self._last_state_at = self._t0 = self._last_state_recv
-                return state
+        """Claim the device (IDLE every 100 ms until its first STATE), then measure its
+        period by its clock over its first STATEs (``measure_s``), answering each with
+        IDLE; refuse a period more than ``period_tolerance`` off the session's
+        (``LinkError``, one line naming both). The newest STATE is the session's
+        first, which the engine answers."""
+        cfg = self.config
+        deadline = self.clock() + cfg.connect_timeout_s
+        samples: list[tuple[int, int]] = []
+        self._measuring = samples
+        try:
+            while True:
+                now = self.clock()
+                if now - self._last_idle_at >= cfg.claim_interval_s:
+                    self._send_idle(now)
+                if now >= deadline and not samples:
+                    raise self._no_state_error()
+                if now >= deadline:
+                    raise LinkError(
+                        f"{self._url} sent {len(samples)} STATEs and then none for "
+                        f"{cfg.connect_timeout_s:g} s: too few to measure its period"
+                    )
+                state = self._receive(min(deadline, self._last_idle_at + cfg.claim_interval_s))
+                if state is None:
+                    continue
+                if self._measured(samples):
+                    break
+                deadline = self._last_state_recv + cfg.connect_timeout_s
+                self._send_idle(self._last_state_recv)  # the answer, before any other
+            self._check_period(samples)
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            self._measuring = None
+        self._last_state_at = self._t0 = self._last_state_recv
+        return state
+
+    def _no_state_error(self) -> LinkError:
+        """Why no STATE came, as far as a probe can tell: nothing listens there, or
+        something does (a device serving another host, or another protocol)."""
+        wait = f"no STATE from {self._url} within {self.config.connect_timeout_s:g} s"
+        try:
+            refused = nothing_listens(self.device_address, self._local, self.config.probe_s)
+        except OSError as exc:
+            return LinkError(f"{wait}: cannot reach it ({exc.strerror or exc})")
+        if refused:
+            return LinkError(
+                f"{wait}: nothing listens at {self._url} (port unreachable): is the device "
+                "(or 'amadeo emulator') running there?"
+            )
+        return LinkError(
+            f"{wait}, though something may listen there: a device serving another host "
+            f"(it takes a new one {OWNERSHIP_LAPSE_S:g} s after its host's last command), "
+            "or something that does not speak protocol v1"
+        )
+
+    def _measured(self, samples: list[tuple[int, int]]) -> bool:
+        """Do the STATEs so far span ``measure_s``, by the device's clock or in session
+        periods by seq (whichever comes first: a slow clock, or a stopped one, ends it
+        too)?"""
+        if len(samples) < 3:
+            return False
+        (k0, us0), (k1, us1) = samples[0], samples[-1]
+        return us1 - us0 >= self._measure_us or k1 - k0 >= self._measure_periods
+
+    def _check_period(self, samples: list[tuple[int, int]]) -> None:
+        periods, times_us = zip(*samples, strict=True)
+        self.device_period_s = measured_period_s(periods, times_us)
+        why = period_mismatch(self.device_period_s, self._period_s, self.config.period_tolerance)
+        if why is not None:
+            raise LinkError(why)
 
     def send(self, command: Command) -> None:
         """Answer the newest STATE with ``command``."""
@@ -210,6 +326,7 @@ class UdpDevice:
         if self._closed:
             return
         self._closed = True
+        self._closed_at = self.clock()
         try:
             end = self.clock() + 0.2
             self._send_idle(self.clock())
@@ -262,6 +379,7 @@ class UdpDevice:
     # -- receiving --------------------------------------------------------------------
     def _await_state(self) -> State:
         cfg = self.config
+        newest_before = self._filter.newest
         # What is already waiting first: a host that was slow itself has not lost the link.
         state = self._receive(self.clock())
         while state is None:
@@ -271,6 +389,7 @@ class UdpDevice:
                 self.lost = True
                 self.counts["losses"] += 1
                 self.lost_detected_s.append(quiet)
+                self.clock_watch.restart()  # a gap says nothing of the device's clock
                 self._event(now, "link_lost", f"no valid STATE for {quiet * 1e3:.0f} ms")
             if self.lost:
                 if quiet >= cfg.give_up_s:
@@ -284,6 +403,8 @@ class UdpDevice:
         if self.lost:
             self.lost = False
             gap = self._last_state_recv - self._last_state_at
+            step = seq_diff(state.seq, newest_before) if newest_before is not None else 1
+            self._silent_periods += max(0, round(gap / self._period_s) - step)
             self._event(self._last_state_recv, "link_recovered", f"after {gap * 1e3:.0f} ms")
         self._last_state_at = self._last_state_recv
         return state
@@ -296,6 +417,7 @@ class UdpDevice:
         if not select.select([self.sock], [], [], timeout)[0]:
             return None
         newest: State | None = None
+        read_at = self.clock()
         while True:
             try:
                 data, addr = self.sock.recvfrom(_RECV_BYTES)
@@ -303,7 +425,7 @@ class UdpDevice:
                 break
             except OSError:
                 continue  # ICMP port unreachable: the device is not there (yet)
-            state = self._accept(data, addr)
+            state = self._accept(data, addr, read_at)
             if state is not None:
                 if newest is not None:
                     self.counts["unanswered"] += 1
@@ -313,7 +435,7 @@ class UdpDevice:
             self._position = newest.position
         return newest
 
-    def _accept(self, data: bytes, addr: tuple[str, int]) -> State | None:
+    def _accept(self, data: bytes, addr: tuple[str, int], read_at: float) -> State | None:
         self.counts["datagrams"] += 1
         if addr != self.device_address:
             self.rejects[Reject.FOREIGN] += 1
@@ -329,7 +451,7 @@ class UdpDevice:
         self.counts["states_received"] += 1
         if self._first_seq is None:
             self._first_seq = state.seq
-        self._check_period(state)
+        self._watch_clock(state, read_at)
         if seq_newer(state.ack, self._newest_ack):
             self._newest_ack = state.ack
             sent = self._sent_at.pop(state.ack, None)
@@ -337,18 +459,16 @@ class UdpDevice:
                 self.round_trip.add(self.clock() - sent)
         return state
 
-    def _check_period(self, state: State) -> None:
-        """The device is the clock: its period must be the session's."""
-        prev = self._last_state_time_us
-        self._last_state_time_us = state.device_time_us
-        if prev is None or self.counts["states_received"] != 2:
-            return
-        dt = (state.device_time_us - prev) * 1e-6 / max(1, seq_diff(state.seq, self._first_seq))
-        if abs(dt - self._period_s) > 0.25 * self._period_s:
-            raise LinkError(
-                f"the device's period is {dt * 1e3:.3g} ms but the session's is "
-                f"{self._period_s * 1e3:.3g} ms: pass --period-ms {dt * 1e3:.3g}"
-            )
+    def _watch_clock(self, state: State, read_at: float) -> None:
+        """The device is the clock, and the host checks it: each valid STATE goes to
+        ``start``'s measurement (while it runs) and to the clock watch."""
+        assert self._first_seq is not None
+        period = seq_diff(state.seq, self._first_seq)
+        if self._measuring is not None:
+            self._measuring.append((period, state.device_time_us))
+        event = self.clock_watch.add(period, state.device_time_us, read_at)
+        if event is not None:
+            self._event(read_at, *event)
 
     def _event(self, now: float, kind: str, detail: str) -> None:
         self.events.append((round(now - self._t0, 4), kind, detail))
@@ -366,11 +486,22 @@ class UdpDevice:
         return self.counts["states_received"] + self.counts[Reject.LATE]
 
     def _loss_pct(self) -> float:
-        """The share of the seq span that never came, %."""
+        """The share of the periods since the first STATE whose STATE never came, %.
+
+        The periods are the seq span (newest seq - first seq + 1) and, for each link
+        loss, the periods that passed on the host's clock beyond the seqs: a device that
+        stopped sending (or stopped, or restarted) sent no seqs for them. A loss over
+        adds round(gap / period) - (seq step across it), at least 0; a loss going on
+        adds the whole periods since the last STATE (to the close, once closed). The
+        STATEs that came are the distinct ones (late ones included). Short of a link
+        loss only seqs count, so a clean link gives exactly 0."""
         if self._first_seq is None:
             return 0.0
-        span = seq_diff(self._filter.newest, self._first_seq) + 1
-        return 100.0 * max(0, span - self._distinct()) / span if span else 0.0
+        periods = seq_diff(self._filter.newest, self._first_seq) + 1 + self._silent_periods
+        if self.lost:
+            end = self.clock() if self._closed_at is None else self._closed_at
+            periods += max(0, math.floor((end - self._last_state_at) / self._period_s + 1e-6))
+        return 100.0 * max(0, periods - self._distinct()) / periods if periods > 0 else 0.0
 
     def stats(self) -> dict[str, object]:
         c = self.counts
@@ -386,6 +517,9 @@ class UdpDevice:
             "late": c[Reject.LATE],
             "unanswered": c["unanswered"],
             "loss_pct": round(loss, 3),
+            "device_period_ms": (
+                None if self.device_period_s is None else round(self.device_period_s * 1e3, 4)
+            ),
             "duplicate_pct": round(100.0 * c[Reject.DUPLICATE] / distinct, 3) if distinct else 0.0,
             "late_pct": round(100.0 * c[Reject.LATE] / distinct, 3) if distinct else 0.0,
             "round_trip_ms": self.round_trip.percentiles_ms(),

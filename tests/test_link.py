@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import random
 import socket
 import threading
@@ -17,7 +18,7 @@ import pytest
 from amadeo_tui.linkrig import LinkRig, open_rig
 from amadeo_tui.sessions import SessionRequest, build_session, emulator_for, session_on
 from core.engine import SafePolicy, StepRecord, Summary
-from core.link import LinkError, UdpDevice
+from core.link import LinkConfig, LinkError, UdpDevice
 from core.protocol import (
     STATE_STRUCT,
     Command,
@@ -282,8 +283,6 @@ def test_run_over_the_emulator_reports_the_link() -> None:
 
     res = amadeo("run", "--device", "emulator", "--duration", "1", "--json")
     assert res.returncode == 0, res.stderr
-    import json
-
     link = json.loads(res.stdout)["link"]
     assert link["states_received"] >= 95 and link["loss_pct"] < 5.0
     assert set(link) >= {
@@ -338,3 +337,95 @@ def test_run_warns_of_a_stopped_device_and_reset_clears_it(
     cleared = amadeo("run", "--device", url, "--duration", "0.5", "--reset", "--json")
     assert cleared.returncode == 0 and "STOPPED" not in cleared.stderr
     assert not r.server.emulator.stopped[0]
+
+
+@pytest.mark.parametrize("host_ms", ["8", "9.9", "10.1", "12"])
+def test_run_refuses_a_period_more_than_2_percent_off_the_devices(host_ms: str) -> None:
+    """The real command against a 10 ms device: 8 and 12 ms are refused in one line
+    naming both periods (exit 2); 9.9 and 10.1 ms run, with no clock event."""
+    from tests.test_cli import amadeo
+
+    server = EmulatorServer(emulator_for(SessionRequest()), ("127.0.0.1", 0)).start()
+    url = f"udp://127.0.0.1:{server.address[1]}"
+    try:
+        res = amadeo(
+            "run",
+            "--device",
+            url,
+            "--period-ms",
+            host_ms,
+            "--duration",
+            "1",
+            "--no-record",
+            "--json",
+        )
+    finally:
+        server.stop()
+    assert "Traceback" not in res.stderr
+    if host_ms in ("8", "12"):
+        assert res.returncode == 2
+        assert res.stderr.strip() == (
+            f"error: the device's period is 10 ms but the session's is {host_ms} ms "
+            "(more than 2 % apart): pass --period-ms 10"
+        )
+        assert server.emulator.exercise_t0 is None  # no ACTIVE command reached it
+    else:
+        assert res.returncode == 0, res.stderr
+        doc = json.loads(res.stdout)
+        assert doc["steps"] == round(1.0 / (float(host_ms) / 1e3))
+        assert doc["link"]["device_period_ms"] == 10.0
+        assert not [e for e in doc["events"] if str(e["event"]).startswith("clock_")]
+
+
+def test_no_state_from_a_device_serving_another_host() -> None:
+    """A device owned by another host ignores this one and sends it nothing: the
+    message says it may serve another host (not that nothing listens)."""
+    server = EmulatorServer(emulator_for(SessionRequest()), ("127.0.0.1", 0)).start()
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    done = threading.Event()
+
+    def own() -> None:
+        seq = 0
+        while not done.wait(0.05):
+            seq += 1
+            idle = Command(seq, 0, Mode.IDLE, 0, np.zeros(5), np.zeros(5))
+            other.sendto(encode_command(idle), server.address)
+
+    owner = threading.Thread(target=own)
+    owner.start()
+    try:
+        time.sleep(0.2)
+        assert server.owner == other.getsockname()
+        link = UdpDevice(
+            *server.address, 0.01, config=LinkConfig(connect_timeout_s=0.5, probe_s=0.3)
+        )
+        with pytest.raises(LinkError, match="may listen there: a device serving another host"):
+            link.start()
+        # The claims, the IDLE of the close and the probe, all counted and dropped.
+        assert server.stats.rejects[Reject.FOREIGN] >= link.counts["commands_sent"] + 1
+        assert server.owner == other.getsockname()
+    finally:
+        done.set()
+        owner.join()
+        other.close()
+        server.stop()
+
+
+def test_no_clock_event_and_no_loss_over_loopback(rig: Callable[..., LinkRig]) -> None:
+    """A clean 10 s session over loopback: no clock event, the clock's figures within
+    0.5 %, and the only STATEs lost are periods the device itself was too late to send
+    (none, on a quiet machine). (A host reading late, as on a loaded machine: the
+    injected-clock test in tests/test_watchdogs.py.)"""
+    r = rig(SessionRequest(patient="mild", duration_s=10.0, seed=9))
+    summary = r.session.run()
+    assert not [e for e in summary.events if str(e["event"]).startswith("clock_")]
+    reading = r.device.clock_watch.last
+    assert reading is not None and reading.rate is not None
+    assert reading.period_s == pytest.approx(0.01, rel=0.005)
+    assert reading.rate == pytest.approx(1.0, abs=0.005)
+    link = summary.link
+    assert link is not None and link["losses"] == 0
+    loss = float(link["loss_pct"]) / 100  # type: ignore[arg-type]
+    distinct = int(link["states_received"]) + int(link["late"])  # type: ignore[call-overload]
+    assert round(distinct * loss / (1 - loss)) == r.server.stats.missed_ticks
