@@ -1,15 +1,22 @@
 """Session recording to MCAP: JSON messages with JSON Schemas, written off the control
-thread, crash-safe.
+thread, readable to its last complete second whatever stops it.
 
 The engine hands each period's ``StepRecord`` (and each event) to ``Recorder``, which
 only appends it to a bounded deque: the control loop never waits on the disk. A writer
 thread turns them into JSON messages on four topics and writes them with the ``mcap``
-package in zstd chunks, completing a chunk at least every ``flush_s`` (default 0.5 s):
-after a SIGKILL at any moment, at most the last second is lost, and
-``read_recording`` (the one reader of the project) reads such a torn file up to its
-last whole chunk. If the queue is ever full, the record is dropped and counted (the
-session raises an alarm); if the disk fails, the writer stops writing, keeps draining,
-and reports the error, while the session goes on controlling.
+package in zstd chunks. A chunk ends at each whole second of *session* time (the
+records' ``t``, so in every mode: a ``sim`` session faster than real time too), and
+also when it has been open ``flush_s`` (default 0.5 s) of wall time; a period's three
+messages are never split. Each completed chunk goes to the OS in one write at once (a
+SIGKILL keeps it) and is fsynced (a power cut keeps it). ``read_recording`` (the one
+reader of the project) reads a torn file up to its last whole chunk.
+
+If the queue is ever full, the record is dropped and counted (the session raises an
+alarm). If a write fails (a full disk, an I/O error), the file is cut back to the end
+of its last whole second of session time (freeing what the torn chunk took) and ended
+properly (DataEnd, Footer, magic: readers see a clean, unindexed file); the error says
+where the readable part ends; the writer stops and the session goes on controlling.
+The statistics count only messages in chunks the file holds whole.
 
 Topics (one message per control period, but for events):
 
@@ -31,7 +38,10 @@ is the wall-clock time the period was computed.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import math
 import os
 import struct
 import sys
@@ -44,10 +54,11 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import StreamReader
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.writer import CompressionType, Writer
+from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 if TYPE_CHECKING:
     from core.engine import StepRecord
@@ -198,15 +209,18 @@ class Event:
 @dataclass
 class RecordingStats:
     messages: Counter[str] = field(default_factory=Counter)
+    """Per topic, the messages in chunks the file holds whole (what reached the disk)."""
     dropped: int = 0
     """Periods not recorded because the queue was full."""
     dropped_events: int = 0
     error: str | None = None
     bytes: int = 0
+    """The file's size: what reached the disk."""
 
 
-def create_exclusive(path: Path) -> IO[bytes]:
-    """Open a new file for writing with mode 0640; never one that exists."""
+def create_exclusive(path: Path, *, buffering: int = -1) -> IO[bytes]:
+    """Open a new file for writing with mode 0640; never one that exists. ``buffering``
+    as for ``open`` (0: every write goes to the OS at once)."""
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, FILE_MODE)
     except FileExistsError as exc:
@@ -214,7 +228,13 @@ def create_exclusive(path: Path) -> IO[bytes]:
     except OSError as exc:
         raise RecordingError(f"cannot create {path}: {exc.strerror or exc}") from exc
     os.fchmod(fd, FILE_MODE)  # whatever the umask
-    return os.fdopen(fd, "wb")
+    return os.fdopen(fd, "wb", buffering=buffering)
+
+
+def create_unbuffered(path: Path) -> IO[bytes]:
+    """``create_exclusive`` without a buffer: the recorder's file, whose every write (a
+    whole chunk) goes to the OS at once."""
+    return create_exclusive(path, buffering=0)
 
 
 def new_recording_path(folder: Path, patient: str, now: float) -> Path:
@@ -235,8 +255,122 @@ LOSSLESS_QUEUE = 256
 LOSSLESS_WAIT_S = 5.0
 """Longest a lossless recorder waits for room before it drops (and counts) an item."""
 
-_FLUSH_CHECK_ITEMS = 64
-"""While draining a backlog the writer checks every this many items whether a chunk is due."""
+CHUNK_BYTES_LIMIT = 1 << 40
+"""The mcap Writer's own chunk size limit, set out of reach: only the recorder ends a
+chunk (never inside a period)."""
+
+SECOND_SLACK_S = 1e-6
+"""A ``t`` this close below a whole second is in that second (``k * period`` rounding)."""
+
+
+def second_of(t: float) -> int:
+    """The whole second of session time ``t`` is in: each second is a chunk of its own."""
+    return math.floor(t + SECOND_SLACK_S)
+
+
+def _file_end() -> bytes:
+    """DataEnd, a Footer with no summary, and the closing magic: what ends an MCAP file."""
+    records = RecordBuilder()
+    DataEnd(data_section_crc=0).write(records)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(records)
+    return records.end() + MCAP0_MAGIC
+
+
+FILE_END = _file_end()
+
+
+class ChunkFile:
+    """What the mcap Writer writes into: its bytes wait in memory until ``commit`` sends
+    them to the file in one go, a whole chunk at a time, so the file can only end inside
+    a chunk if that write failed; and ``back_to`` takes such a file back to a whole
+    chunk."""
+
+    def __init__(self, file: IO[bytes]) -> None:
+        self.file = file
+        self.offset = 0
+        """Bytes committed: the file's size while no write failed."""
+        self._pending = bytearray()
+        try:
+            self.fd: int | None = file.fileno()
+        except (OSError, ValueError):  # a sink that is no file (io.UnsupportedOperation)
+            self.fd = None
+
+    # The mcap Writer's side: a stream that only collects.
+    def write(self, data: bytes) -> int:
+        self._pending += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self.offset + len(self._pending)
+
+    def flush(self) -> None:
+        """Nothing: ``commit`` writes."""
+
+    # The recorder's side.
+    def commit(self) -> None:
+        """Write what is pending (OSError if the file did not take it all)."""
+        data = bytes(self._pending)
+        self._pending.clear()
+        self._write_all(data)
+        self.offset += len(data)
+
+    def sync(self) -> None:
+        """Through to the storage (a power cut keeps it), for a file with a descriptor."""
+        if self.fd is not None:
+            os.fsync(self.fd)
+
+    def back_to(self, offset: int) -> None:
+        """Take the file back to ``offset``: what a torn write left after it goes, and
+        the space it took (a full disk has room again)."""
+        self._pending.clear()
+        self.file.truncate(offset)
+        self.file.seek(offset)
+        self.offset = offset
+
+    def commit_or_drop(self) -> bool:
+        """Commit and sync what is pending if the file takes it whole; else take the file
+        back to where it was. Whether it went."""
+        start = self.offset
+        try:
+            self.commit()
+            self.sync()
+        except OSError:
+            self.back_to(start)
+            return False
+        return True
+
+    def _write_all(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = self.file.write(view)  # a short write (a disk filling) goes on where it stopped
+            if not n:
+                raise OSError(errno.EIO, "the file took no bytes")
+            view = view[n:]
+
+
+def _sync_folder(folder: Path) -> None:
+    """fsync a folder (its entries: a new file's name), where the OS allows it."""
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@dataclass(frozen=True)
+class CutPoint:
+    """The end of a whole second of session time in the file: where a failed recording
+    is cut back to."""
+
+    offset: int
+    messages: Counter[str]
+    """Per topic, the messages before ``offset``."""
+    t: float
+    """Session time the readable part reaches (the end of its last period), s."""
+
+    def where(self) -> str:
+        return f"readable to t = {self.t:.2f} s ({sum(self.messages.values())} messages)"
 
 
 class Recorder:
@@ -252,7 +386,7 @@ class Recorder:
         flush_s: float = 0.5,
         poll_s: float = 0.005,
         wall_clock: Callable[[], float] = time.time,
-        open_file: Callable[[Path], IO[bytes]] = create_exclusive,
+        open_file: Callable[[Path], IO[bytes]] = create_unbuffered,
         lossless: bool = False,
     ) -> None:
         """``lossless``: when the queue is full, ``step`` waits for the writer instead of
@@ -281,6 +415,21 @@ class Recorder:
         self._switch_interval: float | None = None
         self._gone = False
         """The writer thread has ended (closed, or failed)."""
+        # The writer thread's own: the open chunk, and where a failure cuts back to.
+        self._chunk: Counter[str] = Counter()
+        """Per topic, the messages in the open chunk (not in the file yet)."""
+        self._second = -1
+        """The second of session time the open chunk is in."""
+        self._last_t: float | None = None
+        """Session time of the last period written, s."""
+        self._period = 0.0
+        """The shortest step between two periods' ``t`` seen, s (0: none yet)."""
+        self._committed_at = 0.0
+        self._cut: CutPoint | None = None
+        self._t = 0.0
+        """Session time of the last item taken from the queue, s."""
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
         self.alarm: Callable[[str], None] | None = None
         """Called (from the writer thread) once when writing fails."""
 
@@ -364,89 +513,163 @@ class Recorder:
 
     # -- the writer thread --------------------------------------------------------------
     def _write_all(self) -> None:
+        out = ChunkFile(self._file)
         try:
-            self._write_until_closed()
+            self._write_until_closed(out)
         except Exception as exc:  # noqa: BLE001 - reported as the recording's failure
-            self._fail(exc)
+            self._lose(out, exc)
         finally:
-            self._gone = True
+            self._gone = True  # failed or closed: the session queues nothing more
             self._queue.clear()
             try:
-                self.stats.bytes = self._file.tell() if not self._file.closed else self.stats.bytes
                 self._file.close()
             except (OSError, ValueError) as exc:
                 self._fail(exc)
 
-    def _write_until_closed(self) -> None:
-        writer: Writer | None = Writer(self._file, compression=CompressionType.ZSTD)
-        channels: dict[str, int] = {}
-        try:
-            writer.start(profile=PROFILE, library="amadeo-console")
-            for topic in TOPICS:
-                name, schema = SCHEMAS[topic]
-                sid = writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
-                channels[topic] = writer.register_channel(topic, "json", sid)
-            writer.add_metadata("session", self.metadata)
-            for name, data in self._attachments:
-                self._attach(writer, name, data)
-            writer.flush()
-        except (OSError, ValueError) as exc:
-            self._fail(exc)
-            writer = None
-        last_flush = time.monotonic()
+    def _write_until_closed(self, out: ChunkFile) -> None:
+        """Write until closed; the first failure raises (and ends the writer)."""
+        writer = Writer(out, chunk_size=CHUNK_BYTES_LIMIT, compression=CompressionType.ZSTD)
+        self._writer = writer
+        channels = self._channels = self._begin(writer, out)
         queue = self._queue
         while True:
             closing = self._closing  # read before draining: what follows is all queued
-            drained = 0
             while queue:
                 kind, item, wall = queue.popleft()
-                drained += 1
-                if (
-                    writer is not None
-                    and drained % _FLUSH_CHECK_ITEMS == 0
-                    and time.monotonic() - last_flush >= self.flush_s
-                ):
-                    # A backlog (a session faster than the writer) still completes a
-                    # chunk every flush_s: a killed session loses at most that much.
-                    writer = self._flush(writer)
-                    last_flush = time.monotonic()
-                if writer is None:
-                    continue  # failed: drain and discard, the session goes on
-                try:
-                    if kind == "step":
-                        self._write_step(writer, channels, item, wall)
-                    else:
-                        self._write_event(writer, channels, item, wall)
-                except (OSError, ValueError) as exc:
-                    self._fail(exc)
-                    writer = None
+                self._chunk_for(writer, out, item.t)
+                if kind == "step":
+                    self._write_step(writer, channels, item, wall)
+                else:
+                    self._write_event(writer, channels, item, wall)
             if closing is not None:
-                if writer is not None:
-                    try:
-                        for name, data in closing:
-                            self._attach(writer, name, data)
-                        writer.finish()
-                    except (OSError, ValueError) as exc:
-                        self._fail(exc)
+                self._end(writer, out, closing)
                 return
-            if writer is not None and time.monotonic() - last_flush >= self.flush_s:
-                writer = self._flush(writer)
-                last_flush = time.monotonic()
+            if self._chunk and self._wall_due():
+                self._complete(writer, out, cut_point=False)
             time.sleep(self.poll_s)
 
-    def _flush(self, writer: Writer) -> Writer | None:
-        """Complete the chunk; None (and the failure reported) if the sink failed."""
-        try:
-            writer.flush()
-        except (OSError, ValueError) as exc:
-            self._fail(exc)
-            return None
-        return writer
+    def _begin(self, writer: Writer, out: ChunkFile) -> dict[str, int]:
+        """Header, schemas, channels, metadata and the first attachments, in the file
+        before any chunk: a file cut back to its first second is still a recording."""
+        writer.start(profile=PROFILE, library="amadeo-console")
+        channels: dict[str, int] = {}
+        ahead = RecordBuilder()
+        for topic in TOPICS:
+            name, schema = SCHEMAS[topic]
+            data = json.dumps(schema).encode()
+            sid = writer.register_schema(name, "jsonschema", data)
+            channels[topic] = writer.register_channel(topic, "json", sid)
+            # The Writer puts them in the first chunk; the same records (MCAP allows
+            # identical repeats) also go out here, before it.
+            Schema(id=sid, name=name, encoding="jsonschema", data=data).write(ahead)
+            Channel(
+                id=channels[topic], topic=topic, message_encoding="json", schema_id=sid, metadata={}
+            ).write(ahead)
+        out.write(ahead.end())
+        writer.add_metadata("session", self.metadata)
+        for name, data in self._attachments:
+            self._attach(writer, name, data)
+        self._complete(writer, out, cut_point=True)
+        if out.fd is not None:
+            _sync_folder(self.path.parent)  # the file's name survives a power cut too
+        return channels
 
-    def _fail(self, exc: Exception) -> None:
+    def _chunk_for(self, writer: Writer, out: ChunkFile, t: float) -> None:
+        """Complete the open chunk before an item at session time ``t`` if ``t`` starts a
+        new second, or if ``flush_s`` of wall time have passed since the last chunk."""
+        self._t = t
+        second = second_of(t)
+        if second > self._second:
+            if self._chunk:
+                self._complete(writer, out, cut_point=True)
+            self._second = second
+        elif self._chunk and self._wall_due():
+            self._complete(writer, out, cut_point=False)
+
+    def _wall_due(self) -> bool:
+        return time.monotonic() - self._committed_at >= self.flush_s
+
+    def _complete(self, writer: Writer, out: ChunkFile, *, cut_point: bool) -> None:
+        """End the open chunk and write it, whole, to the file (its messages count from
+        now). ``cut_point``: it ends a whole second (or the session, or the preamble):
+        where a failure cuts the file back to."""
+        writer.flush()
+        out.commit()
+        # Every chunk: about 1-2 ms each on this project's machine, one or two a second
+        # in real time, one per session second in sim, off the control thread.
+        out.sync()
+        self._committed_at = time.monotonic()
+        self.stats.messages.update(self._chunk)
+        self._chunk.clear()
+        self.stats.bytes = out.offset
+        if cut_point:
+            end = 0.0 if self._last_t is None else self._last_t + self._period
+            self._cut = CutPoint(out.offset, Counter(self.stats.messages), end)
+
+    def _end(self, writer: Writer, out: ChunkFile, closing: list[tuple[str, bytes]]) -> None:
+        """The session's last chunk, the final attachments, the index and the footer."""
+        self._complete(writer, out, cut_point=True)
+        for name, data in closing:
+            self._attach(writer, name, data)
+        writer.finish()
+        out.commit()
+        out.sync()
+        self.stats.bytes = out.offset
+
+    def _lose(self, out: ChunkFile, exc: Exception) -> None:
+        """Writing failed: cut the file back to its last whole second, note the failure
+        there and end the file, as far as there is room; the error says where the
+        readable part ends."""
+        self._chunk.clear()  # the open (or torn) chunk is not in the file
+        cut = self._cut
+        if cut is None:  # not even the preamble reached the file
+            with contextlib.suppress(OSError, ValueError):
+                out.back_to(0)
+            self._fail(exc, "nothing readable")
+            return
+        try:
+            out.back_to(cut.offset)
+        except (OSError, ValueError):  # a sink that cannot be cut: whole chunks, a torn one
+            held = sum(self.stats.messages.values())
+            self._fail(exc, f"readable to its last whole chunk ({held} messages)")
+            return
+        self.stats.messages = Counter(cut.messages)
+        self.stats.bytes = out.offset
+        self._fail(exc, cut.where())
+        with contextlib.suppress(OSError, ValueError):  # what fits goes; the rest stays off
+            # Only after a failure of the file itself is the mcap Writer whole (its
+            # chunk already handed over): anything else, and no note.
+            writer = self._writer
+            noted = isinstance(exc, OSError) and writer is not None and self._note(writer, cut)
+            out.write(FILE_END)
+            if out.commit_or_drop():
+                self.stats.messages[EVENTS] += int(noted)
+            elif noted:  # no room for both: the end alone
+                out.write(FILE_END)
+                out.commit_or_drop()
+        self.stats.bytes = out.offset
+
+    def _note(self, writer: Writer, cut: CutPoint) -> bool:
+        """The failure as the recording's last event, in a chunk of its own after the
+        cut (the session's ``recording_failed`` event comes too late for the file): a
+        reader sees why it ends there. Whether the chunk is ready to go."""
+        t = max(cut.t, self._t)
+        msg = f"recording_failed: {self.stats.error}"
+        try:
+            self._write_event(writer, self._channels, Event(t, ERROR, msg), self.wall_clock())
+            writer.flush()
+        except (McapError, ValueError):
+            return False
+        finally:
+            self._chunk.clear()  # counted by the caller if it goes
+        return True
+
+    def _fail(self, exc: Exception, where: str | None = None) -> None:
         if self.stats.error is None:
             why = getattr(exc, "strerror", None) or str(exc)
-            self.stats.error = f"recording to {self.path} failed: {why}"
+            self.stats.error = f"recording to {self.path} failed: {why}" + (
+                f"; {where}" if where else ""
+            )
             if self.alarm is not None:
                 self.alarm(self.stats.error)
 
@@ -457,13 +680,18 @@ class Recorder:
         self, writer: Writer, channel: int, topic: str, msg: dict[str, Any], t: float, wall: float
     ) -> None:
         log, publish = self._times(t, wall)
-        n = self.stats.messages[topic]
-        writer.add_message(channel, log, json.dumps(msg).encode(), publish, sequence=n)
-        self.stats.messages[topic] = n + 1
+        n = self._chunk[topic]
+        sequence = self.stats.messages[topic] + n
+        writer.add_message(channel, log, json.dumps(msg).encode(), publish, sequence=sequence)
+        self._chunk[topic] = n + 1
 
     def _write_step(self, writer: Writer, ch: dict[str, int], rec: StepRecord, wall: float) -> None:
         s, c, i = rec.state, rec.command, rec.internals
         t = rec.t
+        if self._last_t is not None and t > self._last_t:
+            step = t - self._last_t
+            self._period = step if self._period == 0.0 else min(self._period, step)
+        self._last_t = t
         self._add(
             writer,
             ch[STATE],

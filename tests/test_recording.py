@@ -8,17 +8,20 @@ import io
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from mcap.reader import StreamReader, make_reader
+from mcap.records import Channel, Message, MessageIndex
 
 from amadeo_tui.sessions import SessionRequest, attach_recorder, build_session
 from core import recording as recording_module
@@ -230,29 +233,44 @@ def test_a_slow_sink_never_holds_up_the_loop_and_drops_are_counted(tmp_path: Pat
     assert len(alarms) == 1
 
 
-class FullDisk(io.RawIOBase):
-    """A sink that takes the first ``room`` bytes, then fails as a full disk does."""
+class Disk(io.RawIOBase):
+    """A real file on a disk with ``room`` bytes: a write past it is cut short, then
+    fails with ENOSPC, as a full disk does (cutting the file back frees the room again);
+    from its ``fail_from``-th write on, every write fails with EIO (a dying disk)."""
 
-    def __init__(self, path: Path, room: int) -> None:
-        self.fh = path.open("wb")
+    def __init__(self, path: Path, room: int = 1 << 40, fail_from: int | None = None) -> None:
+        self.fh = path.open("wb", buffering=0)
         self.room = room
+        self.fail_from = fail_from
+        self.writes = 0
 
     def writable(self) -> bool:
         return True
 
     def write(self, data: bytes) -> int:  # type: ignore[override]
-        if self.fh.tell() + len(data) > self.room:
+        self.writes += 1
+        if self.fail_from is not None and self.writes >= self.fail_from:
+            raise OSError(errno.EIO, "Input/output error")
+        space = self.room - self.fh.tell()
+        if space <= 0:
             raise OSError(errno.ENOSPC, "No space left on device")
-        n = self.fh.write(data)
-        self.fh.flush()
-        return n
+        return self.fh.write(bytes(data[:space]))
 
     def tell(self) -> int:
         return self.fh.tell()
 
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.fh.seek(offset, whence)
+
+    def truncate(self, size: int | None = None) -> int:
+        return self.fh.truncate(size)
+
     def close(self) -> None:
         self.fh.close()
         super().close()
+
+
+READABLE = re.compile(r"readable to t = (\d+\.\d\d) s \((\d+) messages\)$")
 
 
 def test_a_failing_disk_raises_an_alarm_keeps_control_and_loses_nothing_written(
@@ -263,22 +281,126 @@ def test_a_failing_disk_raises_an_alarm_keeps_control_and_loses_nothing_written(
     reference = plain.run()
     session, _ = build_session(req)
     path = tmp_path / "full.mcap"
-    session.recorder = Recorder(
-        path, {"patient": "moderate"}, flush_s=0.05, open_file=lambda p: FullDisk(p, 300_000)
-    )
+    room = 300_000
+    session.recorder = Recorder(path, {"patient": "moderate"}, open_file=lambda p: Disk(p, room))
     summary = session.run()
     assert [f.participation for f in summary.fingers] == [
         f.participation for f in reference.fingers
     ]
     assert summary.recording is not None
-    assert "No space left on device" in str(summary.recording["error"])
+    error = str(summary.recording["error"])
+    assert "No space left on device" in error
     assert [e["event"] for e in summary.events].count("recording_failed") == 1
-    # What was written before the disk filled is all there, up to the last whole chunk.
+    # What was written before the disk filled is all there, to the end of its last whole
+    # second; and the file ends properly in the room the cut freed, with the failure as
+    # its last event (unless the cut left less room than they take, about 0.5 kB).
     rec = read_recording(path)
-    assert not rec.complete and len(rec.messages[STATE]) > 100
+    where = READABLE.search(error)
+    assert where is not None, error
+    periods = len(rec.messages[STATE])
+    assert periods >= 200 and periods % 100 == 0
+    assert float(where[1]) == periods / 100 and int(where[2]) == 3 * periods
     assert [m["t"] for m in rec.messages[STATE]] == pytest.approx(
-        [k * 0.01 for k in range(len(rec.messages[STATE]))]
+        [k * 0.01 for k in range(periods)]
     )
+    noted = [e["message"] for e in rec.messages[EVENTS]] == [f"recording_failed: {error}"]
+    size = path.stat().st_size
+    assert (noted and rec.complete) or room - size < 4096, (rec.problem, room - size)
+    assert summary.recording["messages"] == counts_by_topic(path)
+    assert summary.recording["bytes"] == size
+
+
+def recorded_through(sink: Callable[[Path], io.RawIOBase], path: Path) -> Summary:
+    """A 5 s sim session, recorded through ``sink``; chunks end at whole seconds only."""
+    session, _ = build_session(SessionRequest(patient="mild", duration_s=5.0, seed=7))
+    session.recorder = Recorder(path, {"patient": "mild"}, flush_s=3600.0, open_file=sink)
+    return session.run()
+
+
+def test_a_dying_disk_leaves_whole_seconds_even_with_no_room_for_the_end(tmp_path: Path) -> None:
+    # Write 1 is the header, metadata and weights; 2 and 3 the first two seconds; from
+    # 4 on every write fails: the third second is lost, the file cannot even be ended.
+    path = tmp_path / "eio.mcap"
+    summary = recorded_through(lambda p: Disk(p, fail_from=4), path)
+    assert summary.recording is not None
+    assert summary.recording["error"] == (
+        f"recording to {path} failed: Input/output error; readable to t = 2.00 s (600 messages)"
+    )
+    rec = read_recording(path)
+    assert not rec.complete and rec.problem is not None
+    assert [len(rec.messages[t]) for t in TOPICS] == [200, 200, 200, 0]
+    assert summary.recording["messages"] == {t: len(rec.messages[t]) for t in TOPICS}
+    assert summary.recording["bytes"] == path.stat().st_size
+    assert summary.steps == 500  # the session went on controlling
+
+
+def test_a_disk_that_fails_from_the_start_leaves_nothing_and_says_so(tmp_path: Path) -> None:
+    path = tmp_path / "dead.mcap"
+    summary = recorded_through(lambda p: Disk(p, fail_from=1), path)
+    assert summary.recording is not None
+    assert summary.recording["error"] == (
+        f"recording to {path} failed: Input/output error; nothing readable"
+    )
+    assert sum(summary.recording["messages"].values()) == 0  # type: ignore[attr-defined]
+    assert summary.recording["bytes"] == path.stat().st_size == 0
+    assert summary.steps == 500
+
+
+def chunks_of(path: Path) -> list[dict[str, list[float]]]:
+    """Per chunk, in file order: per periodic topic, the session times ``t`` of its
+    messages (a chunk ends where its message index follows)."""
+    chunks: list[dict[str, list[float]]] = []
+    current: dict[str, list[float]] | None = None
+    topics: dict[int, str] = {}
+    with path.open("rb") as fh:
+        for record in StreamReader(fh, skip_magic=False).records:
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and topics[record.channel_id] in PERIODIC:
+                current = current or {t: [] for t in PERIODIC}
+                current[topics[record.channel_id]].append(json.loads(record.data)["t"])
+            elif isinstance(record, MessageIndex) and current is not None:
+                chunks.append(current)
+                current = None
+    return chunks
+
+
+def test_a_sim_session_faster_than_real_time_completes_a_chunk_each_second(
+    tmp_path: Path,
+) -> None:
+    _, summary, path = recorded_session(SessionRequest(patient="mild", duration_s=6.0), tmp_path)
+    chunks = chunks_of(path)
+    # Six seconds of session time in well under a second of wall time: still (at least)
+    # one chunk per second, none across a whole second, none splitting a period.
+    assert len(chunks) >= 6
+    for chunk in chunks:
+        t = chunk[STATE]
+        assert t and chunk[COMMAND] == chunk[CONTROLLER] == t
+        assert int(t[0] + 1e-6) == int(t[-1] + 1e-6), (t[0], t[-1])
+    assert sum(len(c[STATE]) for c in chunks) == summary.steps == 600
+
+
+def test_a_second_slower_than_the_wall_clock_is_still_written_within_flush_s(
+    tmp_path: Path,
+) -> None:
+    # Half a second of periods, then nothing (a session waiting on its device): no whole
+    # second ends, yet the chunk reaches the file after flush_s (0.5 s) of wall time.
+    session, _ = build_session(SessionRequest(patient="mild", duration_s=0.5, seed=8))
+    records = list(session.steps())
+    path = tmp_path / "slow-second.mcap"
+    recorder = Recorder(path, {"patient": "mild"}).start()
+    try:
+        for record in records:
+            recorder.step(record)
+        deadline = time.monotonic() + 10.0
+        held, counted = 0, 0
+        while (held, counted) != (50, 150) and time.monotonic() < deadline:
+            time.sleep(0.05)
+            held = len(read_recording(path, (STATE,)).messages[STATE])
+            counted = sum(recorder.stats.messages.values())
+        assert (held, counted) == (len(records), 3 * len(records)) == (50, 150)
+    finally:
+        recorder.close()
 
 
 def test_a_killed_session_loses_at_most_its_last_second(tmp_path: Path) -> None:
