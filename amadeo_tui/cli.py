@@ -221,7 +221,18 @@ def run(
         )
     if summary.ended is not None:
         err.print(f"error: session ended early: {summary.ended}", highlight=False, markup=False)
+    failed = recording_failure(summary)
+    if failed is not None:
+        err.print(f"error: {failed}", highlight=False, markup=False, soft_wrap=True)
+    if summary.ended is not None or failed is not None:
         raise typer.Exit(1)
+
+
+def recording_failure(summary: Summary) -> str | None:
+    """Why the session's recording failed and where its readable part ends (None: it
+    did not fail, or there was none)."""
+    rec = summary.recording
+    return None if rec is None or not rec["error"] else str(rec["error"])
 
 
 def print_summary(summary: Summary) -> None:
@@ -241,8 +252,6 @@ def print_summary(summary: Summary) -> None:
         line = f"recording: {rec['path']} ({sum(counts.values())} messages, {rec['bytes']} bytes"
         line += f", {rec['dropped']} dropped)" if rec["dropped"] else ")"
         out.print(line, highlight=False, markup=False, soft_wrap=True)
-        if rec["error"]:
-            err.print(f"alarm: {rec['error']}", highlight=False, markup=False, soft_wrap=True)
 
 
 def link_line(link: dict[str, object]) -> str:
@@ -726,6 +735,11 @@ def console_cmd(
             err.print(
                 f"console: {ui.frames} frames, {ui.frame_rate():.1f} frames/s", highlight=False
             )
+    failed = recording_failure(runner.summary) if isinstance(runner.summary, Summary) else None
+    if failed is not None:
+        with contextlib.suppress(OSError):
+            err.print(f"error: {failed}", highlight=False, markup=False, soft_wrap=True)
+        raise typer.Exit(1)
 
 
 @app.command("report")
