@@ -29,10 +29,11 @@ Measured:
   safety stage, encode) p50 / p99 from ``summary.link["reaction_ms"]``, for: no
   recorder; a recorder to a real file; a recorder whose file sleeps 30 ms in every
   ``write`` (``SlowFile``, passed as ``open_file``) with the default queue (4096), with
-  a 256-slot queue, and with a 4-slot queue. The writer only writes when it completes a
-  chunk (every ``flush_s`` = 0.5 s: two writes, the chunk and its message index, so the
-  sink blocks it ~60 ms per half second, 6 periods); so 256 slots never fill at 100 Hz
-  and 4 do, which shows the drops being counted. Also the device's view: cycle success (``answered_in_time /
+  a 256-slot queue, and with a 2-slot queue. The writer only writes when it completes a
+  chunk, in one write (at each whole second of session time, and ``flush_s`` = 0.5 s of
+  wall time after the last chunk: in real time about two a second, each blocking it
+  30 ms, 3 periods); so 256 slots never fill at 100 Hz and 2 do, which shows the drops
+  being counted. Also the device's view: cycle success (``answered_in_time /
   states_sent``: the COMMAND was read before the next deadline), and the host's
   ``unanswered`` and ``loss_pct``. Must show: with the slow sink, step timing is
   unchanged, judged as reaction p99 <= max(1.25 x, +0.1 ms) and cycle success >= -0.1
@@ -45,9 +46,9 @@ Measured:
 * **file size**: the recording of the sim session (60 s, ``--quick`` 20 s) and of the
   real-time emulator session, in bytes per period (without the two RLNN weights
   attachments, written once per session) and scaled to one session-hour at 100 Hz
-  (attachments counted once). A sim session completes a chunk every 0.5 s of *wall*
-  time, i.e. many more periods per chunk than in real time, so it compresses better: the
-  real-time row is the one that predicts a clinic's disk use.
+  (attachments counted once). A chunk holds at most one second of session time in
+  either (in real time also at most 0.5 s of wall time: about two chunks a second), so
+  the two rows compress alike and both predict a clinic's disk use.
 
 ``Recorder.start`` lowers the interpreter's switch interval to 0.5 ms and leaves it
 there; this script restores it after every session, so each session runs with the
@@ -299,7 +300,10 @@ def main() -> None:
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     note = f" (waited {waited:.0f} s for < {args.wait_load:g})" if args.wait_load > 0 else ""
     print(f"- load average before the run (1, 5, 15 min): {load}{note} (other work skews timings)")
-    print(f"- slow sink: {SLOW_WRITE_S * 1e3:g} ms per write; writer flush_s 0.5 s")
+    print(
+        f"- slow sink: {SLOW_WRITE_S * 1e3:g} ms per write; chunks at each second of session "
+        "time and 0.5 s (flush_s) of wall time after the last, each fsynced"
+    )
     print(flush=True)
 
     wall_start = time.perf_counter()
@@ -309,7 +313,7 @@ def main() -> None:
         real = run_session("real file", "emulator", rt_s, folder, "file")
         slows = [
             run_session(f"slow sink, queue {q}", "emulator", rt_s, folder, "slow", q)
-            for q in (4096, 256, 4)
+            for q in (4096, 256, 2)
         ]
         sim = run_session("sim", "sim", sim_s, folder, "file", keep=True)
         assert sim.records is not None
