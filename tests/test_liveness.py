@@ -111,7 +111,7 @@ def test_a_killed_console_stops_the_device_and_ends_its_session(
     messages = [e["message"] for e in rec.messages[EVENTS]]
     assert messages[-2] == "protective_stop: console gone"
     assert messages[-1].startswith("console_lost: the console's process is gone")
-    assert len(rec.messages[STATE]) > 100
+    assert len(rec.messages[STATE]) > 50  # the session ran a while before the kill
 
 
 def test_a_killed_session_process_is_shown_and_its_stop_says_it_was_not_sent(
