@@ -220,20 +220,19 @@ def run(
             markup=False,
             soft_wrap=True,
         )
-    if summary.ended is not None:
-        err.print(f"error: session ended early: {summary.ended}", highlight=False, markup=False)
-    failed = recording_failure(summary)
-    if failed is not None:
-        err.print(f"error: {failed}", highlight=False, markup=False, soft_wrap=True)
-    if summary.ended is not None or failed is not None:
+    problems = summary_problems(summary)
+    for problem in problems:
+        err.print(f"error: {problem}", highlight=False, markup=False, soft_wrap=True)
+    if problems:
         raise typer.Exit(1)
 
 
-def recording_failure(summary: Summary) -> str | None:
-    """Why the session's recording failed and where its readable part ends (None: it
-    did not fail, or there was none)."""
+def summary_problems(summary: Summary) -> list[str]:
+    """What makes a session's exit code 1: it ended early, or its recording failed
+    (the error says where the readable part ends)."""
+    problems = [] if summary.ended is None else [f"session ended early: {summary.ended}"]
     rec = summary.recording
-    return None if rec is None or not rec["error"] else str(rec["error"])
+    return problems if rec is None or not rec["error"] else [*problems, str(rec["error"])]
 
 
 def print_summary(summary: Summary) -> None:
@@ -726,6 +725,9 @@ def console_cmd(
     try:
         ui.run()
     finally:
+        # Textual's loop leaves SIGTERM at its default when it closes: ending the
+        # session goes on as ctrl+c would go.
+        signal.signal(signal.SIGTERM, _terminate)
         runner.stop()  # whatever ended the UI: device IDLE, recording finished
     # After a hang-up (SIGHUP: the SSH connection dropped) there is no terminal left to
     # print to; the session has ended cleanly all the same.
@@ -736,12 +738,13 @@ def console_cmd(
             err.print(
                 f"console: {ui.frames} frames, {ui.frame_rate():.1f} frames/s", highlight=False
             )
-    failed = recording_failure(runner.summary) if isinstance(runner.summary, Summary) else None
-    for problem in (runner.gone, failed):
-        if problem is not None:
-            with contextlib.suppress(OSError):
-                err.print(f"error: {problem}", highlight=False, markup=False, soft_wrap=True)
-    if runner.gone is not None or failed is not None:
+    summary = runner.summary if isinstance(runner.summary, Summary) else None
+    problems = [runner.gone, *(summary_problems(summary) if summary is not None else [])]
+    problems = [p for p in problems if p is not None]
+    for problem in problems:
+        with contextlib.suppress(OSError):
+            err.print(f"error: {problem}", highlight=False, markup=False, soft_wrap=True)
+    if problems:
         raise typer.Exit(1)
 
 

@@ -6,9 +6,11 @@ ends of its own pipe (and of every pipe its parent had): neither side ever reads
 end-of-file when the other dies, and a child whose parent was killed runs on. Here:
 
 * every lifeline end a process holds (the one to its parent, those to its children)
-  is listed in ``_ENDS``; a new child closes all of them but its own, so each pipe
+  is listed in ``_ENDS``; a new child closes all of them but its own, so each lifeline
   has exactly one end on each side in the whole process tree, and ``recv`` or
-  ``poll`` on it sees end-of-file the moment the other side is gone, SIGKILL included;
+  ``poll`` on it sees end-of-file the moment the other side is gone, SIGKILL included
+  (multiprocessing's own sentinel pipes are not lifelines: a grandchild may hold its
+  parent's, so nothing here waits on a sentinel);
 * the child asks the kernel for SIGTERM when its parent dies (Linux
   ``PR_SET_PDEATHSIG``; elsewhere a thread that watches ``os.getppid()`` every
   ``WATCH_S``), and exits at once if the parent died before it could ask;

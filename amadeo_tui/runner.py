@@ -11,6 +11,8 @@ latches at once. Nothing here makes the control loop wait on the UI.
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import signal
 import threading
 import time
@@ -18,6 +20,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -36,7 +39,19 @@ HISTORY_ROWS = 400
 FRAME_S = 1 / 20
 REFUSED_SHOWN_S = 10.0
 """How long a refused request stays on the alarm line, s."""
+STUCK_S = 0.3
+"""How long ending a session waits for its control thread before it interrupts a
+receive stuck on a lost link (``Device.interrupt``), s."""
+HEARTBEAT_S = 0.1
+"""The console tells its session process it is there at least this often, s."""
+CONSOLE_SILENT_S = 1.0
+"""A running session whose console has said nothing for this long (a console that is
+frozen, stopped or hung, not dead) latches the protective stop, s."""
+SESSION_SILENT_S = 0.5
+"""A console that has had no frame for this long says its session is not answering, s
+(not while the session process prepares its kernels, when it sends none)."""
 SESSION_GONE = "SESSION GONE: {why}; this console drives nothing"
+SESSION_SILENT = "SESSION NOT ANSWERING: no word from it for {seconds:.1f} s"
 STOP_NOT_SENT = "STOP NOT SENT: no session (the device's watchdog frees its motors)"
 """The alarms of a console whose session process died (the watchdog: protocol v1 has
 the device free its motors 50 ms after the last valid command)."""
@@ -211,6 +226,8 @@ class SessionRunner:
         self._period_done = threading.Event()
         self._abandoned: str | None = None
         """Why the session was abandoned (its console is gone), once it was."""
+        self._abandoned_noted = False
+        self._note_lock = threading.Lock()
         self.preparing = False
         """The session process is loading the kernels (compiling them on a machine's
         first run): shown as the state ``preparing`` until then."""
@@ -304,32 +321,54 @@ class SessionRunner:
         stops = self._stops
 
         def apply() -> None:
-            if self._stops == stops:  # no stop since the operator asked
+            # No stop since the operator asked, and never once abandoned.
+            if self._stops == stops and self._abandoned is None:
                 self.session.reset()
 
         self._requests.append(apply)
 
     def stop(self, timeout: float = 5.0) -> None:
-        """End the session: the device goes IDLE and the recording is finished."""
+        """End the session: the device goes IDLE and the recording is finished. A
+        control thread waiting for a lost link's next STATE (the link meanwhile sends
+        only IDLE) is interrupted after ``STUCK_S``: the session ends with
+        ``link_gave_up``."""
         self._quit.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
+        self._end(timeout)
 
-    def abandon(self, why: str, timeout: float = 1.5) -> None:
+    def abandon(self, why: str, timeout: float = 1.0) -> None:
         """The operator's console is gone, and nothing moves without an operator: the
         protective stop latches at once (the next command is IDLE with STOP), the
         session ends right after that command with a ``console_lost`` error event, the
-        device is left IDLE and the recording is finished. Waits ``timeout`` at most: a
-        control thread stuck waiting for a lost link's next STATE (the link itself sends
-        only IDLE meanwhile) is left behind, and its recording stays readable to its
-        last whole chunk."""
+        device is left IDLE and the recording is finished. A session waiting on a lost
+        link is interrupted after ``STUCK_S`` (``console_lost`` first, then its
+        ``link_gave_up``). Waits ``timeout`` at most."""
         if self._thread is None or self.finished:
             return
         self._stops += 1
         self._abandoned = why
         self.session.protective_stop("console gone")
         self._quit.set()
-        self._thread.join(timeout)
+        self._end(timeout)
+
+    def _end(self, timeout: float) -> None:
+        """Wait for the control thread to end; interrupt it if it waits on a lost link."""
+        thread = self._thread
+        if thread is None:
+            return
+        thread.join(min(timeout, STUCK_S))
+        if thread.is_alive():
+            if self._abandoned is not None:
+                self._note_abandoned()
+            self.session.device.interrupt()
+            thread.join(max(0.0, timeout - STUCK_S))
+
+    def console_silent(self, seconds: float) -> None:
+        """The console has said nothing for ``seconds``: frozen, stopped or hung, it is
+        no operator. The protective stop latches (until the operator's reset, once the
+        console answers again)."""
+        if self.started and not self.finished:
+            self._stops += 1
+            self.session.protective_stop(f"console silent for {seconds:.1f} s")
 
     def wait(self, timeout: float | None = None) -> None:
         """Wait for the session to run to its end (it is not stopped)."""
@@ -380,9 +419,18 @@ class SessionRunner:
         if self._abandoned is None:
             return True
         if not rec.command.flags & Flag.STOP:
+            if not self.session.safety.stop_latched.any():  # a reset came in between
+                self.session.protective_stop("console gone")
             return False
-        self.session.note("console_lost", self._abandoned)
+        self._note_abandoned()
         return True
+
+    def _note_abandoned(self) -> None:
+        """The ``console_lost`` event, once (the control thread or the ending one)."""
+        with self._note_lock:
+            if not self._abandoned_noted and self._abandoned is not None:
+                self._abandoned_noted = True
+                self.session.note("console_lost", self._abandoned)
 
     def _apply(self, request: Callable[[], None]) -> None:
         """One operator request, on the control thread: a refused one is shown as the
@@ -521,6 +569,8 @@ class ProcessRunner:
         self._stop_unsent = False
         """A protective stop was asked for and could not be sent (no session)."""
         self._quitting = False
+        self._last_frame_at = clock()
+        self._last_said_at = -math.inf
         self._snapshot: Snapshot | None = None
         self._history: History | None = None
         """The session's history, kept up to date from the rows each frame brings."""
@@ -543,7 +593,13 @@ class ProcessRunner:
         except OSError:
             self._lost()
             return False
+        self._last_said_at = self.clock()
         return True
+
+    def _heartbeat(self) -> None:
+        """Tell the session process the console is there (``HEARTBEAT_S``)."""
+        if self.clock() - self._last_said_at >= HEARTBEAT_S:
+            self._send("alive")
 
     def _drain(self) -> None:
         newest: Snapshot | None = None
@@ -551,6 +607,7 @@ class ProcessRunner:
             while self._conn.poll():
                 kind, value = self._conn.recv()
                 if kind == "frame":
+                    self._last_frame_at = self.clock()
                     packed, written, rows, ring_rows = value
                     newest = unpack(packed)
                     if self._history is None or len(self._history.ring) != ring_rows:
@@ -573,15 +630,23 @@ class ProcessRunner:
         """The session process is gone: unexpectedly, unless it was told to quit."""
         if self.gone is not None or self._quitting:
             return
-        self._process.join(timeout=0.05)  # its exit code, if it is ending
+        end = time.monotonic() + 0.05  # its exit code, if it is ending
+        while self._process.exitcode is None and time.monotonic() < end:
+            time.sleep(0.005)
         how = lifeline.exit_description(self._process)
         self.gone = f"the session process ended ({how})"
 
     def snapshot(self) -> Snapshot:
         self._drain()
-        assert self._snapshot is not None
+        self._heartbeat()
+        snap = self._snapshot
+        assert snap is not None
         if self.gone is None:
-            return self._snapshot
+            silent = self.clock() - self._last_frame_at
+            if silent < SESSION_SILENT_S or snap.state == "preparing":
+                return snap
+            alarm = SESSION_SILENT.format(seconds=silent)
+            return replace(snap, link="silent", loop_hz=0.0, alarms=(alarm, *snap.alarms))
         alarms = [SESSION_GONE.format(why=self.gone)]
         if self._stop_unsent:  # first: the line is as wide as the terminal
             alarms.insert(0, STOP_NOT_SENT)
@@ -609,6 +674,7 @@ class ProcessRunner:
         end = time.monotonic() + timeout
         while not self._configured and time.monotonic() < end:
             self._drain()
+            self._heartbeat()
             if self.gone is not None:
                 raise ValueError(self.error or self.gone)
             self._conn.poll(0.05)
@@ -654,15 +720,27 @@ class ProcessRunner:
         lifeline.release(self._conn)
 
 
-class ConsoleGone(BaseException):
-    """In the session process: SIGTERM, the kernel's word that the console's process
-    died (``lifeline``), or anyone's request to end. A BaseException: no handler of
-    ordinary errors on the way may swallow it."""
+_UNSTARTED: list[Path] = []
+"""In the session process, before its loop: the empty recording to discard if the
+console dies now."""
+_CONSOLE_SIGNAL: list[str] = []
+"""In the session process, once its loop runs: the SIGTERM that said the console died."""
 
 
-def _on_sigterm(signum: int, frame: object) -> None:
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the end runs to its end
-    raise ConsoleGone(signal.Signals(signum).name)
+def _exit_unstarted(signum: int, frame: object) -> None:
+    """SIGTERM before the session process's loop (building the session, loading its
+    kernels): nothing has started, so the process ends at once (its emulator, if any,
+    goes with it: ``lifeline``); only the empty recording is removed."""
+    for path in _UNSTARTED:
+        with contextlib.suppress(OSError):
+            path.unlink()
+    os._exit(0)
+
+
+def _note_sigterm(signum: int, frame: object) -> None:
+    """SIGTERM once the loop runs: noted, and the loop ends the session (no exception
+    raised where the loop happens to be)."""
+    _CONSOLE_SIGNAL.append(signal.Signals(signum).name)
 
 
 def _serve_runner(
@@ -672,25 +750,29 @@ def _serve_runner(
     realtime: bool,
 ) -> None:
     """The session process: build the session, run it, answer the console; abandon it
-    (``SessionRunner.abandon``) the moment the console is gone."""
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    (``SessionRunner.abandon``) the moment the console is gone (its pipe closes, or the
+    kernel's SIGTERM: ``lifeline``), and stop it when the console goes silent."""
+    signal.signal(signal.SIGTERM, _exit_unstarted)
     keep_to_control()
-    runner: SessionRunner | None = None
-    why: str | None = None
     try:
-        try:
-            runner = SessionRunner(build(request), realtime=realtime, build=build, request=request)
-        except Exception as exc:  # noqa: BLE001 - sent to the console as one line
+        session = build(request)
+    except Exception as exc:  # noqa: BLE001 - sent to the console as one line
+        with contextlib.suppress(OSError):
             conn.send(("error", str(exc)))
-            return
-        _answer(conn, runner)
-    except (EOFError, OSError):
-        why = "its pipe closed"
-    except ConsoleGone as exc:
-        why = str(exc)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if runner is None:
         return
+    runner = SessionRunner(session, realtime=realtime, build=build, request=request)
+    if session.recorder is not None:
+        _UNSTARTED.append(session.recorder.path)
+    runner.preparing = True
+    with contextlib.suppress(OSError):
+        conn.send(("frame", _frame(runner, 0)))  # the console draws at once
+    # The kernels load (compile, on a first run) while the console reads that frame; a
+    # failure here fails the start, which says why.
+    with contextlib.suppress(Exception):
+        warm_up(session.config, session.period_s, not session.controller.one_call)
+    runner.preparing = False
+    signal.signal(signal.SIGTERM, _note_sigterm)
+    why = _answer(conn, runner)
     if why is not None:
         runner.abandon(f"the console's process is gone ({why})")
     runner.stop(timeout=0.5 if why else 5.0)
@@ -707,8 +789,9 @@ def _frame(runner: SessionRunner, since: int) -> tuple[object, ...]:
     return pack(snap), written, rows, len(runner.history.ring)
 
 
-def _answer(conn: Connection, runner: SessionRunner) -> None:
-    """Answer the console until it says quit (EOFError or OSError: it is gone)."""
+def _answer(conn: Connection, runner: SessionRunner) -> str | None:
+    """Answer the console until it says quit (None), or is gone: its pipe closed, or
+    the SIGTERM that says its process died (why, in words)."""
     sent = 0  # history rows the console has
 
     def send_frame() -> None:
@@ -724,40 +807,52 @@ def _answer(conn: Connection, runner: SessionRunner) -> None:
             send_frame()
             conn.send(("configured", str(exc) or type(exc).__name__))
             return
+        _UNSTARTED[:] = [] if runner.session.recorder is None else [runner.session.recorder.path]
         send_frame()
         conn.send(("configured", None))
 
+    def start() -> None:
+        _UNSTARTED.clear()  # a started session's recording is kept, whatever happens
+        runner.start()
+
     actions: dict[str, Callable[..., None]] = {
-        "start": runner.start,
+        "start": start,
         "sensitivity": runner.set_sensitivity,
         "mode": lambda m: runner.set_mode(Mode(m)),
         "pause": runner.set_paused,
         "protective_stop": runner.protective_stop,
         "reset": runner.reset,
         "configure": configure,
+        "alive": lambda: None,
     }
-    runner.preparing = True
-    send_frame()  # the console draws at once; then the kernels load while it is read
-    session = runner.session
-    with contextlib.suppress(Exception):  # a failure here fails the start, which says why
-        warm_up(session.config, session.period_s, not session.controller.one_call)
-    runner.preparing = False
+    heard = time.monotonic()
+    silent_stopped = False
     next_frame = time.monotonic()
-    while True:
-        if conn.poll(max(0.0, next_frame - time.monotonic())):
-            kind, *args = conn.recv()
-            if kind == "quit":
-                return
-            try:
-                actions[kind](*args)
-            except (KeyError, TypeError, ValueError) as exc:
-                runner.refused = (time.monotonic(), f"console request {kind!r}: {exc}")
-            continue
-        # The frame (building and pickling it hold the interpreter lock) waits for
-        # the quiet part of a period, after its command has gone out: at most one
-        # period, during which a request (a stop) waits too.
-        runner.after_period()
-        if conn.poll():
-            continue  # a request came meanwhile: it goes first
-        send_frame()
-        next_frame = time.monotonic() + FRAME_S
+    try:
+        while not _CONSOLE_SIGNAL:
+            if conn.poll(max(0.0, next_frame - time.monotonic())):
+                kind, *args = conn.recv()
+                heard = time.monotonic()
+                silent_stopped = False
+                if kind == "quit":
+                    return None
+                try:
+                    actions[kind](*args)
+                except (KeyError, TypeError, ValueError) as exc:
+                    runner.refused = (time.monotonic(), f"console request {kind!r}: {exc}")
+                continue
+            quiet = time.monotonic() - heard
+            if quiet >= CONSOLE_SILENT_S and not silent_stopped:
+                silent_stopped = True
+                runner.console_silent(quiet)
+            # The frame (building and pickling it hold the interpreter lock) waits for
+            # the quiet part of a period, after its command has gone out: at most one
+            # period, during which a request (a stop) waits too.
+            runner.after_period()
+            if conn.poll():
+                continue  # a request came meanwhile: it goes first
+            send_frame()
+            next_frame = time.monotonic() + FRAME_S
+    except (EOFError, OSError):
+        return "its pipe closed"
+    return _CONSOLE_SIGNAL[0]

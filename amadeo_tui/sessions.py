@@ -187,7 +187,7 @@ def build_session(
     it (``sim`` only; None for the others)."""
     if req.weights is not None:
         # A bad weights file is refused here, before any device starts or records.
-        read_weights(req.weights, controller_config(req, base).rlnn.hidden_units)
+        read_weights(req.weights, controller_config(req, base).rlnn.hidden_units, N_FINGERS)
     is_url = req.device.startswith("udp://")
     # Built for emulator too: the patient is checked here, with a one-line error.
     emulator = None if is_url else emulator_for(req, base)

@@ -38,6 +38,12 @@ class Device(Protocol):
         """Leave the device in IDLE and release it."""
         ...
 
+    def interrupt(self) -> None:
+        """From another thread: a ``receive`` waiting for a STATE that does not come (a
+        lost link) gives up within 100 ms with ``core.link.LinkLost``, so a session
+        can end while its link is down (nothing to do for an in-process device)."""
+        ...
+
     def link_events(self) -> list[LinkEvent]:
         """Everything the link has reported so far (empty for an in-process device)."""
         ...

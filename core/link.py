@@ -223,6 +223,7 @@ class UdpDevice:
         self.reaction = _Ring()
         self.round_trip = _Ring()
         self._closed = False
+        self._interrupted = False
 
     # -- the Device interface ---------------------------------------------------------
     def link_events(self) -> list[LinkEvent]:
@@ -321,6 +322,11 @@ class UdpDevice:
         """The next valid, newer STATE (the host watchdog runs while it waits)."""
         return self._await_state()
 
+    def interrupt(self) -> None:
+        """From another thread: a ``receive`` that waits in vain gives up at its next wake
+        (within 100 ms) with ``LinkLost`` (``core.device.Device.interrupt``)."""
+        self._interrupted = True
+
     def close(self) -> None:
         """Leave the device IDLE (waits up to 0.2 s for it to say so) and release it."""
         if self._closed:
@@ -383,6 +389,8 @@ class UdpDevice:
         # What is already waiting first: a host that was slow itself has not lost the link.
         state = self._receive(self.clock())
         while state is None:
+            if self._interrupted:
+                raise LinkLost(f"no STATE from {self._url}; the session was ended meanwhile")
             now = self.clock()
             quiet = now - self._last_state_at
             if not self.lost and quiet >= self.lost_after_s:

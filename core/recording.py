@@ -264,7 +264,11 @@ LOSSLESS_QUEUE = 256
 """Most periods a lossless recorder queues (about 0.1 s of the writer's work)."""
 
 LOSSLESS_WAIT_S = 5.0
-"""Longest a lossless recorder waits for room before it drops (and counts) an item."""
+"""Longest a lossless recorder waits for room before it drops (and counts) an item;
+from then on it drops rather than wait."""
+
+CLOSE_WAIT_S = 10.0
+"""Longest ``Recorder.close`` waits for the writer to finish the file, s."""
 
 CHUNK_BYTES_LIMIT = 1 << 40
 """The mcap Writer's own chunk size limit, set out of reach: only the recorder ends a
@@ -399,12 +403,14 @@ class Recorder:
         wall_clock: Callable[[], float] = time.time,
         open_file: Callable[[Path], IO[bytes]] = create_unbuffered,
         lossless: bool = False,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         """``lossless``: when the queue is full, ``step`` waits for the writer instead of
         dropping the period: for a session faster than real time (the ``sim`` device),
         which nothing waits on; its queue holds at most ``LOSSLESS_QUEUE`` periods, so
         what a killed session has not written is a fraction of a second. A real-time
-        session drops and counts (the default)."""
+        session drops and counts (the default). ``clock`` (monotonic, s) times
+        ``flush_s``; ``wall_clock`` (epoch, s) stamps the messages."""
         self.path = path
         self.lossless = lossless
         if lossless:
@@ -413,6 +419,7 @@ class Recorder:
         self.flush_s = flush_s
         self.poll_s = poll_s
         self.wall_clock = wall_clock
+        self.clock = clock
         self.stats = RecordingStats()
         # A deque, not a queue.Queue: appending is one atomic call with no lock or
         # condition to signal (a few us on the control thread); the writer polls it.
@@ -488,8 +495,9 @@ class Recorder:
 
     def _room(self) -> bool:
         """Is there room in the queue? A lossless recorder waits for the writer, at most
-        ``LOSSLESS_WAIT_S`` (a writer stuck in a hung sink never stops the loop for
-        good: past that the item is dropped and counted)."""
+        ``LOSSLESS_WAIT_S``, once: a writer stuck in a hung sink never stops the loop
+        for good, so past that the item is dropped and counted, and from then on the
+        recorder drops (and counts) rather than wait."""
         if len(self._queue) < self._queue_size:
             return True
         if not self.lossless:
@@ -497,15 +505,24 @@ class Recorder:
         give_up = time.monotonic() + LOSSLESS_WAIT_S
         while len(self._queue) >= self._queue_size and not self._gone:
             if time.monotonic() > give_up:
+                self.lossless = False
                 return False
             time.sleep(self.poll_s)  # the writer catches up
         return True
 
     def close(self, attachments: list[tuple[str, bytes]] | None = None) -> RecordingStats:
-        """Finish: write what is queued, the final attachments and the index."""
+        """Finish: write what is queued, the final attachments and the index. A writer
+        that has not finished after ``CLOSE_WAIT_S`` (a hung sink) is left behind, and
+        the error says so: the file holds what its whole chunks hold."""
         if self._thread is not None:
             self._closing = list(attachments or [])
-            self._thread.join()
+            self._thread.join(CLOSE_WAIT_S)
+            if self._thread.is_alive() and self.stats.error is None:
+                self.stats.error = (
+                    f"recording to {self.path} did not finish: its writer was still "
+                    f"writing after {CLOSE_WAIT_S:g} s (a hung disk?); "
+                    f"{sum(self.stats.messages.values())} messages are in whole chunks"
+                )
             self._thread = None
             if self._switch_interval is not None:
                 sys.setswitchinterval(self._switch_interval)
@@ -592,29 +609,35 @@ class Recorder:
         second = second_of(t)
         if second > self._second:
             if self._chunk:
-                self._complete(writer, out, cut_point=True)
+                # It ends the whole second it holds, even if that second's last period
+                # never came (a STATE lost over UDP).
+                self._complete(writer, out, cut_point=True, end=float(self._second + 1))
             self._second = second
         elif self._chunk and self._wall_due():
             self._complete(writer, out, cut_point=False)
 
     def _wall_due(self) -> bool:
-        return time.monotonic() - self._committed_at >= self.flush_s
+        return self.clock() - self._committed_at >= self.flush_s
 
-    def _complete(self, writer: Writer, out: ChunkFile, *, cut_point: bool) -> None:
+    def _complete(
+        self, writer: Writer, out: ChunkFile, *, cut_point: bool, end: float | None = None
+    ) -> None:
         """End the open chunk and write it, whole, to the file (its messages count from
         now). ``cut_point``: it ends a whole second (or the session, or the preamble):
-        where a failure cuts the file back to."""
+        where a failure cuts the file back to, readable to session time ``end``
+        (default: the newest period's end)."""
         writer.flush()
         out.commit()
         # Every chunk: about 1-2 ms each on this project's machine, one or two a second
         # in real time, one per session second in sim, off the control thread.
         out.sync()
-        self._committed_at = time.monotonic()
+        self._committed_at = self.clock()
         self.stats.messages.update(self._chunk)
         self._chunk.clear()
         self.stats.bytes = out.offset
         if cut_point:
-            end = 0.0 if self._last_t is None else self._last_t + self._period
+            if end is None:  # the preamble, or the session's end
+                end = 0.0 if self._last_t is None else self._last_t + self._period
             self._cut = CutPoint(out.offset, Counter(self.stats.messages), end)
 
     def _end(self, writer: Writer, out: ChunkFile, closing: list[tuple[str, bytes]]) -> None:
@@ -817,6 +840,8 @@ def _fields(topic: str) -> tuple[tuple[str, tuple[type, ...], int | None, str], 
 
 
 _FIELDS = {topic: _fields(topic) for topic in TOPICS}
+_NUMBER_OR_NULL = (int, float, type(None))
+"""What each item of a recorded array may be (null: a value that was not finite)."""
 
 
 class _File:
@@ -837,6 +862,8 @@ class _File:
         """Why reading stopped early, for a torn file."""
         self.profile: str | None = None
         """The header's profile (``amadeo`` for this project's files)."""
+        self.last_t: dict[str, float] = {}
+        """Per periodic topic, the session time of its newest message."""
 
     def records(self) -> Iterator[tuple[object, dict[str, Any] | None]]:
         """Each whole record, with the message it holds if it is one of our topics'
@@ -895,11 +922,24 @@ class _File:
             if name not in msg:
                 raise RecordingError(f"{where} lacks the field {name!r}: not an amadeo recording")
             value = msg[name]
-            if type(value) not in types or (items is not None and len(value) != items):
+            if (
+                type(value) not in types
+                or (items is not None and len(value) != items)
+                or (items is not None and not all(type(v) in _NUMBER_OR_NULL for v in value))
+            ):
                 raise RecordingError(
                     f"{where} has {name} = {json.dumps(value)[:40]}, not {words}: "
                     "not an amadeo recording"
                 )
+        if topic in PERIODIC:
+            t = msg["t"]
+            before = self.last_t.get(topic, -math.inf)
+            if not t > before or math.isinf(t):  # NaN and infinities too
+                raise RecordingError(
+                    f"{where} has t = {t} after t = {before}: its session time does not "
+                    "advance, not an amadeo recording"
+                )
+            self.last_t[topic] = t
         return msg
 
     def check_ours(self) -> None:
@@ -908,6 +948,13 @@ class _File:
         have = set(self.channels.values())
         missing = [t for t in TOPICS if t not in have]
         if not missing:
+            counts = [self.counts[t] for t in PERIODIC]
+            if max(counts) - min(counts) > 1:  # a period's messages are written together
+                each = ", ".join(f"{self.counts[t]} on {t}" for t in PERIODIC)
+                raise RecordingError(
+                    f"{self.path} is not a whole amadeo recording: its periods' messages "
+                    f"do not match ({each})"
+                )
             return
         if have:
             raise RecordingError(

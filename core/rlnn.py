@@ -82,13 +82,16 @@ def weight_shapes(hidden_units: int) -> dict[str, tuple[int, ...]]:
     return {"wa1": (h, i + 1), "wa2": (h + 1,), "wc1": (h, i + 2), "wc2": (h + 1,)}
 
 
-def check_weights(weights: Mapping[str, object], hidden_units: int) -> dict[str, np.ndarray]:
+def check_weights(
+    weights: Mapping[str, object], hidden_units: int, fingers: int | None = None
+) -> dict[str, np.ndarray]:
     """The four weight arrays as float64, or a WeightsFileError naming the first that
     is not real floating-point numbers (complex, text, integers, booleans and objects
     are refused, never converted), not of the networks' shape, not finite, or beyond
-    ``WEIGHT_LIMIT``. Every array holds the same number of fingers."""
+    ``WEIGHT_LIMIT``. Every array holds the same number of fingers, and (given the
+    networks' ``fingers``) a number they can be repeated to."""
     checked: dict[str, np.ndarray] = {}
-    fingers: set[int] = set()
+    counts: set[int] = set()
     for name, tail in weight_shapes(hidden_units).items():
         if name not in weights:
             raise WeightsFileError(f"the weights {name} are missing")
@@ -114,11 +117,16 @@ def check_weights(weights: Mapping[str, object], hidden_units: int) -> dict[str,
                 f"{WEIGHT_LIMIT:g} (learned weights stay within about 1): not weights that "
                 "learning made"
             )
-        fingers.add(arr.shape[0])
+        counts.add(arr.shape[0])
         checked[name] = arr
-    if len(fingers) > 1:
-        counts = ", ".join(f"{k} {v.shape[0]}" for k, v in checked.items())
-        raise WeightsFileError(f"the arrays hold different numbers of fingers ({counts})")
+    if len(counts) > 1:
+        each = ", ".join(f"{k} {v.shape[0]}" for k, v in checked.items())
+        raise WeightsFileError(f"the arrays hold different numbers of fingers ({each})")
+    (count,) = counts
+    if fingers is not None and fingers % count != 0:
+        raise WeightsFileError(
+            f"weights of {count} fingers do not fit networks of {fingers} fingers"
+        )
     return checked
 
 
@@ -130,17 +138,23 @@ _ZIP_ERRORS = (
     OSError,
     KeyError,
     NotImplementedError,
+    RuntimeError,
+    MemoryError,
 )
 """What numpy and zipfile raise on a damaged .npz: a truncated or corrupt archive or
 member (NotImplementedError: a flipped byte that names another compression method or
-zip version; found by flipping and cutting 4,000 copies of a trained file)."""
+zip version; found by flipping and cutting 4,000 copies of a trained file;
+RuntimeError: a flipped bit that marks a member encrypted; MemoryError: a member whose
+header claims an absurd shape)."""
 
 
-def read_weights(source: str | Path | IO[bytes], hidden_units: int) -> dict[str, np.ndarray]:
+def read_weights(
+    source: str | Path | IO[bytes], hidden_units: int, fingers: int | None = None
+) -> dict[str, np.ndarray]:
     """The weights of a file ``RLNN.save`` wrote, whole and checked (``check_weights``)
-    for networks of ``hidden_units``; a one-line WeightsFileError for anything else: no
-    file, an empty file, an .npy or a text file, a truncated archive, a member that
-    fails its CRC, a missing array, another format or hidden-unit count."""
+    for networks of ``hidden_units`` (and ``fingers``); a one-line WeightsFileError for
+    anything else: no file, an empty file, an .npy or a text file, a truncated archive,
+    a member that fails its CRC, a missing array, another format or hidden-unit count."""
     where = _where(source)
     try:
         raw = Path(source).read_bytes() if isinstance(source, str | Path) else source.read()
@@ -164,7 +178,7 @@ def read_weights(source: str | Path | IO[bytes], hidden_units: int) -> dict[str,
                 raise WeightsFileError(
                     f"its networks have {int(value)} hidden units; these have {want}"
                 )
-        return check_weights(arrays, hidden_units)
+        return check_weights(arrays, hidden_units, fingers)
     except WeightsFileError as exc:
         raise WeightsFileError(f"weights file {where}: {exc}") from None
 
@@ -190,6 +204,8 @@ def _npz_arrays(raw: bytes) -> dict[str, np.ndarray]:
             wanted = ("format", "hidden", *WEIGHT_NAMES)
             arrays = {} if damaged else {k: data[k] for k in wanted if k in names}
     except _ZIP_ERRORS as exc:
+        if isinstance(exc, ValueError) and "allow_pickle" in str(exc):
+            raise WeightsFileError("it holds Python objects, not numbers") from None
         raise WeightsFileError(
             f"it is truncated or corrupt ({type(exc).__name__}: {exc})"
         ) from None
@@ -588,12 +604,8 @@ class RLNN:
     def set_weights(self, weights: Mapping[str, object]) -> None:
         """Use these weights (five fingers, repeated over a batch, or all ``n``), once
         ``check_weights`` passes them; nothing changes if it does not."""
-        arrays = check_weights(weights, self.cfg.hidden_units)
+        arrays = check_weights(weights, self.cfg.hidden_units, self.n)
         fingers = len(arrays["wa1"])
-        if self.n % fingers != 0:
-            raise WeightsFileError(
-                f"weights of {fingers} fingers do not fit networks of {self.n} fingers"
-            )
         for name, arr in arrays.items():
             getattr(self, name)[...] = np.tile(arr, (self.n // fingers,) + (1,) * (arr.ndim - 1))
         self._alloc_state()

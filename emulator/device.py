@@ -439,6 +439,9 @@ class SimulatedDevice:
     def link_stats(self) -> None:
         return None
 
+    def interrupt(self) -> None:
+        """Nothing to do: ``receive`` never waits."""
+
     def link_glance(self) -> None:
         return None
 

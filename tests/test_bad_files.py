@@ -142,6 +142,33 @@ def flipped_in_member(good: Path) -> bytes:
     return bytes(raw)
 
 
+def encrypted_flag(good: Path) -> bytes:
+    """One bit flipped in the central directory: the first member says it is encrypted."""
+    raw = bytearray(good.read_bytes())
+    entry = raw.find(b"PK\x01\x02")
+    raw[entry + 8] |= 1
+    return bytes(raw)
+
+
+def lying_header(good: Path) -> bytes:
+    """wa1.npy rewritten (with a right CRC) to claim 1e11 weights in its header."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(out, "w") as dst:
+        for name in src.namelist():
+            data = src.read(name)
+            if name == "wa1.npy":
+                header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (100000000000,), }"
+                header = header.ljust(117) + b"\n"
+                data = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header
+            dst.writestr(name, data)
+    return out.getvalue()
+
+
+def three_fingers(good: Path) -> bytes:
+    arrays = arrays_of(good)
+    return npz_bytes({k: v[:3] if k.startswith("w") else v for k, v in arrays.items()})
+
+
 def one_weight(value: float) -> Callable[[np.ndarray], np.ndarray]:
     """The array with its eighth weight set to ``value``."""
 
@@ -176,6 +203,14 @@ WEIGHTS_CASES: dict[str, tuple[str, Callable[[Path], bytes], tuple[str, ...]]] =
     "integers": ("w.npz", with_array("wc2", lambda a: a.astype(np.int64)), ("wc2", "int64")),
     "wrong shape": ("w.npz", with_array("wa1", lambda a: a[:, :, :-1]), ("wa1", "(5, 10, 7)")),
     "other fingers count": ("w.npz", with_array("wc2", lambda a: a[:3]), ("fingers",)),
+    "three fingers": ("w.npz", three_fingers, ("3 fingers", "5 fingers")),
+    "encrypted flag": ("w.npz", encrypted_flag, ("encrypted",)),
+    "header of 1e11 weights": ("w.npz", lying_header, ("corrupt", "allocate")),
+    "objects": (
+        "w.npz",
+        with_array("wa1", lambda a: a.astype(object)),
+        ("Python objects",),
+    ),
     "other hidden units": ("w.npz", other_hidden, ("12 hidden units", "10")),
     "other format": ("w.npz", with_array("format", lambda a: np.array(2)), ("format 2",)),
     "NaN": ("w.npz", with_array("wa1", one_weight(np.nan)), ("wa1", "NaN")),
@@ -391,6 +426,11 @@ def states(*messages: dict[str, object]) -> bytes:
     return ours([json.dumps(m).encode() for m in messages])
 
 
+def state_at(k: int) -> dict[str, object]:
+    """A good /amadeo/state message of period ``k``."""
+    return {**STATE_OK, "t": k * 0.01, "seq": k + 1}
+
+
 def torn_in_first_chunk(raw: bytes) -> bytes:
     """The file cut in the middle of its first chunk."""
     summary = make_reader(io.BytesIO(raw)).get_summary()
@@ -415,7 +455,7 @@ RECORDING_CASES: dict[str, tuple[bytes, tuple[str, ...]]] = {
         ("message 1 of /amadeo/state is not JSON",),
     ),
     "a later state message not JSON": (
-        ours([json.dumps(STATE_OK).encode()] * 4 + [b"{'t': 0}"]),
+        ours([json.dumps(state_at(k)).encode() for k in range(4)] + [b"{'t': 0}"]),
         ("message 5 of /amadeo/state is not JSON",),
     ),
     "state message JSON but not an object": (states([1, 2, 3]), ("message 1", "not an object")),  # type: ignore[arg-type]
@@ -432,8 +472,33 @@ RECORDING_CASES: dict[str, tuple[bytes, tuple[str, ...]]] = {
         ("message 1 of /amadeo/state", 't = "noon"'),
     ),
     "ours, torn before its first whole chunk": (
-        torn_in_first_chunk(states(*[STATE_OK] * 50)),
+        torn_in_first_chunk(states(*[state_at(k) for k in range(50)])),
         ("torn before its first whole chunk", "nothing of the session"),
+    ),
+    "state times that stand still": (
+        states(state_at(0), state_at(0)),
+        ("message 2 of /amadeo/state", "t = 0.0 after t = 0.0", "does not advance"),
+    ),
+    "a NaN time": (
+        ours(
+            [
+                json.dumps(state_at(0)).encode(),
+                json.dumps(state_at(1)).replace("0.01", "NaN").encode(),
+            ]
+        ),
+        ("message 2 of /amadeo/state", "t = nan", "does not advance"),
+    ),
+    "text inside an array": (
+        states({**STATE_OK, "force": [0.0, 0.0, "a", 0.0, 0.0]}),
+        ("message 1 of /amadeo/state", "force", "a list of 5"),
+    ),
+    "nested lists": (
+        states({**STATE_OK, "position": [[50.0, 1.0]] * 5}),
+        ("message 1 of /amadeo/state", "position", "a list of 5"),
+    ),
+    "states without their commands": (
+        states(*[state_at(k) for k in range(10)]),
+        ("not a whole amadeo recording", "10 on /amadeo/state", "0 on /amadeo/command"),
     ),
     "random bytes": (np.random.default_rng(13).bytes(4096), ("not an MCAP recording",)),
     "empty file": (b"", ("not an MCAP recording", "empty")),

@@ -6,15 +6,15 @@ from __future__ import annotations
 import os
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
 from amadeo_tui import lifeline
-from amadeo_tui.runner import ProcessRunner, SessionRunner
+from amadeo_tui.runner import CONSOLE_SILENT_S, SESSION_SILENT_S, ProcessRunner, SessionRunner
 from amadeo_tui.sessions import SessionRequest, build_recorded_session
-from core.engine import Session
+from core.engine import SafePolicy, Session
 from core.protocol import Flag, Mode
 from core.recording import EVENTS, STATE, read_recording
 from tests.kills import WatchedDevice, kill_the_command, kill_the_console, kill_the_session
@@ -147,3 +147,96 @@ def test_the_console_s_runner_knows_when_its_session_process_is_gone() -> None:
     finally:
         runner.stop()
     assert runner.gone is not None
+
+
+def until(predicate: Callable[[], bool], seconds: float) -> bool:
+    end = time.monotonic() + seconds
+    while not predicate():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_a_reset_that_lands_inside_the_abandon_cannot_clear_its_stop(tmp_path: Path) -> None:
+    """The operator's r, applied on the control thread just as the console dies: the
+    abandoned session still ends on a command that carries STOP."""
+    session = build(SessionRequest(device="sim", duration_s=30.0, seed=3), tmp_path)
+    runner = SessionRunner(session, realtime=True)
+    real_stop = session.protective_stop
+    raced: list[str] = []
+
+    def stop_then_reset(why: str = "operator") -> None:
+        real_stop(why)
+        if not raced:  # once: the queued reset, landing between its check and the stop
+            raced.append(why)
+            session.reset()
+
+    runner.start()
+    assert until(lambda: session.steps_done > 20, 30)
+    session.protective_stop = stop_then_reset  # type: ignore[method-assign]
+    runner.abandon("the console's process is gone (test)")
+    assert runner.finished and raced == ["console gone"]
+    rec = read_recording(next(tmp_path.glob("*.mcap")))
+    last = rec.messages["/amadeo/command"][-1]
+    assert last["mode"] == Mode.IDLE and last["flags"] & Flag.STOP
+    assert rec.messages[EVENTS][-1]["message"].startswith("console_lost")
+
+
+def test_an_abandon_while_the_link_is_down_ends_within_a_second(tmp_path: Path) -> None:
+    """The console dies while no STATE comes (the link waits up to 10 s to give up):
+    the wait is interrupted, and the recording ends whole with the error events."""
+    device = WatchedDevice()
+    try:
+        session = build(
+            SessionRequest(device=device.url, duration_s=30.0, safe_policy=SafePolicy.WAIT),
+            tmp_path,
+        )
+        runner = SessionRunner(session)
+        runner.start()
+        assert until(lambda: session.steps_done > 50, 30)
+    finally:
+        device.stop()  # the device falls silent
+    assert until(lambda: bool(session.device.lost), 2)  # type: ignore[attr-defined]
+    began = time.monotonic()
+    runner.abandon("the console's process is gone (test)")
+    assert runner.finished and time.monotonic() - began < 1.0
+    rec = read_recording(next(tmp_path.glob("*.mcap")))
+    assert rec.complete
+    messages = [e["message"] for e in rec.messages[EVENTS]]
+    assert any(m.startswith("console_lost") for m in messages)
+    assert messages[-1].startswith("link_gave_up")
+
+
+def test_a_silent_console_stops_its_session(tmp_path: Path) -> None:
+    """A console that is alive but says nothing (frozen, stopped, hung) is no operator:
+    the session latches the protective stop and goes on, stopped, for the operator."""
+    runner = ProcessRunner(build_sim, SessionRequest(device="sim", duration_s=30.0), realtime=True)
+    try:
+        assert until(lambda: runner.snapshot().state == "ready", 60)
+        runner.start()
+        assert until(lambda: runner.snapshot().state == "running", 10)
+        time.sleep(CONSOLE_SILENT_S + 0.5)  # no snapshot: no heartbeat
+        snap = runner.snapshot()
+        assert any("PROTECTIVE STOP" in a for a in snap.alarms), snap.alarms
+        assert any("protective_stop: console silent" in e for e in snap.events)
+        assert snap.state == "running"
+    finally:
+        runner.stop()
+
+
+def test_a_session_process_that_stops_answering_is_shown() -> None:
+    runner = ProcessRunner(build_sim, SessionRequest(device="sim", duration_s=30.0), realtime=True)
+    pid = runner._process.pid  # the test freezes it
+    try:
+        assert until(lambda: runner.snapshot().state == "ready", 60)
+        runner.start()
+        assert until(lambda: runner.snapshot().state == "running", 10)
+        os.kill(pid, signal.SIGSTOP)
+        assert until(lambda: runner.snapshot().link == "silent", SESSION_SILENT_S + 1.0)
+        assert runner.snapshot().alarms[0].startswith("SESSION NOT ANSWERING")
+        os.kill(pid, signal.SIGCONT)
+        assert until(lambda: runner.snapshot().link == "ok", 2)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+        runner.stop()

@@ -233,6 +233,59 @@ def test_a_slow_sink_never_holds_up_the_loop_and_drops_are_counted(tmp_path: Pat
     assert len(alarms) == 1
 
 
+class HungFile(io.RawIOBase):
+    """A sink whose writes, after the first ``good``, block until ``release`` is set
+    (a disk that hangs: a dead NFS server, a failing drive)."""
+
+    def __init__(self, good: int) -> None:
+        self.good = good
+        self.release = threading.Event()
+        self.buffer = io.BytesIO()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        if self.good <= 0:
+            self.release.wait()
+        self.good -= 1
+        return self.buffer.write(data)
+
+    def tell(self) -> int:
+        return self.buffer.tell()
+
+
+def test_a_hung_disk_costs_a_sim_session_one_wait_and_its_end_one_more(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A lossless (sim) recorder whose disk hangs waits for room once, then drops and
+    counts; closing waits once more and says the file did not finish: the session ends,
+    with its results, instead of waiting for the disk period after period."""
+    monkeypatch.setattr(recording_module, "LOSSLESS_WAIT_S", 0.2)
+    monkeypatch.setattr(recording_module, "CLOSE_WAIT_S", 0.3)
+    req = SessionRequest(patient="moderate", duration_s=10.0, seed=4)
+    reference, _ = build_session(req)
+    expected = reference.run()
+    session, _ = build_session(req)
+    sink = HungFile(good=1)  # the file's start, then it hangs
+    session.recorder = Recorder(
+        tmp_path / "hung.mcap", {"patient": "moderate"}, lossless=True, open_file=lambda _: sink
+    )
+    try:
+        summary = session.run()
+    finally:
+        sink.release.set()
+    assert session.recorder.lossless is False  # it waited once, then stopped waiting
+    assert [f.tracking_rms_mm for f in summary.fingers] == [
+        f.tracking_rms_mm for f in expected.fingers
+    ]
+    rec = summary.recording
+    # The writer hung at its first chunk (a second); the queue filled (256 periods) and
+    # the rest was dropped: 1000 - 100 - 256 = 644 periods.
+    assert rec is not None and rec["dropped"] > 600
+    assert "did not finish" in str(rec["error"])
+
+
 class Disk(io.RawIOBase):
     """A real file on a disk with ``room`` bytes: a write past it is cut short, then
     fails with ENOSPC, as a full disk does (cutting the file back frees the room again);
@@ -380,25 +433,35 @@ def test_a_sim_session_faster_than_real_time_completes_a_chunk_each_second(
     assert sum(len(c[STATE]) for c in chunks) == summary.steps == 600
 
 
-def test_a_second_slower_than_the_wall_clock_is_still_written_within_flush_s(
+def test_a_second_slower_than_the_wall_clock_is_still_written_after_flush_s(
     tmp_path: Path,
 ) -> None:
-    # Half a second of periods, then nothing (a session waiting on its device): no whole
-    # second ends, yet the chunk reaches the file after flush_s (0.5 s) of wall time.
+    """Half a second of periods, then nothing (a session waiting on its device): no
+    whole second ends, and the chunk reaches the file once flush_s (0.5 s) has passed
+    on the recorder's clock (injected), not before."""
     session, _ = build_session(SessionRequest(patient="mild", duration_s=0.5, seed=8))
     records = list(session.steps())
     path = tmp_path / "slow-second.mcap"
-    recorder = Recorder(path, {"patient": "mild"}).start()
+    now = [1000.0]
+    recorder = Recorder(path, {"patient": "mild"}, clock=lambda: now[0]).start()
+
+    def counted_after(seconds: float) -> int:
+        """What the file holds after the writer had ``seconds`` (real) to act."""
+        time.sleep(seconds)
+        return sum(recorder.stats.messages.values())
+
     try:
         for record in records:
             recorder.step(record)
+        assert counted_after(0.3) == 0  # the writer has them, the clock has not moved
+        now[0] += 0.49
+        assert counted_after(0.3) == 0  # 0.49 s: not yet
+        now[0] += 0.02
         deadline = time.monotonic() + 10.0
-        held, counted = 0, 0
-        while (held, counted) != (50, 150) and time.monotonic() < deadline:
-            time.sleep(0.05)
-            held = len(read_recording(path, (STATE,)).messages[STATE])
-            counted = sum(recorder.stats.messages.values())
-        assert (held, counted) == (len(records), 3 * len(records)) == (50, 150)
+        while counted_after(0.02) < 150 and time.monotonic() < deadline:
+            pass
+        assert sum(recorder.stats.messages.values()) == 3 * len(records) == 150
+        assert len(read_recording(path, (STATE,)).messages[STATE]) == 50
     finally:
         recorder.close()
 

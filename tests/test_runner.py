@@ -70,8 +70,10 @@ def test_the_session_process_sends_frames_with_their_history() -> None:
     req = SessionRequest(device="sim", patient="mild", duration_s=2.0, seed=4)
     runner = ProcessRunner(build, req, realtime=True)
     try:
-        # The first frame comes before the kernels are loaded, then it is ready.
-        assert runner.snapshot().state == "preparing" and len(runner.snapshot().history_t) == 0
+        # The first frame comes before the kernels are loaded (a few tens of ms when they
+        # are cached), then it is ready.
+        first = runner.snapshot()
+        assert first.state in ("preparing", "ready") and len(first.history_t) == 0
         deadline = time.monotonic() + 60
         while runner.snapshot().state == "preparing" and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -136,3 +138,15 @@ def test_a_rebuild_before_start_keeps_a_latched_stop() -> None:
     with pytest.raises(ValueError, match="unknown patient"):
         runner.configure("nobody", runner.session.controller.rlnn.cfg)
     assert runner.session.info.patient == "moderate" and runner.session.safety.stop_latched.all()
+
+
+def test_a_runner_preparing_its_kernels_says_so_until_it_is_ready() -> None:
+    runner = SessionRunner(build(SessionRequest(device="sim", duration_s=1.0)))
+    runner.preparing = True
+    assert runner.snapshot().state == "preparing"
+    runner.preparing = False
+    assert runner.snapshot().state == "ready"
+    runner.start()
+    runner.preparing = True  # only a session not yet started is preparing
+    assert runner.snapshot().state in ("running", "finished")
+    runner.wait(timeout=30)
