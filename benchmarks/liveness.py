@@ -1,6 +1,6 @@
 """How fast each side learns that the other is gone: the real commands in a pty,
 killed with SIGKILL (``tests/kills.py``; ``tests/test_liveness.py`` asserts the
-bounds: 200 ms, and 2 s for every child to go).
+bounds: 200 ms, and 1 s for every child to go).
 
     .venv/bin/python benchmarks/liveness.py            # 5 rounds, about 2 minutes
     .venv/bin/python benchmarks/liveness.py --rounds 1
@@ -83,7 +83,7 @@ def main() -> None:
     print("| after the kill | min / median / max (ms) | bound (ms) |")
     print("|---|---:|---:|")
     for name, values in rows.items():
-        bound = 200 if "IDLE" in name or "on screen" in name else 2000
+        bound = 200 if "IDLE" in name or "on screen" in name else 1000
         print(f"| {name} | {ms(values)} | {bound} |")
 
 

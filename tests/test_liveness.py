@@ -19,8 +19,8 @@ from core.protocol import Flag, Mode
 from core.recording import EVENTS, STATE, read_recording
 from tests.kills import WatchedDevice, kill_the_command, kill_the_console, kill_the_session
 
-LEFT_S = 2.0
-"""No process may be left this long after its parent died."""
+LEFT_S = 1.0
+"""No process may be left this long after its parent died, s (issue 13: 1 s)."""
 
 
 @pytest.fixture
