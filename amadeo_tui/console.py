@@ -46,6 +46,9 @@ ALARM_BACKGROUND = "#b00000"
 ALARM_STYLE = f"bold #ffffff on {ALARM_BACKGROUND}"
 """Alarms (the alarm line, a link that is not ok): white on dark red, a contrast of
 7.4:1 (WCAG asks 4.5:1), and still red and white in 256 colours."""
+_SESSION_LABELS = {"gone": "NO SESSION", "silent": "SESSION SILENT"}
+"""The status bar's word where there is no link to speak of: the session process is
+gone, or not answering (``runner.ProcessRunner``)."""
 
 KEYS = (
     ("space", "PROTECTIVE STOP (from every screen)"),
@@ -391,7 +394,7 @@ class ConsoleApp(App[None]):
     @staticmethod
     def link_label(s: Snapshot) -> Text:
         """The status bar's word on the device: bold when all is well, an alarm if not."""
-        label = "NO SESSION" if s.state == "gone" else f"link {s.link}"
+        label = _SESSION_LABELS.get(s.link, f"link {s.link}")
         return Text(label, style="bold" if s.link == "ok" else ALARM_STYLE)
 
     # -- actions ------------------------------------------------------------------------

@@ -18,7 +18,13 @@ import pytest
 from textual.widgets import Input, Static
 
 from amadeo_tui.console import ConsoleApp
-from amadeo_tui.runner import SESSION_GONE, STOP_NOT_SENT, SessionRunner, Snapshot
+from amadeo_tui.runner import (
+    SESSION_GONE,
+    SESSION_SILENT,
+    STOP_NOT_SENT,
+    SessionRunner,
+    Snapshot,
+)
 from amadeo_tui.sessions import SessionRequest, build_session
 from amadeo_tui.settings import SettingsScreen
 from core.engine import SafePolicy, Session
@@ -66,6 +72,11 @@ ALARM_STATES: dict[str, dict[str, object]] = {
             SESSION_GONE.format(why="the session process ended (killed by SIGKILL)"),
         ),
     },
+    "session not answering": {
+        "link": "silent",
+        "loop_hz": 0.0,
+        "alarms": (SESSION_SILENT.format(seconds=0.8),),
+    },
     "recording failed": {
         "alarms": ("RECORDING FAILED: recording to sessions/x.mcap failed: No space left",),
         "recording": "sessions/x.mcap",
@@ -101,6 +112,9 @@ class TestScreens:
 
     def test_recording_failed(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(**ALARM_STATES["recording failed"]))
+
+    def test_session_not_answering(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        assert snap_compare(app_for(**ALARM_STATES["session not answering"]))
 
     def test_help_screen(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(), press=["question_mark"])
@@ -508,7 +522,8 @@ async def _every_alarm_is_readable(state: str) -> None:
     lines = screen_lines(svg)
     alarm = lines[1]  # the second line: under the session line
     assert "ALARM:" in alarm[0][0]
-    status = [run for run in lines[27] if run[0].strip().startswith(("link", "NO SESSION"))]
+    labels = ("link", "NO SESSION", "SESSION SILENT")
+    status = [run for run in lines[27] if run[0].strip().startswith(labels)]
     assert status, lines[27]
     for text, colour, background in alarm + status:
         assert contrast(colour, background) >= 4.5, (text, colour, background)
