@@ -311,11 +311,11 @@ class SessionRunner:
     def _patient_source(self) -> str:
         return self.request.patient if self.request is not None else self.session.info.patient
 
-    def protective_stop(self) -> None:
+    def protective_stop(self, why: str = "operator") -> None:
         """Latched at once here (the next command carries STOP), whatever the queue; a
         reset asked for before it and not yet applied is void."""
         self._stops += 1
-        self.session.protective_stop()
+        self.session.protective_stop(why)
 
     def reset(self) -> None:
         stops = self._stops
@@ -344,9 +344,8 @@ class SessionRunner:
         ``link_gave_up``). Waits ``timeout`` at most."""
         if self._thread is None or self.finished:
             return
-        self._stops += 1
         self._abandoned = why
-        self.session.protective_stop("console gone")
+        self.protective_stop("console gone")
         self._quit.set()
         self._end(timeout)
 
@@ -367,8 +366,7 @@ class SessionRunner:
         no operator. The protective stop latches (until the operator's reset, once the
         console answers again)."""
         if self.started and not self.finished:
-            self._stops += 1
-            self.session.protective_stop(f"console silent for {seconds:.1f} s")
+            self.protective_stop(f"console silent for {seconds:.1f} s")
 
     def wait(self, timeout: float | None = None) -> None:
         """Wait for the session to run to its end (it is not stopped)."""
@@ -650,7 +648,7 @@ class ProcessRunner:
         alarms = [SESSION_GONE.format(why=self.gone)]
         if self._stop_unsent:  # first: the line is as wide as the terminal
             alarms.insert(0, STOP_NOT_SENT)
-        return replace(self._snapshot, state="gone", link="gone", loop_hz=0.0, alarms=tuple(alarms))
+        return replace(snap, state="gone", link="gone", loop_hz=0.0, alarms=tuple(alarms))
 
     def start(self) -> None:
         self._started = True
@@ -727,6 +725,12 @@ _CONSOLE_SIGNAL: list[str] = []
 """In the session process, once its loop runs: the SIGTERM that said the console died."""
 
 
+def _unstarted(session: Session) -> None:
+    """``session``'s recording (if any) is the empty one to discard if the console dies
+    before it starts."""
+    _UNSTARTED[:] = [] if session.recorder is None else [session.recorder.path]
+
+
 def _exit_unstarted(signum: int, frame: object) -> None:
     """SIGTERM before the session process's loop (building the session, loading its
     kernels): nothing has started, so the process ends at once (its emulator, if any,
@@ -761,8 +765,7 @@ def _serve_runner(
             conn.send(("error", str(exc)))
         return
     runner = SessionRunner(session, realtime=realtime, build=build, request=request)
-    if session.recorder is not None:
-        _UNSTARTED.append(session.recorder.path)
+    _unstarted(session)
     runner.preparing = True
     with contextlib.suppress(OSError):
         conn.send(("frame", _frame(runner, 0)))  # the console draws at once
@@ -807,7 +810,7 @@ def _answer(conn: Connection, runner: SessionRunner) -> str | None:
             send_frame()
             conn.send(("configured", str(exc) or type(exc).__name__))
             return
-        _UNSTARTED[:] = [] if runner.session.recorder is None else [runner.session.recorder.path]
+        _unstarted(runner.session)
         send_frame()
         conn.send(("configured", None))
 

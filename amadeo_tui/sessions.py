@@ -161,8 +161,10 @@ def session_on(
     req: SessionRequest,
     base: ControllerConfig | None = None,
     patient_name: str | None = None,
+    weights: dict[str, np.ndarray] | None = None,
 ) -> Session:
-    """A session of ``req`` on ``device`` (any device: tests wire proxies in here)."""
+    """A session of ``req`` on ``device`` (any device: tests wire proxies in here).
+    ``weights``: ``req.weights`` as already read (``read_weights``), not read again."""
     config = controller_config(req, base)
     info = SessionInfo(
         patient=patient_name or req.patient,
@@ -176,7 +178,10 @@ def session_on(
     if req.weights is not None:
         if session.controller.rlnn is None:
             raise SetupError("--weights needs --controller rlnn")
-        session.controller.rlnn.load(req.weights)
+        if weights is None:
+            session.controller.rlnn.load(req.weights)
+        else:
+            session.controller.rlnn.set_weights(weights)
     return session
 
 
@@ -185,9 +190,11 @@ def build_session(
 ) -> tuple[Session, Emulator | None]:
     """A session on the device ``req.device`` names, and the in-process emulator behind
     it (``sim`` only; None for the others)."""
+    weights = None
     if req.weights is not None:
         # A bad weights file is refused here, before any device starts or records.
-        read_weights(req.weights, controller_config(req, base).rlnn.hidden_units, N_FINGERS)
+        hidden = controller_config(req, base).rlnn.hidden_units
+        weights = read_weights(req.weights, hidden, N_FINGERS)
     is_url = req.device.startswith("udp://")
     # Built for emulator too: the patient is checked here, with a one-line error.
     emulator = None if is_url else emulator_for(req, base)
@@ -196,7 +203,7 @@ def build_session(
     if req.device != "sim":
         emulator = None  # the emulator that runs is in its own process
     try:
-        return session_on(device, req, base, patient), emulator
+        return session_on(device, req, base, patient, weights), emulator
     except Exception:
         device.close()
         raise
