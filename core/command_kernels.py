@@ -22,7 +22,9 @@ import math
 
 import numpy as np
 
+from core import exercise as ex_module
 from core import kernels as ck
+from core.exercise import cpm_at, grasp_at
 from core.kernels import _sign, kernel, recompile_when_changed
 from core.protocol import N_FINGERS, Flag, Mode
 
@@ -82,23 +84,6 @@ _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
 
 
 @kernel(inline="always")
-def grasp_at(t, ex):
-    """``GraspRelease.at``."""
-    phase = ex[3] * (t if t > 0.0 else 0.0)
-    return ex[0] + ex[1] * (1.0 - math.cos(phase)), ex[2] * math.sin(phase)
-
-
-@kernel(inline="always")
-def cpm_at(t, ex):
-    """``ContinuousPassiveMotion.at``."""
-    lo, span, speed, period = ex[4], ex[5], ex[6], ex[7]
-    phase = ((t if t > 0.0 else 0.0) % period) / period
-    if phase < 0.5:
-        return lo + span * (2.0 * phase), speed
-    return lo + span * (2.0 - 2.0 * phase), -speed
-
-
-@kernel(inline="always")
 def finger_finite(f, wa, wc, u, j):
     """``RLNN.finite_fingers`` for finger ``f``."""
     if not (math.isfinite(u[f]) and math.isfinite(j[f])):
@@ -150,10 +135,10 @@ def command_period(
     rl_out = block[ck.B_RLNN : ck.B_RLNN + ck.N_OUT]
     none = block[0, :0]
     # The exercise at the controller's aim.
-    xa_l, va_l = grasp_at(t_lead, ex)
+    xa_l, va_l = grasp_at(t_lead, ex[0], ex[1], ex[2], ex[3])
     xp_l, vp_l = xa_l, va_l
     if any_passive:
-        xp_l, vp_l = cpm_at(t_lead, ex)
+        xp_l, vp_l = cpm_at(t_lead, ex[4], ex[5], ex[6], ex[7])
     # RLNN.kernel_flags.
     turn = ri[RI_TURN]
     rl_flags = ri[RI_FLAGS]
@@ -262,4 +247,4 @@ def realtime_command(
     )  # fmt: skip
 
 
-recompile_when_changed(globals(), ck.__file__)  # the kernels it compiles in
+recompile_when_changed(globals(), ck.__file__, ex_module.__file__)  # what it compiles in

@@ -17,8 +17,8 @@ import numpy as np
 
 from core.collector import quiet_collector
 from core.controllers import Controller, ControllerConfig, Internals
+from core.convergence import ConvergenceWatch
 from core.device import Device
-from core.fastnp import count_nonzero as _count
 from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
 from core.protocol import FINGERS, N_FINGERS, Command, Mode, State, seq_diff
@@ -185,32 +185,6 @@ class Loop:
         if ctrl.rlnn is not None:
             self.convergence.update(t, ctrl.rlnn.error, ctrl.rlnn.cfg.preset_error)
         return target
-
-
-class ConvergenceWatch:
-    """When each finger's online error first stays below the preset error (for 1 s)."""
-
-    def __init__(self, n: int, hold_s: float = 1.0) -> None:
-        self.below_since = np.full(n, np.nan)
-        self.first = np.full(n, np.nan)
-        self.hold_s = hold_s
-        self._nan = np.full(n, np.nan)
-
-    def update(self, t: float, error: np.ndarray, preset: float) -> None:
-        below = error < preset
-        if not _count(below):
-            # Nothing below the preset: no finger is holding, none can have held.
-            self.below_since = self._nan.copy()
-            return
-        self.below_since = np.where(
-            below, np.where(np.isnan(self.below_since), t, self.below_since), np.nan
-        )
-        held = below & (t - self.below_since >= self.hold_s) & np.isnan(self.first)
-        self.first = np.where(held, self.below_since, self.first)
-
-    def times(self, session: int = 0) -> list[float | None]:
-        s = self.first[session * N_FINGERS : (session + 1) * N_FINGERS]
-        return [None if np.isnan(v) else round(float(v), 3) for v in s]
 
 
 class SafePolicy(StrEnum):

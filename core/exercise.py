@@ -1,23 +1,24 @@
 """Exercise trajectories: what the patient is asked to do, per finger.
 
-* ``grasp_release``: smooth grasp/release cycles between the ends of the configured
-  range of motion at the configured pace (ACTIVE mode).
-* ``cpm``: the continuous-passive-motion profile of PASSIVE mode, the slide moved at a
-  constant speed between the ends of the range.
+* ``GraspRelease`` (``grasp_at``): smooth grasp/release cycles between the ends of
+  the configured range of motion at the configured pace (ACTIVE mode).
+* ``ContinuousPassiveMotion`` (``cpm_at``): the continuous-passive-motion profile of
+  PASSIVE mode, the slide moved at a constant speed between the ends of the range.
 
 Positions in mm (0 = extension end, 100 = grasp end), velocities in mm/s. Before
-``t = 0`` the target rests at the extension end of the range.
+``t = 0`` the target rests at the extension end of the range. Each formula is one
+compiled function (``grasp_at``, ``cpm_at``) that every path calls: the classes here,
+a real-time period and the closed loop.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from core import kernels
+from core.kernels import kernel
 
 
 @dataclass(frozen=True)
@@ -40,16 +41,46 @@ class ExerciseConfig:
             raise ValueError("cpm_speed_mm_s must be in (0, 100] mm/s")
 
 
+@kernel(inline="always")
+def grasp_at(t: float, lo: float, half_span: float, peak_speed: float, omega: float):
+    """The grasp/release target at ``t``: ``x = lo + span / 2 (1 - cos(w t))``,
+    ``v = span / 2 w sin(w t)``, resting at the extension end before ``t = 0``."""
+    phase = omega * (t if t > 0.0 else 0.0)
+    return lo + half_span * (1.0 - math.cos(phase)), peak_speed * math.sin(phase)
+
+
+@kernel(inline="always")
+def cpm_at(t: float, lo: float, span: float, speed: float, period: float):
+    """The CPM target at ``t``: a triangle wave from ``lo`` over ``span`` and back at
+    ``speed``, one sweep there and back each ``period``; at ``lo`` before ``t = 0``."""
+    phase = ((t if t > 0.0 else 0.0) % period) / period
+    if phase < 0.5:
+        return lo + span * (2.0 * phase), speed
+    return lo + span * (2.0 - 2.0 * phase), -speed
+
+
+@kernel()
+def _grasp_many(t, lo, half_span, peak_speed, omega, x_out, v_out):
+    for i in range(t.shape[0]):
+        x_out[i], v_out[i] = grasp_at(t[i], lo, half_span, peak_speed, omega)
+
+
+@kernel()
+def _cpm_many(t, lo, span, speed, period, x_out, v_out):
+    for i in range(t.shape[0]):
+        x_out[i], v_out[i] = cpm_at(t[i], lo, span, speed, period)
+
+
 def _evaluate(
-    kernel: Callable[..., None], t: np.ndarray | float, *constants: float
+    many: object, t: np.ndarray | float, *constants: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Run an exercise kernel on ``t`` (any shape): position and velocity, same shape
+    """An exercise's targets at ``t`` (any shape): position and velocity, same shape
     (numpy scalars for a scalar ``t``)."""
     times = np.asarray(t, dtype=float)
     flat = times.reshape(-1)
     x = np.empty(flat.shape)
     v = np.empty(flat.shape)
-    kernel(flat, *constants, x, v)
+    many(flat, *constants, x, v)  # type: ignore[operator]
     if times.ndim == 0:
         return x[0], v[0]
     return x.reshape(times.shape), v.reshape(times.shape)
@@ -59,7 +90,7 @@ class GraspRelease:
     """Cosine grasp/release cycles: starts at the extension end, grasps, releases.
 
     ``x = lo + span / 2 (1 - cos(w t))``, ``v = span / 2 w sin(w t)`` with ``w = 2 pi /
-    cycle`` (``core.kernels.grasp_release``)."""
+    cycle`` (``grasp_at``)."""
 
     elementwise = True
     """Each time maps to its target on its own (whatever its place in the array)."""
@@ -72,18 +103,16 @@ class GraspRelease:
         self._constants = (self.lo, 0.5 * self.span, 0.5 * self.span * self.omega, self.omega)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        return _evaluate(kernels.grasp_release, t, *self._constants)
+        return _evaluate(_grasp_many, t, *self._constants)
 
     def at(self, t: float) -> tuple[float, float]:
-        """The target at one time (the kernel's arithmetic, in Python floats)."""
-        lo, half_span, peak_speed, omega = self._constants
-        phase = omega * (t if t > 0.0 else 0.0)
-        return lo + half_span * (1.0 - math.cos(phase)), peak_speed * math.sin(phase)
+        """The target at one time."""
+        return grasp_at(t, *self._constants)  # type: ignore[no-any-return]
 
 
 class ContinuousPassiveMotion:
     """Constant-speed sweeps between the ends of the range (a triangle wave,
-    ``core.kernels.cpm``)."""
+    ``cpm_at``)."""
 
     elementwise = True
     """Each time maps to its target on its own (whatever its place in the array)."""
@@ -97,12 +126,8 @@ class ContinuousPassiveMotion:
         self._constants = (self.lo, self.span, self.speed, self.period)
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        return _evaluate(kernels.cpm, t, *self._constants)
+        return _evaluate(_cpm_many, t, *self._constants)
 
     def at(self, t: float) -> tuple[float, float]:
-        """The target at one time (the kernel's arithmetic, in Python floats)."""
-        lo, span, speed, period = self._constants
-        phase = ((t if t > 0.0 else 0.0) % period) / period
-        if phase < 0.5:
-            return lo + span * (2.0 * phase), speed
-        return lo + span * (2.0 - 2.0 * phase), -speed
+        """The target at one time."""
+        return cpm_at(t, *self._constants)  # type: ignore[no-any-return]

@@ -1007,46 +1007,6 @@ def controller_commanded(
         integral_out[f] = integral
 
 
-@kernel()
-def grasp_release(
-    t: np.ndarray,
-    lo: float,
-    half_span: float,
-    peak_speed: float,
-    omega: float,
-    x_out: np.ndarray,
-    v_out: np.ndarray,
-) -> None:
-    """``core.exercise.GraspRelease`` at the times ``t`` (1-D): cosine cycles."""
-    for i in range(t.shape[0]):
-        phase = omega * _max(t[i], 0.0)
-        x_out[i] = lo + half_span * (1.0 - math.cos(phase))
-        v_out[i] = peak_speed * math.sin(phase)
-
-
-@kernel()
-def cpm(
-    t: np.ndarray,
-    lo: float,
-    span: float,
-    speed: float,
-    period: float,
-    x_out: np.ndarray,
-    v_out: np.ndarray,
-) -> None:
-    """``core.exercise.ContinuousPassiveMotion`` at the times ``t`` (1-D): a triangle
-    wave at constant speed."""
-    for i in range(t.shape[0]):
-        phase = (_max(t[i], 0.0) % period) / period
-        if phase < 0.5:
-            frac = 2.0 * phase
-            v_out[i] = speed
-        else:
-            frac = 2.0 - 2.0 * phase
-            v_out[i] = -speed
-        x_out[i] = lo + span * frac
-
-
 @kernel(inline="always")
 def _nan_to_num(a: float) -> float:
     """np.nan_to_num: NaN 0, infinities the largest finite values."""

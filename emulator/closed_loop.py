@@ -26,7 +26,6 @@ whole block: no thread waits on another within a block).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -34,8 +33,11 @@ import numpy as np
 from numba import prange
 
 from core import command_kernels as cmd
+from core import convergence
+from core import exercise as ex_module
 from core import kernels as ck
-from core.exercise import ContinuousPassiveMotion, GraspRelease
+from core.convergence import watch_convergence
+from core.exercise import ContinuousPassiveMotion, GraspRelease, cpm_at, grasp_at
 from core.kernels import kernel, recompile_when_changed, serial_and_batch
 from core.protocol import N_FINGERS, Mode
 from emulator import kernels as ek
@@ -150,7 +152,6 @@ def _chunk(
     """The periods of one group of whole sessions (every array holds their fingers;
     ``wf``, ``wb``, ``case``, ``ws`` and ``no_session`` are work space)."""
     n = fs.shape[1]
-    ns = em_mode.shape[0]
     rlnn = ki[KI_RLNN] != 0
     substeps = ki[KI_SUBSTEPS]
     period = kf[KF_PERIOD]
@@ -178,10 +179,10 @@ def _chunk(
     for i in range(ki[KI_PERIODS]):
         t = (ki[KI_K0] + i) * period
         # The exercise at t (the measures'; the controller aims at t + lead).
-        xa, _ = cmd.grasp_at(t, ex)
+        xa, _ = grasp_at(t, ex[0], ex[1], ex[2], ex[3])
         xp = xa
         if any_passive:
-            xp, _ = cmd.cpm_at(t, ex)
+            xp, _ = cpm_at(t, ex[4], ex[5], ex[6], ex[7])
         for f in range(n):
             target[f] = xp if passive[f] else xa
         n_bad = cmd.command_period(
@@ -200,15 +201,8 @@ def _chunk(
             meas_x, target, vel, meas_f, out[ck.CO_ROBOT_NOW], kf[KF_METRICS_DT],
             fs[R_SQ], fs[R_ASSIST], fs[R_ROBOT_W], fs[R_PATIENT_W], fs[R_PEAK],
         )  # fmt: skip
-        if rlnn:  # ConvergenceWatch.update
-            for f in range(n):
-                if error[f] < kf[KF_PRESET]:
-                    if math.isnan(below[f]):
-                        below[f] = t
-                    if t - below[f] >= kf[KF_HOLD_S] and math.isnan(first[f]):
-                        first[f] = below[f]
-                else:
-                    below[f] = np.nan
+        if rlnn:
+            watch_convergence(t, error, kf[KF_PRESET], kf[KF_HOLD_S], below, first)
         # The device: a period of physics under the command applied at its start.
         n_on = 0
         for f in range(n):
@@ -235,15 +229,11 @@ def _chunk(
             finger[f] = eo[ek.O_FINGER, f]
             fs[R_ACTIVE, f] = eo[ek.O_ACTIVE, f]
             fs[R_RESIST, f] = eo[ek.O_RESIST, f]
-        # Emulator.apply_pending: the command answering this period's STATE.
-        for s in range(ns):
-            if mode_out[s] != _IDLE and em_mode[s] == _IDLE:
-                for f in range(s * N_FINGERS, (s + 1) * N_FINGERS):
-                    ref[f] = x[f]
-            em_mode[s] = mode_out[s]
-        for f in range(n):
-            em_setpoint[f] = safe_sp[f]
-            em_speed[f] = safe_speed[f] * 10.0
+        # The command answering this period's STATE, applied at its end.
+        ek.take_command(
+            mode_out, safe_sp, safe_speed, em_mode, x, ref, _IDLE, em_mode, em_setpoint,
+            em_speed, ref,
+        )  # fmt: skip
         # The next STATE's measurement.
         ek.measure(x, finger, noise[i], kf[KF_POS_RES], kf[KF_FORCE_RES], meas_x, meas_f)
 
@@ -471,5 +461,5 @@ def _hand_back(
 
 
 recompile_when_changed(
-    globals(), ck.__file__, cmd.__file__, ek.__file__
+    globals(), ck.__file__, cmd.__file__, ek.__file__, ex_module.__file__, convergence.__file__
 )  # the kernels it compiles in

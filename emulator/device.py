@@ -41,9 +41,9 @@ if TYPE_CHECKING:
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
 _ZERO = np.array(0.0)
-_TEN = np.array(10.0)
 _TRAVEL = np.array(TRAVEL_MM)
 _IDLE = np.array(int(Mode.IDLE), dtype=np.int64)
+_IDLE_MODE = int(Mode.IDLE)
 _NONE = np.array(0, dtype=np.int64)
 _RESET = np.array(int(Flag.RESET), dtype=np.int64)
 _STOP = np.array(int(Flag.STOP), dtype=np.int64)
@@ -104,7 +104,9 @@ class Emulator:
         self.mode = np.zeros(self.n_sessions, dtype=np.int64)
         self.setpoint = self.x.copy()
         self.speed_mm_s = np.zeros(n)
-        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        """The newest command received (mode, setpoint mm, speed cm/s), applied at the
+        next period boundary (``take_command``)."""
         self.safe = np.zeros(self.n_sessions, dtype=bool)
         self.stopped = np.zeros(self.n_sessions, dtype=bool)
         self.commands_applied = np.zeros(self.n_sessions, dtype=np.int64)
@@ -149,8 +151,7 @@ class Emulator:
         self._pending = (
             np.array(mode, dtype=np.int64),
             np.array(setpoint_mm, dtype=float),
-            np.asarray(speed_cm_s, dtype=float) * _TEN,
-            flags,
+            np.array(speed_cm_s, dtype=float),
         )
 
     def begin_exercise(self, at: float | None = None) -> None:
@@ -261,11 +262,12 @@ class Emulator:
     def apply_pending(self) -> None:
         """At a period boundary: apply the newest command received, and the latches."""
         if self._pending is not None:
-            mode, setpoint, speed, _ = self._pending
-            newly_on = (mode != _IDLE) & (self.mode == _IDLE)
-            if _count(newly_on):
-                self.ref = np.where(newly_on[self._session_of], self.x, self.ref)
-            self.mode, self.setpoint, self.speed_mm_s = mode, setpoint, speed
+            mode, setpoint, speed = np.empty_like(self.mode), np.empty(self.n), np.empty(self.n)
+            ref = np.empty(self.n)
+            kernels.take_command(
+                *self._pending, self.mode, self.x, self.ref, _IDLE_MODE, mode, setpoint, speed, ref
+            )
+            self.mode, self.setpoint, self.speed_mm_s, self.ref = mode, setpoint, speed, ref
             self.commands_applied += 1
             if self._pending_seq is not None:
                 self.applied_seq = self._pending_seq

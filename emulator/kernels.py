@@ -280,6 +280,34 @@ def _integrate_finger(
 
 
 @kernel()
+def take_command(
+    new_mode: np.ndarray,
+    new_setpoint: np.ndarray,
+    new_speed_cm_s: np.ndarray,
+    mode: np.ndarray,
+    x: np.ndarray,
+    ref: np.ndarray,
+    idle: int,
+    mode_out: np.ndarray,
+    setpoint_out: np.ndarray,
+    speed_out: np.ndarray,
+    ref_out: np.ndarray,
+) -> None:
+    """A command applied at a period boundary: its mode per session, its setpoint and
+    speed per finger (cm/s in, the slide's mm/s out). A session powered on from IDLE
+    starts its servo's reference at the slide's position ``x``. The outputs may be the
+    inputs (each element is read before it is written)."""
+    fingers = x.shape[0] // mode.shape[0]
+    for s in range(mode.shape[0]):
+        newly_on = new_mode[s] != idle and mode[s] == idle
+        for f in range(s * fingers, (s + 1) * fingers):
+            ref_out[f] = x[f] if newly_on else ref[f]
+            setpoint_out[f] = new_setpoint[f]
+            speed_out[f] = new_speed_cm_s[f] * 10.0
+        mode_out[s] = new_mode[s]
+
+
+@kernel()
 def measure(
     x: np.ndarray,
     finger: np.ndarray,
