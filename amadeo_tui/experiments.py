@@ -78,13 +78,9 @@ class ForceRig:
         for k, target in enumerate(targets):
             position, force = em.measured()
             out[k] = -force
-            proposal, _ = ctrl.step(
-                self.t, position, force, force_target=np.full(N_FINGERS, target)
+            (mode, flags, setpoint, speed), _ = ctrl.command(
+                self.t, position, force, self.safety, force_target=np.full(N_FINGERS, target)
             )
-            mode, flags, setpoint, speed = self.safety.apply(
-                proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force
-            )
-            ctrl.commanded(setpoint)
             em.receive(mode, flags, setpoint, speed)
             em.advance()
             self.t += self.period_s

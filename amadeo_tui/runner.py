@@ -772,7 +772,7 @@ def _serve_runner(
     # The kernels load (compile, on a first run) while the console reads that frame; a
     # failure here fails the start, which says why.
     with contextlib.suppress(Exception):
-        warm_up(session.config, session.period_s, not session.controller.one_call)
+        warm_up(session.config, session.period_s)
     runner.preparing = False
     signal.signal(signal.SIGTERM, _note_sigterm)
     why = _answer(conn, runner)

@@ -1,19 +1,18 @@
-"""A control period's command, compiled whole: the real-time loop's and the closed loop's.
+"""A control period's command, compiled whole: every path's (real time, batches, the
+closed loop).
 
 ``command_period`` is what ``core.engine.Loop.command`` does in a period, in one pass
-of compiled code: the exercise's target, the controller's step
-(``core.kernels.controller_step``), the RLNN's and the PID's new state, the NaN guard
+of compiled code over every finger of every session: the exercise's target, the
+controller (``core.kernels``' ``controller_inputs_finger``, ``rlnn_finger``,
+``controller_output_finger``), the RLNN's and the PID's new state, the NaN guard
 (friction compensation, the last good weights), the safety stage
 (``core.kernels.safety_apply``, always last before the device) and the PID's
-anti-windup (``core.kernels.controller_commanded``). ``realtime_command`` runs it for
-a real-time session (``Loop.command``); ``emulator.closed_loop`` runs it in its loop
-of periods. The state it reads and writes in place is the controller's state block
-(``ST_*`` rows: ``Controller``, ``PID`` and ``RLNN`` keep their per-finger vectors
-there) and the RLNN's boolean one (``SB_*``).
-
-``Controller.step`` (a batch, a force target, an exercise of another kind) runs the
-same kernels one by one with the NaN guard in numpy; ``tests/test_command_kernels``
-checks the two paths against each other bit for bit, NaN recoveries included.
+anti-windup (``core.kernels.controller_commanded``). ``Controller.command`` calls it
+for a session or a batch (``command_period_batch`` shares the fingers among threads);
+``emulator.closed_loop`` calls it in its loop of periods; ``RLNN.step`` runs the same
+RLNN functions alone (``rlnn_period``). The state it reads and writes in place is the
+controller's state block (``ST_*`` rows: ``Controller``, ``PID`` and ``RLNN`` keep
+their per-finger vectors there) and the RLNN's boolean one (``SB_*``).
 """
 
 from __future__ import annotations
@@ -21,11 +20,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import prange
 
 from core import exercise as ex_module
 from core import kernels as ck
 from core.exercise import cpm_at, grasp_at
-from core.kernels import _sign, kernel, recompile_when_changed
+from core.kernels import _sign, kernel, recompile_when_changed, serial_and_batch
 from core.protocol import N_FINGERS, Flag, Mode
 
 # Rows of the controller's state block: the Controller's, its PID's (``ST_PID`` on,
@@ -74,7 +74,8 @@ N_RLNN_INTS = 4
 # The exercises' constants (``ex``): ``GraspRelease``'s, then
 # ``ContinuousPassiveMotion``'s (their ``_constants``).
 N_EX = 8
-# ``realtime_command``'s block: ``controller_step``'s, then the safe command.
+# ``command_period``'s block: the controller step's (``core.kernels.B_*``), then the
+# safe command.
 RT_SAFE_SP = ck.N_STEP_ROWS
 RT_SAFE_SPEED = RT_SAFE_SP + 1
 N_RT_ROWS = RT_SAFE_SPEED + 1
@@ -85,7 +86,7 @@ _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
 
 @kernel(inline="always")
 def finger_finite(f, wa, wc, u, j):
-    """``RLNN.finite_fingers`` for finger ``f``."""
+    """Are finger ``f``'s weights, ``u`` and ``J`` all finite?"""
     if not (math.isfinite(u[f]) and math.isfinite(j[f])):
         return False
     for c in range(wa.shape[1]):
@@ -97,6 +98,13 @@ def finger_finite(f, wa, wc, u, j):
     return True
 
 
+@kernel()
+def finite_fingers(wa, wc, u, j, out):
+    """``finger_finite`` for every finger, into ``out``."""
+    for f in range(out.shape[0]):
+        out[f] = finger_finite(f, wa, wc, u, j)
+
+
 @kernel(inline="always")
 def copy_row(src, dst, f):
     """``dst[f] = src[f]`` (element by element: no temporary array)."""
@@ -104,21 +112,111 @@ def copy_row(src, dst, f):
         dst[f, c] = src[f, c]
 
 
+@kernel(inline="always")
+def turn_flags(steps, ri):
+    """The RLNN kernel's flags for the period after ``steps`` periods: which network
+    learns in turn (both every period when the turn length ``ri[RI_TURN]`` is 0), and
+    whether the critic learns next period (for its trace, kept one period ahead)."""
+    turn = ri[RI_TURN]
+    flags = ri[RI_FLAGS]
+    if turn == 0:
+        return flags | _BOTH_TURNS
+    flags |= ck.F_CRITIC_TURN if (steps // turn) % 2 == 1 else ck.F_ACTOR_TURN
+    if ((steps + 1) // turn) % 2 == 1:
+        flags |= ck.F_NEXT_CRITIC_TURN
+    return flags
+
+
+@kernel(inline="always")
+def rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc, gwa, gwc):
+    """The RLNN's period, taken (``rl_out``, ``conv_out``: the kernel's outputs; ``steps``:
+    the periods before it): its outputs become its state (``rl_rows``: ``ST_U`` on, the
+    learning rate only with the self-adaptive rate), and every ``ri[RI_SNAPSHOT]``
+    periods each finger whose weights, ``u`` and ``J`` are finite keeps its weights as
+    the good ones."""
+    n = have_prev.shape[0]
+    kept = ck.N_OUT if ri[RI_ADAPTIVE] else ck.OUT_LR
+    for f in range(n):
+        for r in range(kept):
+            rl_rows[r, f] = rl_out[r, f]
+        converged[f] = conv_out[f]
+        have_prev[f] = True
+    if (steps + 1) % ri[RI_SNAPSHOT] == 0:
+        u, j = rl_rows[ck.OUT_U], rl_rows[ck.OUT_J]
+        for f in range(n):
+            if finger_finite(f, wa, wc, u, j):
+                copy_row(wa, gwa, f)
+                copy_row(wc, gwc, f)
+
+
+@kernel(inline="always")
+def rlnn_restore_finger(f, wa, wc, ta, tc, gwa, gwc, have_prev, u, j):
+    """Finger ``f`` back to its last good weights, its traces cleared, no previous
+    period to learn from, ``u`` and ``J`` zero."""
+    copy_row(gwa, wa, f)
+    copy_row(gwc, wc, f)
+    for c in range(ta.shape[1]):
+        ta[f, c] = 0.0
+    for c in range(tc.shape[1]):
+        tc[f, c] = 0.0
+    have_prev[f] = False
+    u[f] = 0.0
+    j[f] = 0.0
+
+
 @kernel()
-def command_period(
-    t_lead, steps, meas_x, meas_f, st, have_prev, converged, passive, any_passive, ex, c,
-    ctrl_flags, rk, ri, pf, block, case, conv_out, bad, wa, wc, ta, tc, good_wa, good_wc,
-    xb, scratch, ctrl_mode, idle, stop, s_last_pos, s_last_offset, sk, mode_out,
-    flags_out, safe_sp, safe_speed, counts,
+def rlnn_restore(mask, wa, wc, ta, tc, gwa, gwc, have_prev, u, j):
+    """``rlnn_restore_finger`` for each finger in ``mask``."""
+    for f in range(mask.shape[0]):
+        if mask[f]:
+            rlnn_restore_finger(f, wa, wc, ta, tc, gwa, gwc, have_prev, u, j)
+
+
+def _rlnn_period(steps, xb, outcome, rl_rows, sb, wa, wc, ta, tc, gwa, gwc, rk, ri, scratch, out,
+                 conv_out):  # fmt: skip
+    """One period of the RLNN alone (``RLNN.step``): the kernel on the inputs ``xb``
+    and the ``outcome`` for every finger (``core.kernels``' ``_rlnn_finger``), then
+    ``rlnn_commit``. ``out`` (``ck.N_OUT`` rows) and ``conv_out`` are work space."""
+    n = xb.shape[0]
+    flags = turn_flags(steps, ri)
+    have_prev, converged = sb[SB_HAVE_PREV], sb[SB_CONVERGED]
+    u, j = rl_rows[ck.OUT_U], rl_rows[ck.OUT_J]
+    error, lr = rl_rows[ck.OUT_ERROR], rl_rows[ck.OUT_LR]
+    for f in prange(n):
+        ck.rlnn_finger(
+            f, wa, wc, ta, tc, u, j, have_prev, error, converged, lr, rk, xb, outcome, flags,
+            out, conv_out, scratch,
+        )  # fmt: skip
+    rlnn_commit(steps, out, conv_out, rl_rows, have_prev, converged, ri, wa, wc, gwa, gwc)
+
+
+rlnn_period, rlnn_period_batch = serial_and_batch(_rlnn_period)
+
+
+def _command_period(
+    t_lead, steps, meas_x, meas_f, force_target, block, case, modes_out, passive,
+    any_passive, ctrl_mode, idle, stop, st, sb, ex, c, ctrl_flags, pf, conv_out, bad, wa,
+    wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ri, s_last_pos, s_last_offset, sk,
+    counts,
 ):  # fmt: skip
-    """One period's command from the measurement (``meas_x``, ``meas_f``) at the
-    controller's aim ``t_lead`` (its time plus its lead), the RLNN having run ``steps``
-    periods: ``Controller.step`` (the exercise ``ex``; ``block``, ``case`` as
-    ``controller_step`` writes them), the NaN guard, the safety stage (``mode_out``,
-    ``flags_out``, ``safe_sp``, ``safe_speed``, ``counts``) and the PID's anti-windup.
-    Updates the state blocks, the weights and the safety stage's state in place;
-    ``conv_out`` and ``bad`` are work space. Returns how many fingers the NaN guard
-    dropped to friction compensation (``bad`` marks them)."""
+    """One period's command from the measurement (``meas_x``, ``meas_f``), for every
+    finger of every session: what ``core.engine.Loop.command`` does.
+
+    In order: the exercise's target at the controller's aim ``t_lead`` (its time plus
+    its lead; with ``CF_TARGETS_GIVEN`` the caller wrote the targets into ``block``);
+    per finger the measurement, velocity and inputs, the RLNN's period (``steps``
+    periods before it), the assistance (or ``force_target`` with ``CF_FORCE_TARGET``),
+    the PID and the setpoint (``core.kernels``' ``*_finger`` functions); the RLNN's
+    and the PID's new state; the NaN guard (a finger with a non-finite measurement,
+    setpoint, assistance or weight drops to friction compensation, its PID reset and
+    its weights restored; ``bad`` marks it); the safety stage (``safety_apply``,
+    always last before the device) and the PID's anti-windup.
+
+    Writes ``block`` (``N_RT_ROWS`` rows: ``core.kernels.B_*``, then the safe setpoint
+    and speed), ``case`` and ``modes_out`` (the safe mode and flags per session);
+    updates the state blocks ``st`` (``ST_*``) and ``sb`` (``SB_*``), the weights and
+    the safety stage's state in place; ``conv_out`` is work space. ``_batch`` shares
+    the fingers among threads. Returns how many fingers the NaN guard dropped."""
     n = meas_x.shape[0]
     rlnn = (ctrl_flags & ck.CF_RLNN) != 0
     lgp, lgf, prev_x, vel = st[ST_LGP], st[ST_LGF], st[ST_PREV_X], st[ST_VEL]
@@ -128,49 +226,53 @@ def command_period(
     pid_i, pid_d, pid_prev, pid_off, pid_rate = (
         st[ST_PID_I], st[ST_PID_D], st[ST_PID_PREV], st[ST_PID_OFFSET], st[ST_PID_RATE],
     )  # fmt: skip
+    rl_rows = st[ST_RLNN:]
     u, j, error, lr = st[ST_U], st[ST_J], st[ST_ERROR], st[ST_LR]
+    have_prev, converged = sb[SB_HAVE_PREV], sb[SB_CONVERGED]
     inputs = block[ck.B_INPUTS : ck.B_INPUTS + ck.N_INPUT_ROWS]
     x_ref, v_ref = block[ck.B_X_REF], block[ck.B_V_REF]
     out = block[ck.B_OUT : ck.B_OUT + ck.N_CONTROLLER_OUT]
     rl_out = block[ck.B_RLNN : ck.B_RLNN + ck.N_OUT]
-    none = block[0, :0]
+    outcome = inputs[ck.I_OUTCOME]
+    sens = st[ST_SENS]
+    online = rl_out[ck.OUT_ERROR] if rlnn else error
+    given = (ctrl_flags & ck.CF_TARGETS_GIVEN) != 0
     # The exercise at the controller's aim.
-    xa_l, va_l = grasp_at(t_lead, ex[0], ex[1], ex[2], ex[3])
-    xp_l, vp_l = xa_l, va_l
-    if any_passive:
-        xp_l, vp_l = cpm_at(t_lead, ex[4], ex[5], ex[6], ex[7])
-    # RLNN.kernel_flags.
-    turn = ri[RI_TURN]
-    rl_flags = ri[RI_FLAGS]
-    if turn == 0:
-        rl_flags |= _BOTH_TURNS
-    else:
-        rl_flags |= ck.F_CRITIC_TURN if (steps // turn) % 2 == 1 else ck.F_ACTOR_TURN
-        if ((steps + 1) // turn) % 2 == 1:
-            rl_flags |= ck.F_NEXT_CRITIC_TURN
-    held, bad_out, finite = ck.controller_step(
-        meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, prev_v, last_offset, xa_l, va_l,
-        xp_l, vp_l, st[ST_SENS], passive, none, pid_i, pid_d, pid_prev, pid_off, c,
-        ctrl_flags, block, case, wa, wc, ta, tc, u, j, have_prev, error, converged, lr,
-        rk, xb, rl_flags, conv_out, scratch,
-    )  # fmt: skip
-    if rlnn:  # RLNN.commit
-        for f in range(n):
-            u[f] = rl_out[ck.OUT_U, f]
-            j[f] = rl_out[ck.OUT_J, f]
-            st[ST_DELTA, f] = rl_out[ck.OUT_DELTA, f]
-            st[ST_MISS, f] = rl_out[ck.OUT_MISS, f]
-            st[ST_CRITIC_ERROR, f] = rl_out[ck.OUT_CRITIC_ERROR, f]
-            error[f] = rl_out[ck.OUT_ERROR, f]
-            converged[f] = conv_out[f]
-            if ri[RI_ADAPTIVE]:
-                lr[f] = rl_out[ck.OUT_LR, f]
-            have_prev[f] = True
-        if (steps + 1) % ri[RI_SNAPSHOT] == 0:
-            for f in range(n):
-                if finger_finite(f, wa, wc, u, j):
-                    copy_row(wa, good_wa, f)
-                    copy_row(wc, good_wc, f)
+    xa, va, xp, vp = 0.0, 0.0, 0.0, 0.0
+    if not given:
+        xa, va = grasp_at(t_lead, ex[0], ex[1], ex[2], ex[3])
+        xp, vp = xa, va
+        if any_passive:
+            xp, vp = cpm_at(t_lead, ex[4], ex[5], ex[6], ex[7])
+    rl_flags = turn_flags(steps, ri)
+    held = 0
+    bad_out = 0
+    nonfinite = 0
+    for f in prange(n):
+        if given:
+            pass  # the caller wrote them
+        elif passive[f]:
+            x_ref[f] = xp
+            v_ref[f] = vp
+        else:
+            x_ref[f] = xa
+            v_ref[f] = va
+        held += ck.controller_inputs_finger(
+            f, meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, x_ref, v_ref, last_offset, c,
+            ctrl_flags, inputs, xb,
+        )  # fmt: skip
+        if rlnn:
+            nonfinite += ck.rlnn_finger(
+                f, wa, wc, ta, tc, u, j, have_prev, error, converged, lr, rk, xb, outcome,
+                rl_flags, rl_out, conv_out, scratch,
+            )  # fmt: skip
+        bad_out += ck.controller_output_finger(
+            f, inputs, prev_v, x_ref, v_ref, sens, passive, rl_out[ck.OUT_U], online, rk,
+            force_target, pid_i, pid_d, pid_prev, pid_off, c, ctrl_flags, out, case,
+        )  # fmt: skip
+    if rlnn:
+        rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc,
+                    good_wa, good_wc)  # fmt: skip
     for f in range(n):  # the controller's and the PID's new state
         lgp[f] = prev_x[f] = inputs[ck.I_X, f]
         lgf[f] = prev_f[f] = inputs[ck.I_F, f]
@@ -183,7 +285,7 @@ def command_period(
         pid_rate[f] = out[ck.CO_RATE, f]
     setpoint, speed = out[ck.CO_SETPOINT], out[ck.CO_SPEED]
     n_bad = 0
-    if held or bad_out or not finite:  # the NaN guard (Controller.step_result)
+    if held or bad_out or nonfinite:  # the NaN guard
         for f in range(n):
             ok = math.isfinite(setpoint[f]) and math.isfinite(out[ck.CO_DESIRED, f])
             if held:
@@ -207,20 +309,17 @@ def command_period(
                     pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
                     pid_prev[f] = np.nan
                     out[ck.CO_OFFSET, f] = 0.0  # the period's PID output, as reset
-                    if rlnn:  # RLNN.restore
-                        copy_row(good_wa, wa, f)
-                        copy_row(good_wc, wc, f)
-                        ta[f, :] = 0.0
-                        tc[f, :] = 0.0
-                        have_prev[f] = False
-                        u[f] = j[f] = 0.0
+                    if rlnn:
+                        rlnn_restore_finger(f, wa, wc, ta, tc, good_wa, good_wc, have_prev, u, j)
                         rl_out[ck.OUT_J, f] = 0.0  # the period's J, as restored
                 last_offset[f] = setpoint[f] - xf
     for f in range(n):
         pos_now[f] = inputs[ck.I_X, f]
+    safe_sp, safe_speed = block[RT_SAFE_SP], block[RT_SAFE_SPEED]
     ck.safety_apply(
         ctrl_mode, setpoint, speed, meas_x, meas_f, idle, stop, s_last_pos, s_last_offset,
-        sk, N_FINGERS, _IDLE, _ACTIVE, _STOP, mode_out, flags_out, safe_sp, safe_speed, counts,
+        sk, N_FINGERS, _IDLE, _ACTIVE, _STOP, modes_out[0], modes_out[1], safe_sp,
+        safe_speed, counts,
     )  # fmt: skip
     ck.controller_commanded(
         safe_sp, pos_now, vel, pid_off, pid_i, pf[P_LEAD], last_offset, pid_off, pid_i
@@ -228,23 +327,7 @@ def command_period(
     return n_bad
 
 
-@kernel()
-def realtime_command(
-    t_lead, steps, position, force, block, case, modes_out, passive, any_passive,
-    ctrl_mode, idle, stop, st, sb, ex, c, ctrl_flags, pf, conv_out, bad, wa, wc, ta, tc,
-    good_wa, good_wc, xb, scratch, rk, ri, s_last_pos, s_last_offset, sk, counts,
-):  # fmt: skip
-    """``command_period`` for a real-time session (``core.engine.Loop.command``):
-    ``block`` (``N_RT_ROWS`` rows: ``controller_step``'s, then the safe setpoint and
-    speed) and ``modes_out`` (the safe mode and flags per session) are new each
-    period, the rest as ``command_period`` takes it."""
-    return command_period(
-        t_lead, steps, position, force, st, sb[SB_HAVE_PREV], sb[SB_CONVERGED], passive,
-        any_passive, ex, c, ctrl_flags, rk, ri, pf, block, case, conv_out, bad, wa, wc, ta,
-        tc, good_wa, good_wc, xb, scratch, ctrl_mode, idle, stop, s_last_pos,
-        s_last_offset, sk, modes_out[0], modes_out[1], block[RT_SAFE_SP],
-        block[RT_SAFE_SPEED], counts,
-    )  # fmt: skip
+command_period, command_period_batch = serial_and_batch(_command_period)
 
 
 recompile_when_changed(globals(), ck.__file__, ex_module.__file__)  # what it compiles in

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from core import command_kernels as cmd
 from core import kernels
-from core.aan import AANConfig, motion_direction
+from core.aan import AANConfig
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
 from core.fastnp import count_nonzero as _count
 from core.pid import PID, PIDConfig
@@ -71,21 +71,6 @@ _B_OUT, _B_RLNN = kernels.B_OUT, kernels.B_RLNN
 )
 _F64 = np.dtype(np.float64)
 _NO_TARGET = (0.0, 0.0)  # an exercise no finger follows now
-_NO_TARGETS = _NO_TARGET * 2
-# The state block's rows a period's block fills (``step_result``), and from which rows.
-_STATE_ROWS = np.array(
-    [
-        *(cmd.ST_LGP, cmd.ST_PREV_X, cmd.ST_LGF, cmd.ST_PREV_F, cmd.ST_VEL, cmd.ST_PREV_V),
-        *(cmd.ST_LAST_OFFSET, cmd.ST_PID_OFFSET, cmd.ST_PID_I, cmd.ST_PID_D),
-        *(cmd.ST_PID_PREV, cmd.ST_PID_RATE),
-    ]
-)
-_STATE_SOURCES = np.array(
-    [
-        *(_I_X, _I_X, _I_F, _I_F, _I_V, _I_V),
-        *(_LAST_OFFSET, _OFFSET, _INTEGRAL, _DERIVATIVE, _PREV_MEASURED, _RATE),
-    ]
-)
 
 
 class ControllerKind(StrEnum):
@@ -139,28 +124,6 @@ class ControllerConfig:
             raise ValueError("hold_band_n and hold_velocity_mm_s must be >= 0")
         if not 0.0 <= self.constant_assist_n <= self.safety.max_force_n:
             raise ValueError("constant_assist_n must be within 0 and the safety force limit")
-
-
-class Proposal(NamedTuple):
-    """What a controller asks for this period, before the safety stage (immutable: a
-    named tuple, which builds faster than a frozen dataclass on the hot path)."""
-
-    mode: np.ndarray  # (sessions,)
-    setpoint_mm: np.ndarray  # (n,)
-    speed_cm_s: np.ndarray  # (n,)
-
-
-class Period(NamedTuple):
-    """What ``Controller.step_result`` needs of its period's ``step_args``."""
-
-    t: float
-    position: np.ndarray
-    force: np.ndarray
-    block: np.ndarray
-    case: np.ndarray
-    converged: np.ndarray
-    mode: np.ndarray
-    """The sessions' modes the period ran with (read-only)."""
 
 
 class _BlockRow:
@@ -262,13 +225,10 @@ def _at_one(exercise: object, t: float) -> tuple[float, float]:
 class Controller:
     """One controller for ``n_sessions`` sessions of five fingers.
 
-    A real-time period (``command_now``, the engine's for a serial controller with the
-    standard exercises) is one call of the compiled
-    ``core.command_kernels.realtime_command``, the safety stage included. ``step`` is
-    the one-by-one path (a batch, whose fingers the threads share; a force target; an
-    exercise of another kind): one call of ``core.kernels.controller_step`` over all
-    ``n`` fingers (threaded from ``PARALLEL_MIN_FINGERS`` on), then the NaN guard's rare
-    path in numpy. Every array a period hands out (its proposal or command and its
+    A period (``command``) is one call of the compiled
+    ``core.command_kernels.command_period``, the safety stage included, for one
+    session or a batch (whose fingers numba's threads share from
+    ``PARALLEL_MIN_FINGERS`` on). Every array a period hands out (its command and its
     internals) is new each period, or read-only (the modes, an all-False
     ``nan_recovered``). The per-finger state is the rows of the state block
     (``core.state_rows``: live views, updated in place), which the PID's and the RLNN's
@@ -336,13 +296,8 @@ class Controller:
 
     def _derive(self) -> None:
         """The settings' constants (computed once: the settings do not change after
-        construction): the kernel's, and the slide model's as 0-d arrays for
-        ``robot_force_estimate`` (numpy combines those with arrays faster than floats)."""
+        construction)."""
         cfg = self.cfg
-        self._k_mass = np.array(cfg.slide_mass_kg * 1e-3)
-        self._k_friction = np.array(cfg.aan.friction_compensation_n)
-        self._k_damping = np.array(cfg.aan.slide_damping_n_s_per_mm)
-        self._k_inv_fv = np.array(1.0 / cfg.friction_velocity_mm_s)
         self._hold_on = cfg.hold_band_n > 0 and cfg.hold_velocity_mm_s > 0
         self._unit_stiffness = cfg.constant_stiffness_n_per_mm == 1.0  # x * 1.0 is x
         self._cpm_speed = min(VELOCITY_MAX_CM_S, (1.5 * cfg.exercise.cpm_speed_mm_s + 5.0) / 10.0)
@@ -357,24 +312,10 @@ class Controller:
             | (kernels.CF_UNIT_RAMP if aan.ramp_mm == 1.0 else 0)
             | (kernels.CF_UNIT_CONSTANT_STIFFNESS if self._unit_stiffness else 0)
         )
-        # For the kernel's arguments that do not apply: empty arrays of the right types.
-        self._none = np.zeros(0)
-        self._no_rlnn = (
-            *(np.zeros((0, 0)) for _ in range(4)),
-            *(np.zeros(0) for _ in range(2)),
-            np.zeros(0, dtype=bool),
-            np.zeros(0),
-            np.zeros(0, dtype=bool),
-            np.zeros(0),
-            np.zeros(kernels.N_CONSTANTS),
-        )
-        self._no_rlnn_out = (np.zeros(0, dtype=bool), np.zeros((0, 0)))
+        self._none = np.zeros(0)  # no force target
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
         batch = self.n >= kernels.PARALLEL_MIN_FINGERS  # threads share the fingers
-        self._step_kernel = kernels.controller_step_batch if batch else kernels.controller_step
-        self.serial = not batch
-        """Is the step the calling thread's alone (a real-time period can then be one
-        kernel call, ``command_now``)?"""
+        self._command_kernel = cmd.command_period_batch if batch else cmd.command_period
         self._no_passive = np.zeros(self.n, dtype=bool)
         self._none_bad = np.zeros(self.n, dtype=bool)
         self._none_bad.flags.writeable = False
@@ -389,13 +330,13 @@ class Controller:
         self.period_floats = pf
         """``core.command_kernels``' ``pf``: the period's float settings."""
         self._bad_work = np.zeros(self.n, dtype=bool)
+        self._conv_work = np.zeros(self.n, dtype=bool)  # the RLNN's convergence
         if self.rlnn is None:
             ri = np.zeros(cmd.N_RLNN_INTS, dtype=np.int64)
             ri[cmd.RI_SNAPSHOT] = 1
             empty = np.zeros((0, 0))
             no_k = np.zeros(kernels.N_CONSTANTS)
             self._no_rlnn_fixed = (*(empty,) * 6, self._xb, empty, no_k, ri)
-        self._realtime: tuple[object, ...] | bool | None = None
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """A copy (``copy.deepcopy``, pickle) copies every array apart: the PID and the
@@ -404,13 +345,6 @@ class Controller:
         self.pid._rows = self._rows[cmd.ST_PID : cmd.ST_PID + cmd.N_PID]  # noqa: SLF001
         if self.rlnn is not None:
             self.rlnn.share_rows(self._rows[cmd.ST_RLNN :], self._bool_rows)
-        self._realtime = None
-
-    @property
-    def one_call(self) -> bool:
-        """Is a real-time period one kernel call (``command_now``), not ``step``?"""
-        fixed = self._realtime
-        return bool(self._prepare_realtime() if fixed is None else fixed)
 
     def _kernel_constants(self) -> np.ndarray:
         """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""
@@ -499,8 +433,7 @@ class Controller:
     @active_exercise.setter
     def active_exercise(self, exercise: object) -> None:
         self._active_exercise = exercise
-        self._elementwise = self._both_elementwise()
-        self._realtime = None
+        self._exercises_changed()
 
     @property
     def passive_exercise(self) -> object:
@@ -510,17 +443,20 @@ class Controller:
     @passive_exercise.setter
     def passive_exercise(self, exercise: object) -> None:
         self._passive_exercise = exercise
-        self._elementwise = self._both_elementwise()
-        self._realtime = None
+        self._exercises_changed()
 
-    def _both_elementwise(self) -> bool:
-        """Do both exercises map each time to the same target for every finger (then a
-        period evaluates each once, not finger by finger)?"""
+    def _exercises_changed(self) -> None:
+        """What a period needs of the exercises: do both map each time to the same
+        target for every finger (then ``reference`` evaluates each once, not finger by
+        finger), and are they the standard ones, whose targets the compiled period
+        computes itself (``exercise_constants``)?"""
         active = getattr(self, "_active_exercise", None)
         passive = getattr(self, "_passive_exercise", None)
-        return bool(
+        self._elementwise = bool(
             getattr(active, "elementwise", False) and getattr(passive, "elementwise", False)
         )
+        self._standard = type(active) is GraspRelease and type(passive) is ContinuousPassiveMotion
+        self._ex = self.exercise_constants()
 
     def _at(self, t: float, active: bool, passive: bool) -> tuple[float, ...]:
         """The active and the passive exercise's target at ``t`` (the same for every
@@ -546,37 +482,6 @@ class Controller:
             return _filled(n, xp), _filled(n, vp)
         return np.where(mask, xp, xa), np.where(mask, vp, va)
 
-    def robot_force_estimate(
-        self, velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray
-    ) -> np.ndarray:
-        """The robot's force on the slide from the slide model and the measured force.
-
-        The slide needs inertia, friction and damping to move; what the finger does not
-        give, the robot does: ``F_robot = m a + F_c tanh(v / v_s) + b v - F_finger``.
-        """
-        return self._slide_force(velocity, acceleration) - force
-
-    def _slide_force(self, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
-        """``m a + F_c tanh(v / v_s) + b v``: the force the slide needs to move."""
-        smooth = np.tanh(velocity * self._k_inv_fv)
-        return self._k_mass * acceleration + self._k_friction * smooth + self._k_damping * velocity
-
-    def commanded(self, setpoint_mm: np.ndarray) -> None:
-        """What the safety stage let through: the PID follows it (anti-windup) and the
-        RLNN sees the command it was under (in place, in the state block)."""
-        st = self._rows
-        kernels.controller_commanded(
-            np.asarray(setpoint_mm, dtype=float),
-            st[cmd.ST_POS_NOW],
-            st[cmd.ST_VEL],
-            st[cmd.ST_PID_OFFSET],
-            st[cmd.ST_PID_I],
-            self.lead_s,
-            st[cmd.ST_LAST_OFFSET],
-            st[cmd.ST_PID_OFFSET],
-            st[cmd.ST_PID_I],
-        )
-
     def _measurement(self, position: object, force: object) -> tuple[np.ndarray, np.ndarray]:
         """The period's measurement as float arrays of ``n`` (as they are, if they are)."""
         if type(position) is not np.ndarray or position.dtype is not _F64:
@@ -587,33 +492,13 @@ class Controller:
             raise ValueError(f"the controller needs {self.n} positions and forces")
         return position, force
 
-    # -- one real-time period -------------------------------------------------
-    def _prepare_realtime(self) -> tuple[object, ...] | bool:
-        """``core.command_kernels.realtime_command``'s arguments that stay the same from
-        period to period (the controller's; False: its periods take ``step``, as a
-        batch, whose fingers the threads share, and an exercise of another kind do)."""
-        standard = (
-            type(self.active_exercise) is GraspRelease
-            and type(self.passive_exercise) is ContinuousPassiveMotion
-        )
-        if not (self.serial and standard):
-            self._realtime = False
-            return False
-        self._realtime = fixed = (
-            self._rows,
-            self._bool_rows,
-            self.exercise_constants(),
-            self._k,
-            self._flags,
-            self.period_floats,
-            np.zeros(self.n, dtype=bool),  # work space: the RLNN's convergence
-            self._bad_work,
-        )
-        return fixed
-
+    # -- one period -------------------------------------------------------------
     def exercise_constants(self) -> np.ndarray:
-        """The standard exercises' constants, ``core.command_kernels``' ``ex``."""
-        ex = np.array(self.active_exercise._constants + self.passive_exercise._constants)  # type: ignore[attr-defined]  # noqa: SLF001
+        """The standard exercises' constants, ``core.command_kernels``' ``ex``
+        (zeros for an exercise of another kind: the caller then gives the targets)."""
+        if not self._standard:
+            return np.zeros(cmd.N_EX)
+        ex = np.array(self.active_exercise.constants + self.passive_exercise.constants)  # type: ignore[attr-defined]
         assert ex.shape == (cmd.N_EX,)
         return ex
 
@@ -622,24 +507,39 @@ class Controller:
         ones, snapshot interval 1, without the RLNN)."""
         return self._no_rlnn_fixed if self.rlnn is None else self.rlnn.kernel_fixed
 
-    def command_now(
+    def passive_fingers(self) -> np.ndarray:
+        """Per finger: is its session PASSIVE now?"""
+        _, count, mask = self._modes
+        return self._passive_fingers(count, mask)
+
+    @property
+    def kernel_flags(self) -> int:
+        """The controller's flags for ``core.command_kernels.command_period``
+        (``core.kernels.CF_*``) with the standard exercises and no force target."""
+        return self._flags
+
+    @property
+    def constants(self) -> np.ndarray:
+        """The controller's constants for ``command_period`` (``core.kernels.C_*``)."""
+        return self._k
+
+    def command(
         self,
         t: float,
         position: np.ndarray,
         force: np.ndarray,
         safety: SafetyStage,
         hold: np.ndarray | None = None,
-    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals] | None:
-        """A real-time period's command, ``safety`` last, in one kernel call
-        (``core.command_kernels.realtime_command``: what ``step``, ``safety.apply`` and
-        ``commanded`` do one by one, bit for bit). Returns the safe command (mode,
-        flags, setpoint, speed) and the internals; None if this controller's periods
-        must take ``step`` (``_prepare_realtime``)."""
-        fixed = self._realtime
-        if fixed is None:
-            fixed = self._prepare_realtime()
-        if not fixed:
-            return None
+        force_target: np.ndarray | None = None,
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
+        """One period's command, ``safety`` last: one call of the compiled
+        ``core.command_kernels.command_period`` (its ``_batch`` variant, on numba's
+        threads, from ``PARALLEL_MIN_FINGERS`` fingers on). ``hold``: sessions whose
+        device cannot take assistance now (IDLE commands). ``force_target`` (N, per
+        finger) replaces the AAN: the loop then regulates the force each finger
+        receives from its slide (``-force``), as in the force-control experiments (step
+        response, training). Returns the safe command (mode, flags, setpoint, speed)
+        and the internals."""
         n = self.n
         position, force = self._measurement(position, force)
         modes, count, mask = self._modes  # one reading
@@ -647,13 +547,25 @@ class Controller:
         block = np.empty((cmd.N_RT_ROWS, n))
         case = np.empty(n, dtype=np.int8)
         modes_out = np.empty((2, self.n_sessions), dtype=np.int64)
+        flags = self._flags
+        if not self._standard:
+            # An exercise of another kind: evaluated here, as it asks.
+            block[_B_X_REF], block[_B_V_REF] = self.reference(t + self.lead_s)
+            flags |= kernels.CF_TARGETS_GIVEN
+        target = self._none
+        if force_target is not None:
+            target = np.asarray(force_target, dtype=float)
+            if target.shape != (n,):
+                raise ValueError(f"the controller needs {n} force targets")
+            flags |= kernels.CF_FORCE_TARGET
         rl = self.rlnn
         steps = 0 if rl is None else rl.steps
-        n_bad = cmd.realtime_command(
+        n_bad = self._command_kernel(
             t + self.lead_s,
             steps,
             position,
             force,
+            target,
             block,
             case,
             modes_out,
@@ -662,138 +574,23 @@ class Controller:
             mode,
             idle,
             stop,
-            *fixed,
+            self._rows,
+            self._bool_rows,
+            self._ex,
+            self._k,
+            flags,
+            self.period_floats,
+            self._conv_work,
+            self._bad_work,
             *self.network_args(),
             *safety.kernel_fixed,
         )
         bad = self._none_bad
         if rl is not None:
-            rl.counted(steps + 1, restored=n_bad > 0)
+            rl.counted(steps + 1)
         if n_bad:
             bad = self._bad_work.copy()
             for i in np.flatnonzero(bad):
                 self.events.append((t, int(i), "nan_recovery"))
         safe = (modes_out[0], modes_out[1], block[cmd.RT_SAFE_SP], block[cmd.RT_SAFE_SPEED])
         return safe, Internals(block, case, bad, self._no_learning)
-
-    # -- one period -------------------------------------------------------------
-    def step(
-        self,
-        t: float,
-        position: np.ndarray,
-        force: np.ndarray,
-        force_target: np.ndarray | None = None,
-    ) -> tuple[Proposal, Internals]:
-        """One period. ``force_target`` (N, per finger) replaces the AAN: the loop then
-        regulates the force each finger receives from its slide (``-force``), as in
-        the force-control experiments (step response, training)."""
-        args, period = self.step_args(t, position, force, force_target)
-        return self.step_result(period, *self._step_kernel(*args))
-
-    def step_args(
-        self,
-        t: float,
-        position: np.ndarray,
-        force: np.ndarray,
-        force_target: np.ndarray | None = None,
-    ) -> tuple[tuple[object, ...], Period]:
-        """``step``'s first half: the arguments of ``core.kernels.controller_step``, and
-        what ``step_result`` needs of this period."""
-        n = self.n
-        position, force = self._measurement(position, force)
-        modes, count, mask = self._modes  # one reading
-        block = np.empty((kernels.N_STEP_ROWS, n))
-        flags = self._flags
-        targets = _NO_TARGETS
-        if not self._elementwise:
-            block[_B_X_REF], block[_B_V_REF] = self.reference(t + self.lead_s)
-            flags |= kernels.CF_TARGETS_GIVEN
-        else:
-            targets = self._at(t + self.lead_s, count < self.n_sessions, count > 0)
-        rl = self.rlnn
-        if force_target is not None:
-            force_target = np.asarray(force_target, dtype=float)
-            if force_target.shape != (n,):
-                raise ValueError(f"the controller needs {n} force targets")
-            flags |= kernels.CF_FORCE_TARGET
-        pid = self.pid
-        case = np.empty(n, dtype=np.int8)
-        if rl is not None:
-            rl_state, rl_flags = rl.kernel_state(), rl.kernel_flags()
-            converged = np.empty(n, dtype=bool)
-            scratch = rl.scratch
-        else:
-            rl_state, rl_flags = self._no_rlnn, 0
-            converged, scratch = self._no_rlnn_out
-        args = (
-            position,
-            force,
-            self.last_good_position,
-            self.last_good_force,
-            self.prev_position,
-            self.velocity,
-            self.prev_force,
-            self.prev_velocity,
-            self.last_offset,
-            *targets,
-            self.sensitivity,
-            self._passive_fingers(count, mask),
-            self._none if force_target is None else force_target,
-            pid.integral,
-            pid.derivative,
-            pid.prev_measured,
-            pid.offset,
-            self._k,
-            flags,
-            block,
-            case,
-            *rl_state,
-            self._xb,
-            rl_flags,
-            converged,
-            scratch,
-        )
-        return args, Period(t, position, force, block, case, converged, modes)
-
-    def step_result(
-        self, period: Period, held: int, bad_out: int, finite: bool
-    ) -> tuple[Proposal, Internals]:
-        """``step``'s second half, from what the kernel returned: the new state, the NaN
-        guard, the proposal and the internals."""
-        t, position, force, block, case, converged, modes = period
-        cfg, rl = self.cfg, self.rlnn
-        if rl is not None:
-            rl.commit(block[_B_RLNN:], converged, finite)
-        st = self._rows
-        st[_STATE_ROWS] = block[_STATE_SOURCES]  # the controller's and the PID's state
-        x = block[_I_X]  # the inputs' rows come first
-        setpoint, speed = block[_SETPOINT], block[_SPEED]
-        finite_in = None if not held else np.isfinite(position) & np.isfinite(force)
-
-        # NaN guard: drop the finger to friction compensation, restore its weights.
-        if finite_in is None and not bad_out and finite:
-            bad = self._none_bad  # read-only: the same (all False) array each period
-        else:
-            desired = block[_DESIRED]
-            ok = np.isfinite(setpoint) & np.isfinite(desired)
-            bad = ~(ok if finite_in is None else finite_in & ok)
-            if rl is not None:
-                bad |= ~rl.finite_fingers()
-            if bad.any():
-                x_ref, v_ref = block[_B_X_REF], block[_B_V_REF]
-                direction = motion_direction(x, x_ref, v_ref, cfg.aan)
-                friction = cfg.aan.friction_compensation_n * direction
-                desired[...] = np.where(bad, friction, desired)
-                setpoint = np.where(bad, x + friction / self.k_servo, setpoint)
-                speed = np.where(bad, VELOCITY_MAX_CM_S, speed)
-                self.pid.reset(bad)
-                block[_OFFSET, bad] = 0.0  # the period's PID output, as reset
-                if rl is not None:
-                    rl.restore(bad)
-                    block[_B_RLNN + kernels.OUT_J, bad] = 0.0  # the period's J, as restored
-                for i in np.flatnonzero(bad):
-                    self.events.append((t, int(i), "nan_recovery"))
-                self.last_offset = setpoint - x
-        self.position_now = x
-        internals = Internals(block, case, bad, self._no_learning)
-        return Proposal(modes, setpoint, speed), internals

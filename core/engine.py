@@ -103,15 +103,13 @@ class BatchDevice(Protocol):
         ...
 
 
-def warm_up(config: ControllerConfig, period_s: float, one_by_one: bool = False) -> None:
+def warm_up(config: ControllerConfig, period_s: float) -> None:
     """Run two periods of a throwaway loop of ``config``, so the compiled kernels a
     session's loop calls are loaded (or, on a machine's first run, compiled) before its
     device's clock starts: a real-time session's first period is then as quick as the
-    rest; a third period, with a non-finite force, runs the NaN guard too.
-    ``one_by_one``: the session's controller takes ``Controller.step`` (an exercise of
-    another kind), whose kernels are loaded too. Then the garbage collector is quieted
-    (``core.collector``).
-    Touches nothing of any other loop."""
+    rest; a third period, with a non-finite force, runs the NaN guard too. Then the
+    garbage collector is quieted (``core.collector``). Touches nothing of any other
+    loop."""
     loop = Loop(config, 1, period_s, np.random.default_rng(0))
     position = np.full(N_FINGERS, 20.0)
     force = np.zeros(N_FINGERS)
@@ -120,12 +118,6 @@ def warm_up(config: ControllerConfig, period_s: float, one_by_one: bool = False)
         position = setpoint
     # A non-finite force: the NaN guard.
     loop.period(2 * period_s, position, np.full(N_FINGERS, np.nan))
-    if one_by_one:
-        proposal, _ = loop.controller.step(3 * period_s, position, force)
-        safe = loop.safety.apply(
-            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force
-        )
-        loop.controller.commanded(safe[2])
     quiet_collector()  # no full garbage collection in the session's middle
 
 
@@ -152,25 +144,9 @@ class Loop:
     def command(
         self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
-        """The period's first half: controller and safety stage, what the device needs.
-
-        For a serial controller (one session, or a batch of fewer than
-        ``core.kernels.PARALLEL_MIN_FINGERS`` fingers) with the standard exercises this
-        is one kernel call
-        (``Controller.command_now``: ``core.command_kernels.realtime_command``, the NaN
-        guard included); a batch, and an exercise of another kind, take the controller's
-        step, the safety stage and the PID's anti-windup one by one, the same kernels
-        in the same order."""
-        ctrl, safety = self.controller, self.safety
-        now = ctrl.command_now(t, position, force, safety, hold)
-        if now is not None:
-            return now
-        proposal, internals = ctrl.step(t, position, force)
-        safe = safety.apply(
-            proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
-        )
-        ctrl.commanded(safe[2])
-        return safe, internals
+        """The period's first half: controller and safety stage, what the device needs
+        (``Controller.command``: one call of ``core.command_kernels.command_period``)."""
+        return self.controller.command(t, position, force, self.safety, hold)
 
     def account(
         self, t: float, position: np.ndarray, force: np.ndarray, internals: Internals
@@ -317,7 +293,7 @@ class Session:
         device = self.device
         recorder = self.recorder
         try:
-            warm_up(self.config, self.period_s, not self.controller.one_call)
+            warm_up(self.config, self.period_s)
             state = device.start()
             first = state.seq
             if recorder is not None:

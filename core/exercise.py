@@ -100,14 +100,15 @@ class GraspRelease:
         self.lo = cfg.rom_min_mm
         self.span = cfg.rom_max_mm - cfg.rom_min_mm
         self.omega = 2.0 * np.pi / cfg.cycle_s
-        self._constants = (self.lo, 0.5 * self.span, 0.5 * self.span * self.omega, self.omega)
+        self.constants = (self.lo, 0.5 * self.span, 0.5 * self.span * self.omega, self.omega)
+        """``grasp_at``'s constants after ``t``."""
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        return _evaluate(_grasp_many, t, *self._constants)
+        return _evaluate(_grasp_many, t, *self.constants)
 
     def at(self, t: float) -> tuple[float, float]:
         """The target at one time."""
-        return grasp_at(t, *self._constants)  # type: ignore[no-any-return]
+        return grasp_at(t, *self.constants)  # type: ignore[no-any-return]
 
 
 class ContinuousPassiveMotion:
@@ -123,11 +124,12 @@ class ContinuousPassiveMotion:
         self.span = cfg.rom_max_mm - cfg.rom_min_mm
         self.speed = cfg.cpm_speed_mm_s
         self.period = 2.0 * self.span / self.speed
-        self._constants = (self.lo, self.span, self.speed, self.period)
+        self.constants = (self.lo, self.span, self.speed, self.period)
+        """``cpm_at``'s constants after ``t``."""
 
     def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        return _evaluate(_cpm_many, t, *self._constants)
+        return _evaluate(_cpm_many, t, *self.constants)
 
     def at(self, t: float) -> tuple[float, float]:
         """The target at one time."""
-        return cpm_at(t, *self._constants)  # type: ignore[no-any-return]
+        return cpm_at(t, *self.constants)  # type: ignore[no-any-return]

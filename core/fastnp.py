@@ -2,13 +2,11 @@
 
 On arrays of five values numpy's Python dispatch costs as much as the arithmetic, so
 the numpy code left around the compiled kernels (``core.kernels``) counts with the C
-function behind np.count_nonzero directly and checks finiteness with one dot product.
-Public numpy is the fallback where the private name does not exist.
+function behind np.count_nonzero directly. Public numpy is the fallback where the
+private name does not exist.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -18,10 +16,4 @@ except ImportError:  # pragma: no cover - numpy < 2
     count_nonzero = np.count_nonzero
 
 
-def all_finite(a: np.ndarray) -> bool:
-    """True if every value of the 1-D float array ``a`` is finite (False may also mean
-    values so large their squares overflow: callers then take the exact path)."""
-    return math.isfinite(a.dot(a))
-
-
-__all__ = ["all_finite", "count_nonzero"]
+__all__ = ["count_nonzero"]

@@ -29,7 +29,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
-from numba import njit, prange  # noqa: E402
+from numba import njit  # noqa: E402
 
 PARALLEL_MIN_FINGERS = 200
 """From this many fingers (40 sessions) on, callers use the ``*_batch`` kernels, which
@@ -158,78 +158,8 @@ def _sigmoid(q: float) -> float:
     return t if q >= 0.0 else -t
 
 
-def _rlnn_step(
-    wa: np.ndarray,
-    wc: np.ndarray,
-    ta: np.ndarray,
-    tc: np.ndarray,
-    u_prev: np.ndarray,
-    j_prev: np.ndarray,
-    have_prev: np.ndarray,
-    error: np.ndarray,
-    converged: np.ndarray,
-    learning_rate: np.ndarray,
-    k: np.ndarray,
-    xb: np.ndarray,
-    outcome: np.ndarray,
-    flags: int,
-    out: np.ndarray,
-    converged_out: np.ndarray,
-    scratch: np.ndarray,
-) -> bool:
-    """One RLNN period for every finger (the formulas of ``core.rlnn``'s docstring).
-
-    Per finger ``n``: the actor's forward pass on ``xb[n]`` (inputs and the bias 1)
-    and its gradient, the critic's on the inputs and ``u`` and its gradient, the TD
-    errors against last period's ``u_prev`` and ``j_prev``, the running error, the
-    learning rate, the stopping criterion, then the critic's update along its trace,
-    the actor's, and the traces.
-
-    The critic's trace ``tc`` is kept one period ahead: it already holds last
-    period's gradient (``lambda * gamma * trace + grad J(t-1)``, added at the end of
-    last period when this one is a critic turn), so no gradient is stored between
-    periods.
-
-    Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``:
-    (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its bias
-    last. Writes ``out`` (``N_OUT`` rows: u, J, delta, miss, critic error,
-    running error, learning rate in use) and ``converged_out``; updates the weights,
-    traces and gradients in place. ``scratch`` (n, ``rlnn_scratch_width``) is work
-    space, a row per finger (a row per thread measured slower). Returns True if every
-    weight, ``u`` and ``J`` is finite now (False may also
-    mean weights so large their sum overflows).
-    """
-    n, cols_a = xb.shape
-    nonfinite = 0
-    for f in prange(n):
-        nonfinite += _rlnn_finger(
-            f,
-            wa,
-            wc,
-            ta,
-            tc,
-            u_prev,
-            j_prev,
-            have_prev,
-            error,
-            converged,
-            learning_rate,
-            k,
-            xb,
-            outcome,
-            flags,
-            out,
-            converged_out,
-            scratch,
-        )
-    return nonfinite == 0
-
-
-rlnn_step, rlnn_step_batch = serial_and_batch(_rlnn_step)
-
-
 def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
-    """Columns of ``rlnn_step``'s scratch: per finger, the actor's gradient, its hidden
+    """Columns of ``rlnn_finger``'s scratch: per finger, the actor's gradient, its hidden
     layer, dq, the critic's input and the critic's gradient."""
     cols_a, cols_c = inputs + 1, inputs + 2
     actor = hidden_units * cols_a + hidden_units + 1
@@ -238,7 +168,7 @@ def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
 
 
 @kernel(inline="always")
-def _rlnn_finger(
+def rlnn_finger(
     f,
     wa,
     wc,
@@ -258,8 +188,26 @@ def _rlnn_finger(
     converged_out,
     scratch,
 ):
-    """``rlnn_step`` for finger ``f``; returns 1 if a weight, ``u`` or ``J`` is not
-    finite (or the weights' sum overflows), else 0."""
+    """One RLNN period for finger ``f`` (the formulas of ``core.rlnn``'s docstring).
+
+    The actor's forward pass on ``xb[f]`` (inputs and the bias 1) and its gradient,
+    the critic's on the inputs and ``u`` and its gradient, the TD errors against last
+    period's ``u_prev`` and ``j_prev``, the running error, the learning rate, the
+    stopping criterion, then the critic's update along its trace, the actor's, and
+    the traces.
+
+    The critic's trace ``tc`` is kept one period ahead: it already holds last
+    period's gradient (``lambda * gamma * trace + grad J(t-1)``, added at the end of
+    last period when this one is a critic turn), so no gradient is stored between
+    periods.
+
+    Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``:
+    (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its bias
+    last. Writes column ``f`` of ``out`` (``N_OUT`` rows: u, J, delta, miss, critic
+    error, running error, learning rate in use) and ``converged_out``; updates the
+    finger's weights and traces in place. ``scratch`` (n, ``rlnn_scratch_width``) is
+    work space, a row per finger. Returns 1 if a weight, ``u`` or ``J`` is not finite
+    (or the weights' sum overflows), else 0."""
     cols_a = xb.shape[1]
     n_in = cols_a - 1
     cols_c = n_in + 2
@@ -593,7 +541,8 @@ N_INPUT_ROWS = 6
 ) = range(11)
 N_CONTROLLER_OUT = 11
 
-# Rows of ``controller_step``'s block: its inputs, the targets, its outputs, the RLNN's.
+# Rows of a period's block (``core.command_kernels.command_period``): the inputs, the
+# targets, the outputs, the RLNN's.
 B_INPUTS = 0
 B_X_REF = N_INPUT_ROWS
 B_V_REF = B_X_REF + 1
@@ -606,7 +555,7 @@ _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
 
 
 @kernel(inline="always")
-def _controller_inputs_finger(
+def controller_inputs_finger(
     f,
     position,
     force,
@@ -623,7 +572,7 @@ def _controller_inputs_finger(
     out,
     xb,
 ):
-    """The first part of ``Controller.step`` for finger ``f``: the measurement (the last
+    """The first part of a controller period for finger ``f``: the measurement (the last
     finite one where a value is not finite), the filtered velocity, the tracking
     error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
     it learns from. Writes ``out`` (``N_INPUT_ROWS`` rows). Returns 1 if its
@@ -661,7 +610,7 @@ def _controller_inputs_finger(
 
 
 @kernel(inline="always")
-def _controller_output_finger(
+def controller_output_finger(
     f,
     inputs,
     prev_velocity,
@@ -682,7 +631,7 @@ def _controller_output_finger(
     out,
     case_out,
 ):
-    """The rest of ``Controller.step`` after the RLNN for finger ``f``: the patient's force
+    """The rest of a controller period after the RLNN for finger ``f``: the patient's force
     (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
     standard protocol's, or a force target), the robot-force estimate, the RLNN's
     governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
@@ -737,7 +686,8 @@ def _controller_output_finger(
             desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
     # The robot force now, and as the patient's estimated force leaves it.
     acceleration = (v - prev_velocity[f]) * c[C_INV_DT]
-    # The slide model m a + F_c tanh(v / v_s) + b v (Controller.robot_force_estimate).
+    # The robot force from the slide model and the measured force: the slide needs
+    # m a + F_c tanh(v / v_s) + b v to move; what the finger does not give, the robot does.
     smooth = math.tanh(v * c[C_INV_FRICTION_VELOCITY])
     slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth + c[C_SLIDE_DAMPING] * v
     robot_now = slide - force
@@ -796,149 +746,6 @@ def _controller_output_finger(
     out[CO_RATE, f] = rate
     case_out[f] = case
     return bad
-
-
-def _controller_step(
-    position: np.ndarray,
-    force: np.ndarray,
-    last_good_position: np.ndarray,
-    last_good_force: np.ndarray,
-    prev_position: np.ndarray,
-    velocity: np.ndarray,
-    prev_force: np.ndarray,
-    prev_velocity: np.ndarray,
-    last_offset: np.ndarray,
-    active_x: float,
-    active_v: float,
-    passive_x: float,
-    passive_v: float,
-    sensitivity: np.ndarray,
-    passive: np.ndarray,
-    force_target: np.ndarray,
-    pid_integral: np.ndarray,
-    pid_derivative: np.ndarray,
-    pid_prev_measured: np.ndarray,
-    pid_offset: np.ndarray,
-    c: np.ndarray,
-    flags: int,
-    block: np.ndarray,
-    case_out: np.ndarray,
-    wa: np.ndarray,
-    wc: np.ndarray,
-    ta: np.ndarray,
-    tc: np.ndarray,
-    u_prev: np.ndarray,
-    j_prev: np.ndarray,
-    have_prev: np.ndarray,
-    online_error: np.ndarray,
-    converged: np.ndarray,
-    learning_rate: np.ndarray,
-    rk: np.ndarray,
-    xb: np.ndarray,
-    rlnn_flags: int,
-    converged_out: np.ndarray,
-    rlnn_scratch: np.ndarray,
-) -> tuple[int, int, bool]:
-    """One ``Controller.step`` in one pass over the fingers: per finger its target (the
-    active exercise's ``active_x``, ``active_v`` or, where ``passive``, the passive
-    one's), the measurement, velocity and inputs (``_controller_inputs_finger``), then
-    (with the RLNN, ``flags & CF_RLNN``) the RLNN's period (``_rlnn_finger``), then the
-    assistance, PID and setpoints (``_controller_output_finger``); ``_batch`` shares
-    the fingers among threads (``serial_and_batch``). With ``CF_TARGETS_GIVEN`` the
-    targets are those the caller wrote into ``block`` (an exercise that is not the
-    same for every finger).
-
-    Writes ``block`` (``N_STEP_ROWS`` rows: the inputs at ``B_INPUTS``, the targets at
-    ``B_X_REF`` and ``B_V_REF``, the outputs at ``B_OUT``, the RLNN's at ``B_RLNN``)
-    and ``case_out``. Returns how many fingers had a non-finite measurement, how many
-    a non-finite setpoint or assistance, and whether the RLNN's weights are all
-    finite."""
-    n = position.shape[0]
-    rlnn = (flags & CF_RLNN) != 0
-    inputs = block[B_INPUTS : B_INPUTS + N_INPUT_ROWS]
-    x_ref = block[B_X_REF]
-    v_ref = block[B_V_REF]
-    out = block[B_OUT : B_OUT + N_CONTROLLER_OUT]
-    rlnn_out = block[B_RLNN : B_RLNN + N_OUT]
-    u = rlnn_out[OUT_U]
-    error = rlnn_out[OUT_ERROR] if rlnn else online_error
-    outcome = inputs[I_OUTCOME]
-    held = 0
-    bad = 0
-    nonfinite = 0
-    given = (flags & CF_TARGETS_GIVEN) != 0
-    for f in prange(n):
-        if given:
-            pass  # the caller wrote them
-        elif passive[f]:
-            x_ref[f] = passive_x
-            v_ref[f] = passive_v
-        else:
-            x_ref[f] = active_x
-            v_ref[f] = active_v
-        held += _controller_inputs_finger(
-            f,
-            position,
-            force,
-            last_good_position,
-            last_good_force,
-            prev_position,
-            velocity,
-            prev_force,
-            x_ref,
-            v_ref,
-            last_offset,
-            c,
-            flags,
-            inputs,
-            xb,
-        )
-        if rlnn:
-            nonfinite += _rlnn_finger(
-                f,
-                wa,
-                wc,
-                ta,
-                tc,
-                u_prev,
-                j_prev,
-                have_prev,
-                online_error,
-                converged,
-                learning_rate,
-                rk,
-                xb,
-                outcome,
-                rlnn_flags,
-                rlnn_out,
-                converged_out,
-                rlnn_scratch,
-            )
-        bad += _controller_output_finger(
-            f,
-            inputs,
-            prev_velocity,
-            x_ref,
-            v_ref,
-            sensitivity,
-            passive,
-            u,
-            error,
-            rk,
-            force_target,
-            pid_integral,
-            pid_derivative,
-            pid_prev_measured,
-            pid_offset,
-            c,
-            flags,
-            out,
-            case_out,
-        )
-    return held, bad, nonfinite == 0
-
-
-controller_step, controller_step_batch = serial_and_batch(_controller_step)
 
 
 @kernel(inline="always")

@@ -6,7 +6,7 @@ one on the emulator.
 
 * tracking RMS: position against the exercise target at the same instant, mm;
 * assistance: the robot's force on the slide, estimated from the slide model and the
-  measured finger force (``Controller.robot_force_estimate``), N;
+  measured finger force (``core.kernels.controller_output_finger``), N;
 * work: positive mechanical work on the slide, of the patient (measured force times
   velocity) and of the robot (estimated robot force times velocity), J;
 * participation: patient's positive work / (patient's + robot's), 0-1.

@@ -46,7 +46,6 @@ import numpy as np
 
 from core import command_kernels as cmd
 from core import kernels
-from core.fastnp import all_finite as _finite
 from core.state_rows import own_or_given, row
 
 N_INPUTS = 7
@@ -69,7 +68,6 @@ below the other. A hidden unit of |w| = 1e3 on its inputs of about ±1 is satura
 below what overflows: the critic squares J, so one output weight past about 1e154
 overflows within a minute (1e156: 6,857 NaN recoveries in 60 s), while sessions started
 from weights of 1e3 ran 30 min without one."""
-_BOTH_TURNS = kernels.F_ACTOR_TURN | kernels.F_CRITIC_TURN | kernels.F_NEXT_CRITIC_TURN
 
 
 class WeightsFileError(ValueError):
@@ -276,11 +274,6 @@ class RLNNConfig:
             raise ValueError("snapshot_steps must be >= 1")
 
 
-def bipolar_sigmoid(q: np.ndarray) -> np.ndarray:
-    """(1 - e^-q) / (1 + e^-q), the paper's eq. 15 (equal to tanh(q / 2))."""
-    return np.tanh(0.5 * q)
-
-
 def _packed(n: int, h: int, cols: int) -> np.ndarray:
     """One network's (or its trace's) parameters per finger, both layers side by side:
     (n, h * cols + h + 1), so a per-finger update of both layers is one operation."""
@@ -327,7 +320,8 @@ class RLNN:
     ``wa1``, ``wa2``, ``wc1``, ``wc2`` and the traces are views into one buffer per
     network (each finger's two layers side by side, the layout the kernel reads);
     assigning one copies the values in. The per-period work is one call of the
-    compiled ``core.kernels.rlnn_step``. The per-finger state (``u``, ``j``,
+    compiled ``core.command_kernels.rlnn_period`` (alone) or ``command_period`` (in a
+    controller). The per-finger state (``u``, ``j``,
     ``td_error``, ``miss``, ``critic_error``, ``error``, ``learning_rate``; ``have_prev``,
     ``converged``) is the rows of two blocks, updated in place each period
     (``core.state_rows``): a caller's (the controller's state block) or new ones.
@@ -366,10 +360,10 @@ class RLNN:
         self._wc = _packed(n, h, i + 2)
         self._xb = _ones_column(n, i + 1)  # actor input and bias
         self._ta = _packed(n, h, i + 1)
-        self._tc = _packed(n, h, i + 2)  # one period ahead (core.kernels.rlnn_step)
+        self._tc = _packed(n, h, i + 2)  # one period ahead (core.kernels.rlnn_finger)
         self.good_wa, self.good_wc = np.empty_like(self._wa), np.empty_like(self._wc)
-        self._kernel = (
-            kernels.rlnn_step_batch if n >= kernels.PARALLEL_MIN_FINGERS else kernels.rlnn_step
+        self._period = (
+            cmd.rlnn_period_batch if n >= kernels.PARALLEL_MIN_FINGERS else cmd.rlnn_period
         )
         self.scratch = np.empty((n, kernels.rlnn_scratch_width(h, i)))
         """The kernel's work space, a row per finger (made once: a block this large made
@@ -428,7 +422,7 @@ class RLNN:
             k,
             ri,
         )
-        """``core.command_kernels.realtime_command``'s arguments of the networks."""
+        """``core.command_kernels.command_period``'s arguments of the networks."""
 
     def _make_views(self) -> None:
         """(Re)build every view of the buffers."""
@@ -437,8 +431,6 @@ class RLNN:
         self._v_wc1, self._v_wc2 = _layers(self._wc, h, i + 2)
         self._v_trace_a1, self._v_trace_a2 = _layers(self._ta, h, i + 1)
         self._v_trace_c1, self._v_trace_c2 = _layers(self._tc, h, i + 2)
-        self._v_wa_flat = self._wa.reshape(-1)
-        self._v_wc_flat = self._wc.reshape(-1)
         self._v_x_in = self._xb[:, :N_INPUTS]
 
     def __getstate__(self) -> dict[str, object]:
@@ -526,7 +518,6 @@ class RLNN:
         self.error = np.nan
         self.learning_rate = self.cfg.learning_rate
         self._bool_rows[...] = False
-        self._all_prev = False
 
     def check_learning(self, cfg: RLNNConfig) -> None:
         """A ValueError unless ``cfg`` differs from the settings in use only in what
@@ -574,15 +565,12 @@ class RLNN:
         return {"wa1": wa1.copy(), "wa2": wa2.copy(), "wc1": wc1.copy(), "wc2": wc2.copy()}
 
     def restore(self, mask: np.ndarray) -> None:
-        """Put back the last good weights of the fingers in ``mask`` and clear their traces."""
-        self._wa[mask] = self.good_wa[mask]
-        self._wc[mask] = self.good_wc[mask]
-        self._ta[mask] = 0.0
-        self._tc[mask] = 0.0
-        self.have_prev[mask] = False
-        self._all_prev = False
-        self.u[mask] = 0.0
-        self.j[mask] = 0.0
+        """Put back the last good weights of the fingers in ``mask`` and clear their
+        traces (``core.command_kernels.rlnn_restore``)."""
+        cmd.rlnn_restore(
+            np.asarray(mask, dtype=bool), self._wa, self._wc, self._ta, self._tc,
+            self.good_wa, self.good_wc, self.have_prev, self.u, self.j,
+        )  # fmt: skip
 
     def save(self, path: str | Path, meta: dict[str, str] | None = None) -> None:
         arrays = self.weights()
@@ -633,94 +621,48 @@ class RLNN:
         """Learn from ``outcome`` (the force measured now, / scale) and estimate anew.
 
         ``x`` is (n, N_INPUTS) (it may be ``input_buffer``). Returns the new output
-        ``u`` (n,). One call of ``core.kernels.rlnn_step`` does the work.
+        ``u`` (n,). One call of ``core.command_kernels.rlnn_period`` does the work (the
+        controller's period runs the same functions, ``command_period``).
         """
         if x is not self._v_x_in:
             self._v_x_in[...] = x
-        out = np.empty((kernels.N_OUT, self.n))
-        converged = np.empty(self.n, dtype=bool)
-        finite = self._kernel(
-            *self.kernel_state(),
+        self._period(
+            self.steps,
             self._xb,
             np.asarray(outcome, dtype=float),
-            self.kernel_flags(),
-            out,
-            converged,
-            self.scratch,
-        )
-        self.commit(out, converged, finite)
-        return out[kernels.OUT_U]
-
-    def kernel_state(self) -> tuple[np.ndarray, ...]:
-        """The arrays ``core.kernels.rlnn_step`` takes before the inputs: weights,
-        traces, gradients and last period's state."""
-        return (
+            self._rows,
+            self._bool_rows,
             self._wa,
             self._wc,
             self._ta,
             self._tc,
-            self.u,
-            self.j,
-            self.have_prev,
-            self.error,
-            self.converged,
-            self.learning_rate,
+            self.good_wa,
+            self.good_wc,
             self._k,
+            self.kernel_fixed[-1],
+            self.scratch,
+            np.empty((kernels.N_OUT, self.n)),
+            np.empty(self.n, dtype=bool),
         )
-
-    def kernel_flags(self) -> int:
-        """The kernel's flags for this period (which network learns in turn, and whether
-        the critic learns next period, for its trace)."""
-        turn = self.cfg.turn_steps
-        if not turn:
-            return self._flags | _BOTH_TURNS
-        critic_turn = (self.steps // turn) % 2 == 1
-        critic_next = ((self.steps + 1) // turn) % 2 == 1
-        return (
-            self._flags
-            | (kernels.F_CRITIC_TURN if critic_turn else kernels.F_ACTOR_TURN)
-            | (kernels.F_NEXT_CRITIC_TURN if critic_next else 0)
-        )
-
-    def commit(self, out: np.ndarray, converged: np.ndarray, finite: bool) -> None:
-        """Take the kernel's period: its outputs (``out``, ``converged``) become the
-        state, and every ``snapshot_steps`` periods each finger's finite weights its good
-        ones."""
-        # The rows in their order (kernels.OUT_U, ..., OUT_LR).
-        kept = kernels.N_OUT if self.cfg.adaptive_learning_rate else kernels.OUT_LR
-        self._rows[:kept] = out[:kept]
-        self.converged = converged
-        if not self._all_prev:
-            self.have_prev[:] = True
-            self._all_prev = True
         self.steps += 1
-        if self.steps % self.cfg.snapshot_steps == 0:
-            # Each finger whose weights, u and J are all finite keeps them as good.
-            self.snapshot(None if finite else self.finite_fingers())
+        return self.u.copy()
 
     def share_rows(self, rows: np.ndarray, bool_rows: np.ndarray) -> None:
         """Keep the state in these blocks from now on (their values are the state's)."""
         self._rows = own_or_given(rows, len(self.FIELDS), self.n)
         self._bool_rows = own_or_given(bool_rows, len(self.BOOL_FIELDS), self.n, bool)
 
-    def counted(self, steps: int, restored: bool) -> None:
-        """A real-time period ran (``core.command_kernels``, which did ``commit``'s and,
-        where ``restored``, ``restore``'s work in place): ``steps`` periods so far."""
+    def counted(self, steps: int) -> None:
+        """A controller's period ran (``core.command_kernels.command_period``, which
+        updated this network's state in place): ``steps`` periods so far."""
         self.steps = steps
-        self._all_prev = not restored
 
     def finite_fingers(self) -> np.ndarray:
-        ok = np.isfinite(self.wa1).all(axis=(1, 2)) & np.isfinite(self.wa2).all(axis=1)
-        ok &= np.isfinite(self.wc1).all(axis=(1, 2)) & np.isfinite(self.wc2).all(axis=1)
-        return ok & np.isfinite(self.u) & np.isfinite(self.j)
+        """Per finger: are its weights, ``u`` and ``J`` all finite?"""
+        out = np.empty(self.n, dtype=bool)
+        cmd.finite_fingers(self._wa, self._wc, self.u, self.j, out)
+        return out
 
     def all_finite(self) -> bool:
-        """Are all weights, ``u`` and ``J`` finite (``finite_fingers().all()``, faster)?"""
-        if (
-            _finite(self._v_wa_flat)
-            and _finite(self._v_wc_flat)
-            and _finite(self.u)
-            and _finite(self.j)
-        ):
-            return True
+        """Are all weights, ``u`` and ``J`` finite?"""
         return bool(self.finite_fingers().all())

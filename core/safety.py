@@ -119,7 +119,7 @@ class SafetyStage:
 
     def _share(self) -> None:
         self.kernel_fixed = (self.last_position, self.last_offset, self._k, self._counts)
-        """``core.command_kernels.realtime_command``'s arguments of the stage."""
+        """``core.command_kernels.command_period``'s arguments of the stage."""
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """A copy copies every array apart: the kernel's arguments are this copy's."""
@@ -202,6 +202,16 @@ class SafetyStage:
             _ACTIVE,
             _STOP,
         )
+
+    @property
+    def constants(self) -> np.ndarray:
+        """The stage's constants for ``core.kernels.safety_apply`` (``S_*``)."""
+        return self._k
+
+    def add_counts(self, counts: np.ndarray) -> None:
+        """Count what a loop run in compiled code changed (``C_*``, as ``safety_apply``
+        adds them)."""
+        self._counts += counts
 
     @property
     def counts(self) -> SafetyCounts:

@@ -1,16 +1,14 @@
 """A whole sim session (or batch) in compiled code: the engine's loop and the emulator.
 
 ``core.engine`` runs a period as a few kernel calls with Python between them: the
-controller, the NaN guard, the safety stage, the PID's anti-windup, the measures, then
-the emulated device's command handling, physics and sensors. Against the in-process
-emulator nothing in between needs Python, so ``run_closed_loop`` runs many periods
-in one call of ``closed_loop``, which calls the same kernels in the same order
-(``core.kernels.controller_step``, ``safety_apply``, ``controller_commanded``,
-``metrics_update``; ``emulator.kernels.integrate`` and ``measure``). The NaN guard,
-the RLNN's bookkeeping, the convergence watch, the exercise targets and the
-emulator's command handling are written here once more per finger, with numpy's
-arithmetic (``test_closed_loop`` checks every session and batch against the engine's
-loop bit for bit, NaN recoveries included).
+command (``core.command_kernels.command_period``), the measures, then the emulated
+device's command handling, physics and sensors. Against the in-process emulator
+nothing in between needs Python, so ``run_closed_loop`` runs many periods in one call
+of ``closed_loop``, which calls the same functions in the same order
+(``command_period``, ``core.kernels.metrics_update``,
+``core.convergence.watch_convergence``; ``emulator.kernels.integrate``,
+``take_command`` and ``measure``). ``test_closed_loop`` checks every session and
+batch against the engine's loop bit for bit, NaN recoveries included.
 
 What cannot change during a run is what makes it possible: no recorder, no link, no
 knob or mode change, no latch (protective stop, SAFE, hold). The engine uses it for a
@@ -130,11 +128,11 @@ N_KF = KF_METRICS_DT + 1
     KI_RLNN,
 ) = range(cmd.N_RLNN_INTS, cmd.N_RLNN_INTS + 7)
 N_KI = KI_RLNN + 1
-# Rows of the float work space (``wf``): single rows, then blocks.
-# The controller step's block first (``core.kernels.B_*`` rows), then these.
-W_TARGET = ck.N_STEP_ROWS
-W_SAFE_SP, W_SAFE_SPEED, W_REACH = W_TARGET + 1, W_TARGET + 2, W_TARGET + 3
-W_EO = W_TARGET + 4
+# Rows of the float work space (``wf``): the period's block first
+# (``core.command_kernels.command_period``'s), then these.
+W_TARGET = cmd.N_RT_ROWS
+W_REACH = W_TARGET + 1
+W_EO = W_TARGET + 2
 N_WORK = W_EO + ek.N_OUT
 # Rows of the boolean work space (``wb``).
 WB_CONVERGED, WB_BAD, WB_POWERED = range(3)
@@ -159,20 +157,22 @@ def _chunk(
     # Rows as arrays.
     meas_x, meas_f, vel = fs[R_MEAS_X], fs[R_MEAS_F], fs[R_VEL]
     error = fs[R_ERROR]
-    have_prev, converged, passive = fb[B_HAVE_PREV], fb[B_CONVERGED], fb[B_PASSIVE]
+    sb, passive = fb[: cmd.N_BOOL_STATE], fb[B_PASSIVE]
     s_last_pos, s_last_offset = fs[R_S_LAST_POS], fs[R_S_LAST_OFFSET]
     below, first = fs[R_BELOW], fs[R_FIRST]
     x, v, ref, ref_rate = fs[R_X], fs[R_V], fs[R_REF], fs[R_REF_RATE]
     fatigue, finger = fs[R_FATIGUE], fs[R_FINGER]
     em_setpoint, em_speed = fs[R_SETPOINT], fs[R_SPEED]
     # The period's work space.
-    block = wf[: ck.N_STEP_ROWS]
+    block = wf[: cmd.N_RT_ROWS]
     out = block[ck.B_OUT : ck.B_OUT + ck.N_CONTROLLER_OUT]
     target = wf[W_TARGET]
-    safe_sp, safe_speed, reach = wf[W_SAFE_SP], wf[W_SAFE_SPEED], wf[W_REACH]
+    safe_sp, safe_speed = block[cmd.RT_SAFE_SP], block[cmd.RT_SAFE_SPEED]
+    reach = wf[W_REACH]
     eo = wf[W_EO : W_EO + ek.N_OUT]
     conv_out, bad, powered = wb[WB_CONVERGED], wb[WB_BAD], wb[WB_POWERED]
-    mode_out, flags_out = ws[0], ws[1]
+    mode_out = ws[0]
+    no_target = kf[:0]
     any_passive = False
     for f in range(n):
         any_passive = any_passive or passive[f]
@@ -186,11 +186,11 @@ def _chunk(
         for f in range(n):
             target[f] = xp if passive[f] else xa
         n_bad = cmd.command_period(
-            t + lead, ki[KI_RL_STEPS] + i, meas_x, meas_f, fs[R_CTRL : R_CTRL + cmd.N_STATE],
-            have_prev, converged, passive, any_passive, ex, c, ki[KI_CTRL_FLAGS], rk, ki, kf,
-            block, case, conv_out, bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch,
-            ctrl_mode, no_session, no_session, s_last_pos, s_last_offset, sk, mode_out,
-            flags_out, safe_sp, safe_speed, counts,
+            t + lead, ki[KI_RL_STEPS] + i, meas_x, meas_f, no_target, block, case, ws,
+            passive, any_passive, ctrl_mode, no_session, no_session,
+            fs[R_CTRL : R_CTRL + cmd.N_STATE], sb, ex, c, ki[KI_CTRL_FLAGS], kf, conv_out,
+            bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ki, s_last_pos,
+            s_last_offset, sk, counts,
         )  # fmt: skip
         if n_bad:
             for f in range(n):
@@ -296,9 +296,9 @@ def _fields(loop: Loop, em: Emulator) -> list[tuple[int, object, str]]:
         (R_REF_RATE, em, "ref_rate"),
         (R_MOTOR, em, "motor"),
         (R_FATIGUE, pat, "fatigue"),
-        (R_FINGER, em, "_finger"),
-        (R_ACTIVE, em, "_active"),
-        (R_RESIST, em, "_resist"),
+        (R_FINGER, em, "finger_force"),
+        (R_ACTIVE, em, "active_force"),
+        (R_RESIST, em, "resistive_force"),
         (R_SETPOINT, em, "setpoint"),
         (R_SPEED, em, "speed_mm_s"),
     ]
@@ -324,7 +324,7 @@ def unsupported(loop: Loop, em: Emulator) -> str | None:
         return "a passive exercise of another kind"
     if em.n != ctrl.n:
         return "a loop and an emulator of different sizes"
-    if em._pending is not None:  # noqa: SLF001
+    if em.command_pending:
         return "a command pending at the device"
     if em.safe.any() or em.stopped.any() or loop.safety.stop_latched.any():
         return "a latch (SAFE, STOPPED or the protective stop)"
@@ -360,8 +360,7 @@ def run_closed_loop(
         fs[row] = getattr(owner, name)
     fs[R_MEAS_X], fs[R_MEAS_F] = position, force
     fb = np.zeros((N_BOOL_ROWS, n), dtype=bool)
-    count, mask = ctrl._passive()  # noqa: SLF001
-    fb[B_PASSIVE] = ctrl._passive_fingers(count, mask)  # noqa: SLF001
+    fb[B_PASSIVE] = ctrl.passive_fingers()
     if rl is not None:
         fb[B_HAVE_PREV], fb[B_CONVERGED] = rl.have_prev, rl.converged
     *nets, rk, ri = ctrl.network_args()  # wa, ..., scratch; the RLNN's constants, ints
@@ -381,7 +380,7 @@ def run_closed_loop(
     ki = np.zeros(N_KI, dtype=np.int64)
     ki[: cmd.N_RLNN_INTS] = ri
     ki[KI_SUBSTEPS] = slide.substeps
-    ki[KI_CTRL_FLAGS] = ctrl._flags  # noqa: SLF001
+    ki[KI_CTRL_FLAGS] = ctrl.kernel_flags
     ki[KI_PATIENT_FLAGS] = em.patient.kernel_flags
     ki[KI_RLNN] = rl is not None
     threads = max(1, threads)
@@ -410,13 +409,14 @@ def run_closed_loop(
             times = [em.t]
             for _ in range(k * substeps):
                 times.append(times[-1] + h)
-            x_int, v_int, shape, at = em._intentions(times)  # noqa: SLF001
+            x_int, v_int, shape, at = em.intentions(times)
             noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
             events = np.zeros((k, n), dtype=np.uint8)
             run(
                 bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
                 np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
-                noise, events, counts, ctrl._k, rk, safety._k, integ.kernel_constants, ex, kf, ki,  # noqa: SLF001
+                noise, events, counts, ctrl.constants, rk, safety.constants, integ.kernel_constants,
+                ex, kf, ki,
                 *work,
             )  # fmt: skip
             em.t = times[-1]
@@ -454,10 +454,9 @@ def _hand_back(
     for row, owner, name in fields:
         setattr(owner, name, fs[row].copy())
     em.mode = em_mode
-    safety._counts += counts.sum(axis=0)  # noqa: SLF001
+    safety.add_counts(counts.sum(axis=0))
     if rl is not None:
         rl.have_prev, rl.converged = fb[B_HAVE_PREV].copy(), fb[B_CONVERGED].copy()
-        rl._all_prev = bool(rl.have_prev.all())  # noqa: SLF001
 
 
 recompile_when_changed(

@@ -116,9 +116,12 @@ class Emulator:
         self.exercise_t0: float | None = 0.0
         """When the present session's exercise began (the patient follows it from there),
         s; None while the patient waits for it (``hold_exercise``)."""
-        self._finger = np.zeros(n)
-        self._active = np.zeros(n)
-        self._resist = np.zeros(n)
+        self.finger_force = np.zeros(n)
+        """Per finger: the finger's force on the slide at the period's end, N."""
+        self.active_force = np.zeros(n)
+        """Per finger: its active (voluntary) part, N."""
+        self.resistive_force = np.zeros(n)
+        """Per finger: its resistive part (tone, spasticity), N."""
         self._session_of = np.repeat(np.arange(self.n_sessions), N_FINGERS)
         self._each_finger = np.arange(n)
         # From 40 sessions on the physics shares the slides among threads.
@@ -128,6 +131,11 @@ class Emulator:
         self._physics(0)  # what the force sensor measures at the start
 
     # -- commands -------------------------------------------------------------
+    @property
+    def command_pending(self) -> bool:
+        """Has a command been received that is not applied yet (``apply_pending``)?"""
+        return self._pending is not None
+
     def receive(
         self,
         mode: np.ndarray,
@@ -206,7 +214,7 @@ class Emulator:
         times = [self.t]
         for _ in range(substeps):
             times.append(times[-1] + integ.h)
-        x_int, v_int, shape, at = self._intentions(times)
+        x_int, v_int, shape, at = self.intentions(times)
         out = np.empty((kernels.N_OUT, self.n))
         self._integrate(
             self.x,
@@ -232,11 +240,11 @@ class Emulator:
         self.x, self.v = out[kernels.O_X], out[kernels.O_V]
         self.ref, self.ref_rate = out[kernels.O_REF], out[kernels.O_REF_RATE]
         self.motor, pat.fatigue = out[kernels.O_MOTOR], out[kernels.O_FATIGUE]
-        self._finger, self._active = out[kernels.O_FINGER], out[kernels.O_ACTIVE]
-        self._resist = out[kernels.O_RESIST]
+        self.finger_force, self.active_force = out[kernels.O_FINGER], out[kernels.O_ACTIVE]
+        self.resistive_force = out[kernels.O_RESIST]
         self.t = times[-1]
 
-    def _intentions(
+    def intentions(
         self, times: list[float]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The patient's intention at each of ``times``, for the physics kernel:
@@ -284,9 +292,9 @@ class Emulator:
             self.motor,
             self.t,
             pat.fatigue,
-            self._finger,
-            self._active,
-            self._resist,
+            self.finger_force,
+            self.active_force,
+            self.resistive_force,
         )
 
     def restore(self, checkpoint: tuple[object, ...]) -> None:
@@ -299,9 +307,9 @@ class Emulator:
             self.motor,
             self.t,
             self.patient.fatigue,
-            self._finger,
-            self._active,
-            self._resist,
+            self.finger_force,
+            self.active_force,
+            self.resistive_force,
         ) = checkpoint  # type: ignore[assignment]
 
     # -- measurement ----------------------------------------------------------
@@ -311,7 +319,7 @@ class Emulator:
         out = np.empty((2, self.n))
         kernels.measure(
             self.x,
-            self._finger,
+            self.finger_force,
             self.rng.normal(0.0, p.force_noise_n, self.n),
             p.position_resolution_mm,
             p.force_resolution_n,
@@ -334,9 +342,9 @@ class Emulator:
             position_mm=self.x.copy(),
             velocity_mm_s=self.v.copy(),
             motor_force_n=self.motor.copy(),
-            finger_force_n=self._finger.copy(),
-            active_force_n=self._active.copy(),
-            resistive_force_n=self._resist.copy(),
+            finger_force_n=self.finger_force.copy(),
+            active_force_n=self.active_force.copy(),
+            resistive_force_n=self.resistive_force.copy(),
             strength_cap_n=self.patient.strength_cap.copy(),
         )
 

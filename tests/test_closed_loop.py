@@ -64,7 +64,7 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
     state["convergence.below_since"] = loop.convergence.below_since
     for k in ("x", "v", "ref", "ref_rate", "motor", "setpoint", "speed_mm_s", "mode", "t"):
         state[f"emulator.{k}"] = np.asarray(getattr(em, k))
-    for k in ("_finger", "_active", "_resist"):
+    for k in ("finger_force", "active_force", "resistive_force"):
         state[f"emulator.{k}"] = np.asarray(getattr(em, k))
     state["emulator.fatigue"] = em.patient.fatigue
     state["emulator.commands_applied"] = em.commands_applied

@@ -1,11 +1,14 @@
-"""A real-time period in one kernel call (``Controller.command_now``) is the one-by-one
-path (``Controller.step``, ``SafetyStage.apply``, ``Controller.commanded``), bit for bit.
+"""A control period (``Controller.command``: one call of
+``core.command_kernels.command_period``) gives a session the same bits whatever runs
+beside it, and whichever way its targets come.
 
-Two loops of the same settings and seed get the same measurements, period by period
-(those an emulated patient answers the first loop's commands with, with NaNs and
-infinities injected): one through ``Loop.command``'s kernel, one through the kernels
-one by one. Every command, every field of the internals, every event and every array
-of state must be the same bits, each period.
+A session alone and the same session in a batch (three sessions in the serial kernel,
+forty in the threaded one) get the same measurements, period by period (those an
+emulated patient answers the alone loop's commands with, NaNs and infinities
+injected): every command, every field of the internals, every event and every array
+of state must be the same bits, each period. An exercise of another kind (its targets
+given to the kernel) that computes the standard formula must give the standard bits.
+The formulas themselves are checked against numpy references in ``test_kernels``.
 """
 
 from __future__ import annotations
@@ -19,23 +22,13 @@ import pytest
 
 from core.controllers import Controller, ControllerConfig, ControllerKind, Internals
 from core.engine import Loop
-from core.exercise import GraspRelease
-from core.protocol import Mode
+from core.exercise import ContinuousPassiveMotion, GraspRelease
+from core.protocol import N_FINGERS, Mode
 from core.rlnn import RLNN, RLNNConfig
 from emulator.device import Emulator
 from emulator.patient import preset
 
 PERIOD_S = 0.01
-
-
-def one_by_one(loop: Loop, t: float, position: np.ndarray, force: np.ndarray, hold: object):
-    ctrl, safety = loop.controller, loop.safety
-    proposal, internals = ctrl.step(t, position, force)
-    safe = safety.apply(
-        proposal.mode, proposal.setpoint_mm, proposal.speed_cm_s, position, force, hold
-    )
-    ctrl.commanded(safe[2])
-    return safe, internals
 
 
 def same(a: object, b: object, what: str) -> None:
@@ -60,49 +53,85 @@ def state(loop: Loop) -> dict[str, object]:
         out |= {f"rl.{k}": getattr(rl, k) for k in ("trace_a1", "trace_a2", "trace_c1")}
         out |= {f"rl.{k}": getattr(rl, k) for k in ("trace_c2", "good_wa", "good_wc")}
         out["rl.steps"] = np.array(rl.steps)
-        out["rl._all_prev"] = np.array(rl._all_prev)  # noqa: SLF001
     return out
 
 
-Event = Callable[[int, Loop, np.ndarray, np.ndarray], object]
+Event = Callable[[int, Loop, np.ndarray, np.ndarray, np.ndarray], object]
 
 
-def run_both(
+def part(value: object, session: int, sessions: int) -> object:
+    """Session ``session``'s share of a batch's array (per finger or per session)."""
+    a = np.asarray(value)
+    if a.ndim == 0:
+        return a
+    if a.shape[0] == sessions * N_FINGERS:
+        return a[session * N_FINGERS : (session + 1) * N_FINGERS]
+    if a.shape[0] == sessions:
+        return a[session : session + 1]
+    return a
+
+
+def run_alone_and_batched(
     cfg: ControllerConfig,
     patient: str,
     periods: int,
+    sessions: int,
     event: Event | None = None,
-    sessions: int = 1,
-) -> tuple[Loop, Loop, int]:
-    """Both loops through ``periods``; ``event(k, loop, position, force)`` may change a
-    loop (called on both) or the measurement (in place) and return a hold."""
-    fast, slow = (Loop(cfg, sessions, PERIOD_S, np.random.default_rng(3)) for _ in range(2))
-    patients = [preset(patient)] * sessions
-    em = Emulator(patients, GraspRelease(cfg.exercise), seed=4, period_s=PERIOD_S)
+) -> tuple[list[Loop], Loop, int]:
+    """``sessions`` loops alone and one loop of them all through ``periods``, the
+    batch's RLNN weights those of the loops alone. ``event(k, loop, position, force,
+    who)`` may change a loop (called on the batch and on each loop alone; ``who``: the
+    batch's sessions the loop holds, in order) or the measurement (in place: the
+    batch's; a loop alone gets a copy of its share) and return a hold (per session
+    of the loop)."""
+    alone = [Loop(cfg, 1, PERIOD_S, np.random.default_rng(3 + s)) for s in range(sessions)]
+    batch = Loop(cfg, sessions, PERIOD_S, np.random.default_rng(0))
+    if batch.controller.rlnn is not None:
+        weights = [lp.controller.rlnn.weights() for lp in alone]  # type: ignore[union-attr]
+        batch.controller.rlnn.set_weights(
+            {k: np.concatenate([w[k] for w in weights]) for k in weights[0]}
+        )
+    em = Emulator([preset(patient)] * sessions, GraspRelease(cfg.exercise), seed=4)
     position, force = em.measured()
     recovered = 0
     for k in range(periods):
         t = k * PERIOD_S
-        hold = None
-        if event is not None:
-            for loop in (fast, slow):
-                hold = event(k, loop, position, force)
-        safe_a, int_a = fast.command(t, position.copy(), force.copy(), hold)
-        safe_b, int_b = one_by_one(slow, t, position.copy(), force.copy(), hold)
-        at = f"period {k}"
-        for name, a, b in zip(("mode", "flags", "setpoint", "speed"), safe_a, safe_b, strict=True):
-            same(a, b, f"{at}: command {name}")
-        for name in Internals.FIELDS:
-            same(getattr(int_a, name), getattr(int_b, name), f"{at}: internals {name}")
-        recovered += int(np.count_nonzero(int_a.nan_recovered))
-        sa, sb = state(fast), state(slow)
-        for name in sa:
-            same(sa[name], sb[name], f"{at}: {name}")
-        mode, _, setpoint, speed = safe_a
+        everyone = np.arange(sessions)
+        hold = event(k, batch, position, force, everyone) if event is not None else None
+        safe_b, int_b = batch.command(t, position.copy(), force.copy(), hold)
+        recovered += int(np.count_nonzero(int_b.nan_recovered))
+        state_b = state(batch)
+        for s, loop in enumerate(alone):
+            own_hold = None
+            if event is not None:
+                share = part(position, s, sessions), part(force, s, sessions)
+                own_hold = event(k, loop, share[0].copy(), share[1].copy(), everyone[s : s + 1])
+            safe_a, int_a = loop.command(
+                t, part(position, s, sessions).copy(), part(force, s, sessions).copy(), own_hold
+            )
+            at = f"period {k}, session {s}"
+            names = ("mode", "flags", "setpoint", "speed")
+            for name, a, b in zip(names, safe_a, safe_b, strict=True):
+                same(a, part(b, s, sessions), f"{at}: command {name}")
+            for name in Internals.FIELDS:
+                same(
+                    getattr(int_a, name),
+                    part(getattr(int_b, name), s, sessions),
+                    f"{at}: internals {name}",
+                )
+            state_a = state(loop)
+            for name, value in state_a.items():
+                if name == "events":
+                    mine = [(t_, f - s * N_FINGERS) for t_, f, _ in batch.controller.events
+                            if f // N_FINGERS == s]  # fmt: skip
+                    same(value, np.array(mine).reshape(-1, 2), f"{at}: events")
+                elif name != "safety.counts":
+                    same(value, part(state_b[name], s, sessions), f"{at}: {name}")
+        mode, _, setpoint, speed = safe_b
         em.receive(mode, np.zeros(sessions, dtype=np.int64), setpoint, speed)
         em.advance()
         position, force = em.measured()
-    return fast, slow, recovered
+    return alone, batch, recovered
 
 
 @pytest.mark.parametrize(
@@ -120,104 +149,133 @@ def run_both(
     ],
     ids=["rlnn", "pid", "constant", "adaptive-turns", "converging"],
 )
-def test_a_real_time_period_is_the_one_by_one_path(
+def test_a_session_is_the_same_alone_or_in_a_batch(
     kind: ControllerKind, patient: str, rlnn: RLNNConfig
 ) -> None:
-    fast, _, _ = run_both(ControllerConfig(kind=kind, rlnn=rlnn), patient, 400)
-    assert fast.controller._realtime  # noqa: SLF001 (the kernel ran, not the fallback)
-
-
-def test_knobs_modes_holds_and_stops_are_the_same() -> None:
-    """Sensitivities, a PASSIVE spell, a hold, a protective stop and its reset."""
-
-    def event(k: int, loop: Loop, position: np.ndarray, force: np.ndarray) -> object:
-        ctrl = loop.controller
-        if k == 40:
-            ctrl.set_sensitivity(2, 0.3)
-        if k == 80:
-            ctrl.set_mode(Mode.PASSIVE)
-        if k == 160:
-            ctrl.set_mode(Mode.ACTIVE)
-        if k == 200:
-            loop.safety.protective_stop()
-        if k == 230:
-            loop.safety.reset()
-        return np.array([True]) if 250 <= k < 270 else None
-
-    fast, _, _ = run_both(ControllerConfig(), "moderate", 320, event)
-    counts = fast.safety.counts
-    assert counts.stopped_commands == 30
-
-
-@pytest.mark.filterwarnings("ignore:overflow encountered", "ignore:invalid value")
-def test_nan_recoveries_are_the_same() -> None:
-    """A NaN position, an infinite force, and weights whose updates overflow: the NaN
-    guard acts in the kernel as in numpy."""
-
-    def event(k: int, loop: Loop, position: np.ndarray, force: np.ndarray) -> object:
-        if k == 50:
-            position[2] = np.nan
-        if k == 90:
-            force[4] = np.inf
-        rl = loop.controller.rlnn
-        if k == 130 and rl is not None:
-            rl.wc2[1] = 1e200
-            rl.wa2[3] = 1e308  # finite weights whose sum is not: nothing is bad
-            rl.snapshot()  # good weights that overflow again: recovery after recovery
-        return None
-
-    fast, _, recovered = run_both(ControllerConfig(), "mild", 300, event)
-    fingers = {f for _, f, _ in fast.controller.events}
-    assert fingers == {1, 2, 4}
-    assert recovered > 10
-
-
-def test_an_exercise_of_another_kind_takes_the_one_by_one_path() -> None:
-    class Shifted(GraspRelease):
-        pass
-
-    loop = Loop(ControllerConfig(), 1, PERIOD_S, np.random.default_rng(0))
-    assert loop.controller.command_now(0.0, np.full(5, 20.0), np.zeros(5), loop.safety) is not None
-    loop.controller.active_exercise = Shifted(loop.controller.cfg.exercise)
-    position = np.full(5, 20.0)
-    assert loop.controller.command_now(0.01, position, np.zeros(5), loop.safety) is None
-    safe, _ = loop.command(0.01, position, np.zeros(5))  # the one-by-one path
-    assert np.isfinite(safe[2]).all()
+    run_alone_and_batched(ControllerConfig(kind=kind, rlnn=rlnn), patient, 300, 3)
 
 
 @pytest.mark.parametrize("kind", [ControllerKind.RLNN, ControllerKind.PID])
-def test_a_small_batch_is_the_same_session_by_session(kind: ControllerKind) -> None:
-    """Three sessions in one serial kernel call: per-session PASSIVE, hold and stop."""
+def test_the_threaded_batch_is_the_same_session_by_session(kind: ControllerKind) -> None:
+    """Forty sessions (200 fingers): the kernel's threaded variant."""
+    _, batch, _ = run_alone_and_batched(ControllerConfig(kind=kind), "moderate", 60, 40)
+    assert batch.controller.n >= 200
 
-    def event(k: int, loop: Loop, position: np.ndarray, force: np.ndarray) -> object:
-        if k == 30:
-            loop.controller.set_mode(Mode.PASSIVE, session=1)
-        if k == 60:
-            loop.safety.protective_stop(np.array([False, False, True]))
-        if k == 90:
+
+def test_knobs_modes_holds_and_stops_are_the_same_in_a_batch() -> None:
+    """Per-session sensitivities, a PASSIVE spell, holds, a protective stop and its
+    reset, a NaN: each session of the batch as alone."""
+
+    def event(
+        k: int, loop: Loop, position: np.ndarray, force: np.ndarray, who: np.ndarray
+    ) -> object:
+        ctrl, last = loop.controller, who == 2
+        for s in np.flatnonzero(last):
+            if k == 40:
+                ctrl.set_sensitivity(2, 0.3, session=int(s))
+            if k == 80:
+                ctrl.set_mode(Mode.PASSIVE, session=int(s))
+        if k == 160:
+            ctrl.set_mode(Mode.ACTIVE)
+        if k == 200:
+            loop.safety.protective_stop(last)
+        if k == 230:
             loop.safety.reset()
         if k == 120:
-            position[7] = np.nan  # session 1, finger 2
-        return np.array([k % 50 < 5, False, False])
+            position[7 % len(position)] = np.nan  # the batch's: session 1, finger 2
+        return np.array([250 <= k < 270 and s != 1 for s in who])
 
-    fast, _, _ = run_both(ControllerConfig(kind=kind), "moderate", 200, event, sessions=3)
-    assert fast.controller.one_call
-    assert {f for _, f, _ in fast.controller.events} == {7}
+    alone, batch, _ = run_alone_and_batched(ControllerConfig(), "moderate", 320, 3, event)
+    assert batch.safety.counts.stopped_commands == 30  # session 2, periods 200-229
+    assert {f for _, f, _ in batch.controller.events} == {7}
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered", "ignore:invalid value")
+def test_nan_recoveries_are_the_same_in_a_batch() -> None:
+    """A NaN position, an infinite force, and weights whose updates overflow."""
+
+    def event(
+        k: int, loop: Loop, position: np.ndarray, force: np.ndarray, who: np.ndarray
+    ) -> object:
+        if k == 50:
+            position[2] = np.nan  # the batch's: session 0, finger 2
+        if k == 90:
+            force[-1] = np.inf  # the batch's: session 1, finger 4
+        rl = loop.controller.rlnn
+        if k == 130 and rl is not None:
+            for i, s in enumerate(who):
+                if s == 0:
+                    rl.wc2[i * N_FINGERS + 1] = 1e200
+                    rl.wa2[i * N_FINGERS + 3] = 1e308  # finite, with a sum that is not
+            rl.snapshot()  # good weights that overflow again: recovery after recovery
+        return None
+
+    _, batch, recovered = run_alone_and_batched(ControllerConfig(), "mild", 300, 2, event)
+    fingers = {f for _, f, _ in batch.controller.events}
+    assert fingers == {1, 2, 9}
+    assert recovered > 10
+
+
+class Shifted(GraspRelease):
+    """The standard grasp/release formula, as an exercise of another kind would give it
+    (the controller evaluates it and hands the kernel the targets)."""
+
+    def __call__(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        return super().__call__(t)
+
+
+class Triangle(ContinuousPassiveMotion):
+    """The standard CPM formula, likewise."""
+
+
+def test_an_exercise_of_another_kind_gives_the_standard_bits() -> None:
+    """Targets given to the kernel (``CF_TARGETS_GIVEN``) run the same period."""
+
+    def event(k: int, loop: Loop) -> object:
+        if k == 0 and loop is given:
+            ctrl = loop.controller
+            ctrl.active_exercise = Shifted(ctrl.cfg.exercise)
+            ctrl.passive_exercise = Triangle(ctrl.cfg.exercise)
+        if k == 60:
+            loop.controller.set_mode(Mode.PASSIVE, session=0)
+        if k == 150:
+            loop.controller.set_mode(Mode.ACTIVE)
+        return None
+
+    cfg = ControllerConfig()
+    standard = Loop(cfg, 2, PERIOD_S, np.random.default_rng(3))
+    given = copy.deepcopy(standard)
+    em = Emulator([preset("moderate")] * 2, GraspRelease(cfg.exercise), seed=4)
+    position, force = em.measured()
+    for k in range(200):
+        t = k * PERIOD_S
+        for loop in (standard, given):
+            event(k, loop)
+        safe_a, int_a = standard.command(t, position, force)
+        safe_b, int_b = given.command(t, position, force)
+        for a, b in zip(safe_a, safe_b, strict=True):
+            same(a, b, f"period {k}: command")
+        for name in Internals.FIELDS:
+            same(getattr(int_a, name), getattr(int_b, name), f"period {k}: {name}")
+        mode, _, setpoint, speed = safe_a
+        em.receive(mode, np.zeros(2, dtype=np.int64), setpoint, speed)
+        em.advance()
+        position, force = em.measured()
+    sa, sb = state(standard), state(given)
+    for name in sa:
+        same(sa[name], sb[name], name)
 
 
 @pytest.mark.filterwarnings("ignore:invalid value")
-def test_settings_changed_during_a_session_are_the_same() -> None:
-    """New learning settings, new weights, a snapshot, an exercise of another kind
-    and back, a NaN in the very first period."""
+def test_settings_changed_during_a_session_are_the_same_in_a_batch() -> None:
+    """New learning settings, new weights, a snapshot, a NaN in the very first period."""
     cfg = ControllerConfig()
     weights = RLNN(cfg.rlnn, 5, PERIOD_S, np.random.default_rng(9)).weights()
 
-    class Shifted(GraspRelease):
-        pass
-
-    def event(k: int, loop: Loop, position: np.ndarray, force: np.ndarray) -> object:
-        ctrl = loop.controller
-        rl = ctrl.rlnn
+    def event(
+        k: int, loop: Loop, position: np.ndarray, force: np.ndarray, who: np.ndarray
+    ) -> object:
+        rl = loop.controller.rlnn
         assert rl is not None
         if k == 0:
             force[0] = np.nan
@@ -229,15 +287,10 @@ def test_settings_changed_during_a_session_are_the_same() -> None:
             rl.set_weights(weights)
         if k == 180:
             rl.snapshot()
-        if k == 200:
-            ctrl.active_exercise = Shifted(cfg.exercise)
-        if k == 240:
-            ctrl.active_exercise = GraspRelease(cfg.exercise)
         return None
 
-    fast, _, _ = run_both(cfg, "mild", 300, event)
-    assert fast.controller.one_call
-    assert (0.0, 0, "nan_recovery") in fast.controller.events
+    _, batch, _ = run_alone_and_batched(cfg, "mild", 240, 2, event)
+    assert (0.0, 0, "nan_recovery") in batch.controller.events
 
 
 def test_a_copied_loop_runs_as_the_original() -> None:

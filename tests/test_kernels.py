@@ -961,21 +961,18 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
         force = rng.normal(0.0, rng.choice([0.5, 3.0, 8.0]), n)
         position_in = _with_bad_values(rng, position, 0.003)
         force_in = _with_bad_values(rng, force, 0.003)
-        proposal, internals = ctrl.step(t, position_in, force_in)
+        (mode, _, setpoint, speed), internals = ctrl.command(t, position_in, force_in, stage)
         want = ref.step(t, position_in, force_in)
         at = f"{case} at {period_s} s, period {period}"
-        assert_same(proposal.mode, want["mode"], f"{at}: mode")
-        assert_same(proposal.setpoint_mm, want["setpoint"], f"{at}: setpoint")
-        assert_same(proposal.speed_cm_s, want["speed"], f"{at}: speed")
         for key, attr in INTERNALS.items():
             assert_same(getattr(internals, attr), want[key], f"{at}: {attr}")
         # The safety stage, then the PID follows what it let through (as the engine does).
-        safe = stage.apply(*proposal, position_in, force_in)
         ref_safe = ref_stage.apply(
             want["mode"], want["setpoint"], want["speed"], position_in, force_in
         )
-        assert_same(safe[2], ref_safe[2], f"{at}: safe setpoint")
-        ctrl.commanded(safe[2])
+        assert_same(mode, ref_safe[0], f"{at}: mode")
+        assert_same(setpoint, ref_safe[2], f"{at}: safe setpoint")
+        assert_same(speed, ref_safe[3], f"{at}: safe speed")
         ref.commanded(ref_safe[2])
         pid = ctrl.pid
         assert_same(pid.offset, ref.offset, f"{at}: PID offset")
@@ -988,6 +985,16 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
     if cfg.kind == ControllerKind.PID:
         expected |= {f"case {c}" for c in (TRACK, SUPPLY, FRICTION, ADEQUATE)}
     assert expected <= ref.seen, expected - ref.seen
+
+
+def commanded(ctrl: Controller, setpoint: np.ndarray) -> None:
+    """The anti-windup of a period (``kernels.controller_commanded``) on ``ctrl``'s live
+    state rows."""
+    pid = ctrl.pid
+    kernels.controller_commanded(
+        setpoint, ctrl.position_now, ctrl.velocity, pid.offset, pid.integral, ctrl.lead_s,
+        ctrl.last_offset, pid.offset, pid.integral,
+    )  # fmt: skip
 
 
 def test_an_unchanged_setpoint_is_not_a_cut() -> None:
@@ -1006,11 +1013,11 @@ def test_an_unchanged_setpoint_is_not_a_cut() -> None:
     rounded = setpoint - ctrl.position_now - ctrl.velocity * ctrl.lead_s
     assert np.count_nonzero(np.abs(rounded) < np.abs(offset)) > n // 10  # rounding bites
     ctrl.pid.offset, ctrl.pid.integral = offset.copy(), integral.copy()
-    ctrl.commanded(setpoint)
+    commanded(ctrl, setpoint)
     assert_same(ctrl.pid.offset, offset, "offset after an unchanged setpoint")
     assert_same(ctrl.pid.integral, integral, "integral after an unchanged setpoint")
     halfway = ctrl.position_now + ctrl.velocity * ctrl.lead_s + 0.5 * offset
-    ctrl.commanded(halfway)
+    commanded(ctrl, halfway)
     np.testing.assert_allclose(ctrl.pid.offset, 0.5 * offset, rtol=1e-9, atol=1e-12)
     assert np.all(ctrl.pid.integral == 0.0)
 
