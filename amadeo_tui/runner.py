@@ -27,9 +27,10 @@ import numpy as np
 
 from amadeo_tui import lifeline
 from amadeo_tui.cpus import keep_to_control
-from core.engine import Session, StepRecord, warm_up
+from core.engine import Session, warm_up
 from core.protocol import N_FINGERS, Flag, Mode
 from core.rlnn import RLNNConfig
+from core.step_record import StepRecord
 
 if TYPE_CHECKING:
     from amadeo_tui.sessions import SessionRequest

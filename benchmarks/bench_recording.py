@@ -79,8 +79,9 @@ from amadeo_tui.sessions import (  # noqa: E402
     session_metadata,
 )
 from benchmarks.machine import machine  # noqa: E402
-from core.engine import Session, StepRecord, Summary  # noqa: E402
+from core.engine import Session, Summary  # noqa: E402
 from core.recording import STATE, Recorder  # noqa: E402
+from core.step_record import StepRecord  # noqa: E402
 
 PERIOD_S = 0.010
 SLOW_WRITE_S = 0.030

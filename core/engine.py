@@ -21,20 +21,11 @@ from core.device import Device
 from core.fastnp import count_nonzero as _count
 from core.link import LinkLost
 from core.metrics import FingerSummary, Metrics, finger_dicts
-from core.protocol import FINGERS, N_FINGERS, Command, Mode, State, seq_diff
+from core.protocol import FINGERS, N_FINGERS, Mode, State, seq_diff
 from core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
 from core.rlnn import RLNNConfig, learning_summary
 from core.safety import SafetyStage
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    t: float
-    state: State
-    command: Command
-    internals: Internals
-    target_mm: np.ndarray
-    """The exercise target at ``t`` (what tracking is measured against), mm."""
+from core.step_record import StepRecord
 
 
 @dataclass(frozen=True)

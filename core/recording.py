@@ -51,7 +51,7 @@ from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, Any
 
 import numpy as np
 from mcap.data_stream import RecordBuilder
@@ -69,8 +69,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-if TYPE_CHECKING:
-    from core.engine import StepRecord
+from core.step_record import StepRecord
 
 STATE = "/amadeo/state"
 COMMAND = "/amadeo/command"

@@ -17,7 +17,7 @@ import pytest
 
 from amadeo_tui.linkrig import LinkRig, open_rig
 from amadeo_tui.sessions import SessionRequest, build_session, emulator_for, session_on
-from core.engine import SafePolicy, StepRecord, Summary
+from core.engine import SafePolicy, Summary
 from core.link import LinkConfig, LinkError, UdpDevice
 from core.protocol import (
     STATE_STRUCT,
@@ -27,6 +27,7 @@ from core.protocol import (
     encode_command,
     seq_newer,
 )
+from core.step_record import StepRecord
 from emulator.junk import junk_commands, junk_states
 from emulator.proxy import Impairment
 from emulator.server import EmulatorServer
