@@ -32,8 +32,9 @@ from textual.screen import ModalScreen, Screen
 from textual.widget import Widget
 from textual.widgets import Footer, Static
 
-from amadeo_tui.runner import SessionRunner, Snapshot
+from amadeo_tui.runner import SessionRunner
 from amadeo_tui.settings import Choice, SettingsScreen
+from amadeo_tui.snapshot import Snapshot
 from core.protocol import FINGERS, Mode
 from core.rlnn import learning_summary
 

@@ -19,7 +19,7 @@ from rich.text import Text
 from textual.binding import Binding
 
 from amadeo_tui.console import ConsoleApp
-from amadeo_tui.runner import HISTORY_ROWS, HISTORY_S, Snapshot
+from amadeo_tui.snapshot import HISTORY_ROWS, HISTORY_S, Snapshot
 from core.protocol import FINGERS, N_FINGERS, Mode, Status
 from core.recording import CONTROLLER, EVENTS, STATE, WARNING, Recording
 from core.report import series

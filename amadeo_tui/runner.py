@@ -18,7 +18,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import fields, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,6 +27,7 @@ import numpy as np
 
 from amadeo_tui import lifeline
 from amadeo_tui.cpus import keep_to_control
+from amadeo_tui.snapshot import HISTORY_ROWS, HISTORY_S, Snapshot
 from core.engine import Session, warm_up
 from core.protocol import N_FINGERS, Flag, Mode
 from core.rlnn import RLNNConfig
@@ -35,8 +36,6 @@ from core.step_record import StepRecord
 if TYPE_CHECKING:
     from amadeo_tui.sessions import SessionRequest
 
-HISTORY_S = 10.0
-HISTORY_ROWS = 400
 FRAME_S = 1 / 20
 REFUSED_SHOWN_S = 10.0
 """How long a refused request stays on the alarm line, s."""
@@ -56,53 +55,6 @@ SESSION_SILENT = "SESSION NOT ANSWERING: no word from it for {seconds:.1f} s"
 STOP_NOT_SENT = "STOP NOT SENT: no session (the device's watchdog frees its motors)"
 """The alarms of a console whose session process died (the watchdog: protocol v1 has
 the device free its motors 50 ms after the last valid command)."""
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """What the console shows, at one instant (arrays of five, thumb .. little)."""
-
-    t: float
-    duration_s: float
-    state: str
-    """preparing (the kernels load, or compile on a first run), ready, running, paused,
-    finished; gone (the console's view when the session process has died)."""
-    mode: Mode
-    position: np.ndarray
-    force: np.ndarray
-    desired: np.ndarray
-    target: np.ndarray
-    sensitivity: tuple[float, ...]
-    link: str
-    """ok, lost, SAFE, STOPPED; gone (no session process)."""
-    device: str
-    loop_hz: float
-    loss_pct: float | None
-    round_trip_ms: float | None
-    recording: str | None
-    recording_bytes: int
-    alarms: tuple[str, ...]
-    learning_rate: np.ndarray
-    online_error: np.ndarray
-    history_t: np.ndarray
-    """Times of the last ``HISTORY_S`` seconds, shape (k,); the rest are (k, 5)."""
-    history_position: np.ndarray
-    history_force: np.ndarray
-    history_desired: np.ndarray
-    history_target: np.ndarray
-    history_error: np.ndarray
-    """The RLNN's online error (NaN before it has one)."""
-    patient: str = ""
-    events: tuple[str, ...] = field(default_factory=tuple)
-    device_mode: Mode = Mode.IDLE
-    """The mode the device says it applies (its newest STATE)."""
-    patient_source: str = ""
-    """The patient as chosen: a preset name or a patient file's path."""
-    rlnn: RLNNConfig = field(default_factory=RLNNConfig)
-    """The RLNN's settings now (what the settings screen starts from)."""
-    rebuildable: bool = False
-    """The patient and the hidden units can still be chosen (not started, and the
-    runner knows how to build the session again)."""
 
 
 def pack(snap: Snapshot) -> tuple[tuple[object, ...], ...]:

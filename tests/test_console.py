@@ -18,15 +18,10 @@ import pytest
 from textual.widgets import Input, Static
 
 from amadeo_tui.console import ConsoleApp
-from amadeo_tui.runner import (
-    SESSION_GONE,
-    SESSION_SILENT,
-    STOP_NOT_SENT,
-    SessionRunner,
-    Snapshot,
-)
+from amadeo_tui.runner import SESSION_GONE, SESSION_SILENT, STOP_NOT_SENT, SessionRunner
 from amadeo_tui.sessions import SessionRequest, build_session
 from amadeo_tui.settings import SettingsScreen
+from amadeo_tui.snapshot import Snapshot
 from core.engine import SafePolicy, Session
 from core.protocol import Mode
 from core.recording import PERIODIC, read_recording

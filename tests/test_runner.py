@@ -10,16 +10,9 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from amadeo_tui.runner import (
-    HISTORY_ROWS,
-    History,
-    ProcessRunner,
-    SessionRunner,
-    Snapshot,
-    pack,
-    unpack,
-)
+from amadeo_tui.runner import History, ProcessRunner, SessionRunner, pack, unpack
 from amadeo_tui.sessions import SessionRequest, build_session
+from amadeo_tui.snapshot import HISTORY_ROWS, Snapshot
 from core.engine import Session, Summary
 from core.protocol import N_FINGERS
 
