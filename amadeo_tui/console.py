@@ -5,8 +5,9 @@ Left: per-finger bars of position and force, and the five sensitivity knobs. Rig
 rolling graph of the selected finger (position against target, force against the
 desired assistance) and the learning panel. Top: the session line and the alarm line;
 bottom: the status bar. Every action has a key (``?`` lists them); the protective stop
-(space) works from every screen. The session runs in ``SessionRunner``'s thread; the
-UI reads a snapshot 20 times a second.
+(space) works from every screen. The session runs in a runner (``runner_protocol.Runner``:
+a thread, a process, or a recording played back); the UI reads a snapshot 20 times a
+second.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from rich.text import Text
@@ -32,14 +32,11 @@ from textual.screen import ModalScreen, Screen
 from textual.widget import Widget
 from textual.widgets import Footer, Static
 
-from amadeo_tui.runner import SessionRunner
+from amadeo_tui.runner_protocol import Runner
 from amadeo_tui.settings import Choice, SettingsScreen
 from amadeo_tui.snapshot import Snapshot
 from core.protocol import FINGERS, Mode
 from core.rlnn import learning_summary
-
-if TYPE_CHECKING:
-    from amadeo_tui.replay import ReplayRunner
 
 FRAME_S = 1 / 20
 FORCE_RANGE_N = 20.0
@@ -207,7 +204,7 @@ class ConsoleApp(App[None]):
 
     def __init__(
         self,
-        runner: SessionRunner | ReplayRunner,
+        runner: Runner,
         *,
         frozen: Snapshot | None = None,
         on_exit: Callable[[], None] | None = None,

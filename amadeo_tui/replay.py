@@ -1,8 +1,9 @@
 """``amadeo replay FILE``: a recording played back in the console, read-only.
 
-``ReplayRunner`` stands where the live console has its session runner: it builds the
-same ``Snapshot`` from the recording at a playback cursor, which runs at a chosen speed
-or stands still (play/pause, seek, speed). No device is touched.
+``ReplayRunner`` stands where the live console has its session runner (it is a
+``runner_protocol.Runner``): it builds the same ``Snapshot`` from the recording at a
+playback cursor, which runs at a chosen speed or stands still (play/pause, seek, speed).
+No device is touched.
 """
 
 from __future__ import annotations
@@ -107,8 +108,31 @@ class ReplayRunner:
         self.speed = SPEEDS[min(len(SPEEDS) - 1, max(0, k + step))]
 
     # -- what the console asks of a runner ---------------------------------------------
+    # A recording is read-only: the requests that would drive a session do nothing
+    # (the replay's keys do not ask for them), and its settings are the recorded ones.
     def stop(self) -> None:
         self.pause()
+
+    def start(self) -> None:
+        pass
+
+    def protective_stop(self) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+    def set_mode(self, mode: Mode) -> None:
+        pass
+
+    def set_paused(self, paused: bool) -> None:
+        pass
+
+    def set_sensitivity(self, finger: int, value: float) -> None:
+        pass
+
+    def configure(self, patient: str, rlnn: RLNNConfig) -> None:
+        raise ValueError("a replay plays the recorded settings; none can be chosen")
 
     def snapshot(self) -> Snapshot:
         tc = self.cursor

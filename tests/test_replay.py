@@ -103,6 +103,25 @@ def test_the_replayed_values_are_the_recorded_ones(recording: Path) -> None:
     assert runner.snapshot().alarms == ()
 
 
+def test_a_replay_drives_nothing(recording: Path) -> None:
+    """The requests of a live console change nothing of a replay; settings are refused."""
+    rec = read_recording(recording)
+    runner = ReplayRunner(rec, clock=Clock())
+    runner.seek(2.505)
+    before = runner.snapshot()
+    runner.start()
+    runner.set_mode(Mode.PASSIVE)
+    runner.set_paused(True)
+    runner.set_sensitivity(1, 0.1)
+    runner.protective_stop()
+    runner.reset()
+    after = runner.snapshot()
+    assert not runner.playing and after.t == before.t and after.mode == before.mode
+    assert after.sensitivity == before.sensitivity and after.alarms == before.alarms
+    with pytest.raises(ValueError, match="recorded settings"):
+        runner.configure("healthy", before.rlnn)
+
+
 def test_a_recording_without_a_whole_period_cannot_be_replayed(tmp_path: Path) -> None:
     path = tmp_path / "empty.mcap"
     recorder = Recorder(path, {"patient": "mild"})
