@@ -15,7 +15,10 @@ import numpy as np
 from numba import prange
 
 from core import kernels as ck
-from core.kernels import _max, _min, _sign, kernel, recompile_when_changed, serial_and_batch
+from core.kernels import kernel, recompile_when_changed, serial_and_batch
+from core.numpy_exact import maximum as _max
+from core.numpy_exact import minimum as _min
+from core.numpy_exact import sign as _sign
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0
