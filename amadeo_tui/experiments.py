@@ -16,8 +16,8 @@ import numpy as np
 from core.controllers import Controller, ControllerConfig, ControllerKind
 from core.protocol import N_FINGERS
 from core.safety import SafetyStage
-from emulator.device import Emulator
 from emulator.patient import PatientParams
+from emulator.robot import Emulator
 
 HOLD_POSITION_MM = 50.0
 

@@ -25,8 +25,9 @@ from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from core.protocol import N_FINGERS, Mode
 from core.recording import Recorder, RecordingError, new_recording_path
 from core.rlnn import RLNNConfig, read_weights
-from emulator.device import BatchSimulator, Emulator, SimulatedDevice
+from emulator.device import BatchSimulator, SimulatedDevice
 from emulator.patient import PatientParams, load
+from emulator.robot import Emulator
 from emulator.server import STANDALONE_SPIN_S, EmulatorServer
 
 STARTUP_TIMEOUT_S = 30.0

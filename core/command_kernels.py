@@ -25,7 +25,7 @@ from numba import prange
 from core import exercise as ex_module
 from core import kernels as ck
 from core.exercise import cpm_at, grasp_at
-from core.kernels import _sign, kernel, recompile_when_changed, serial_and_batch
+from core.kernels import kernel, recompile_when_changed, serial_and_batch, sign
 from core.protocol import N_FINGERS, Flag, Mode
 
 # Rows of the controller's state block: the Controller's, its PID's (``ST_PID`` on,
@@ -299,9 +299,9 @@ def _command_period(
                 xf = inputs[ck.I_X, f]
                 if bad[f]:
                     if abs(v_ref[f]) > pf[P_MOTION_THRESHOLD]:
-                        direction = _sign(v_ref[f])
+                        direction = sign(v_ref[f])
                     else:
-                        direction = _sign(x_ref[f] - xf)
+                        direction = sign(x_ref[f] - xf)
                     friction = pf[P_FRICTION] * direction
                     out[ck.CO_DESIRED, f] = friction
                     setpoint[f] = xf + friction / pf[P_K_SERVO]

@@ -346,7 +346,7 @@ N_SAFETY_COUNTS = 6
 
 
 @kernel(inline="always")
-def _max(a: float, b: float) -> float:
+def maximum(a: float, b: float) -> float:
     """np.maximum(a, b), bit for bit: NaN if either is, b when they are equal (0.0
     and -0.0 too)."""
     if a > b or a != a:
@@ -355,7 +355,7 @@ def _max(a: float, b: float) -> float:
 
 
 @kernel(inline="always")
-def _min(a: float, b: float) -> float:
+def minimum(a: float, b: float) -> float:
     """np.minimum(a, b), bit for bit: NaN if either is, b when they are equal."""
     if a < b or a != a:
         return a
@@ -363,13 +363,13 @@ def _min(a: float, b: float) -> float:
 
 
 @kernel(inline="always")
-def _clip(a: float, lo: float, hi: float) -> float:
+def clip(a: float, lo: float, hi: float) -> float:
     """np.clip(a, lo, hi) as np.minimum(np.maximum(a, lo), hi)."""
-    return _min(_max(a, lo), hi)
+    return minimum(maximum(a, lo), hi)
 
 
 @kernel(inline="always")
-def _sign(a: float) -> float:
+def sign(a: float) -> float:
     """np.sign: 0.0 for both zeros, NaN for NaN."""
     if a > 0.0:
         return 1.0
@@ -441,32 +441,32 @@ def safety_apply(
             offset = setpoint_mm[f] - anchor
             speed = speed_cm_s[f]
         # Force limit on the commanded force.
-        clamped = _clip(offset, -limit, limit)
+        clamped = clip(offset, -limit, limit)
         if clamped != offset:
             counts[C_FORCE_CLAMPS] += 1
         offset = clamped
         # Yield to a finger already pushing beyond the limit.
         force = force_n[f] if math.isfinite(force_n[f]) else 0.0
         if force > k[S_MAX_FORCE]:
-            offset = _max(offset, give)
+            offset = maximum(offset, give)
             counts[C_YIELDS] += 1
         elif force < -k[S_MAX_FORCE]:
-            offset = _min(offset, -give)
+            offset = minimum(offset, -give)
             counts[C_YIELDS] += 1
         # Slew limit on the commanded force.
-        slewed = _clip(offset, last_offset[f] - max_step, last_offset[f] + max_step)
+        slewed = clip(offset, last_offset[f] - max_step, last_offset[f] + max_step)
         if slewed != offset:
             counts[C_SLEW_LIMITS] += 1
         offset = slewed
         # Range.
         target = anchor + offset
-        ranged = _clip(target, p_min, p_max)
-        speed_r = _clip(speed, 0.0, k[S_MAX_VELOCITY])
+        ranged = clip(target, p_min, p_max)
+        speed_r = clip(speed, 0.0, k[S_MAX_VELOCITY])
         if ranged != target or speed_r != speed:
             counts[C_RANGE_CLAMPS] += 1
         # Protective stop, and hold.
         if idle[s]:
-            ranged = _clip(anchor, p_min, p_max)
+            ranged = clip(anchor, p_min, p_max)
             speed_r = 0.0
         setpoint_out[f] = ranged
         speed_out[f] = speed_r
@@ -660,7 +660,7 @@ def controller_output_finger(
             e = math.inf
         elif math.isinf(e):
             e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
-        trust = _min(1.0, _max(0.0, (rlnn_k[K_DISTRUST] - e) / rlnn_k[K_TRUST_SPAN]))
+        trust = minimum(1.0, maximum(0.0, (rlnn_k[K_DISTRUST] - e) / rlnn_k[K_TRUST_SPAN]))
         estimate = force + scale * u[f] if residual else scale * u[f]
         patient = trust * estimate + (1.0 - trust) * force
     else:
@@ -673,14 +673,14 @@ def controller_output_finger(
         case = _SUPPLY
     else:
         moving = abs(vr) > c[C_MOTION_THRESHOLD]
-        direction = _sign(vr) if moving else _sign(error)
+        direction = sign(vr) if moving else sign(error)
         if constant:
             if flags & CF_UNIT_CONSTANT_STIFFNESS:
                 spring = error
             else:
                 spring = c[C_CONSTANT_STIFFNESS] * error
             desired = c[C_CONSTANT_ASSIST] * direction + spring
-            desired = _min(c[C_MAX_FORCE], _max(-c[C_MAX_FORCE], desired))
+            desired = minimum(c[C_MAX_FORCE], maximum(-c[C_MAX_FORCE], desired))
             case = _TRACK
         else:
             desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
@@ -698,7 +698,7 @@ def controller_output_finger(
     if rlnn and trust > 0.0:
         # The governor: the force handed to the PID leads the anticipated one by at
         # most ``governor_n`` (and the integral waits while it limits).
-        lead = _min(governor, _max(-governor, desired - robot_est))
+        lead = minimum(governor, maximum(-governor, desired - robot_est))
         reference = robot_est + lead
         freeze = abs(lead) >= governor
         if hold_on:
@@ -716,14 +716,14 @@ def controller_output_finger(
     integral = pid_integral[f]
     limit = c[C_PID_LIMIT]
     ilimit = c[C_PID_INTEGRAL_LIMIT]
-    grown = _min(_max(integral + c[C_KI] * pid_error, -ilimit), ilimit)
+    grown = minimum(maximum(integral + c[C_KI] * pid_error, -ilimit), ilimit)
     into_clamp = abs(offset) >= limit and pid_error * offset > 0
     new_integral = integral if (into_clamp or freeze) else grown
     rate = c[C_KP] * pid_error + new_integral + c[C_KD] * derivative
     if hold:
         new_integral = 0.0
         rate = 0.0
-    new_offset = _min(_max(offset + rate, -limit), limit)
+    new_offset = minimum(maximum(offset + rate, -limit), limit)
     setpoint = x + v * c[C_LEAD_S] + new_offset
     speed = c[C_MAX_SPEED]
     # PASSIVE: position control along the CPM profile.
@@ -753,7 +753,7 @@ def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
     abs_error = abs(error)
     tunnel = c[C_TUNNEL]
-    lag = _sign(error) * _max(0.0, abs_error - tunnel)  # dead band
+    lag = sign(error) * maximum(0.0, abs_error - tunnel)  # dead band
     spring = lag if flags & CF_UNIT_STIFFNESS else c[C_STIFFNESS] * lag
     need = c[C_FRICTION] * direction + c[C_SLIDE_DAMPING] * v_ref + spring
     if abs_error <= tunnel:
@@ -765,8 +765,8 @@ def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     edge = error * direction - tunnel
     if not flags & CF_UNIT_RAMP:
         edge = edge / c[C_RAMP]
-    gate = _min(1.0, _max(0.0, edge + 1.0))
-    help_ = _max(0.0, deficit) * gate * direction * sensitivity
+    gate = minimum(1.0, maximum(0.0, edge + 1.0))
+    help_ = maximum(0.0, deficit) * gate * direction * sensitivity
     # ADEQUATE > FRICTION > SUPPLY > TRACK in precedence and in value.
     if deficit <= 0.0 or gate <= 0.0:
         case = _ADEQUATE
@@ -848,6 +848,6 @@ def metrics_update(
         sq_error[f] += error * error
         assist_abs[f] += abs(robot)
         # N * mm/s * s = mJ
-        robot_work[f] += _max(0.0, robot_power) * dt * 1e-3
-        patient_work[f] += _max(0.0, patient_power) * dt * 1e-3
-        peak_force[f] = _max(peak_force[f], abs(_nan_to_num(force[f])))
+        robot_work[f] += maximum(0.0, robot_power) * dt * 1e-3
+        patient_work[f] += maximum(0.0, patient_power) * dt * 1e-3
+        peak_force[f] = maximum(peak_force[f], abs(_nan_to_num(force[f])))

@@ -42,7 +42,7 @@ from emulator import kernels as ek
 
 if TYPE_CHECKING:
     from core.engine import Loop
-    from emulator.device import Emulator
+    from emulator.robot import Emulator
 
 GROUP_SESSIONS = 8
 """Sessions in one group at most: 40 fingers of RLNN state (about 6 kB each: weights,

@@ -15,10 +15,7 @@ import numpy as np
 from numba import prange
 
 from core import kernels as ck
-from core.kernels import kernel, recompile_when_changed, serial_and_batch
-from core.numpy_exact import maximum as _max
-from core.numpy_exact import minimum as _min
-from core.numpy_exact import sign as _sign
+from core.kernels import kernel, maximum, minimum, recompile_when_changed, serial_and_batch, sign
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0
@@ -76,13 +73,13 @@ def _patient(f, x, v, x_int, v_int, shape, t, fatigue, p, inv_fade, flags):
     active, resist)."""
     cap = p[P_STRENGTH, f] * (1.0 - fatigue)
     drive = p[P_EFFORT, f] * shape + p[P_GAIN, f] * (x_int - x)
-    active = _min(_max(drive + p[P_DAMPING, f] * (v_int - v), -cap), cap)
-    beyond = _max(p[P_ROM_LO, f] - x, x - p[P_ROM_HI, f])
+    active = minimum(maximum(drive + p[P_DAMPING, f] * (v_int - v), -cap), cap)
+    beyond = maximum(p[P_ROM_LO, f] - x, x - p[P_ROM_HI, f])
     if beyond > 0.0:
-        active *= _max(0.0, 1.0 - beyond * inv_fade)
+        active *= maximum(0.0, 1.0 - beyond * inv_fade)
     resist = -p[P_PASSIVE, f] * (x - p[P_REST, f])
     if flags & F_SPASTIC:
-        resist -= p[P_SPASTICITY, f] * _max(0.0, -v - p[P_SPASTIC_THRESHOLD, f])
+        resist -= p[P_SPASTICITY, f] * maximum(0.0, -v - p[P_SPASTIC_THRESHOLD, f])
     total = active + resist
     if flags & F_TREMOR:
         total += p[P_TREMOR_AMPLITUDE, f] * math.sin(
@@ -185,7 +182,7 @@ def _integrate_finger(
     for s in range(substeps):
         # The servo reference (servo_step), or the slide itself when unpowered.
         if any_on:
-            step = _min(_max(setpoint[f] - r, -reach[f]), reach[f])
+            step = minimum(maximum(setpoint[f] - r, -reach[f]), reach[f])
             new_rate = step * k[S_INV_H]
             if on:
                 r = r + step
@@ -224,7 +221,7 @@ def _integrate_finger(
         motor_est = drive - gain * ((momentum + drive) / denom)
         slide_on = all_on
         if abs(motor_est) > k[S_FMAX]:
-            applied = _sign(motor_est) * k[S_FMAX]
+            applied = sign(motor_est) * k[S_FMAX]
             gain = 0.0
             denom = k[S_DENOM_FREE] + gain
             slide_on = False
@@ -233,7 +230,7 @@ def _integrate_finger(
         v_nofric = (momentum + applied) / denom
         at_rest = abs(v) < k[S_STICK]
         net = applied + force
-        direction = _sign(net if at_rest else v)
+        direction = sign(net if at_rest else v)
         friction = k[S_COULOMB_ON] if slide_on else k[S_COULOMB] / denom
         v_new = v_nofric - direction * friction
         hold = v_new * v_nofric <= 0.0
@@ -253,9 +250,9 @@ def _integrate_finger(
         motor_sum += applied - gain * v_new
         # PatientModel.tire, with the force at the sub-step's start.
         if flags & F_FATIGUE:
-            power_w = _max(0.0, active * v_new) * 1e-3
+            power_w = maximum(0.0, active * v_new) * 1e-3
             rate = p[P_FATIGUE_RATE, f] * power_w - fat / p[P_RECOVERY, f]
-            fat = _min(_max(fat + h * rate, 0.0), FATIGUE_MAX)
+            fat = minimum(maximum(fat + h * rate, 0.0), FATIGUE_MAX)
         x = x_new
         v = v_new
     force, active, resist = _patient(
@@ -325,7 +322,7 @@ def measure(
     for f in range(x.shape[0]):
         position_out[f] = np.rint(x[f] / position_resolution) * position_resolution
         force = np.rint((finger[f] + noise[f]) / force_resolution) * force_resolution
-        force_out[f] = _min(40.0, _max(-40.0, force))
+        force_out[f] = minimum(40.0, maximum(-40.0, force))
 
 
 recompile_when_changed(globals(), ck.__file__)  # the kernels it compiles in

@@ -49,7 +49,7 @@ from core.protocol import (
     encode_state,
     next_seq,
 )
-from emulator.device import Emulator, warm_up
+from emulator.robot import Emulator, warm_up
 
 DEFAULT_PORT = 47200
 WATCHDOG_S = 0.050

@@ -23,8 +23,9 @@ from core.exercise import GraspRelease
 from core.protocol import Mode
 from core.rlnn import RLNNConfig
 from emulator.closed_loop import run_closed_loop
-from emulator.device import BatchSimulator, Emulator
+from emulator.device import BatchSimulator
 from emulator.patient import PRESETS, preset
+from emulator.robot import Emulator
 
 
 class PeriodByPeriod:

@@ -25,8 +25,8 @@ from core.engine import Loop
 from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.protocol import N_FINGERS, Mode
 from core.rlnn import RLNN, RLNNConfig
-from emulator.device import Emulator
 from emulator.patient import preset
+from emulator.robot import Emulator
 
 PERIOD_S = 0.01
 

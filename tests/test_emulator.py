@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from core.protocol import Flag, Mode, Status
-from emulator.device import Emulator
 from emulator.patient import PatientParams, from_mapping, preset
+from emulator.robot import Emulator
 from emulator.slide import SlideParams
 
 

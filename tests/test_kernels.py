@@ -2,7 +2,7 @@
 
 Each ``Ref*`` class below is the specification: the numpy code of the commit before the
 kernels (2d95fbf: ``core/safety.py``, ``core/rlnn.py``, ``emulator/slide.py``,
-``emulator/patient.py``, ``emulator/device.py``, ``core/pid.py``, ``core/aan.py``,
+``emulator/patient.py``, ``emulator/robot.py``, ``core/pid.py``, ``core/aan.py``,
 ``core/controllers.py``), written out compactly. The tests drive the public classes
 (``SafetyStage``, ``RLNN``, ``Emulator``, ``Controller``) and the reference side by
 side on seeded random inputs and compare every period: bit for bit where the kernel
@@ -37,8 +37,8 @@ from core.pid import PIDConfig
 from core.protocol import Flag, Mode
 from core.rlnn import N_INPUTS, RLNN, RLNNConfig
 from core.safety import SafetyConfig, SafetyCounts, SafetyStage
-from emulator.device import Emulator
 from emulator.patient import PARAMETER_NAMES, PatientParams, from_mapping, preset
+from emulator.robot import Emulator
 from emulator.slide import SlideParams
 
 F = 5  # fingers per session

@@ -12,8 +12,8 @@ from core.engine import Loop
 from core.exercise import GraspRelease
 from core.protocol import Command, Flag, Mode
 from core.safety import SafetyConfig, SafetyStage
-from emulator.device import Emulator
 from emulator.patient import PatientParams
+from emulator.robot import Emulator
 
 SAFETY = SafetyConfig()
 K = SAFETY.servo_stiffness_n_per_mm

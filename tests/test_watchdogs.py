@@ -31,9 +31,9 @@ from core.protocol import (
     encode_state,
 )
 from core.recording import EVENTS, WARNING, read_recording
-from emulator.device import Emulator
-from emulator.device import warm_up as warm_up_device
 from emulator.patient import preset
+from emulator.robot import Emulator
+from emulator.robot import warm_up as warm_up_device
 from emulator.server import EmulatorServer
 
 
