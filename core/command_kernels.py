@@ -26,53 +26,33 @@ from core import exercise as ex_module
 from core import kernels as ck
 from core.exercise import cpm_at, grasp_at
 from core.kernels import kernel, recompile_when_changed, serial_and_batch, sign
+from core.layout import names, rows
+from core.pid import PID_ROWS
 from core.protocol import N_FINGERS, Flag, Mode
 
-# Rows of the controller's state block: the Controller's, its PID's (``ST_PID`` on,
-# ``PID.FIELDS``' order) and its RLNN's (``ST_RLNN`` on, in ``core.kernels.OUT_*``'s
-# order).
-(
-    ST_LGP,
-    ST_LGF,
-    ST_PREV_X,
-    ST_VEL,
-    ST_PREV_F,
-    ST_PREV_V,
-    ST_LAST_OFFSET,
-    ST_POS_NOW,
-    ST_SENS,
-    ST_PID_I,
-    ST_PID_D,
-    ST_PID_PREV,
-    ST_PID_OFFSET,
-    ST_PID_RATE,
-    ST_U,
-    ST_J,
-    ST_DELTA,
-    ST_MISS,
-    ST_CRITIC_ERROR,
-    ST_ERROR,
-    ST_LR,
-) = range(21)
-N_STATE = 21
-ST_PID, N_PID = ST_PID_I, 5
-ST_RLNN = ST_U
-_RLNN_ROWS = (ST_U, ST_J, ST_DELTA, ST_MISS, ST_CRITIC_ERROR, ST_ERROR, ST_LR)
-_OUT_ROWS = (ck.OUT_U, ck.OUT_J, ck.OUT_DELTA, ck.OUT_MISS, ck.OUT_CRITIC_ERROR, ck.OUT_ERROR)
-assert tuple(range(ST_RLNN, N_STATE)) == _RLNN_ROWS
-assert tuple(range(ck.N_OUT)) == (*_OUT_ROWS, ck.OUT_LR)
-# Rows of the RLNN's boolean state block.
-SB_HAVE_PREV, SB_CONVERGED = range(2)
-N_BOOL_STATE = 2
-# The period's float settings (``pf``).
-P_LEAD, P_K_SERVO, P_FRICTION, P_MOTION_THRESHOLD, P_MAX_SPEED = range(5)
-N_PERIOD_FLOATS = 5
-# The RLNN's integer settings (``ri``): its kernel flags, the turn length (0: both
-# networks learn every period), the snapshot interval, self-adaptive learning rate?
-RI_FLAGS, RI_TURN, RI_SNAPSHOT, RI_ADAPTIVE = range(4)
-N_RLNN_INTS = 4
+CONTROLLER_STATE = (
+    "last_good_position", "last_good_force", "prev_position", "velocity", "prev_force",
+    "prev_velocity", "last_offset", "position_now", "sensitivity",
+)  # fmt: skip
+ST = rows(
+    "ControllerState",
+    *CONTROLLER_STATE,
+    *(f"pid_{name}" for name in names(PID_ROWS)),
+    *names(ck.RLNN_OUT),
+)
+"""Rows of the controller's state block: the Controller's, its PID's (``PID.FIELDS``
+with ``pid_``) and its RLNN's (``core.kernels.RLNN_OUT``'s order)."""
+ST_PID, ST_RLNN = ST.pid_integral, ST.u
+SB = rows("RLNNFlags", "have_prev", "converged")
+"""Rows of the RLNN's boolean state block."""
+PERIOD_K = rows("PeriodConstants", "lead", "k_servo", "friction", "motion_threshold", "max_speed")
+"""The period's float settings (``pf``): the controller's lead (s), the servo's
+stiffness, the friction compensation, the motion threshold, the largest speed."""
+RLNN_I = rows("RLNNInts", "flags", "turn", "snapshot", "adaptive")
+"""The RLNN's integer settings (``ri``): its kernel flags, the turn length (0: both
+networks learn every period), the snapshot interval, self-adaptive learning rate?"""
 # The exercises' constants (``ex``): ``GraspRelease``'s, then
-# ``ContinuousPassiveMotion``'s (their ``_constants``).
+# ``ContinuousPassiveMotion``'s (their ``constants``).
 N_EX = 8
 # ``command_period``'s block: the controller step's (``core.kernels.B_*``), then the
 # safe command.
@@ -115,10 +95,10 @@ def copy_row(src, dst, f):
 @kernel(inline="always")
 def turn_flags(steps, ri):
     """The RLNN kernel's flags for the period after ``steps`` periods: which network
-    learns in turn (both every period when the turn length ``ri[RI_TURN]`` is 0), and
+    learns in turn (both every period when the turn length ``ri[RLNN_I.turn]`` is 0), and
     whether the critic learns next period (for its trace, kept one period ahead)."""
-    turn = ri[RI_TURN]
-    flags = ri[RI_FLAGS]
+    turn = ri[RLNN_I.turn]
+    flags = ri[RLNN_I.flags]
     if turn == 0:
         return flags | _BOTH_TURNS
     flags |= ck.F_CRITIC_TURN if (steps // turn) % 2 == 1 else ck.F_ACTOR_TURN
@@ -130,19 +110,19 @@ def turn_flags(steps, ri):
 @kernel(inline="always")
 def rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc, gwa, gwc):
     """The RLNN's period, taken (``rl_out``, ``conv_out``: the kernel's outputs; ``steps``:
-    the periods before it): its outputs become its state (``rl_rows``: ``ST_U`` on, the
-    learning rate only with the self-adaptive rate), and every ``ri[RI_SNAPSHOT]``
+    the periods before it): its outputs become its state (``rl_rows``: ``ST.u`` on, the
+    learning rate only with the self-adaptive rate), and every ``ri[RLNN_I.snapshot]``
     periods each finger whose weights, ``u`` and ``J`` are finite keeps its weights as
     the good ones."""
     n = have_prev.shape[0]
-    kept = ck.N_OUT if ri[RI_ADAPTIVE] else ck.OUT_LR
+    kept = len(ck.RLNN_OUT) if ri[RLNN_I.adaptive] else ck.RLNN_OUT.learning_rate
     for f in range(n):
         for r in range(kept):
             rl_rows[r, f] = rl_out[r, f]
         converged[f] = conv_out[f]
         have_prev[f] = True
-    if (steps + 1) % ri[RI_SNAPSHOT] == 0:
-        u, j = rl_rows[ck.OUT_U], rl_rows[ck.OUT_J]
+    if (steps + 1) % ri[RLNN_I.snapshot] == 0:
+        u, j = rl_rows[ck.RLNN_OUT.u], rl_rows[ck.RLNN_OUT.j]
         for f in range(n):
             if finger_finite(f, wa, wc, u, j):
                 copy_row(wa, gwa, f)
@@ -176,12 +156,12 @@ def _rlnn_period(steps, xb, outcome, rl_rows, sb, wa, wc, ta, tc, gwa, gwc, rk, 
                  conv_out):  # fmt: skip
     """One period of the RLNN alone (``RLNN.step``): the kernel on the inputs ``xb``
     and the ``outcome`` for every finger (``core.kernels``' ``_rlnn_finger``), then
-    ``rlnn_commit``. ``out`` (``ck.N_OUT`` rows) and ``conv_out`` are work space."""
+    ``rlnn_commit``. ``out`` (``len(ck.RLNN_OUT)`` rows) and ``conv_out`` are work space."""
     n = xb.shape[0]
     flags = turn_flags(steps, ri)
-    have_prev, converged = sb[SB_HAVE_PREV], sb[SB_CONVERGED]
-    u, j = rl_rows[ck.OUT_U], rl_rows[ck.OUT_J]
-    error, lr = rl_rows[ck.OUT_ERROR], rl_rows[ck.OUT_LR]
+    have_prev, converged = sb[SB.have_prev], sb[SB.converged]
+    u, j = rl_rows[ck.RLNN_OUT.u], rl_rows[ck.RLNN_OUT.j]
+    error, lr = rl_rows[ck.RLNN_OUT.error], rl_rows[ck.RLNN_OUT.learning_rate]
     for f in prange(n):
         ck.rlnn_finger(
             f, wa, wc, ta, tc, u, j, have_prev, error, converged, lr, rk, xb, outcome, flags,
@@ -219,23 +199,27 @@ def _command_period(
     the fingers among threads. Returns how many fingers the NaN guard dropped."""
     n = meas_x.shape[0]
     rlnn = (ctrl_flags & ck.CF_RLNN) != 0
-    lgp, lgf, prev_x, vel = st[ST_LGP], st[ST_LGF], st[ST_PREV_X], st[ST_VEL]
+    lgp, lgf, prev_x, vel = (
+        st[ST.last_good_position],
+        st[ST.last_good_force],
+        st[ST.prev_position],
+        st[ST.velocity],
+    )
     prev_f, prev_v, last_offset, pos_now = (
-        st[ST_PREV_F], st[ST_PREV_V], st[ST_LAST_OFFSET], st[ST_POS_NOW],
+        st[ST.prev_force], st[ST.prev_velocity], st[ST.last_offset], st[ST.position_now],
     )  # fmt: skip
-    pid_i, pid_d, pid_prev, pid_off, pid_rate = (
-        st[ST_PID_I], st[ST_PID_D], st[ST_PID_PREV], st[ST_PID_OFFSET], st[ST_PID_RATE],
-    )  # fmt: skip
+    pid_i, pid_d, pid_prev = st[ST.pid_integral], st[ST.pid_derivative], st[ST.pid_prev_measured]
+    pid_off, pid_rate = st[ST.pid_offset], st[ST.pid_rate]
     rl_rows = st[ST_RLNN:]
-    u, j, error, lr = st[ST_U], st[ST_J], st[ST_ERROR], st[ST_LR]
-    have_prev, converged = sb[SB_HAVE_PREV], sb[SB_CONVERGED]
-    inputs = block[ck.B_INPUTS : ck.B_INPUTS + ck.N_INPUT_ROWS]
+    u, j, error, lr = st[ST.u], st[ST.j], st[ST.error], st[ST.learning_rate]
+    have_prev, converged = sb[SB.have_prev], sb[SB.converged]
+    inputs = block[ck.B_INPUTS : ck.B_INPUTS + len(ck.INPUT)]
     x_ref, v_ref = block[ck.B_X_REF], block[ck.B_V_REF]
-    out = block[ck.B_OUT : ck.B_OUT + ck.N_CONTROLLER_OUT]
-    rl_out = block[ck.B_RLNN : ck.B_RLNN + ck.N_OUT]
-    outcome = inputs[ck.I_OUTCOME]
-    sens = st[ST_SENS]
-    online = rl_out[ck.OUT_ERROR] if rlnn else error
+    out = block[ck.B_OUT : ck.B_OUT + len(ck.CTRL_OUT)]
+    rl_out = block[ck.B_RLNN : ck.B_RLNN + len(ck.RLNN_OUT)]
+    outcome = inputs[ck.INPUT.outcome]
+    sens = st[ST.sensitivity]
+    online = rl_out[ck.RLNN_OUT.error] if rlnn else error
     given = (ctrl_flags & ck.CF_TARGETS_GIVEN) != 0
     # The exercise at the controller's aim.
     xa, va, xp, vp = 0.0, 0.0, 0.0, 0.0
@@ -267,27 +251,27 @@ def _command_period(
                 rl_flags, rl_out, conv_out, scratch,
             )  # fmt: skip
         bad_out += ck.controller_output_finger(
-            f, inputs, prev_v, x_ref, v_ref, sens, passive, rl_out[ck.OUT_U], online, rk,
+            f, inputs, prev_v, x_ref, v_ref, sens, passive, rl_out[ck.RLNN_OUT.u], online, rk,
             force_target, pid_i, pid_d, pid_prev, pid_off, c, ctrl_flags, out, case,
         )  # fmt: skip
     if rlnn:
         rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc,
                     good_wa, good_wc)  # fmt: skip
     for f in range(n):  # the controller's and the PID's new state
-        lgp[f] = prev_x[f] = inputs[ck.I_X, f]
-        lgf[f] = prev_f[f] = inputs[ck.I_F, f]
-        vel[f] = prev_v[f] = inputs[ck.I_V, f]
-        last_offset[f] = out[ck.CO_LAST_OFFSET, f]
-        pid_off[f] = out[ck.CO_OFFSET, f]
-        pid_i[f] = out[ck.CO_INTEGRAL, f]
-        pid_d[f] = out[ck.CO_DERIVATIVE, f]
-        pid_prev[f] = out[ck.CO_PREV_MEASURED, f]
-        pid_rate[f] = out[ck.CO_RATE, f]
-    setpoint, speed = out[ck.CO_SETPOINT], out[ck.CO_SPEED]
+        lgp[f] = prev_x[f] = inputs[ck.INPUT.x, f]
+        lgf[f] = prev_f[f] = inputs[ck.INPUT.force, f]
+        vel[f] = prev_v[f] = inputs[ck.INPUT.v, f]
+        last_offset[f] = out[ck.CTRL_OUT.last_offset, f]
+        pid_off[f] = out[ck.CTRL_OUT.offset, f]
+        pid_i[f] = out[ck.CTRL_OUT.integral, f]
+        pid_d[f] = out[ck.CTRL_OUT.derivative, f]
+        pid_prev[f] = out[ck.CTRL_OUT.prev_measured, f]
+        pid_rate[f] = out[ck.CTRL_OUT.rate, f]
+    setpoint, speed = out[ck.CTRL_OUT.setpoint], out[ck.CTRL_OUT.speed]
     n_bad = 0
     if held or bad_out or nonfinite:  # the NaN guard
         for f in range(n):
-            ok = math.isfinite(setpoint[f]) and math.isfinite(out[ck.CO_DESIRED, f])
+            ok = math.isfinite(setpoint[f]) and math.isfinite(out[ck.CTRL_OUT.desired, f])
             if held:
                 ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
             if rlnn:
@@ -296,25 +280,25 @@ def _command_period(
             n_bad += 0 if ok else 1
         if n_bad:
             for f in range(n):
-                xf = inputs[ck.I_X, f]
+                xf = inputs[ck.INPUT.x, f]
                 if bad[f]:
-                    if abs(v_ref[f]) > pf[P_MOTION_THRESHOLD]:
+                    if abs(v_ref[f]) > pf[PERIOD_K.motion_threshold]:
                         direction = sign(v_ref[f])
                     else:
                         direction = sign(x_ref[f] - xf)
-                    friction = pf[P_FRICTION] * direction
-                    out[ck.CO_DESIRED, f] = friction
-                    setpoint[f] = xf + friction / pf[P_K_SERVO]
-                    speed[f] = pf[P_MAX_SPEED]
+                    friction = pf[PERIOD_K.friction] * direction
+                    out[ck.CTRL_OUT.desired, f] = friction
+                    setpoint[f] = xf + friction / pf[PERIOD_K.k_servo]
+                    speed[f] = pf[PERIOD_K.max_speed]
                     pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
                     pid_prev[f] = np.nan
-                    out[ck.CO_OFFSET, f] = 0.0  # the period's PID output, as reset
+                    out[ck.CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
                     if rlnn:
                         rlnn_restore_finger(f, wa, wc, ta, tc, good_wa, good_wc, have_prev, u, j)
-                        rl_out[ck.OUT_J, f] = 0.0  # the period's J, as restored
+                        rl_out[ck.RLNN_OUT.j, f] = 0.0  # the period's J, as restored
                 last_offset[f] = setpoint[f] - xf
     for f in range(n):
-        pos_now[f] = inputs[ck.I_X, f]
+        pos_now[f] = inputs[ck.INPUT.x, f]
     safe_sp, safe_speed = block[RT_SAFE_SP], block[RT_SAFE_SPEED]
     ck.safety_apply(
         ctrl_mode, setpoint, speed, meas_x, meas_f, idle, stop, s_last_pos, s_last_offset,
@@ -322,7 +306,7 @@ def _command_period(
         safe_speed, counts,
     )  # fmt: skip
     ck.controller_commanded(
-        safe_sp, pos_now, vel, pid_off, pid_i, pf[P_LEAD], last_offset, pid_off, pid_i
+        safe_sp, pos_now, vel, pid_off, pid_i, pf[PERIOD_K.lead], last_offset, pid_off, pid_i
     )
     return n_bad
 

@@ -28,7 +28,7 @@ from core import kernels
 from core.aan import AANConfig
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
 from core.fastnp import count_nonzero as _count
-from core.pid import PID, PIDConfig
+from core.pid import PID, PID_ROWS, PIDConfig
 from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
 from core.rlnn import N_INPUTS, RLNN, RLNNConfig
 from core.safety import SafetyConfig, SafetyStage
@@ -36,7 +36,7 @@ from core.state_rows import row
 
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
 # The kernel's row numbers, as module globals (faster to read than kernels.*).
-_I_X, _I_F, _I_V = kernels.I_X, kernels.I_F, kernels.I_V
+_I_X, _I_F, _I_V = kernels.INPUT.x, kernels.INPUT.force, kernels.INPUT.v
 assert kernels.B_INPUTS == 0  # the inputs' rows are the block's first
 _B_X_REF, _B_V_REF = kernels.B_X_REF, kernels.B_V_REF
 _B_OUT, _B_RLNN = kernels.B_OUT, kernels.B_RLNN
@@ -56,17 +56,17 @@ _B_OUT, _B_RLNN = kernels.B_OUT, kernels.B_RLNN
 ) = (
     _B_OUT + row
     for row in (
-        kernels.CO_DESIRED,
-        kernels.CO_ROBOT_NOW,
-        kernels.CO_ESTIMATE,
-        kernels.CO_SETPOINT,
-        kernels.CO_SPEED,
-        kernels.CO_LAST_OFFSET,
-        kernels.CO_OFFSET,
-        kernels.CO_INTEGRAL,
-        kernels.CO_DERIVATIVE,
-        kernels.CO_PREV_MEASURED,
-        kernels.CO_RATE,
+        kernels.CTRL_OUT.desired,
+        kernels.CTRL_OUT.robot_now,
+        kernels.CTRL_OUT.estimate,
+        kernels.CTRL_OUT.setpoint,
+        kernels.CTRL_OUT.speed,
+        kernels.CTRL_OUT.last_offset,
+        kernels.CTRL_OUT.offset,
+        kernels.CTRL_OUT.integral,
+        kernels.CTRL_OUT.derivative,
+        kernels.CTRL_OUT.prev_measured,
+        kernels.CTRL_OUT.rate,
     )
 )
 _F64 = np.dtype(np.float64)
@@ -190,10 +190,10 @@ class Internals:
     desired_assist_n = _BlockRow(_DESIRED, "The desired robot force, N.")
     robot_force_n = _BlockRow(_ROBOT_NOW, "The estimated robot force now, N.")
     pid_output_mm = _BlockRow(_OFFSET, "The PID's offset, mm.")
-    critic_j = _LearningRow(_B_RLNN + kernels.OUT_J, "The critic's J.")
-    td_error = _LearningRow(_B_RLNN + kernels.OUT_DELTA, "The TD error.")
-    learning_rate = _LearningRow(_B_RLNN + kernels.OUT_LR, "The learning rate.")
-    online_error = _LearningRow(_B_RLNN + kernels.OUT_ERROR, "The online error.")
+    critic_j = _LearningRow(_B_RLNN + kernels.RLNN_OUT.j, "The critic's J.")
+    td_error = _LearningRow(_B_RLNN + kernels.RLNN_OUT.td_error, "The TD error.")
+    learning_rate = _LearningRow(_B_RLNN + kernels.RLNN_OUT.learning_rate, "The learning rate.")
+    online_error = _LearningRow(_B_RLNN + kernels.RLNN_OUT.error, "The online error.")
 
     @property
     def rlnn_force_n(self) -> np.ndarray:
@@ -247,15 +247,15 @@ class Controller:
         "sensitivity",
     )
     """The controller's own per-finger state (its PID's and RLNN's: their ``FIELDS``)."""
-    last_good_position = row(cmd.ST_LGP, "Per finger: the last finite position, mm.")
-    last_good_force = row(cmd.ST_LGF, "Per finger: the last finite force, N.")
-    prev_position = row(cmd.ST_PREV_X, "Per finger: last period's position, mm (NaN: none).")
-    velocity = row(cmd.ST_VEL, "Per finger: the filtered velocity, mm/s.")
-    prev_force = row(cmd.ST_PREV_F, "Per finger: last period's force, N.")
-    prev_velocity = row(cmd.ST_PREV_V, "Per finger: last period's velocity, mm/s.")
-    last_offset = row(cmd.ST_LAST_OFFSET, "Per finger: the last command's offset, mm.")
-    position_now = row(cmd.ST_POS_NOW, "Per finger: this period's position, mm.")
-    sensitivity = row(cmd.ST_SENS, "Per finger, 0-1: how much of the need is given.")
+    last_good_position = row(cmd.ST.last_good_position, "Per finger: the last finite position, mm.")
+    last_good_force = row(cmd.ST.last_good_force, "Per finger: the last finite force, N.")
+    prev_position = row(cmd.ST.prev_position, "Per finger: last period's position, mm (NaN: none).")
+    velocity = row(cmd.ST.velocity, "Per finger: the filtered velocity, mm/s.")
+    prev_force = row(cmd.ST.prev_force, "Per finger: last period's force, N.")
+    prev_velocity = row(cmd.ST.prev_velocity, "Per finger: last period's velocity, mm/s.")
+    last_offset = row(cmd.ST.last_offset, "Per finger: the last command's offset, mm.")
+    position_now = row(cmd.ST.position_now, "Per finger: this period's position, mm.")
+    sensitivity = row(cmd.ST.sensitivity, "Per finger, 0-1: how much of the need is given.")
 
     def __init__(
         self,
@@ -271,12 +271,12 @@ class Controller:
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
         self._set_modes(np.full(n_sessions, int(cfg.mode), dtype=np.int64))
-        self._rows = np.zeros((cmd.N_STATE, n))
+        self._rows = np.zeros((len(cmd.ST), n))
         """The state block (``core.command_kernels.ST_*``): the controller's vectors,
         its PID's and its RLNN's, which a real-time period updates in place."""
-        self._bool_rows = np.zeros((cmd.N_BOOL_STATE, n), dtype=bool)
+        self._bool_rows = np.zeros((len(cmd.SB), n), dtype=bool)
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
-        self.pid = PID(cfg.pid, n, period_s, self._rows[cmd.ST_PID : cmd.ST_PID + cmd.N_PID])
+        self.pid = PID(cfg.pid, n, period_s, self._rows[cmd.ST_PID : cmd.ST_PID + len(PID_ROWS)])
         self.rlnn = (
             RLNN(cfg.rlnn, n, period_s, rng, self._rows[cmd.ST_RLNN :], self._bool_rows)
             if cfg.kind == ControllerKind.RLNN
@@ -321,28 +321,28 @@ class Controller:
         self._none_bad.flags.writeable = False
         self._all_passive = np.ones(self.n, dtype=bool)
         self._no_learning = None if self.rlnn is not None else _read_only(np.zeros(self.n))
-        pf = np.zeros(cmd.N_PERIOD_FLOATS)
-        pf[cmd.P_LEAD] = self.lead_s
-        pf[cmd.P_K_SERVO] = self.k_servo
-        pf[cmd.P_FRICTION] = cfg.aan.friction_compensation_n
-        pf[cmd.P_MOTION_THRESHOLD] = cfg.aan.motion_threshold_mm_s
-        pf[cmd.P_MAX_SPEED] = VELOCITY_MAX_CM_S
+        pf = np.zeros(len(cmd.PERIOD_K))
+        pf[cmd.PERIOD_K.lead] = self.lead_s
+        pf[cmd.PERIOD_K.k_servo] = self.k_servo
+        pf[cmd.PERIOD_K.friction] = cfg.aan.friction_compensation_n
+        pf[cmd.PERIOD_K.motion_threshold] = cfg.aan.motion_threshold_mm_s
+        pf[cmd.PERIOD_K.max_speed] = VELOCITY_MAX_CM_S
         self.period_floats = pf
         """``core.command_kernels``' ``pf``: the period's float settings."""
         self._bad_work = np.zeros(self.n, dtype=bool)
         self._conv_work = np.zeros(self.n, dtype=bool)  # the RLNN's convergence
         if self.rlnn is None:
-            ri = np.zeros(cmd.N_RLNN_INTS, dtype=np.int64)
-            ri[cmd.RI_SNAPSHOT] = 1
+            ri = np.zeros(len(cmd.RLNN_I), dtype=np.int64)
+            ri[cmd.RLNN_I.snapshot] = 1
             empty = np.zeros((0, 0))
-            no_k = np.zeros(kernels.N_CONSTANTS)
+            no_k = np.zeros(len(kernels.RLNN_K))
             self._no_rlnn_fixed = (*(empty,) * 6, self._xb, empty, no_k, ri)
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """A copy (``copy.deepcopy``, pickle) copies every array apart: the PID and the
         RLNN get their rows of this controller's state block back."""
         self.__dict__.update(state)
-        self.pid._rows = self._rows[cmd.ST_PID : cmd.ST_PID + cmd.N_PID]  # noqa: SLF001
+        self.pid._rows = self._rows[cmd.ST_PID : cmd.ST_PID + len(PID_ROWS)]  # noqa: SLF001
         if self.rlnn is not None:
             self.rlnn.share_rows(self._rows[cmd.ST_RLNN :], self._bool_rows)
 
@@ -350,39 +350,39 @@ class Controller:
         """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""
         cfg, pid = self.cfg, self.pid
         aan = cfg.aan
-        k = np.zeros(kernels.N_CONTROLLER_CONSTANTS)
-        k[kernels.C_FILTER] = cfg.velocity_filter
-        k[kernels.C_ONE_MINUS_FILTER] = 1.0 - cfg.velocity_filter
-        k[kernels.C_DT] = self.period_s
-        k[kernels.C_INV_DT] = 1.0 / self.period_s
-        k[kernels.C_LEAD_S] = self.lead_s
-        k[kernels.C_MASS] = cfg.slide_mass_kg * 1e-3
-        k[kernels.C_FRICTION] = aan.friction_compensation_n
-        k[kernels.C_SLIDE_DAMPING] = aan.slide_damping_n_s_per_mm
-        k[kernels.C_INV_FRICTION_VELOCITY] = 1.0 / cfg.friction_velocity_mm_s
-        k[kernels.C_GOVERNOR] = cfg.governor_n
-        k[kernels.C_HOLD_BAND] = cfg.hold_band_n
-        k[kernels.C_HOLD_VELOCITY] = cfg.hold_velocity_mm_s
-        k[kernels.C_MAX_FORCE] = cfg.safety.max_force_n
-        k[kernels.C_CONSTANT_ASSIST] = cfg.constant_assist_n
-        k[kernels.C_CONSTANT_STIFFNESS] = cfg.constant_stiffness_n_per_mm
-        k[kernels.C_CPM_SPEED] = self._cpm_speed
-        k[kernels.C_MAX_SPEED] = VELOCITY_MAX_CM_S
-        k[kernels.C_SCALE] = cfg.rlnn.force_scale_n
-        k[kernels.C_INV_INPUT_FORCE] = 1.0 / cfg.rlnn.input_force_n
-        k[kernels.C_TUNNEL] = aan.tunnel_mm
-        k[kernels.C_RAMP] = aan.ramp_mm
-        k[kernels.C_STIFFNESS] = aan.tracking_stiffness_n_per_mm
-        k[kernels.C_TRACKING_DAMPING] = aan.tracking_damping_n_s_per_mm
-        k[kernels.C_FORCE_THRESHOLD] = aan.force_threshold_n
-        k[kernels.C_MOTION_THRESHOLD] = aan.motion_threshold_mm_s
-        k[kernels.C_KP] = pid.kp
-        k[kernels.C_KI] = pid.ki
-        k[kernels.C_KD] = pid.kd
-        k[kernels.C_PID_FILTER] = pid.cfg.derivative_filter
-        k[kernels.C_PID_ONE_MINUS_FILTER] = 1.0 - pid.cfg.derivative_filter
-        k[kernels.C_PID_LIMIT] = pid.cfg.output_limit_mm
-        k[kernels.C_PID_INTEGRAL_LIMIT] = pid.cfg.integral_limit_mm
+        k = np.zeros(len(kernels.CTRL_K))
+        k[kernels.CTRL_K.filter] = cfg.velocity_filter
+        k[kernels.CTRL_K.one_minus_filter] = 1.0 - cfg.velocity_filter
+        k[kernels.CTRL_K.dt] = self.period_s
+        k[kernels.CTRL_K.inv_dt] = 1.0 / self.period_s
+        k[kernels.CTRL_K.lead_s] = self.lead_s
+        k[kernels.CTRL_K.mass] = cfg.slide_mass_kg * 1e-3
+        k[kernels.CTRL_K.friction] = aan.friction_compensation_n
+        k[kernels.CTRL_K.slide_damping] = aan.slide_damping_n_s_per_mm
+        k[kernels.CTRL_K.inv_friction_velocity] = 1.0 / cfg.friction_velocity_mm_s
+        k[kernels.CTRL_K.governor] = cfg.governor_n
+        k[kernels.CTRL_K.hold_band] = cfg.hold_band_n
+        k[kernels.CTRL_K.hold_velocity] = cfg.hold_velocity_mm_s
+        k[kernels.CTRL_K.max_force] = cfg.safety.max_force_n
+        k[kernels.CTRL_K.constant_assist] = cfg.constant_assist_n
+        k[kernels.CTRL_K.constant_stiffness] = cfg.constant_stiffness_n_per_mm
+        k[kernels.CTRL_K.cpm_speed] = self._cpm_speed
+        k[kernels.CTRL_K.max_speed] = VELOCITY_MAX_CM_S
+        k[kernels.CTRL_K.scale] = cfg.rlnn.force_scale_n
+        k[kernels.CTRL_K.inv_input_force] = 1.0 / cfg.rlnn.input_force_n
+        k[kernels.CTRL_K.tunnel] = aan.tunnel_mm
+        k[kernels.CTRL_K.ramp] = aan.ramp_mm
+        k[kernels.CTRL_K.stiffness] = aan.tracking_stiffness_n_per_mm
+        k[kernels.CTRL_K.tracking_damping] = aan.tracking_damping_n_s_per_mm
+        k[kernels.CTRL_K.force_threshold] = aan.force_threshold_n
+        k[kernels.CTRL_K.motion_threshold] = aan.motion_threshold_mm_s
+        k[kernels.CTRL_K.kp] = pid.kp
+        k[kernels.CTRL_K.ki] = pid.ki
+        k[kernels.CTRL_K.kd] = pid.kd
+        k[kernels.CTRL_K.pid_filter] = pid.cfg.derivative_filter
+        k[kernels.CTRL_K.pid_one_minus_filter] = 1.0 - pid.cfg.derivative_filter
+        k[kernels.CTRL_K.pid_limit] = pid.cfg.output_limit_mm
+        k[kernels.CTRL_K.pid_integral_limit] = pid.cfg.integral_limit_mm
         return k
 
     def _passive_fingers(self, count: int, mask: np.ndarray | None) -> np.ndarray:
@@ -493,6 +493,13 @@ class Controller:
         return position, force
 
     # -- one period -------------------------------------------------------------
+    @property
+    def state_block(self) -> np.ndarray:
+        """The per-finger state, live (``core.command_kernels.ST``'s rows: the
+        controller's, its PID's and its RLNN's vectors); assigning into it changes the
+        state."""
+        return self._rows
+
     def exercise_constants(self) -> np.ndarray:
         """The standard exercises' constants, ``core.command_kernels``' ``ex``
         (zeros for an exercise of another kind: the caller then gives the targets)."""

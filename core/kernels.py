@@ -31,6 +31,8 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
+from core.layout import rows  # noqa: E402
+
 PARALLEL_MIN_FINGERS = 200
 """From this many fingers (40 sessions) on, callers use the ``*_batch`` kernels, which
 share the fingers among the CPU's threads (numba's prange): the batch case. Below it
@@ -117,23 +119,15 @@ def threads(count: int | None) -> Iterator[int]:
         numba.set_num_threads(previous)
 
 
-# Indices into the RLNN kernel's constants (``rlnn_constants``).
-K_ONE_MINUS_G = 0
-K_G = 1
-K_LAM_C = 2
-K_LAM_A = 3
-K_DISCOUNT = 4
-K_CRITIC_GAIN = 5
-K_RESUME = 6
-K_PRESET = 7
-K_ALPHA = 8
-K_ONE_MINUS_ALPHA = 9
-K_LR_MIN = 10
-K_LR_MAX = 11
-K_HALF = 12
-K_DISTRUST = 13
-K_TRUST_SPAN = 14
-N_CONSTANTS = 15
+RLNN_K = rows(
+    "RLNNConstants", "one_minus_g", "g", "lambda_critic", "lambda_actor", "discount",
+    "critic_gain", "resume", "preset", "alpha", "one_minus_alpha", "rate_min", "rate_max",
+    "half", "distrust", "trust_span",
+)  # fmt: skip
+"""The RLNN's constants (``RLNN._derive``): 1 - gamma and gamma (the prediction's
+discount), the traces' decay (critic: lambda * discount; actor: lambda), the critic's
+discount and gain, the resume and preset errors, the running error's weight (and
+1 - it), the self-adaptive rate's bounds and half point, the trust's bounds."""
 
 # Flags of the RLNN kernel.
 F_LEARNING = 1
@@ -142,9 +136,12 @@ F_CRITIC_TURN = 4
 F_ACTOR_TURN = 8
 F_NEXT_CRITIC_TURN = 16
 
-# Rows of the RLNN kernel's output block.
-OUT_U, OUT_J, OUT_DELTA, OUT_MISS, OUT_CRITIC_ERROR, OUT_ERROR, OUT_LR = range(7)
-N_OUT = 7
+RLNN_OUT = rows(
+    "RLNNOutput", "u", "j", "td_error", "miss", "critic_error", "error", "learning_rate"
+)
+"""The RLNN's period per finger (``rlnn_finger``): the actor's output, the critic's J,
+the TD error, the actor's miss, the critic's error, the running (online) error and
+the learning rate in use; also the RLNN's state rows, in this order."""
 
 _MAX_FLOAT = np.finfo(np.float64).max
 
@@ -203,7 +200,7 @@ def rlnn_finger(
 
     Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``:
     (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its bias
-    last. Writes column ``f`` of ``out`` (``N_OUT`` rows: u, J, delta, miss, critic
+    last. Writes column ``f`` of ``out`` (``len(RLNN_OUT)`` rows: u, J, delta, miss, critic
     error, running error, learning rate in use) and ``converged_out``; updates the
     finger's weights and traces in place. ``scratch`` (n, ``rlnn_scratch_width``) is
     work space, a row per finger. Returns 1 if a weight, ``u`` or ``J`` is not finite
@@ -269,7 +266,7 @@ def rlnn_finger(
     # TD errors against last period's estimate and cost-to-go.
     prev = have_prev[f]
     if prev:
-        delta = k[K_ONE_MINUS_G] * outcome[f] + k[K_G] * u - u_prev[f]
+        delta = k[RLNN_K.one_minus_g] * outcome[f] + k[RLNN_K.g] * u - u_prev[f]
         miss = outcome[f] - u_prev[f]
     else:
         delta = 0.0
@@ -279,7 +276,7 @@ def rlnn_finger(
     if prev:
         if math.isnan(e):
             e = cost
-        e = k[K_ONE_MINUS_ALPHA] * e + k[K_ALPHA] * cost
+        e = k[RLNN_K.one_minus_alpha] * e + k[RLNN_K.alpha] * cost
     e_used = e
     if math.isnan(e_used):
         e_used = 1.0
@@ -287,12 +284,12 @@ def rlnn_finger(
         e_used = _MAX_FLOAT if e_used > 0 else -_MAX_FLOAT
     rate = learning_rate[f]
     if adaptive:
-        frac = e_used / (e_used + k[K_HALF])
-        rate = k[K_LR_MIN] + (k[K_LR_MAX] - k[K_LR_MIN]) * frac
+        frac = e_used / (e_used + k[RLNN_K.half])
+        rate = k[RLNN_K.rate_min] + (k[RLNN_K.rate_max] - k[RLNN_K.rate_min]) * frac
     # Stopping criterion, with hysteresis: learning resumes only above the resume level.
-    conv = e_used <= k[K_RESUME] if converged[f] else e_used < k[K_PRESET]
+    conv = e_used <= k[RLNN_K.resume] if converged[f] else e_used < k[RLNN_K.preset]
     lr = rate if (learning and prev and not conv) else 0.0
-    critic_error = (j_prev[f] - cost - k[K_DISCOUNT] * j) if prev else 0.0
+    critic_error = (j_prev[f] - cost - k[RLNN_K.discount] * j) if prev else 0.0
     # Critic along its trace of last period's gradient. ``total`` sums the weights
     # (a finiteness check on the way).
     total = u + j
@@ -307,11 +304,11 @@ def rlnn_finger(
             total += wc[f, c]
     if next_critic_turn:
         for c in range(wc.shape[1]):
-            tc[f, c] = tc[f, c] * k[K_LAM_C] + scratch[f, o_gc + c]
+            tc[f, c] = tc[f, c] * k[RLNN_K.lambda_critic] + scratch[f, o_gc + c]
     # Actor: TD(lambda) on its prediction, minus the ADHDP critic term.
     if actor_turn:
         k_actor = lr * delta
-        adhdp = lr * k[K_CRITIC_GAIN] * j * dj_du
+        adhdp = lr * k[RLNN_K.critic_gain] * j * dj_du
         for c in range(wa.shape[1]):
             w = wa[f, c] + (k_actor * ta[f, c] - adhdp * scratch[f, c])
             wa[f, c] = w
@@ -320,29 +317,28 @@ def rlnn_finger(
         for c in range(wa.shape[1]):
             total += wa[f, c]
     for c in range(wa.shape[1]):
-        ta[f, c] = ta[f, c] * k[K_LAM_A] + scratch[f, c]
-    out[OUT_U, f] = u
-    out[OUT_J, f] = j
-    out[OUT_DELTA, f] = delta
-    out[OUT_MISS, f] = miss
-    out[OUT_CRITIC_ERROR, f] = critic_error
-    out[OUT_ERROR, f] = e
-    out[OUT_LR, f] = rate
+        ta[f, c] = ta[f, c] * k[RLNN_K.lambda_actor] + scratch[f, c]
+    out[RLNN_OUT.u, f] = u
+    out[RLNN_OUT.j, f] = j
+    out[RLNN_OUT.td_error, f] = delta
+    out[RLNN_OUT.miss, f] = miss
+    out[RLNN_OUT.critic_error, f] = critic_error
+    out[RLNN_OUT.error, f] = e
+    out[RLNN_OUT.learning_rate, f] = rate
     converged_out[f] = conv
     return 0 if math.isfinite(total) else 1
 
 
-# Safety stage: its constants, and the counts it returns.
-S_MAX_FORCE = 0
-S_STIFFNESS = 1
-S_YIELD = 2
-S_MAX_STEP = 3
-S_POSITION_MIN = 4
-S_POSITION_MAX = 5
-S_MAX_VELOCITY = 6
-N_SAFETY_CONSTANTS = 7
-C_NAN_HOLDS, C_FORCE_CLAMPS, C_YIELDS, C_SLEW_LIMITS, C_RANGE_CLAMPS, C_STOPPED = range(6)
-N_SAFETY_COUNTS = 6
+SAFETY_K = rows(
+    "SafetyConstants", "max_force", "stiffness", "yield_force", "max_step", "position_min",
+    "position_max", "max_velocity",
+)  # fmt: skip
+"""The safety stage's constants (``SafetyStage``)."""
+SAFETY_COUNT = rows(
+    "SafetyCounts", "nan_holds", "force_clamps", "yields", "slew_limits", "range_clamps",
+    "stopped",
+)  # fmt: skip
+"""What the safety stage changed, counted (``safety_apply``)."""
 
 
 @kernel(inline="always")
@@ -409,17 +405,17 @@ def safety_apply(
     Updates ``last_position`` and ``last_offset`` in place, writes the ``*_out``
     arrays and adds what it changed to ``counts``.
     """
-    limit = k[S_MAX_FORCE] / k[S_STIFFNESS]
-    give = k[S_YIELD] / k[S_STIFFNESS]
-    max_step = k[S_MAX_STEP]
-    p_min = k[S_POSITION_MIN]
-    p_max = k[S_POSITION_MAX]
+    limit = k[SAFETY_K.max_force] / k[SAFETY_K.stiffness]
+    give = k[SAFETY_K.yield_force] / k[SAFETY_K.stiffness]
+    max_step = k[SAFETY_K.max_step]
+    p_min = k[SAFETY_K.position_min]
+    p_max = k[SAFETY_K.position_max]
     for s in range(mode.shape[0]):
         m = mode_idle if idle[s] else mode[s]
         mode_out[s] = min(max(m, mode_idle), mode_active)  # integers
         flags_out[s] = flag_stop if stop_latched[s] else 0
         if stop_latched[s]:
-            counts[C_STOPPED] += 1
+            counts[SAFETY_COUNT.stopped] += 1
     for f in range(setpoint_mm.shape[0]):
         s = f // fingers
         pos = position_mm[f]
@@ -434,7 +430,7 @@ def safety_apply(
             and math.isfinite(force_n[f])
         )
         if bad:
-            counts[C_NAN_HOLDS] += 1
+            counts[SAFETY_COUNT.nan_holds] += 1
             offset = 0.0
             speed = 0.0
         else:
@@ -443,27 +439,27 @@ def safety_apply(
         # Force limit on the commanded force.
         clamped = clip(offset, -limit, limit)
         if clamped != offset:
-            counts[C_FORCE_CLAMPS] += 1
+            counts[SAFETY_COUNT.force_clamps] += 1
         offset = clamped
         # Yield to a finger already pushing beyond the limit.
         force = force_n[f] if math.isfinite(force_n[f]) else 0.0
-        if force > k[S_MAX_FORCE]:
+        if force > k[SAFETY_K.max_force]:
             offset = maximum(offset, give)
-            counts[C_YIELDS] += 1
-        elif force < -k[S_MAX_FORCE]:
+            counts[SAFETY_COUNT.yields] += 1
+        elif force < -k[SAFETY_K.max_force]:
             offset = minimum(offset, -give)
-            counts[C_YIELDS] += 1
+            counts[SAFETY_COUNT.yields] += 1
         # Slew limit on the commanded force.
         slewed = clip(offset, last_offset[f] - max_step, last_offset[f] + max_step)
         if slewed != offset:
-            counts[C_SLEW_LIMITS] += 1
+            counts[SAFETY_COUNT.slew_limits] += 1
         offset = slewed
         # Range.
         target = anchor + offset
         ranged = clip(target, p_min, p_max)
-        speed_r = clip(speed, 0.0, k[S_MAX_VELOCITY])
+        speed_r = clip(speed, 0.0, k[SAFETY_K.max_velocity])
         if ranged != target or speed_r != speed:
-            counts[C_RANGE_CLAMPS] += 1
+            counts[SAFETY_COUNT.range_clamps] += 1
         # Protective stop, and hold.
         if idle[s]:
             ranged = clip(anchor, p_min, p_max)
@@ -473,42 +469,15 @@ def safety_apply(
         last_offset[f] = 0.0 if mode_out[s] == mode_idle else ranged - anchor
 
 
-# The controller's constants (``Controller._kernel_constants``).
-(
-    C_FILTER,
-    C_ONE_MINUS_FILTER,
-    C_DT,
-    C_INV_DT,
-    C_LEAD_S,
-    C_MASS,
-    C_FRICTION,
-    C_SLIDE_DAMPING,
-    C_INV_FRICTION_VELOCITY,
-    C_GOVERNOR,
-    C_HOLD_BAND,
-    C_HOLD_VELOCITY,
-    C_MAX_FORCE,
-    C_CONSTANT_ASSIST,
-    C_CONSTANT_STIFFNESS,
-    C_CPM_SPEED,
-    C_MAX_SPEED,
-    C_SCALE,
-    C_INV_INPUT_FORCE,
-    C_TUNNEL,
-    C_RAMP,
-    C_STIFFNESS,
-    C_TRACKING_DAMPING,
-    C_FORCE_THRESHOLD,
-    C_MOTION_THRESHOLD,
-    C_KP,
-    C_KI,
-    C_KD,
-    C_PID_FILTER,
-    C_PID_ONE_MINUS_FILTER,
-    C_PID_LIMIT,
-    C_PID_INTEGRAL_LIMIT,
-) = range(32)
-N_CONTROLLER_CONSTANTS = 32
+CTRL_K = rows(
+    "ControllerConstants", "filter", "one_minus_filter", "dt", "inv_dt", "lead_s", "mass",
+    "friction", "slide_damping", "inv_friction_velocity", "governor", "hold_band",
+    "hold_velocity", "max_force", "constant_assist", "constant_stiffness", "cpm_speed",
+    "max_speed", "scale", "inv_input_force", "tunnel", "ramp", "stiffness",
+    "tracking_damping", "force_threshold", "motion_threshold", "kp", "ki", "kd",
+    "pid_filter", "pid_one_minus_filter", "pid_limit", "pid_integral_limit",
+)  # fmt: skip
+"""The controller's constants (``Controller._kernel_constants``)."""
 
 # The controller's flags.
 CF_RLNN = 1
@@ -521,34 +490,26 @@ CF_UNIT_RAMP = 64
 CF_UNIT_CONSTANT_STIFFNESS = 128
 CF_TARGETS_GIVEN = 256
 
-# Rows of the controller's input block (``controller_inputs``).
-I_X, I_F, I_V, I_ERROR, I_DF, I_OUTCOME = range(6)
-N_INPUT_ROWS = 6
-
-# Rows of the controller's output block (``controller_output``).
-(
-    CO_DESIRED,
-    CO_ROBOT_NOW,
-    CO_ESTIMATE,
-    CO_SETPOINT,
-    CO_SPEED,
-    CO_LAST_OFFSET,
-    CO_OFFSET,
-    CO_INTEGRAL,
-    CO_DERIVATIVE,
-    CO_PREV_MEASURED,
-    CO_RATE,
-) = range(11)
-N_CONTROLLER_OUT = 11
+INPUT = rows("ControllerInputs", "x", "force", "v", "error", "df", "outcome")
+"""A period's measurement per finger (``controller_inputs_finger``): the position and
+force used (the last finite ones where a value is not), the filtered velocity, the
+tracking error, the force change, and the outcome the RLNN learns from."""
+CTRL_OUT = rows(
+    "ControllerOutput", "desired", "robot_now", "estimate", "setpoint", "speed",
+    "last_offset", "offset", "integral", "derivative", "prev_measured", "rate",
+)  # fmt: skip
+"""A period's result per finger (``controller_output_finger``): the desired robot
+force, the robot force now, the patient-force estimate, the setpoint and speed, the
+command's offset, the PID's new offset, integral, derivative, measurement and rate."""
 
 # Rows of a period's block (``core.command_kernels.command_period``): the inputs, the
 # targets, the outputs, the RLNN's.
 B_INPUTS = 0
-B_X_REF = N_INPUT_ROWS
+B_X_REF = len(INPUT)
 B_V_REF = B_X_REF + 1
 B_OUT = B_V_REF + 1
-B_RLNN = B_OUT + N_CONTROLLER_OUT
-N_STEP_ROWS = B_RLNN + N_OUT
+B_RLNN = B_OUT + len(CTRL_OUT)
+N_STEP_ROWS = B_RLNN + len(RLNN_OUT)
 
 # AAN cases (core.aan.AANCase).
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
@@ -575,7 +536,7 @@ def controller_inputs_finger(
     """The first part of a controller period for finger ``f``: the measurement (the last
     finite one where a value is not finite), the filtered velocity, the tracking
     error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
-    it learns from. Writes ``out`` (``N_INPUT_ROWS`` rows). Returns 1 if its
+    it learns from. Writes ``out`` (``len(INPUT)`` rows). Returns 1 if its
     measurement is not finite, else 0."""
     rlnn = (flags & CF_RLNN) != 0
     residual = (flags & CF_RESIDUAL) != 0
@@ -589,23 +550,23 @@ def controller_inputs_finger(
     prev = prev_position[f]
     if math.isnan(prev):  # before the first period
         prev = x
-    v = c[C_FILTER] * velocity[f] + c[C_ONE_MINUS_FILTER] * (x - prev) / c[C_DT]
+    v = c[CTRL_K.filter] * velocity[f] + c[CTRL_K.one_minus_filter] * (x - prev) / c[CTRL_K.dt]
     error = x_ref[f] - x
     df = force_f - prev_force[f]
-    out[I_X, f] = x
-    out[I_F, f] = force_f
-    out[I_V, f] = v
-    out[I_ERROR, f] = error
-    out[I_DF, f] = df
+    out[INPUT.x, f] = x
+    out[INPUT.force, f] = force_f
+    out[INPUT.v, f] = v
+    out[INPUT.error, f] = error
+    out[INPUT.df, f] = df
     if rlnn:
         xb[f, 0] = (x - 50.0) / 50.0
         xb[f, 1] = v / 100.0
-        xb[f, 2] = force_f * c[C_INV_INPUT_FORCE]
+        xb[f, 2] = force_f * c[CTRL_K.inv_input_force]
         xb[f, 3] = df * 2.0
         xb[f, 4] = error / 20.0
         xb[f, 5] = v_ref[f] / 100.0
         xb[f, 6] = last_offset[f] / 5.0
-        out[I_OUTCOME, f] = (df if residual else force_f) / c[C_SCALE]
+        out[INPUT.outcome, f] = (df if residual else force_f) / c[CTRL_K.scale]
     return held
 
 
@@ -637,7 +598,7 @@ def controller_output_finger(
     governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
     control. ``passive`` is per finger.
 
-    Writes ``out`` (``N_CONTROLLER_OUT`` rows: the PID's new state among them) and
+    Writes ``out`` (``len(CTRL_OUT)`` rows: the PID's new state among them) and
     ``case_out``. Returns 1 if its setpoint or assistance is not finite, else 0.
     """
     rlnn = (flags & CF_RLNN) != 0
@@ -645,13 +606,13 @@ def controller_output_finger(
     targeted = (flags & CF_FORCE_TARGET) != 0
     constant = (flags & CF_CONSTANT) != 0
     hold_on = (flags & CF_HOLD) != 0
-    governor = c[C_GOVERNOR]
-    scale = c[C_SCALE]
+    governor = c[CTRL_K.governor]
+    scale = c[CTRL_K.scale]
     bad = 0
-    x = inputs[I_X, f]
-    force = inputs[I_F, f]
-    v = inputs[I_V, f]
-    error = inputs[I_ERROR, f]
+    x = inputs[INPUT.x, f]
+    force = inputs[INPUT.force, f]
+    v = inputs[INPUT.v, f]
+    error = inputs[INPUT.error, f]
     vr = v_ref[f]
     # The patient's force: the RLNN's estimate as far as its online error allows.
     if rlnn:
@@ -660,7 +621,9 @@ def controller_output_finger(
             e = math.inf
         elif math.isinf(e):
             e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
-        trust = minimum(1.0, maximum(0.0, (rlnn_k[K_DISTRUST] - e) / rlnn_k[K_TRUST_SPAN]))
+        trust = minimum(
+            1.0, maximum(0.0, (rlnn_k[RLNN_K.distrust] - e) / rlnn_k[RLNN_K.trust_span])
+        )
         estimate = force + scale * u[f] if residual else scale * u[f]
         patient = trust * estimate + (1.0 - trust) * force
     else:
@@ -672,24 +635,26 @@ def controller_output_finger(
         desired = force_target[f]
         case = _SUPPLY
     else:
-        moving = abs(vr) > c[C_MOTION_THRESHOLD]
+        moving = abs(vr) > c[CTRL_K.motion_threshold]
         direction = sign(vr) if moving else sign(error)
         if constant:
             if flags & CF_UNIT_CONSTANT_STIFFNESS:
                 spring = error
             else:
-                spring = c[C_CONSTANT_STIFFNESS] * error
-            desired = c[C_CONSTANT_ASSIST] * direction + spring
-            desired = minimum(c[C_MAX_FORCE], maximum(-c[C_MAX_FORCE], desired))
+                spring = c[CTRL_K.constant_stiffness] * error
+            desired = c[CTRL_K.constant_assist] * direction + spring
+            desired = minimum(c[CTRL_K.max_force], maximum(-c[CTRL_K.max_force], desired))
             case = _TRACK
         else:
             desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
     # The robot force now, and as the patient's estimated force leaves it.
-    acceleration = (v - prev_velocity[f]) * c[C_INV_DT]
+    acceleration = (v - prev_velocity[f]) * c[CTRL_K.inv_dt]
     # The robot force from the slide model and the measured force: the slide needs
     # m a + F_c tanh(v / v_s) + b v to move; what the finger does not give, the robot does.
-    smooth = math.tanh(v * c[C_INV_FRICTION_VELOCITY])
-    slide = c[C_MASS] * acceleration + c[C_FRICTION] * smooth + c[C_SLIDE_DAMPING] * v
+    smooth = math.tanh(v * c[CTRL_K.inv_friction_velocity])
+    slide = (
+        c[CTRL_K.mass] * acceleration + c[CTRL_K.friction] * smooth + c[CTRL_K.slide_damping] * v
+    )
     robot_now = slide - force
     robot_est = -patient if targeted else slide - patient
     reference = desired
@@ -703,47 +668,49 @@ def controller_output_finger(
         freeze = abs(lead) >= governor
         if hold_on:
             measured = -force if targeted else robot_now
-            hold = abs(desired - measured) < c[C_HOLD_BAND] and abs(v) < c[C_HOLD_VELOCITY]
+            hold = (
+                abs(desired - measured) < c[CTRL_K.hold_band] and abs(v) < c[CTRL_K.hold_velocity]
+            )
     # The PID force loop (core.pid.PID.update).
     pid_error = reference - robot_est
     prev = pid_prev_measured[f]
     if math.isnan(prev):
         prev = robot_est
-    derivative = c[C_PID_FILTER] * pid_derivative[f] + c[C_PID_ONE_MINUS_FILTER] * (
+    derivative = c[CTRL_K.pid_filter] * pid_derivative[f] + c[CTRL_K.pid_one_minus_filter] * (
         prev - robot_est
     )
     offset = pid_offset[f]
     integral = pid_integral[f]
-    limit = c[C_PID_LIMIT]
-    ilimit = c[C_PID_INTEGRAL_LIMIT]
-    grown = minimum(maximum(integral + c[C_KI] * pid_error, -ilimit), ilimit)
+    limit = c[CTRL_K.pid_limit]
+    ilimit = c[CTRL_K.pid_integral_limit]
+    grown = minimum(maximum(integral + c[CTRL_K.ki] * pid_error, -ilimit), ilimit)
     into_clamp = abs(offset) >= limit and pid_error * offset > 0
     new_integral = integral if (into_clamp or freeze) else grown
-    rate = c[C_KP] * pid_error + new_integral + c[C_KD] * derivative
+    rate = c[CTRL_K.kp] * pid_error + new_integral + c[CTRL_K.kd] * derivative
     if hold:
         new_integral = 0.0
         rate = 0.0
     new_offset = minimum(maximum(offset + rate, -limit), limit)
-    setpoint = x + v * c[C_LEAD_S] + new_offset
-    speed = c[C_MAX_SPEED]
+    setpoint = x + v * c[CTRL_K.lead_s] + new_offset
+    speed = c[CTRL_K.max_speed]
     # PASSIVE: position control along the CPM profile.
     if passive[f]:
         setpoint = x_ref[f]
-        speed = c[C_CPM_SPEED]
+        speed = c[CTRL_K.cpm_speed]
         desired = 0.0
     if not (math.isfinite(setpoint) and math.isfinite(desired)):
         bad = 1
-    out[CO_DESIRED, f] = desired
-    out[CO_ROBOT_NOW, f] = robot_now
-    out[CO_ESTIMATE, f] = estimate
-    out[CO_SETPOINT, f] = setpoint
-    out[CO_SPEED, f] = speed
-    out[CO_LAST_OFFSET, f] = setpoint - x
-    out[CO_OFFSET, f] = new_offset
-    out[CO_INTEGRAL, f] = new_integral
-    out[CO_DERIVATIVE, f] = derivative
-    out[CO_PREV_MEASURED, f] = robot_est
-    out[CO_RATE, f] = rate
+    out[CTRL_OUT.desired, f] = desired
+    out[CTRL_OUT.robot_now, f] = robot_now
+    out[CTRL_OUT.estimate, f] = estimate
+    out[CTRL_OUT.setpoint, f] = setpoint
+    out[CTRL_OUT.speed, f] = speed
+    out[CTRL_OUT.last_offset, f] = setpoint - x
+    out[CTRL_OUT.offset, f] = new_offset
+    out[CTRL_OUT.integral, f] = new_integral
+    out[CTRL_OUT.derivative, f] = derivative
+    out[CTRL_OUT.prev_measured, f] = robot_est
+    out[CTRL_OUT.rate, f] = rate
     case_out[f] = case
     return bad
 
@@ -752,27 +719,27 @@ def controller_output_finger(
 def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
     abs_error = abs(error)
-    tunnel = c[C_TUNNEL]
+    tunnel = c[CTRL_K.tunnel]
     lag = sign(error) * maximum(0.0, abs_error - tunnel)  # dead band
-    spring = lag if flags & CF_UNIT_STIFFNESS else c[C_STIFFNESS] * lag
-    need = c[C_FRICTION] * direction + c[C_SLIDE_DAMPING] * v_ref + spring
+    spring = lag if flags & CF_UNIT_STIFFNESS else c[CTRL_K.stiffness] * lag
+    need = c[CTRL_K.friction] * direction + c[CTRL_K.slide_damping] * v_ref + spring
     if abs_error <= tunnel:
         need += 0.0  # no damping term (kept: it turns -0.0 into 0.0)
     else:
-        need += c[C_TRACKING_DAMPING] * (v_ref - v)
+        need += c[CTRL_K.tracking_damping] * (v_ref - v)
     deficit = (need - patient) * direction
     # Inside the tunnel the patient is keeping up: no help. Help ramps in at its edge.
     edge = error * direction - tunnel
     if not flags & CF_UNIT_RAMP:
-        edge = edge / c[C_RAMP]
+        edge = edge / c[CTRL_K.ramp]
     gate = minimum(1.0, maximum(0.0, edge + 1.0))
     help_ = maximum(0.0, deficit) * gate * direction * sensitivity
     # ADEQUATE > FRICTION > SUPPLY > TRACK in precedence and in value.
     if deficit <= 0.0 or gate <= 0.0:
         case = _ADEQUATE
-    elif patient * direction < c[C_FORCE_THRESHOLD]:
+    elif patient * direction < c[CTRL_K.force_threshold]:
         case = _FRICTION_CASE
-    elif abs(v) > c[C_MOTION_THRESHOLD]:
+    elif abs(v) > c[CTRL_K.motion_threshold]:
         case = _TRACK
     else:
         case = _SUPPLY

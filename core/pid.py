@@ -29,7 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.layout import names, rows
 from core.state_rows import own_or_given, row
+
+PID_ROWS = rows("PIDState", "integral", "derivative", "prev_measured", "offset", "rate")
+"""Rows of a PID's state block (the controller's state block holds them as ``pid_*``)."""
 
 
 @dataclass(frozen=True)
@@ -59,12 +63,16 @@ class PID:
     mm) and their per-sample gains. The state is the rows of ``rows`` (``FIELDS``' order,
     (5, n)): a caller's block, or a new one."""
 
-    FIELDS = ("integral", "derivative", "prev_measured", "offset", "rate")
-    integral = row(0, "Per loop: the integral term's accumulated offset rate, mm.")
-    derivative = row(1, "Per loop: the filtered derivative of the measurement, N.")
-    prev_measured = row(2, "Per loop: last sample's measurement, N (NaN: none yet).")
-    offset = row(3, "Per loop: the output, the setpoint's offset, mm.")
-    rate = row(4, "Per loop: last sample's change of the offset, mm.")
+    FIELDS = names(PID_ROWS)
+    integral = row(PID_ROWS.integral, "Per loop: the integral term's accumulated offset rate, mm.")
+    derivative = row(
+        PID_ROWS.derivative, "Per loop: the filtered derivative of the measurement, N."
+    )
+    prev_measured = row(
+        PID_ROWS.prev_measured, "Per loop: last sample's measurement, N (NaN: none)."
+    )
+    offset = row(PID_ROWS.offset, "Per loop: the output, the setpoint's offset, mm.")
+    rate = row(PID_ROWS.rate, "Per loop: last sample's change of the offset, mm.")
 
     def __init__(
         self, cfg: PIDConfig, n: int, period_s: float, rows: np.ndarray | None = None

@@ -46,6 +46,7 @@ import numpy as np
 
 from core import command_kernels as cmd
 from core import kernels
+from core.layout import names
 from core.state_rows import own_or_given, row
 
 N_INPUTS = 7
@@ -327,18 +328,22 @@ class RLNN:
     (``core.state_rows``): a caller's (the controller's state block) or new ones.
     """
 
-    FIELDS = ("u", "j", "td_error", "miss", "critic_error", "error", "learning_rate")
+    FIELDS = names(kernels.RLNN_OUT)
     """The float state's rows, in ``core.kernels.OUT_*``'s order."""
-    BOOL_FIELDS = ("have_prev", "converged")
-    u = row(kernels.OUT_U, "Per finger: the actor's force estimate (/ force scale).")
-    j = row(kernels.OUT_J, "Per finger: the critic's J.")
-    td_error = row(kernels.OUT_DELTA, "Per finger: the TD error.")
-    miss = row(kernels.OUT_MISS, "Per finger: the actor's miss.")
-    critic_error = row(kernels.OUT_CRITIC_ERROR, "Per finger: the critic's error.")
-    error = row(kernels.OUT_ERROR, "Per finger: the online error (NaN: none yet).")
-    learning_rate = row(kernels.OUT_LR, "Per finger: the learning rate in use.")
-    have_prev = row(0, "Per finger: has it a previous period to learn from?", "_bool_rows")
-    converged = row(1, "Per finger: has its error fallen below the preset?", "_bool_rows")
+    BOOL_FIELDS = names(cmd.SB)
+    u = row(kernels.RLNN_OUT.u, "Per finger: the actor's force estimate (/ force scale).")
+    j = row(kernels.RLNN_OUT.j, "Per finger: the critic's J.")
+    td_error = row(kernels.RLNN_OUT.td_error, "Per finger: the TD error.")
+    miss = row(kernels.RLNN_OUT.miss, "Per finger: the actor's miss.")
+    critic_error = row(kernels.RLNN_OUT.critic_error, "Per finger: the critic's error.")
+    error = row(kernels.RLNN_OUT.error, "Per finger: the online error (NaN: none yet).")
+    learning_rate = row(kernels.RLNN_OUT.learning_rate, "Per finger: the learning rate in use.")
+    have_prev = row(
+        cmd.SB.have_prev, "Per finger: has it a previous period to learn from?", "_bool_rows"
+    )
+    converged = row(
+        cmd.SB.converged, "Per finger: has its error fallen below the preset?", "_bool_rows"
+    )
 
     def __init__(
         self,
@@ -384,32 +389,32 @@ class RLNN:
         """The kernel's constants and flags for the settings in use."""
         cfg = self.cfg
         g = cfg.prediction_discount
-        k = np.zeros(kernels.N_CONSTANTS)
-        k[kernels.K_ONE_MINUS_G] = 1.0 - g
-        k[kernels.K_G] = g
-        k[kernels.K_LAM_C] = cfg.discount * cfg.trace_decay
-        k[kernels.K_LAM_A] = cfg.trace_decay
-        k[kernels.K_DISCOUNT] = cfg.discount
-        k[kernels.K_CRITIC_GAIN] = cfg.critic_gain
-        k[kernels.K_RESUME] = cfg.resume_factor * cfg.preset_error
-        k[kernels.K_PRESET] = cfg.preset_error
-        k[kernels.K_ALPHA] = self.error_alpha
-        k[kernels.K_ONE_MINUS_ALPHA] = 1.0 - self.error_alpha
-        k[kernels.K_LR_MIN] = cfg.learning_rate_min
-        k[kernels.K_LR_MAX] = cfg.learning_rate_max
-        k[kernels.K_HALF] = 10.0 * cfg.preset_error
+        k = np.zeros(len(kernels.RLNN_K))
+        k[kernels.RLNN_K.one_minus_g] = 1.0 - g
+        k[kernels.RLNN_K.g] = g
+        k[kernels.RLNN_K.lambda_critic] = cfg.discount * cfg.trace_decay
+        k[kernels.RLNN_K.lambda_actor] = cfg.trace_decay
+        k[kernels.RLNN_K.discount] = cfg.discount
+        k[kernels.RLNN_K.critic_gain] = cfg.critic_gain
+        k[kernels.RLNN_K.resume] = cfg.resume_factor * cfg.preset_error
+        k[kernels.RLNN_K.preset] = cfg.preset_error
+        k[kernels.RLNN_K.alpha] = self.error_alpha
+        k[kernels.RLNN_K.one_minus_alpha] = 1.0 - self.error_alpha
+        k[kernels.RLNN_K.rate_min] = cfg.learning_rate_min
+        k[kernels.RLNN_K.rate_max] = cfg.learning_rate_max
+        k[kernels.RLNN_K.half] = 10.0 * cfg.preset_error
         hi = cfg.distrust_factor * cfg.preset_error
-        k[kernels.K_DISTRUST] = hi
-        k[kernels.K_TRUST_SPAN] = hi - cfg.preset_error
+        k[kernels.RLNN_K.distrust] = hi
+        k[kernels.RLNN_K.trust_span] = hi - cfg.preset_error
         self._k = k
         self._flags = (kernels.F_LEARNING if cfg.learning else 0) | (
             kernels.F_ADAPTIVE if cfg.adaptive_learning_rate else 0
         )
-        ri = np.zeros(cmd.N_RLNN_INTS, dtype=np.int64)
-        ri[cmd.RI_FLAGS] = self._flags
-        ri[cmd.RI_TURN] = cfg.turn_steps
-        ri[cmd.RI_SNAPSHOT] = cfg.snapshot_steps
-        ri[cmd.RI_ADAPTIVE] = cfg.adaptive_learning_rate
+        ri = np.zeros(len(cmd.RLNN_I), dtype=np.int64)
+        ri[cmd.RLNN_I.flags] = self._flags
+        ri[cmd.RLNN_I.turn] = cfg.turn_steps
+        ri[cmd.RLNN_I.snapshot] = cfg.snapshot_steps
+        ri[cmd.RLNN_I.adaptive] = cfg.adaptive_learning_rate
         self.kernel_fixed = (
             self._wa,
             self._wc,
@@ -641,7 +646,7 @@ class RLNN:
             self._k,
             self.kernel_fixed[-1],
             self.scratch,
-            np.empty((kernels.N_OUT, self.n)),
+            np.empty((len(kernels.RLNN_OUT), self.n)),
             np.empty(self.n, dtype=bool),
         )
         self.steps += 1

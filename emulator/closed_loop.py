@@ -37,6 +37,7 @@ from core import kernels as ck
 from core.convergence import watch_convergence
 from core.exercise import ContinuousPassiveMotion, GraspRelease, cpm_at, grasp_at
 from core.kernels import kernel, recompile_when_changed, serial_and_batch
+from core.layout import names, rows
 from core.protocol import N_FINGERS, Mode
 from emulator import kernels as ek
 
@@ -48,95 +49,53 @@ GROUP_SESSIONS = 8
 """Sessions in one group at most: 40 fingers of RLNN state (about 6 kB each: weights,
 traces, good weights, work space) stay within a core's level-2 cache for a block."""
 
-# Rows of the per-finger state block (float64): the measurement, the controller's
-# state block (``core.command_kernels.ST_*``, rows R_LGP to R_LR), then the rest.
-R_MEAS_X, R_MEAS_F = range(2)
-R_CTRL = 2
-(
-    R_LGP,
-    R_LGF,
-    R_PREV_X,
-    R_VEL,
-    R_PREV_F,
-    R_PREV_V,
-    R_LAST_OFFSET,
-    R_POS_NOW,
-    R_SENS,
-    R_PID_I,
-    R_PID_D,
-    R_PID_PREV,
-    R_PID_OFFSET,
-    R_PID_RATE,
-    R_U,
-    R_J,
-    R_DELTA,
-    R_MISS,
-    R_CRITIC_ERROR,
-    R_ERROR,
-    R_LR,
-) = range(R_CTRL, R_CTRL + cmd.N_STATE)
-(
-    R_S_LAST_POS,
-    R_S_LAST_OFFSET,
-    R_SQ,
-    R_ASSIST,
-    R_ROBOT_W,
-    R_PATIENT_W,
-    R_PEAK,
-    R_BELOW,
-    R_FIRST,
-    R_X,
-    R_V,
-    R_REF,
-    R_REF_RATE,
-    R_MOTOR,
-    R_FATIGUE,
-    R_FINGER,
-    R_ACTIVE,
-    R_RESIST,
-    R_SETPOINT,
-    R_SPEED,
-) = range(R_CTRL + cmd.N_STATE, R_CTRL + cmd.N_STATE + 20)
-N_ROWS = R_SPEED + 1
-assert (R_U - R_CTRL, R_LR - R_CTRL) == (cmd.ST_U, cmd.ST_LR)
-# Rows of the boolean block: the RLNN's boolean state block, then the PASSIVE mask.
-B_HAVE_PREV, B_CONVERGED, B_PASSIVE = cmd.SB_HAVE_PREV, cmd.SB_CONVERGED, cmd.N_BOOL_STATE
-N_BOOL_ROWS = 3
-
-# Float settings (``kf``): the controller's ``period_floats`` first
-# (``core.command_kernels.P_*``), then these.
-KF_LEAD = cmd.P_LEAD
-(
-    KF_PERIOD,
-    KF_PRESET,
-    KF_HOLD_S,
-    KF_H,
-    KF_POS_RES,
-    KF_FORCE_RES,
-    KF_METRICS_DT,
-) = range(cmd.N_PERIOD_FLOATS, cmd.N_PERIOD_FLOATS + 7)
-N_KF = KF_METRICS_DT + 1
-# Integer settings (``ki``): the RLNN's (``core.command_kernels.RI_*``, from the
-# controller's ``network_args``) first, then these.
-(
-    KI_K0,
-    KI_PERIODS,
-    KI_SUBSTEPS,
-    KI_CTRL_FLAGS,
-    KI_RL_STEPS,
-    KI_PATIENT_FLAGS,
-    KI_RLNN,
-) = range(cmd.N_RLNN_INTS, cmd.N_RLNN_INTS + 7)
-N_KI = KI_RLNN + 1
-# Rows of the float work space (``wf``): the period's block first
-# (``core.command_kernels.command_period``'s), then these.
+OWNED_ROWS = (
+    ("safety", "safety_", ("last_position", "last_offset")),
+    ("metrics", "", ("sq_error", "assist_abs", "robot_work", "patient_work", "peak_force")),
+    ("convergence", "", ("below_since", "first")),
+    ("emulator", "", ("x", "v", "ref", "ref_rate", "motor")),
+    ("patient", "", ("fatigue",)),
+    ("emulator", "", ("finger_force", "active_force", "resistive_force")),
+    ("emulator", "", ("setpoint", "speed_mm_s")),
+)
+"""The per-finger state the closed loop takes from the loop's and the emulator's objects
+and hands back: (owner, prefix of its rows, its attributes)."""
+FS = rows(
+    "ClosedLoopState",
+    "meas_x",
+    "meas_f",
+    *names(cmd.ST),
+    *(prefix + name for _, prefix, attrs in OWNED_ROWS for name in attrs),
+)
+"""Rows of the per-finger state block (float64): the measurement, the controller's
+state block (``core.command_kernels.ST``, from ``FS_CTRL`` on), then ``OWNED_ROWS``."""
+FS_CTRL = FS.last_good_position
+FB = rows("ClosedLoopFlags", *names(cmd.SB), "passive")
+"""Rows of the boolean block: the RLNN's boolean state block, then the PASSIVE mask."""
+KF = rows(
+    "ClosedLoopFloats",
+    *names(cmd.PERIOD_K),
+    "period", "preset", "hold_s", "h", "position_resolution", "force_resolution", "metrics_dt",
+)  # fmt: skip
+"""Float settings (``kf``): the controller's ``period_floats``, then the loop's and the
+emulator's."""
+KI = rows(
+    "ClosedLoopInts",
+    *names(cmd.RLNN_I),
+    "k0", "periods", "substeps", "ctrl_flags", "rl_steps", "patient_flags", "rlnn",
+)  # fmt: skip
+"""Integer settings (``ki``): the RLNN's (from the controller's ``network_args``), then
+the block's first period and length, the physics' sub-steps, the controller's and the
+patients' flags, the RLNN's periods so far and whether there is one."""
+# Rows of the float work space (``wf``): the period's block
+# (``core.command_kernels.command_period``'s), the target, the servo's reach per
+# sub-step, then the physics' outputs (``emulator.kernels`` ``O_*``).
 W_TARGET = cmd.N_RT_ROWS
 W_REACH = W_TARGET + 1
 W_EO = W_TARGET + 2
 N_WORK = W_EO + ek.N_OUT
-# Rows of the boolean work space (``wb``).
-WB_CONVERGED, WB_BAD, WB_POWERED = range(3)
-N_BOOL_WORK = 3
+WB = rows("ClosedLoopWork", "converged", "bad", "powered")
+"""Rows of the boolean work space (``wb``)."""
 
 _IDLE = int(Mode.IDLE)
 
@@ -150,34 +109,34 @@ def _chunk(
     """The periods of one group of whole sessions (every array holds their fingers;
     ``wf``, ``wb``, ``case``, ``ws`` and ``no_session`` are work space)."""
     n = fs.shape[1]
-    rlnn = ki[KI_RLNN] != 0
-    substeps = ki[KI_SUBSTEPS]
-    period = kf[KF_PERIOD]
-    lead = kf[KF_LEAD]
+    rlnn = ki[KI.rlnn] != 0
+    substeps = ki[KI.substeps]
+    period = kf[KF.period]
+    lead = kf[KF.lead]
     # Rows as arrays.
-    meas_x, meas_f, vel = fs[R_MEAS_X], fs[R_MEAS_F], fs[R_VEL]
-    error = fs[R_ERROR]
-    sb, passive = fb[: cmd.N_BOOL_STATE], fb[B_PASSIVE]
-    s_last_pos, s_last_offset = fs[R_S_LAST_POS], fs[R_S_LAST_OFFSET]
-    below, first = fs[R_BELOW], fs[R_FIRST]
-    x, v, ref, ref_rate = fs[R_X], fs[R_V], fs[R_REF], fs[R_REF_RATE]
-    fatigue, finger = fs[R_FATIGUE], fs[R_FINGER]
-    em_setpoint, em_speed = fs[R_SETPOINT], fs[R_SPEED]
+    meas_x, meas_f, vel = fs[FS.meas_x], fs[FS.meas_f], fs[FS.velocity]
+    error = fs[FS.error]
+    sb, passive = fb[: len(cmd.SB)], fb[FB.passive]
+    s_last_pos, s_last_offset = fs[FS.safety_last_position], fs[FS.safety_last_offset]
+    below, first = fs[FS.below_since], fs[FS.first]
+    x, v, ref, ref_rate = fs[FS.x], fs[FS.v], fs[FS.ref], fs[FS.ref_rate]
+    fatigue, finger = fs[FS.fatigue], fs[FS.finger_force]
+    em_setpoint, em_speed = fs[FS.setpoint], fs[FS.speed_mm_s]
     # The period's work space.
     block = wf[: cmd.N_RT_ROWS]
-    out = block[ck.B_OUT : ck.B_OUT + ck.N_CONTROLLER_OUT]
+    out = block[ck.B_OUT : ck.B_OUT + len(ck.CTRL_OUT)]
     target = wf[W_TARGET]
     safe_sp, safe_speed = block[cmd.RT_SAFE_SP], block[cmd.RT_SAFE_SPEED]
     reach = wf[W_REACH]
     eo = wf[W_EO : W_EO + ek.N_OUT]
-    conv_out, bad, powered = wb[WB_CONVERGED], wb[WB_BAD], wb[WB_POWERED]
+    conv_out, bad, powered = wb[WB.converged], wb[WB.bad], wb[WB.powered]
     mode_out = ws[0]
     no_target = kf[:0]
     any_passive = False
     for f in range(n):
         any_passive = any_passive or passive[f]
-    for i in range(ki[KI_PERIODS]):
-        t = (ki[KI_K0] + i) * period
+    for i in range(ki[KI.periods]):
+        t = (ki[KI.k0] + i) * period
         # The exercise at t (the measures'; the controller aims at t + lead).
         xa, _ = grasp_at(t, ex[0], ex[1], ex[2], ex[3])
         xp = xa
@@ -186,9 +145,9 @@ def _chunk(
         for f in range(n):
             target[f] = xp if passive[f] else xa
         n_bad = cmd.command_period(
-            t + lead, ki[KI_RL_STEPS] + i, meas_x, meas_f, no_target, block, case, ws,
+            t + lead, ki[KI.rl_steps] + i, meas_x, meas_f, no_target, block, case, ws,
             passive, any_passive, ctrl_mode, no_session, no_session,
-            fs[R_CTRL : R_CTRL + cmd.N_STATE], sb, ex, c, ki[KI_CTRL_FLAGS], kf, conv_out,
+            fs[FS_CTRL : FS_CTRL + len(cmd.ST)], sb, ex, c, ki[KI.ctrl_flags], kf, conv_out,
             bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ki, s_last_pos,
             s_last_offset, sk, counts,
         )  # fmt: skip
@@ -198,18 +157,19 @@ def _chunk(
                     events[i, f] = 1
         # Loop.account: the measures.
         ck.metrics_update(
-            meas_x, target, vel, meas_f, out[ck.CO_ROBOT_NOW], kf[KF_METRICS_DT],
-            fs[R_SQ], fs[R_ASSIST], fs[R_ROBOT_W], fs[R_PATIENT_W], fs[R_PEAK],
+            meas_x, target, vel, meas_f, out[ck.CTRL_OUT.robot_now], kf[KF.metrics_dt],
+            fs[FS.sq_error], fs[FS.assist_abs], fs[FS.robot_work], fs[FS.patient_work],
+            fs[FS.peak_force],
         )  # fmt: skip
         if rlnn:
-            watch_convergence(t, error, kf[KF_PRESET], kf[KF_HOLD_S], below, first)
+            watch_convergence(t, error, kf[KF.preset], kf[KF.hold_s], below, first)
         # The device: a period of physics under the command applied at its start.
         n_on = 0
         for f in range(n):
             powered[f] = em_mode[f // N_FINGERS] != _IDLE
             n_on += 1 if powered[f] else 0
-            reach[f] = em_speed[f] * kf[KF_H]
-        flags = ki[KI_PATIENT_FLAGS]
+            reach[f] = em_speed[f] * kf[KF.h]
+        flags = ki[KI.patient_flags]
         if n_on:
             flags |= ek.F_ANY_ON | (ek.F_ALL_ON if n_on == n else 0)
         row = i * substeps
@@ -224,18 +184,20 @@ def _chunk(
             v[f] = eo[ek.O_V, f]
             ref[f] = eo[ek.O_REF, f]
             ref_rate[f] = eo[ek.O_REF_RATE, f]
-            fs[R_MOTOR, f] = eo[ek.O_MOTOR, f]
+            fs[FS.motor, f] = eo[ek.O_MOTOR, f]
             fatigue[f] = eo[ek.O_FATIGUE, f]
             finger[f] = eo[ek.O_FINGER, f]
-            fs[R_ACTIVE, f] = eo[ek.O_ACTIVE, f]
-            fs[R_RESIST, f] = eo[ek.O_RESIST, f]
+            fs[FS.active_force, f] = eo[ek.O_ACTIVE, f]
+            fs[FS.resistive_force, f] = eo[ek.O_RESIST, f]
         # The command answering this period's STATE, applied at its end.
         ek.take_command(
             mode_out, safe_sp, safe_speed, em_mode, x, ref, _IDLE, em_mode, em_setpoint,
             em_speed, ref,
         )  # fmt: skip
         # The next STATE's measurement.
-        ek.measure(x, finger, noise[i], kf[KF_POS_RES], kf[KF_FORCE_RES], meas_x, meas_f)
+        ek.measure(
+            x, finger, noise[i], kf[KF.position_resolution], kf[KF.force_resolution], meas_x, meas_f
+        )
 
 
 def _closed_loop(
@@ -243,9 +205,9 @@ def _closed_loop(
     at, x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf,
     wb, case, ws, no_session,
 ):  # fmt: skip
-    """``ki[KI_PERIODS]`` periods of every session; ``bounds`` (groups + 1,) divides
+    """``ki[KI.periods]`` periods of every session; ``bounds`` (groups + 1,) divides
     the sessions into groups run apart (on threads, in the ``_batch`` variant)."""
-    rlnn = ki[KI_RLNN] != 0
+    rlnn = ki[KI.rlnn] != 0
     for g in prange(bounds.shape[0] - 1):
         s0, s1 = bounds[g], bounds[g + 1]
         f0, f1 = s0 * N_FINGERS, s1 * N_FINGERS
@@ -262,57 +224,34 @@ def _closed_loop(
 closed_loop, closed_loop_batch = serial_and_batch(_closed_loop)
 
 
-def _fields(loop: Loop, em: Emulator) -> list[tuple[int, object, str]]:
-    """The state block's rows: (row, owner, attribute)."""
-    ctrl, pid, rl, safety = loop.controller, loop.controller.pid, loop.controller.rlnn, loop.safety
-    metrics, watch, pat = loop.metrics, loop.convergence, em.patient
-    rows = [
-        (R_LGP, ctrl, "last_good_position"),
-        (R_LGF, ctrl, "last_good_force"),
-        (R_PREV_X, ctrl, "prev_position"),
-        (R_VEL, ctrl, "velocity"),
-        (R_PREV_F, ctrl, "prev_force"),
-        (R_PREV_V, ctrl, "prev_velocity"),
-        (R_LAST_OFFSET, ctrl, "last_offset"),
-        (R_POS_NOW, ctrl, "position_now"),
-        (R_SENS, ctrl, "sensitivity"),
-        (R_PID_I, pid, "integral"),
-        (R_PID_D, pid, "derivative"),
-        (R_PID_PREV, pid, "prev_measured"),
-        (R_PID_OFFSET, pid, "offset"),
-        (R_PID_RATE, pid, "rate"),
-        (R_S_LAST_POS, safety, "last_position"),
-        (R_S_LAST_OFFSET, safety, "last_offset"),
-        (R_SQ, metrics, "sq_error"),
-        (R_ASSIST, metrics, "assist_abs"),
-        (R_ROBOT_W, metrics, "robot_work"),
-        (R_PATIENT_W, metrics, "patient_work"),
-        (R_PEAK, metrics, "peak_force"),
-        (R_BELOW, watch, "below_since"),
-        (R_FIRST, watch, "first"),
-        (R_X, em, "x"),
-        (R_V, em, "v"),
-        (R_REF, em, "ref"),
-        (R_REF_RATE, em, "ref_rate"),
-        (R_MOTOR, em, "motor"),
-        (R_FATIGUE, pat, "fatigue"),
-        (R_FINGER, em, "finger_force"),
-        (R_ACTIVE, em, "active_force"),
-        (R_RESIST, em, "resistive_force"),
-        (R_SETPOINT, em, "setpoint"),
-        (R_SPEED, em, "speed_mm_s"),
-    ]
-    if rl is not None:
-        rows += [
-            (R_U, rl, "u"),
-            (R_J, rl, "j"),
-            (R_DELTA, rl, "td_error"),
-            (R_MISS, rl, "miss"),
-            (R_CRITIC_ERROR, rl, "critic_error"),
-            (R_ERROR, rl, "error"),
-            (R_LR, rl, "learning_rate"),
-        ]
-    return rows
+def _owners(loop: Loop, em: Emulator) -> dict[str, object]:
+    """The objects ``OWNED_ROWS`` names."""
+    return {
+        "safety": loop.safety,
+        "metrics": loop.metrics,
+        "convergence": loop.convergence,
+        "emulator": em,
+        "patient": em.patient,
+    }
+
+
+def _take(loop: Loop, em: Emulator, fs: np.ndarray) -> None:
+    """The objects' per-finger state into the state block ``fs``."""
+    fs[FS_CTRL : FS_CTRL + len(cmd.ST)] = loop.controller.state_block
+    owners = _owners(loop, em)
+    for owner, prefix, attrs in OWNED_ROWS:
+        for name in attrs:
+            fs[getattr(FS, prefix + name)] = getattr(owners[owner], name)
+
+
+def _give_back(loop: Loop, em: Emulator, fs: np.ndarray) -> None:
+    """The state block ``fs`` back into the objects: the controller's rows into its
+    state block, the others as new arrays (as a period makes them)."""
+    loop.controller.state_block[...] = fs[FS_CTRL : FS_CTRL + len(cmd.ST)]
+    owners = _owners(loop, em)
+    for owner, prefix, attrs in OWNED_ROWS:
+        for name in attrs:
+            setattr(owners[owner], name, fs[getattr(FS, prefix + name)].copy())
 
 
 def unsupported(loop: Loop, em: Emulator) -> str | None:
@@ -354,45 +293,43 @@ def run_closed_loop(
         raise ValueError(f"the closed loop cannot run: {why}")
     ctrl, rl, safety = loop.controller, loop.controller.rlnn, loop.safety
     n, ns = ctrl.n, ctrl.n_sessions
-    fields = _fields(loop, em)
-    fs = np.zeros((N_ROWS, n))
-    for row, owner, name in fields:
-        fs[row] = getattr(owner, name)
-    fs[R_MEAS_X], fs[R_MEAS_F] = position, force
-    fb = np.zeros((N_BOOL_ROWS, n), dtype=bool)
-    fb[B_PASSIVE] = ctrl.passive_fingers()
+    fs = np.zeros((len(FS), n))
+    _take(loop, em, fs)
+    fs[FS.meas_x], fs[FS.meas_f] = position, force
+    fb = np.zeros((len(FB), n), dtype=bool)
+    fb[FB.passive] = ctrl.passive_fingers()
     if rl is not None:
-        fb[B_HAVE_PREV], fb[B_CONVERGED] = rl.have_prev, rl.converged
+        fb[FB.have_prev], fb[FB.converged] = rl.have_prev, rl.converged
     *nets, rk, ri = ctrl.network_args()  # wa, ..., scratch; the RLNN's constants, ints
     ctrl_mode = ctrl.mode.copy()
     em_mode = em.mode.copy()
     ex = ctrl.exercise_constants()
     slide, integ = em.slide, em.integrator
-    kf = np.zeros(N_KF)
-    kf[: cmd.N_PERIOD_FLOATS] = ctrl.period_floats
-    kf[KF_PERIOD] = ctrl.period_s
-    kf[KF_PRESET] = rl.cfg.preset_error if rl is not None else 0.0
-    kf[KF_HOLD_S] = loop.convergence.hold_s
-    kf[KF_H] = integ.h
-    kf[KF_POS_RES] = slide.position_resolution_mm
-    kf[KF_FORCE_RES] = slide.force_resolution_n
-    kf[KF_METRICS_DT] = loop.metrics.period_s
-    ki = np.zeros(N_KI, dtype=np.int64)
-    ki[: cmd.N_RLNN_INTS] = ri
-    ki[KI_SUBSTEPS] = slide.substeps
-    ki[KI_CTRL_FLAGS] = ctrl.kernel_flags
-    ki[KI_PATIENT_FLAGS] = em.patient.kernel_flags
-    ki[KI_RLNN] = rl is not None
+    kf = np.zeros(len(KF))
+    kf[: len(cmd.PERIOD_K)] = ctrl.period_floats
+    kf[KF.period] = ctrl.period_s
+    kf[KF.preset] = rl.cfg.preset_error if rl is not None else 0.0
+    kf[KF.hold_s] = loop.convergence.hold_s
+    kf[KF.h] = integ.h
+    kf[KF.position_resolution] = slide.position_resolution_mm
+    kf[KF.force_resolution] = slide.force_resolution_n
+    kf[KF.metrics_dt] = loop.metrics.period_s
+    ki = np.zeros(len(KI), dtype=np.int64)
+    ki[: len(cmd.RLNN_I)] = ri
+    ki[KI.substeps] = slide.substeps
+    ki[KI.ctrl_flags] = ctrl.kernel_flags
+    ki[KI.patient_flags] = em.patient.kernel_flags
+    ki[KI.rlnn] = rl is not None
     threads = max(1, threads)
     groups = min(ns, -(-ns // GROUP_SESSIONS))
     groups = min(ns, -(-groups // threads) * threads)  # the threads share them evenly
     bounds = np.linspace(0, ns, groups + 1).round().astype(np.int64)
     run = closed_loop_batch if threads > 1 else closed_loop
-    counts = np.zeros((groups, ck.N_SAFETY_COUNTS), dtype=np.int64)
+    counts = np.zeros((groups, len(ck.SAFETY_COUNT)), dtype=np.int64)
     block = max(1, round(1.0 / ctrl.period_s))
     work = (
         np.zeros((N_WORK, n)),
-        np.zeros((N_BOOL_WORK, n), dtype=bool),
+        np.zeros((len(WB), n), dtype=bool),
         np.zeros(n, dtype=np.int8),
         np.zeros((2, ns), dtype=np.int64),
         np.zeros(ns, dtype=bool),  # no session is held or stopped
@@ -402,9 +339,9 @@ def run_closed_loop(
     try:
         while done < n_steps:
             k = min(block, n_steps - done)
-            ki[KI_K0] = k0 + done
-            ki[KI_PERIODS] = k
-            ki[KI_RL_STEPS] = rl.steps if rl is not None else 0
+            ki[KI.k0] = k0 + done
+            ki[KI.periods] = k
+            ki[KI.rl_steps] = rl.steps if rl is not None else 0
             # The times of the block's sub-steps, accumulated as the emulator does.
             times = [em.t]
             for _ in range(k * substeps):
@@ -436,14 +373,13 @@ def run_closed_loop(
         # so far are then all the objects have seen): the controller's, PID's, RLNN's
         # and safety stage's rows are copied into their state blocks, the others are
         # new arrays, as a period makes them.
-        _hand_back(loop, em, fields, fs, fb, em_mode, counts)
-    return fs[R_MEAS_X].copy(), fs[R_MEAS_F].copy()
+        _hand_back(loop, em, fs, fb, em_mode, counts)
+    return fs[FS.meas_x].copy(), fs[FS.meas_f].copy()
 
 
 def _hand_back(
     loop: Loop,
     em: Emulator,
-    fields: list[tuple[int, object, str]],
     fs: np.ndarray,
     fb: np.ndarray,
     em_mode: np.ndarray,
@@ -451,12 +387,11 @@ def _hand_back(
 ) -> None:
     """``run_closed_loop``'s state blocks back into the objects."""
     rl, safety = loop.controller.rlnn, loop.safety
-    for row, owner, name in fields:
-        setattr(owner, name, fs[row].copy())
+    _give_back(loop, em, fs)
     em.mode = em_mode
     safety.add_counts(counts.sum(axis=0))
     if rl is not None:
-        rl.have_prev, rl.converged = fb[B_HAVE_PREV].copy(), fb[B_CONVERGED].copy()
+        rl.have_prev, rl.converged = fb[FB.have_prev].copy(), fb[FB.converged].copy()
 
 
 recompile_when_changed(
