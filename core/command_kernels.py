@@ -22,43 +22,21 @@ import math
 import numpy as np
 from numba import prange
 
+from core import blocks
 from core import exercise as ex_module
 from core import kernels as ck
+from core.blocks import (
+    PERIOD_K,
+    RLNN_I,
+    RT_SAFE_SP,
+    RT_SAFE_SPEED,
+    SB,
+    ST,
+    ST_RLNN,
+)
 from core.exercise import cpm_at, grasp_at
 from core.kernels import kernel, recompile_when_changed, serial_and_batch, sign
-from core.layout import names, rows
-from core.pid import PID_ROWS
 from core.protocol import N_FINGERS, Flag, Mode
-
-CONTROLLER_STATE = (
-    "last_good_position", "last_good_force", "prev_position", "velocity", "prev_force",
-    "prev_velocity", "last_offset", "position_now", "sensitivity",
-)  # fmt: skip
-ST = rows(
-    "ControllerState",
-    *CONTROLLER_STATE,
-    *(f"pid_{name}" for name in names(PID_ROWS)),
-    *names(ck.RLNN_OUT),
-)
-"""Rows of the controller's state block: the Controller's, its PID's (``PID.FIELDS``
-with ``pid_``) and its RLNN's (``core.kernels.RLNN_OUT``'s order)."""
-ST_PID, ST_RLNN = ST.pid_integral, ST.u
-SB = rows("RLNNFlags", "have_prev", "converged")
-"""Rows of the RLNN's boolean state block."""
-PERIOD_K = rows("PeriodConstants", "lead", "k_servo", "friction", "motion_threshold", "max_speed")
-"""The period's float settings (``pf``): the controller's lead (s), the servo's
-stiffness, the friction compensation, the motion threshold, the largest speed."""
-RLNN_I = rows("RLNNInts", "flags", "turn", "snapshot", "adaptive")
-"""The RLNN's integer settings (``ri``): its kernel flags, the turn length (0: both
-networks learn every period), the snapshot interval, self-adaptive learning rate?"""
-# The exercises' constants (``ex``): ``GraspRelease``'s, then
-# ``ContinuousPassiveMotion``'s (their ``constants``).
-N_EX = 8
-# ``command_period``'s block: the controller step's (``core.kernels.B_*``), then the
-# safe command.
-RT_SAFE_SP = ck.N_STEP_ROWS
-RT_SAFE_SPEED = RT_SAFE_SP + 1
-N_RT_ROWS = RT_SAFE_SPEED + 1
 
 _IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
 _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
@@ -115,14 +93,14 @@ def rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, 
     periods each finger whose weights, ``u`` and ``J`` are finite keeps its weights as
     the good ones."""
     n = have_prev.shape[0]
-    kept = len(ck.RLNN_OUT) if ri[RLNN_I.adaptive] else ck.RLNN_OUT.learning_rate
+    kept = len(blocks.RLNN_OUT) if ri[RLNN_I.adaptive] else blocks.RLNN_OUT.learning_rate
     for f in range(n):
         for r in range(kept):
             rl_rows[r, f] = rl_out[r, f]
         converged[f] = conv_out[f]
         have_prev[f] = True
     if (steps + 1) % ri[RLNN_I.snapshot] == 0:
-        u, j = rl_rows[ck.RLNN_OUT.u], rl_rows[ck.RLNN_OUT.j]
+        u, j = rl_rows[blocks.RLNN_OUT.u], rl_rows[blocks.RLNN_OUT.j]
         for f in range(n):
             if finger_finite(f, wa, wc, u, j):
                 copy_row(wa, gwa, f)
@@ -156,12 +134,12 @@ def _rlnn_period(steps, xb, outcome, rl_rows, sb, wa, wc, ta, tc, gwa, gwc, rk, 
                  conv_out):  # fmt: skip
     """One period of the RLNN alone (``RLNN.step``): the kernel on the inputs ``xb``
     and the ``outcome`` for every finger (``core.kernels``' ``_rlnn_finger``), then
-    ``rlnn_commit``. ``out`` (``len(ck.RLNN_OUT)`` rows) and ``conv_out`` are work space."""
+    ``rlnn_commit``. ``out`` (``len(blocks.RLNN_OUT)`` rows) and ``conv_out`` are work space."""
     n = xb.shape[0]
     flags = turn_flags(steps, ri)
     have_prev, converged = sb[SB.have_prev], sb[SB.converged]
-    u, j = rl_rows[ck.RLNN_OUT.u], rl_rows[ck.RLNN_OUT.j]
-    error, lr = rl_rows[ck.RLNN_OUT.error], rl_rows[ck.RLNN_OUT.learning_rate]
+    u, j = rl_rows[blocks.RLNN_OUT.u], rl_rows[blocks.RLNN_OUT.j]
+    error, lr = rl_rows[blocks.RLNN_OUT.error], rl_rows[blocks.RLNN_OUT.learning_rate]
     for f in prange(n):
         ck.rlnn_finger(
             f, wa, wc, ta, tc, u, j, have_prev, error, converged, lr, rk, xb, outcome, flags,
@@ -213,13 +191,13 @@ def _command_period(
     rl_rows = st[ST_RLNN:]
     u, j, error, lr = st[ST.u], st[ST.j], st[ST.error], st[ST.learning_rate]
     have_prev, converged = sb[SB.have_prev], sb[SB.converged]
-    inputs = block[ck.B_INPUTS : ck.B_INPUTS + len(ck.INPUT)]
-    x_ref, v_ref = block[ck.B_X_REF], block[ck.B_V_REF]
-    out = block[ck.B_OUT : ck.B_OUT + len(ck.CTRL_OUT)]
-    rl_out = block[ck.B_RLNN : ck.B_RLNN + len(ck.RLNN_OUT)]
-    outcome = inputs[ck.INPUT.outcome]
+    inputs = block[blocks.B_INPUTS : blocks.B_INPUTS + len(blocks.INPUT)]
+    x_ref, v_ref = block[blocks.B_X_REF], block[blocks.B_V_REF]
+    out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
+    rl_out = block[blocks.B_RLNN : blocks.B_RLNN + len(blocks.RLNN_OUT)]
+    outcome = inputs[blocks.INPUT.outcome]
     sens = st[ST.sensitivity]
-    online = rl_out[ck.RLNN_OUT.error] if rlnn else error
+    online = rl_out[blocks.RLNN_OUT.error] if rlnn else error
     given = (ctrl_flags & ck.CF_TARGETS_GIVEN) != 0
     # The exercise at the controller's aim.
     xa, va, xp, vp = 0.0, 0.0, 0.0, 0.0
@@ -251,27 +229,27 @@ def _command_period(
                 rl_flags, rl_out, conv_out, scratch,
             )  # fmt: skip
         bad_out += ck.controller_output_finger(
-            f, inputs, prev_v, x_ref, v_ref, sens, passive, rl_out[ck.RLNN_OUT.u], online, rk,
+            f, inputs, prev_v, x_ref, v_ref, sens, passive, rl_out[blocks.RLNN_OUT.u], online, rk,
             force_target, pid_i, pid_d, pid_prev, pid_off, c, ctrl_flags, out, case,
         )  # fmt: skip
     if rlnn:
         rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc,
                     good_wa, good_wc)  # fmt: skip
     for f in range(n):  # the controller's and the PID's new state
-        lgp[f] = prev_x[f] = inputs[ck.INPUT.x, f]
-        lgf[f] = prev_f[f] = inputs[ck.INPUT.force, f]
-        vel[f] = prev_v[f] = inputs[ck.INPUT.v, f]
-        last_offset[f] = out[ck.CTRL_OUT.last_offset, f]
-        pid_off[f] = out[ck.CTRL_OUT.offset, f]
-        pid_i[f] = out[ck.CTRL_OUT.integral, f]
-        pid_d[f] = out[ck.CTRL_OUT.derivative, f]
-        pid_prev[f] = out[ck.CTRL_OUT.prev_measured, f]
-        pid_rate[f] = out[ck.CTRL_OUT.rate, f]
-    setpoint, speed = out[ck.CTRL_OUT.setpoint], out[ck.CTRL_OUT.speed]
+        lgp[f] = prev_x[f] = inputs[blocks.INPUT.x, f]
+        lgf[f] = prev_f[f] = inputs[blocks.INPUT.force, f]
+        vel[f] = prev_v[f] = inputs[blocks.INPUT.v, f]
+        last_offset[f] = out[blocks.CTRL_OUT.last_offset, f]
+        pid_off[f] = out[blocks.CTRL_OUT.offset, f]
+        pid_i[f] = out[blocks.CTRL_OUT.integral, f]
+        pid_d[f] = out[blocks.CTRL_OUT.derivative, f]
+        pid_prev[f] = out[blocks.CTRL_OUT.prev_measured, f]
+        pid_rate[f] = out[blocks.CTRL_OUT.rate, f]
+    setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
     n_bad = 0
     if held or bad_out or nonfinite:  # the NaN guard
         for f in range(n):
-            ok = math.isfinite(setpoint[f]) and math.isfinite(out[ck.CTRL_OUT.desired, f])
+            ok = math.isfinite(setpoint[f]) and math.isfinite(out[blocks.CTRL_OUT.desired, f])
             if held:
                 ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
             if rlnn:
@@ -280,25 +258,25 @@ def _command_period(
             n_bad += 0 if ok else 1
         if n_bad:
             for f in range(n):
-                xf = inputs[ck.INPUT.x, f]
+                xf = inputs[blocks.INPUT.x, f]
                 if bad[f]:
                     if abs(v_ref[f]) > pf[PERIOD_K.motion_threshold]:
                         direction = sign(v_ref[f])
                     else:
                         direction = sign(x_ref[f] - xf)
                     friction = pf[PERIOD_K.friction] * direction
-                    out[ck.CTRL_OUT.desired, f] = friction
+                    out[blocks.CTRL_OUT.desired, f] = friction
                     setpoint[f] = xf + friction / pf[PERIOD_K.k_servo]
                     speed[f] = pf[PERIOD_K.max_speed]
                     pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
                     pid_prev[f] = np.nan
-                    out[ck.CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
+                    out[blocks.CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
                     if rlnn:
                         rlnn_restore_finger(f, wa, wc, ta, tc, good_wa, good_wc, have_prev, u, j)
-                        rl_out[ck.RLNN_OUT.j, f] = 0.0  # the period's J, as restored
+                        rl_out[blocks.RLNN_OUT.j, f] = 0.0  # the period's J, as restored
                 last_offset[f] = setpoint[f] - xf
     for f in range(n):
-        pos_now[f] = inputs[ck.INPUT.x, f]
+        pos_now[f] = inputs[blocks.INPUT.x, f]
     safe_sp, safe_speed = block[RT_SAFE_SP], block[RT_SAFE_SPEED]
     ck.safety_apply(
         ctrl_mode, setpoint, speed, meas_x, meas_f, idle, stop, s_last_pos, s_last_offset,
@@ -314,4 +292,4 @@ def _command_period(
 command_period, command_period_batch = serial_and_batch(_command_period)
 
 
-recompile_when_changed(globals(), ck.__file__, ex_module.__file__)  # what it compiles in
+recompile_when_changed(globals(), ck.__file__, ex_module.__file__, blocks.__file__)  # what it reads

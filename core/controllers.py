@@ -23,9 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from core import blocks, kernels
 from core import command_kernels as cmd
-from core import kernels
 from core.aan import AANConfig
+from core.blocks import B_INPUTS, B_OUT, B_V_REF, B_X_REF, CTRL_OUT, INPUT, INTERNALS
 from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
 from core.fastnp import count_nonzero as _count
 from core.pid import PID, PID_ROWS, PIDConfig
@@ -35,40 +36,10 @@ from core.safety import SafetyConfig, SafetyStage
 from core.state_rows import row
 
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
-# The kernel's row numbers, as module globals (faster to read than kernels.*).
-_I_X, _I_F, _I_V = kernels.INPUT.x, kernels.INPUT.force, kernels.INPUT.v
-assert kernels.B_INPUTS == 0  # the inputs' rows are the block's first
-_B_X_REF, _B_V_REF = kernels.B_X_REF, kernels.B_V_REF
-_B_OUT, _B_RLNN = kernels.B_OUT, kernels.B_RLNN
-# The outputs' rows in the controller step's block.
-(
-    _DESIRED,
-    _ROBOT_NOW,
-    _ESTIMATE,
-    _SETPOINT,
-    _SPEED,
-    _LAST_OFFSET,
-    _OFFSET,
-    _INTEGRAL,
-    _DERIVATIVE,
-    _PREV_MEASURED,
-    _RATE,
-) = (
-    _B_OUT + row
-    for row in (
-        kernels.CTRL_OUT.desired,
-        kernels.CTRL_OUT.robot_now,
-        kernels.CTRL_OUT.estimate,
-        kernels.CTRL_OUT.setpoint,
-        kernels.CTRL_OUT.speed,
-        kernels.CTRL_OUT.last_offset,
-        kernels.CTRL_OUT.offset,
-        kernels.CTRL_OUT.integral,
-        kernels.CTRL_OUT.derivative,
-        kernels.CTRL_OUT.prev_measured,
-        kernels.CTRL_OUT.rate,
-    )
-)
+# The rows of a period's block the controller reads itself.
+_B_X_REF, _B_V_REF = B_X_REF, B_V_REF
+_ESTIMATE = B_OUT + CTRL_OUT.estimate
+_I_F = B_INPUTS + INPUT.force
 _F64 = np.dtype(np.float64)
 _NO_TARGET = (0.0, 0.0)  # an exercise no finger follows now
 
@@ -156,21 +127,7 @@ class Internals:
     period is over."""
 
     __slots__ = ("_block", "aan_case", "nan_recovered", "_zeros")
-    FIELDS = (
-        "target_mm",
-        "target_velocity_mm_s",
-        "velocity_mm_s",
-        "desired_assist_n",
-        "robot_force_n",
-        "aan_case",
-        "pid_output_mm",
-        "rlnn_force_n",
-        "critic_j",
-        "td_error",
-        "learning_rate",
-        "online_error",
-        "nan_recovered",
-    )
+    FIELDS = (*(i.name for i in INTERNALS), "aan_case", "nan_recovered")
 
     def __init__(
         self,
@@ -184,21 +141,16 @@ class Internals:
         self.nan_recovered = nan_recovered
         self._zeros = zeros
 
-    target_mm = _BlockRow(_B_X_REF, "The exercise's target at the aim, mm.")
-    target_velocity_mm_s = _BlockRow(_B_V_REF, "The target's velocity, mm/s.")
-    velocity_mm_s = _BlockRow(_I_V, "The filtered velocity, mm/s.")
-    desired_assist_n = _BlockRow(_DESIRED, "The desired robot force, N.")
-    robot_force_n = _BlockRow(_ROBOT_NOW, "The estimated robot force now, N.")
-    pid_output_mm = _BlockRow(_OFFSET, "The PID's offset, mm.")
-    critic_j = _LearningRow(_B_RLNN + kernels.RLNN_OUT.j, "The critic's J.")
-    td_error = _LearningRow(_B_RLNN + kernels.RLNN_OUT.td_error, "The TD error.")
-    learning_rate = _LearningRow(_B_RLNN + kernels.RLNN_OUT.learning_rate, "The learning rate.")
-    online_error = _LearningRow(_B_RLNN + kernels.RLNN_OUT.error, "The online error.")
-
     @property
     def rlnn_force_n(self) -> np.ndarray:
         """The RLNN's force estimate, N (without the RLNN: the measured force)."""
         return self._block[_ESTIMATE if self._zeros is None else _I_F]
+
+
+for _internal in INTERNALS:  # each row of core.blocks.INTERNALS, by its name
+    if _internal.name != "rlnn_force_n":
+        _kind = _LearningRow if _internal.learning else _BlockRow
+        setattr(Internals, _internal.name, _kind(_internal.row, _internal.doc))
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:
@@ -235,27 +187,21 @@ class Controller:
     share.
     """
 
-    FIELDS = (
-        "last_good_position",
-        "last_good_force",
-        "prev_position",
-        "velocity",
-        "prev_force",
-        "prev_velocity",
-        "last_offset",
-        "position_now",
-        "sensitivity",
-    )
+    FIELDS = blocks.CONTROLLER_STATE
     """The controller's own per-finger state (its PID's and RLNN's: their ``FIELDS``)."""
-    last_good_position = row(cmd.ST.last_good_position, "Per finger: the last finite position, mm.")
-    last_good_force = row(cmd.ST.last_good_force, "Per finger: the last finite force, N.")
-    prev_position = row(cmd.ST.prev_position, "Per finger: last period's position, mm (NaN: none).")
-    velocity = row(cmd.ST.velocity, "Per finger: the filtered velocity, mm/s.")
-    prev_force = row(cmd.ST.prev_force, "Per finger: last period's force, N.")
-    prev_velocity = row(cmd.ST.prev_velocity, "Per finger: last period's velocity, mm/s.")
-    last_offset = row(cmd.ST.last_offset, "Per finger: the last command's offset, mm.")
-    position_now = row(cmd.ST.position_now, "Per finger: this period's position, mm.")
-    sensitivity = row(cmd.ST.sensitivity, "Per finger, 0-1: how much of the need is given.")
+    last_good_position = row(
+        blocks.ST.last_good_position, "Per finger: the last finite position, mm."
+    )
+    last_good_force = row(blocks.ST.last_good_force, "Per finger: the last finite force, N.")
+    prev_position = row(
+        blocks.ST.prev_position, "Per finger: last period's position, mm (NaN: none)."
+    )
+    velocity = row(blocks.ST.velocity, "Per finger: the filtered velocity, mm/s.")
+    prev_force = row(blocks.ST.prev_force, "Per finger: last period's force, N.")
+    prev_velocity = row(blocks.ST.prev_velocity, "Per finger: last period's velocity, mm/s.")
+    last_offset = row(blocks.ST.last_offset, "Per finger: the last command's offset, mm.")
+    position_now = row(blocks.ST.position_now, "Per finger: this period's position, mm.")
+    sensitivity = row(blocks.ST.sensitivity, "Per finger, 0-1: how much of the need is given.")
 
     def __init__(
         self,
@@ -271,14 +217,16 @@ class Controller:
         self.active_exercise = GraspRelease(cfg.exercise)
         self.passive_exercise = ContinuousPassiveMotion(cfg.exercise)
         self._set_modes(np.full(n_sessions, int(cfg.mode), dtype=np.int64))
-        self._rows = np.zeros((len(cmd.ST), n))
-        """The state block (``core.command_kernels.ST_*``): the controller's vectors,
+        self._rows = np.zeros((len(blocks.ST), n))
+        """The state block (``core.blocks.ST``): the controller's vectors,
         its PID's and its RLNN's, which a real-time period updates in place."""
-        self._bool_rows = np.zeros((len(cmd.SB), n), dtype=bool)
+        self._bool_rows = np.zeros((len(blocks.SB), n), dtype=bool)
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
-        self.pid = PID(cfg.pid, n, period_s, self._rows[cmd.ST_PID : cmd.ST_PID + len(PID_ROWS)])
+        self.pid = PID(
+            cfg.pid, n, period_s, self._rows[blocks.ST_PID : blocks.ST_PID + len(PID_ROWS)]
+        )
         self.rlnn = (
-            RLNN(cfg.rlnn, n, period_s, rng, self._rows[cmd.ST_RLNN :], self._bool_rows)
+            RLNN(cfg.rlnn, n, period_s, rng, self._rows[blocks.ST_RLNN :], self._bool_rows)
             if cfg.kind == ControllerKind.RLNN
             else None
         )
@@ -321,68 +269,68 @@ class Controller:
         self._none_bad.flags.writeable = False
         self._all_passive = np.ones(self.n, dtype=bool)
         self._no_learning = None if self.rlnn is not None else _read_only(np.zeros(self.n))
-        pf = np.zeros(len(cmd.PERIOD_K))
-        pf[cmd.PERIOD_K.lead] = self.lead_s
-        pf[cmd.PERIOD_K.k_servo] = self.k_servo
-        pf[cmd.PERIOD_K.friction] = cfg.aan.friction_compensation_n
-        pf[cmd.PERIOD_K.motion_threshold] = cfg.aan.motion_threshold_mm_s
-        pf[cmd.PERIOD_K.max_speed] = VELOCITY_MAX_CM_S
+        pf = np.zeros(len(blocks.PERIOD_K))
+        pf[blocks.PERIOD_K.lead] = self.lead_s
+        pf[blocks.PERIOD_K.k_servo] = self.k_servo
+        pf[blocks.PERIOD_K.friction] = cfg.aan.friction_compensation_n
+        pf[blocks.PERIOD_K.motion_threshold] = cfg.aan.motion_threshold_mm_s
+        pf[blocks.PERIOD_K.max_speed] = VELOCITY_MAX_CM_S
         self.period_floats = pf
         """``core.command_kernels``' ``pf``: the period's float settings."""
         self._bad_work = np.zeros(self.n, dtype=bool)
         self._conv_work = np.zeros(self.n, dtype=bool)  # the RLNN's convergence
         if self.rlnn is None:
-            ri = np.zeros(len(cmd.RLNN_I), dtype=np.int64)
-            ri[cmd.RLNN_I.snapshot] = 1
+            ri = np.zeros(len(blocks.RLNN_I), dtype=np.int64)
+            ri[blocks.RLNN_I.snapshot] = 1
             empty = np.zeros((0, 0))
-            no_k = np.zeros(len(kernels.RLNN_K))
+            no_k = np.zeros(len(blocks.RLNN_K))
             self._no_rlnn_fixed = (*(empty,) * 6, self._xb, empty, no_k, ri)
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """A copy (``copy.deepcopy``, pickle) copies every array apart: the PID and the
         RLNN get their rows of this controller's state block back."""
         self.__dict__.update(state)
-        self.pid._rows = self._rows[cmd.ST_PID : cmd.ST_PID + len(PID_ROWS)]  # noqa: SLF001
+        self.pid._rows = self._rows[blocks.ST_PID : blocks.ST_PID + len(PID_ROWS)]  # noqa: SLF001
         if self.rlnn is not None:
-            self.rlnn.share_rows(self._rows[cmd.ST_RLNN :], self._bool_rows)
+            self.rlnn.share_rows(self._rows[blocks.ST_RLNN :], self._bool_rows)
 
     def _kernel_constants(self) -> np.ndarray:
         """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""
         cfg, pid = self.cfg, self.pid
         aan = cfg.aan
-        k = np.zeros(len(kernels.CTRL_K))
-        k[kernels.CTRL_K.filter] = cfg.velocity_filter
-        k[kernels.CTRL_K.one_minus_filter] = 1.0 - cfg.velocity_filter
-        k[kernels.CTRL_K.dt] = self.period_s
-        k[kernels.CTRL_K.inv_dt] = 1.0 / self.period_s
-        k[kernels.CTRL_K.lead_s] = self.lead_s
-        k[kernels.CTRL_K.mass] = cfg.slide_mass_kg * 1e-3
-        k[kernels.CTRL_K.friction] = aan.friction_compensation_n
-        k[kernels.CTRL_K.slide_damping] = aan.slide_damping_n_s_per_mm
-        k[kernels.CTRL_K.inv_friction_velocity] = 1.0 / cfg.friction_velocity_mm_s
-        k[kernels.CTRL_K.governor] = cfg.governor_n
-        k[kernels.CTRL_K.hold_band] = cfg.hold_band_n
-        k[kernels.CTRL_K.hold_velocity] = cfg.hold_velocity_mm_s
-        k[kernels.CTRL_K.max_force] = cfg.safety.max_force_n
-        k[kernels.CTRL_K.constant_assist] = cfg.constant_assist_n
-        k[kernels.CTRL_K.constant_stiffness] = cfg.constant_stiffness_n_per_mm
-        k[kernels.CTRL_K.cpm_speed] = self._cpm_speed
-        k[kernels.CTRL_K.max_speed] = VELOCITY_MAX_CM_S
-        k[kernels.CTRL_K.scale] = cfg.rlnn.force_scale_n
-        k[kernels.CTRL_K.inv_input_force] = 1.0 / cfg.rlnn.input_force_n
-        k[kernels.CTRL_K.tunnel] = aan.tunnel_mm
-        k[kernels.CTRL_K.ramp] = aan.ramp_mm
-        k[kernels.CTRL_K.stiffness] = aan.tracking_stiffness_n_per_mm
-        k[kernels.CTRL_K.tracking_damping] = aan.tracking_damping_n_s_per_mm
-        k[kernels.CTRL_K.force_threshold] = aan.force_threshold_n
-        k[kernels.CTRL_K.motion_threshold] = aan.motion_threshold_mm_s
-        k[kernels.CTRL_K.kp] = pid.kp
-        k[kernels.CTRL_K.ki] = pid.ki
-        k[kernels.CTRL_K.kd] = pid.kd
-        k[kernels.CTRL_K.pid_filter] = pid.cfg.derivative_filter
-        k[kernels.CTRL_K.pid_one_minus_filter] = 1.0 - pid.cfg.derivative_filter
-        k[kernels.CTRL_K.pid_limit] = pid.cfg.output_limit_mm
-        k[kernels.CTRL_K.pid_integral_limit] = pid.cfg.integral_limit_mm
+        k = np.zeros(len(blocks.CTRL_K))
+        k[blocks.CTRL_K.filter] = cfg.velocity_filter
+        k[blocks.CTRL_K.one_minus_filter] = 1.0 - cfg.velocity_filter
+        k[blocks.CTRL_K.dt] = self.period_s
+        k[blocks.CTRL_K.inv_dt] = 1.0 / self.period_s
+        k[blocks.CTRL_K.lead_s] = self.lead_s
+        k[blocks.CTRL_K.mass] = cfg.slide_mass_kg * 1e-3
+        k[blocks.CTRL_K.friction] = aan.friction_compensation_n
+        k[blocks.CTRL_K.slide_damping] = aan.slide_damping_n_s_per_mm
+        k[blocks.CTRL_K.inv_friction_velocity] = 1.0 / cfg.friction_velocity_mm_s
+        k[blocks.CTRL_K.governor] = cfg.governor_n
+        k[blocks.CTRL_K.hold_band] = cfg.hold_band_n
+        k[blocks.CTRL_K.hold_velocity] = cfg.hold_velocity_mm_s
+        k[blocks.CTRL_K.max_force] = cfg.safety.max_force_n
+        k[blocks.CTRL_K.constant_assist] = cfg.constant_assist_n
+        k[blocks.CTRL_K.constant_stiffness] = cfg.constant_stiffness_n_per_mm
+        k[blocks.CTRL_K.cpm_speed] = self._cpm_speed
+        k[blocks.CTRL_K.max_speed] = VELOCITY_MAX_CM_S
+        k[blocks.CTRL_K.scale] = cfg.rlnn.force_scale_n
+        k[blocks.CTRL_K.inv_input_force] = 1.0 / cfg.rlnn.input_force_n
+        k[blocks.CTRL_K.tunnel] = aan.tunnel_mm
+        k[blocks.CTRL_K.ramp] = aan.ramp_mm
+        k[blocks.CTRL_K.stiffness] = aan.tracking_stiffness_n_per_mm
+        k[blocks.CTRL_K.tracking_damping] = aan.tracking_damping_n_s_per_mm
+        k[blocks.CTRL_K.force_threshold] = aan.force_threshold_n
+        k[blocks.CTRL_K.motion_threshold] = aan.motion_threshold_mm_s
+        k[blocks.CTRL_K.kp] = pid.kp
+        k[blocks.CTRL_K.ki] = pid.ki
+        k[blocks.CTRL_K.kd] = pid.kd
+        k[blocks.CTRL_K.pid_filter] = pid.cfg.derivative_filter
+        k[blocks.CTRL_K.pid_one_minus_filter] = 1.0 - pid.cfg.derivative_filter
+        k[blocks.CTRL_K.pid_limit] = pid.cfg.output_limit_mm
+        k[blocks.CTRL_K.pid_integral_limit] = pid.cfg.integral_limit_mm
         return k
 
     def _passive_fingers(self, count: int, mask: np.ndarray | None) -> np.ndarray:
@@ -504,9 +452,9 @@ class Controller:
         """The standard exercises' constants, ``core.command_kernels``' ``ex``
         (zeros for an exercise of another kind: the caller then gives the targets)."""
         if not self._standard:
-            return np.zeros(cmd.N_EX)
+            return np.zeros(blocks.N_EX)
         ex = np.array(self.active_exercise.constants + self.passive_exercise.constants)  # type: ignore[attr-defined]
-        assert ex.shape == (cmd.N_EX,)
+        assert ex.shape == (blocks.N_EX,)
         return ex
 
     def network_args(self) -> tuple[object, ...]:
@@ -551,7 +499,7 @@ class Controller:
         position, force = self._measurement(position, force)
         modes, count, mask = self._modes  # one reading
         mode, idle, stop = safety.sessions(modes, hold)
-        block = np.empty((cmd.N_RT_ROWS, n))
+        block = np.empty((blocks.N_RT_ROWS, n))
         case = np.empty(n, dtype=np.int8)
         modes_out = np.empty((2, self.n_sessions), dtype=np.int64)
         flags = self._flags
@@ -599,5 +547,5 @@ class Controller:
             bad = self._bad_work.copy()
             for i in np.flatnonzero(bad):
                 self.events.append((t, int(i), "nan_recovery"))
-        safe = (modes_out[0], modes_out[1], block[cmd.RT_SAFE_SP], block[cmd.RT_SAFE_SPEED])
+        safe = (modes_out[0], modes_out[1], block[blocks.RT_SAFE_SP], block[blocks.RT_SAFE_SPEED])
         return safe, Internals(block, case, bad, self._no_learning)

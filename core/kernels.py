@@ -31,7 +31,15 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
-from core.layout import rows  # noqa: E402
+from core.blocks import (  # noqa: E402
+    CTRL_K,
+    CTRL_OUT,
+    INPUT,
+    RLNN_K,
+    RLNN_OUT,
+    SAFETY_COUNT,
+    SAFETY_K,
+)
 
 PARALLEL_MIN_FINGERS = 200
 """From this many fingers (40 sessions) on, callers use the ``*_batch`` kernels, which
@@ -119,29 +127,12 @@ def threads(count: int | None) -> Iterator[int]:
         numba.set_num_threads(previous)
 
 
-RLNN_K = rows(
-    "RLNNConstants", "one_minus_g", "g", "lambda_critic", "lambda_actor", "discount",
-    "critic_gain", "resume", "preset", "alpha", "one_minus_alpha", "rate_min", "rate_max",
-    "half", "distrust", "trust_span",
-)  # fmt: skip
-"""The RLNN's constants (``RLNN._derive``): 1 - gamma and gamma (the prediction's
-discount), the traces' decay (critic: lambda * discount; actor: lambda), the critic's
-discount and gain, the resume and preset errors, the running error's weight (and
-1 - it), the self-adaptive rate's bounds and half point, the trust's bounds."""
-
 # Flags of the RLNN kernel.
 F_LEARNING = 1
 F_ADAPTIVE = 2
 F_CRITIC_TURN = 4
 F_ACTOR_TURN = 8
 F_NEXT_CRITIC_TURN = 16
-
-RLNN_OUT = rows(
-    "RLNNOutput", "u", "j", "td_error", "miss", "critic_error", "error", "learning_rate"
-)
-"""The RLNN's period per finger (``rlnn_finger``): the actor's output, the critic's J,
-the TD error, the actor's miss, the critic's error, the running (online) error and
-the learning rate in use; also the RLNN's state rows, in this order."""
 
 _MAX_FLOAT = np.finfo(np.float64).max
 
@@ -329,18 +320,6 @@ def rlnn_finger(
     return 0 if math.isfinite(total) else 1
 
 
-SAFETY_K = rows(
-    "SafetyConstants", "max_force", "stiffness", "yield_force", "max_step", "position_min",
-    "position_max", "max_velocity",
-)  # fmt: skip
-"""The safety stage's constants (``SafetyStage``)."""
-SAFETY_COUNT = rows(
-    "SafetyCounts", "nan_holds", "force_clamps", "yields", "slew_limits", "range_clamps",
-    "stopped",
-)  # fmt: skip
-"""What the safety stage changed, counted (``safety_apply``)."""
-
-
 @kernel(inline="always")
 def maximum(a: float, b: float) -> float:
     """np.maximum(a, b), bit for bit: NaN if either is, b when they are equal (0.0
@@ -469,16 +448,6 @@ def safety_apply(
         last_offset[f] = 0.0 if mode_out[s] == mode_idle else ranged - anchor
 
 
-CTRL_K = rows(
-    "ControllerConstants", "filter", "one_minus_filter", "dt", "inv_dt", "lead_s", "mass",
-    "friction", "slide_damping", "inv_friction_velocity", "governor", "hold_band",
-    "hold_velocity", "max_force", "constant_assist", "constant_stiffness", "cpm_speed",
-    "max_speed", "scale", "inv_input_force", "tunnel", "ramp", "stiffness",
-    "tracking_damping", "force_threshold", "motion_threshold", "kp", "ki", "kd",
-    "pid_filter", "pid_one_minus_filter", "pid_limit", "pid_integral_limit",
-)  # fmt: skip
-"""The controller's constants (``Controller._kernel_constants``)."""
-
 # The controller's flags.
 CF_RLNN = 1
 CF_RESIDUAL = 2
@@ -489,27 +458,6 @@ CF_UNIT_STIFFNESS = 32
 CF_UNIT_RAMP = 64
 CF_UNIT_CONSTANT_STIFFNESS = 128
 CF_TARGETS_GIVEN = 256
-
-INPUT = rows("ControllerInputs", "x", "force", "v", "error", "df", "outcome")
-"""A period's measurement per finger (``controller_inputs_finger``): the position and
-force used (the last finite ones where a value is not), the filtered velocity, the
-tracking error, the force change, and the outcome the RLNN learns from."""
-CTRL_OUT = rows(
-    "ControllerOutput", "desired", "robot_now", "estimate", "setpoint", "speed",
-    "last_offset", "offset", "integral", "derivative", "prev_measured", "rate",
-)  # fmt: skip
-"""A period's result per finger (``controller_output_finger``): the desired robot
-force, the robot force now, the patient-force estimate, the setpoint and speed, the
-command's offset, the PID's new offset, integral, derivative, measurement and rate."""
-
-# Rows of a period's block (``core.command_kernels.command_period``): the inputs, the
-# targets, the outputs, the RLNN's.
-B_INPUTS = 0
-B_X_REF = len(INPUT)
-B_V_REF = B_X_REF + 1
-B_OUT = B_V_REF + 1
-B_RLNN = B_OUT + len(CTRL_OUT)
-N_STEP_ROWS = B_RLNN + len(RLNN_OUT)
 
 # AAN cases (core.aan.AANCase).
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
@@ -818,3 +766,7 @@ def metrics_update(
         robot_work[f] += maximum(0.0, robot_power) * dt * 1e-3
         patient_work[f] += maximum(0.0, patient_power) * dt * 1e-3
         peak_force[f] = maximum(peak_force[f], abs(_nan_to_num(force[f])))
+
+
+# The layouts the kernels here read are frozen into their compiled code.
+recompile_when_changed(globals(), str(Path(__file__).with_name("blocks.py")))

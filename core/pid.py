@@ -29,11 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.layout import names, rows
+from core.blocks import PID_ROWS
+from core.layout import names
 from core.state_rows import own_or_given, row
-
-PID_ROWS = rows("PIDState", "integral", "derivative", "prev_measured", "offset", "rate")
-"""Rows of a PID's state block (the controller's state block holds them as ``pid_*``)."""
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
+from core.blocks import INTERNALS
 from core.step_record import StepRecord
 
 STATE = "/amadeo/state"
@@ -98,19 +99,14 @@ EVENT_LEVELS = {
 }
 """The level of each session event kind (INFO for the others)."""
 
+_RECORDED = [(i.recorded, i.name, i.doc) for i in INTERNALS if i.recorded is not None]
 CONTROLLER_FIELDS = (
-    ("desired_assist_n", "desired_assist_n", "robot force the AAN asks for, N"),
+    _RECORDED[0],
     ("aan_case", "aan_case", "AAN case: 0 TRACK, 1 SUPPLY, 2 FRICTION, 3 ADEQUATE"),
-    ("pid_output_mm", "pid_output_mm", "admittance PID output (setpoint offset), mm"),
-    ("rlnn_force_n", "rlnn_force_n", "RLNN estimate of the coming finger force, N"),
-    ("critic_j", "critic_j", "critic's cost-to-go estimate J"),
-    ("td_error", "td_error", "actor's temporal-difference error"),
-    ("learning_rate", "learning_rate", "learning rate in use"),
-    ("online_error", "online_error", "online error (running mean square)"),
-    ("aim_mm", "target_mm", "where the controller aims: the target one latency ahead, mm"),
-    ("velocity_mm_s", "velocity_mm_s", "filtered slide velocity, mm/s"),
-    ("robot_force_n", "robot_force_n", "estimated robot force on the slide, N"),
+    *_RECORDED[1:],
 )
+"""``/amadeo/controller``'s per-finger fields: (key, ``Internals`` attribute,
+description), from ``core.blocks.INTERNALS``."""
 
 
 def _five(description: str, kind: str = "number") -> dict[str, object]:

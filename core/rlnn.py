@@ -44,8 +44,8 @@ from typing import IO
 
 import numpy as np
 
+from core import blocks, kernels
 from core import command_kernels as cmd
-from core import kernels
 from core.layout import names
 from core.state_rows import own_or_given, row
 
@@ -328,21 +328,21 @@ class RLNN:
     (``core.state_rows``): a caller's (the controller's state block) or new ones.
     """
 
-    FIELDS = names(kernels.RLNN_OUT)
+    FIELDS = names(blocks.RLNN_OUT)
     """The float state's rows, in ``core.kernels.OUT_*``'s order."""
-    BOOL_FIELDS = names(cmd.SB)
-    u = row(kernels.RLNN_OUT.u, "Per finger: the actor's force estimate (/ force scale).")
-    j = row(kernels.RLNN_OUT.j, "Per finger: the critic's J.")
-    td_error = row(kernels.RLNN_OUT.td_error, "Per finger: the TD error.")
-    miss = row(kernels.RLNN_OUT.miss, "Per finger: the actor's miss.")
-    critic_error = row(kernels.RLNN_OUT.critic_error, "Per finger: the critic's error.")
-    error = row(kernels.RLNN_OUT.error, "Per finger: the online error (NaN: none yet).")
-    learning_rate = row(kernels.RLNN_OUT.learning_rate, "Per finger: the learning rate in use.")
+    BOOL_FIELDS = names(blocks.SB)
+    u = row(blocks.RLNN_OUT.u, "Per finger: the actor's force estimate (/ force scale).")
+    j = row(blocks.RLNN_OUT.j, "Per finger: the critic's J.")
+    td_error = row(blocks.RLNN_OUT.td_error, "Per finger: the TD error.")
+    miss = row(blocks.RLNN_OUT.miss, "Per finger: the actor's miss.")
+    critic_error = row(blocks.RLNN_OUT.critic_error, "Per finger: the critic's error.")
+    error = row(blocks.RLNN_OUT.error, "Per finger: the online error (NaN: none yet).")
+    learning_rate = row(blocks.RLNN_OUT.learning_rate, "Per finger: the learning rate in use.")
     have_prev = row(
-        cmd.SB.have_prev, "Per finger: has it a previous period to learn from?", "_bool_rows"
+        blocks.SB.have_prev, "Per finger: has it a previous period to learn from?", "_bool_rows"
     )
     converged = row(
-        cmd.SB.converged, "Per finger: has its error fallen below the preset?", "_bool_rows"
+        blocks.SB.converged, "Per finger: has its error fallen below the preset?", "_bool_rows"
     )
 
     def __init__(
@@ -389,32 +389,32 @@ class RLNN:
         """The kernel's constants and flags for the settings in use."""
         cfg = self.cfg
         g = cfg.prediction_discount
-        k = np.zeros(len(kernels.RLNN_K))
-        k[kernels.RLNN_K.one_minus_g] = 1.0 - g
-        k[kernels.RLNN_K.g] = g
-        k[kernels.RLNN_K.lambda_critic] = cfg.discount * cfg.trace_decay
-        k[kernels.RLNN_K.lambda_actor] = cfg.trace_decay
-        k[kernels.RLNN_K.discount] = cfg.discount
-        k[kernels.RLNN_K.critic_gain] = cfg.critic_gain
-        k[kernels.RLNN_K.resume] = cfg.resume_factor * cfg.preset_error
-        k[kernels.RLNN_K.preset] = cfg.preset_error
-        k[kernels.RLNN_K.alpha] = self.error_alpha
-        k[kernels.RLNN_K.one_minus_alpha] = 1.0 - self.error_alpha
-        k[kernels.RLNN_K.rate_min] = cfg.learning_rate_min
-        k[kernels.RLNN_K.rate_max] = cfg.learning_rate_max
-        k[kernels.RLNN_K.half] = 10.0 * cfg.preset_error
+        k = np.zeros(len(blocks.RLNN_K))
+        k[blocks.RLNN_K.one_minus_g] = 1.0 - g
+        k[blocks.RLNN_K.g] = g
+        k[blocks.RLNN_K.lambda_critic] = cfg.discount * cfg.trace_decay
+        k[blocks.RLNN_K.lambda_actor] = cfg.trace_decay
+        k[blocks.RLNN_K.discount] = cfg.discount
+        k[blocks.RLNN_K.critic_gain] = cfg.critic_gain
+        k[blocks.RLNN_K.resume] = cfg.resume_factor * cfg.preset_error
+        k[blocks.RLNN_K.preset] = cfg.preset_error
+        k[blocks.RLNN_K.alpha] = self.error_alpha
+        k[blocks.RLNN_K.one_minus_alpha] = 1.0 - self.error_alpha
+        k[blocks.RLNN_K.rate_min] = cfg.learning_rate_min
+        k[blocks.RLNN_K.rate_max] = cfg.learning_rate_max
+        k[blocks.RLNN_K.half] = 10.0 * cfg.preset_error
         hi = cfg.distrust_factor * cfg.preset_error
-        k[kernels.RLNN_K.distrust] = hi
-        k[kernels.RLNN_K.trust_span] = hi - cfg.preset_error
+        k[blocks.RLNN_K.distrust] = hi
+        k[blocks.RLNN_K.trust_span] = hi - cfg.preset_error
         self._k = k
         self._flags = (kernels.F_LEARNING if cfg.learning else 0) | (
             kernels.F_ADAPTIVE if cfg.adaptive_learning_rate else 0
         )
-        ri = np.zeros(len(cmd.RLNN_I), dtype=np.int64)
-        ri[cmd.RLNN_I.flags] = self._flags
-        ri[cmd.RLNN_I.turn] = cfg.turn_steps
-        ri[cmd.RLNN_I.snapshot] = cfg.snapshot_steps
-        ri[cmd.RLNN_I.adaptive] = cfg.adaptive_learning_rate
+        ri = np.zeros(len(blocks.RLNN_I), dtype=np.int64)
+        ri[blocks.RLNN_I.flags] = self._flags
+        ri[blocks.RLNN_I.turn] = cfg.turn_steps
+        ri[blocks.RLNN_I.snapshot] = cfg.snapshot_steps
+        ri[blocks.RLNN_I.adaptive] = cfg.adaptive_learning_rate
         self.kernel_fixed = (
             self._wa,
             self._wc,
@@ -646,7 +646,7 @@ class RLNN:
             self._k,
             self.kernel_fixed[-1],
             self.scratch,
-            np.empty((len(kernels.RLNN_OUT), self.n)),
+            np.empty((len(blocks.RLNN_OUT), self.n)),
             np.empty(self.n, dtype=bool),
         )
         self.steps += 1

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import kernels
+from core import blocks, kernels
 from core.protocol import (
     N_FINGERS,
     POSITION_MAX_MM,
@@ -104,18 +104,18 @@ class SafetyStage:
         self._rows = np.zeros((2, n))
         self.last_position = np.nan
         self.stop_latched = np.zeros(n_sessions, dtype=bool)
-        self._counts = np.zeros(len(kernels.SAFETY_COUNT), dtype=np.int64)
+        self._counts = np.zeros(len(blocks.SAFETY_COUNT), dtype=np.int64)
         self._seq = 0
-        k = np.zeros(len(kernels.SAFETY_K))
-        k[kernels.SAFETY_K.max_force] = cfg.max_force_n
-        k[kernels.SAFETY_K.stiffness] = cfg.servo_stiffness_n_per_mm
-        k[kernels.SAFETY_K.yield_force] = cfg.yield_force_n
-        k[kernels.SAFETY_K.max_step] = (
+        k = np.zeros(len(blocks.SAFETY_K))
+        k[blocks.SAFETY_K.max_force] = cfg.max_force_n
+        k[blocks.SAFETY_K.stiffness] = cfg.servo_stiffness_n_per_mm
+        k[blocks.SAFETY_K.yield_force] = cfg.yield_force_n
+        k[blocks.SAFETY_K.max_step] = (
             cfg.max_force_slew_n_per_s * period_s / cfg.servo_stiffness_n_per_mm
         )
-        k[kernels.SAFETY_K.position_min] = cfg.position_min_mm
-        k[kernels.SAFETY_K.position_max] = cfg.position_max_mm
-        k[kernels.SAFETY_K.max_velocity] = cfg.max_velocity_cm_s
+        k[blocks.SAFETY_K.position_min] = cfg.position_min_mm
+        k[blocks.SAFETY_K.position_max] = cfg.position_max_mm
+        k[blocks.SAFETY_K.max_velocity] = cfg.max_velocity_cm_s
         self._k = k
         self._share()
 
@@ -220,12 +220,12 @@ class SafetyStage:
         """What the stage changed so far."""
         c = self._counts
         return SafetyCounts(
-            nan_holds=int(c[kernels.SAFETY_COUNT.nan_holds]),
-            force_clamps=int(c[kernels.SAFETY_COUNT.force_clamps]),
-            yields=int(c[kernels.SAFETY_COUNT.yields]),
-            slew_limits=int(c[kernels.SAFETY_COUNT.slew_limits]),
-            range_clamps=int(c[kernels.SAFETY_COUNT.range_clamps]),
-            stopped_commands=int(c[kernels.SAFETY_COUNT.stopped]),
+            nan_holds=int(c[blocks.SAFETY_COUNT.nan_holds]),
+            force_clamps=int(c[blocks.SAFETY_COUNT.force_clamps]),
+            yields=int(c[blocks.SAFETY_COUNT.yields]),
+            slew_limits=int(c[blocks.SAFETY_COUNT.slew_limits]),
+            range_clamps=int(c[blocks.SAFETY_COUNT.range_clamps]),
+            stopped_commands=int(c[blocks.SAFETY_COUNT.stopped]),
         )
 
     @property

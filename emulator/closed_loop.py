@@ -30,8 +30,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import prange
 
+from core import blocks, convergence
 from core import command_kernels as cmd
-from core import convergence
 from core import exercise as ex_module
 from core import kernels as ck
 from core.convergence import watch_convergence
@@ -64,24 +64,24 @@ FS = rows(
     "ClosedLoopState",
     "meas_x",
     "meas_f",
-    *names(cmd.ST),
+    *names(blocks.ST),
     *(prefix + name for _, prefix, attrs in OWNED_ROWS for name in attrs),
 )
 """Rows of the per-finger state block (float64): the measurement, the controller's
 state block (``core.command_kernels.ST``, from ``FS_CTRL`` on), then ``OWNED_ROWS``."""
 FS_CTRL = FS.last_good_position
-FB = rows("ClosedLoopFlags", *names(cmd.SB), "passive")
+FB = rows("ClosedLoopFlags", *names(blocks.SB), "passive")
 """Rows of the boolean block: the RLNN's boolean state block, then the PASSIVE mask."""
 KF = rows(
     "ClosedLoopFloats",
-    *names(cmd.PERIOD_K),
+    *names(blocks.PERIOD_K),
     "period", "preset", "hold_s", "h", "position_resolution", "force_resolution", "metrics_dt",
 )  # fmt: skip
 """Float settings (``kf``): the controller's ``period_floats``, then the loop's and the
 emulator's."""
 KI = rows(
     "ClosedLoopInts",
-    *names(cmd.RLNN_I),
+    *names(blocks.RLNN_I),
     "k0", "periods", "substeps", "ctrl_flags", "rl_steps", "patient_flags", "rlnn",
 )  # fmt: skip
 """Integer settings (``ki``): the RLNN's (from the controller's ``network_args``), then
@@ -90,7 +90,7 @@ patients' flags, the RLNN's periods so far and whether there is one."""
 # Rows of the float work space (``wf``): the period's block
 # (``core.command_kernels.command_period``'s), the target, the servo's reach per
 # sub-step, then the physics' outputs (``emulator.kernels`` ``O_*``).
-W_TARGET = cmd.N_RT_ROWS
+W_TARGET = blocks.N_RT_ROWS
 W_REACH = W_TARGET + 1
 W_EO = W_TARGET + 2
 N_WORK = W_EO + ek.N_OUT
@@ -116,17 +116,17 @@ def _chunk(
     # Rows as arrays.
     meas_x, meas_f, vel = fs[FS.meas_x], fs[FS.meas_f], fs[FS.velocity]
     error = fs[FS.error]
-    sb, passive = fb[: len(cmd.SB)], fb[FB.passive]
+    sb, passive = fb[: len(blocks.SB)], fb[FB.passive]
     s_last_pos, s_last_offset = fs[FS.safety_last_position], fs[FS.safety_last_offset]
     below, first = fs[FS.below_since], fs[FS.first]
     x, v, ref, ref_rate = fs[FS.x], fs[FS.v], fs[FS.ref], fs[FS.ref_rate]
     fatigue, finger = fs[FS.fatigue], fs[FS.finger_force]
     em_setpoint, em_speed = fs[FS.setpoint], fs[FS.speed_mm_s]
     # The period's work space.
-    block = wf[: cmd.N_RT_ROWS]
-    out = block[ck.B_OUT : ck.B_OUT + len(ck.CTRL_OUT)]
+    block = wf[: blocks.N_RT_ROWS]
+    out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
     target = wf[W_TARGET]
-    safe_sp, safe_speed = block[cmd.RT_SAFE_SP], block[cmd.RT_SAFE_SPEED]
+    safe_sp, safe_speed = block[blocks.RT_SAFE_SP], block[blocks.RT_SAFE_SPEED]
     reach = wf[W_REACH]
     eo = wf[W_EO : W_EO + ek.N_OUT]
     conv_out, bad, powered = wb[WB.converged], wb[WB.bad], wb[WB.powered]
@@ -147,7 +147,7 @@ def _chunk(
         n_bad = cmd.command_period(
             t + lead, ki[KI.rl_steps] + i, meas_x, meas_f, no_target, block, case, ws,
             passive, any_passive, ctrl_mode, no_session, no_session,
-            fs[FS_CTRL : FS_CTRL + len(cmd.ST)], sb, ex, c, ki[KI.ctrl_flags], kf, conv_out,
+            fs[FS_CTRL : FS_CTRL + len(blocks.ST)], sb, ex, c, ki[KI.ctrl_flags], kf, conv_out,
             bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ki, s_last_pos,
             s_last_offset, sk, counts,
         )  # fmt: skip
@@ -157,7 +157,7 @@ def _chunk(
                     events[i, f] = 1
         # Loop.account: the measures.
         ck.metrics_update(
-            meas_x, target, vel, meas_f, out[ck.CTRL_OUT.robot_now], kf[KF.metrics_dt],
+            meas_x, target, vel, meas_f, out[blocks.CTRL_OUT.robot_now], kf[KF.metrics_dt],
             fs[FS.sq_error], fs[FS.assist_abs], fs[FS.robot_work], fs[FS.patient_work],
             fs[FS.peak_force],
         )  # fmt: skip
@@ -237,7 +237,7 @@ def _owners(loop: Loop, em: Emulator) -> dict[str, object]:
 
 def _take(loop: Loop, em: Emulator, fs: np.ndarray) -> None:
     """The objects' per-finger state into the state block ``fs``."""
-    fs[FS_CTRL : FS_CTRL + len(cmd.ST)] = loop.controller.state_block
+    fs[FS_CTRL : FS_CTRL + len(blocks.ST)] = loop.controller.state_block
     owners = _owners(loop, em)
     for owner, prefix, attrs in OWNED_ROWS:
         for name in attrs:
@@ -247,7 +247,7 @@ def _take(loop: Loop, em: Emulator, fs: np.ndarray) -> None:
 def _give_back(loop: Loop, em: Emulator, fs: np.ndarray) -> None:
     """The state block ``fs`` back into the objects: the controller's rows into its
     state block, the others as new arrays (as a period makes them)."""
-    loop.controller.state_block[...] = fs[FS_CTRL : FS_CTRL + len(cmd.ST)]
+    loop.controller.state_block[...] = fs[FS_CTRL : FS_CTRL + len(blocks.ST)]
     owners = _owners(loop, em)
     for owner, prefix, attrs in OWNED_ROWS:
         for name in attrs:
@@ -306,7 +306,7 @@ def run_closed_loop(
     ex = ctrl.exercise_constants()
     slide, integ = em.slide, em.integrator
     kf = np.zeros(len(KF))
-    kf[: len(cmd.PERIOD_K)] = ctrl.period_floats
+    kf[: len(blocks.PERIOD_K)] = ctrl.period_floats
     kf[KF.period] = ctrl.period_s
     kf[KF.preset] = rl.cfg.preset_error if rl is not None else 0.0
     kf[KF.hold_s] = loop.convergence.hold_s
@@ -315,7 +315,7 @@ def run_closed_loop(
     kf[KF.force_resolution] = slide.force_resolution_n
     kf[KF.metrics_dt] = loop.metrics.period_s
     ki = np.zeros(len(KI), dtype=np.int64)
-    ki[: len(cmd.RLNN_I)] = ri
+    ki[: len(blocks.RLNN_I)] = ri
     ki[KI.substeps] = slide.substeps
     ki[KI.ctrl_flags] = ctrl.kernel_flags
     ki[KI.patient_flags] = em.patient.kernel_flags
@@ -325,7 +325,7 @@ def run_closed_loop(
     groups = min(ns, -(-groups // threads) * threads)  # the threads share them evenly
     bounds = np.linspace(0, ns, groups + 1).round().astype(np.int64)
     run = closed_loop_batch if threads > 1 else closed_loop
-    counts = np.zeros((groups, len(ck.SAFETY_COUNT)), dtype=np.int64)
+    counts = np.zeros((groups, len(blocks.SAFETY_COUNT)), dtype=np.int64)
     block = max(1, round(1.0 / ctrl.period_s))
     work = (
         np.zeros((N_WORK, n)),
@@ -395,5 +395,11 @@ def _hand_back(
 
 
 recompile_when_changed(
-    globals(), ck.__file__, cmd.__file__, ek.__file__, ex_module.__file__, convergence.__file__
+    globals(),
+    ck.__file__,
+    cmd.__file__,
+    ek.__file__,
+    ex_module.__file__,
+    convergence.__file__,
+    blocks.__file__,
 )  # the kernels it compiles in
