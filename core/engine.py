@@ -25,7 +25,7 @@ from core.protocol import FINGERS, N_FINGERS, Mode, State, seq_diff
 from core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
 from core.rlnn import RLNNConfig, learning_summary
 from core.safety import SafetyStage
-from core.step_record import StepRecord
+from core.step_record import PeriodBlock, StepRecord
 
 
 @dataclass(frozen=True)
@@ -325,11 +325,15 @@ class Session:
             elif recorder is not None:
                 recorder.discard()
 
-    def _record(self, recorder: Recorder, record: StepRecord) -> None:
+    def _record_events(self, recorder: Recorder) -> None:
+        """The controller's events since the last call, to the recording."""
         events = self.controller.events
         for t, finger, kind in events[self._nan_events_seen :]:  # already in the summary
             recorder.event(t, EVENT_LEVELS.get(kind, INFO), f"{kind}: {FINGERS[finger]}")
         self._nan_events_seen = len(events)
+
+    def _record(self, recorder: Recorder, record: StepRecord) -> None:
+        self._record_events(recorder)
         if not recorder.step(record) and recorder.stats.dropped == 1:
             self._event(record.t, "recording_dropped", "the recording queue was full")
 
@@ -347,12 +351,13 @@ class Session:
 
     def run(self, progress: Callable[[int, int], None] | None = None) -> Summary:
         """Run the whole session and return its summary; ``progress(periods done,
-        periods)`` now and then. A session nothing else watches (no recorder, not
-        paused or latched) on a device that can run the loop itself (the ``sim``
-        device: ``emulator.closed_loop``) runs there in compiled code, the same
-        periods bit for bit; any other runs period by period (``steps``)."""
+        periods)`` now and then. A session nothing else drives (not paused or latched)
+        on a device that can run the loop itself (the ``sim`` device:
+        ``emulator.closed_loop``) runs there in compiled code, the same periods bit for
+        bit, its recorder (if any) fed a simulated second at a time; any other runs
+        period by period (``steps``)."""
         fast = getattr(self.device, "run_closed_loop", None)
-        quiet = self.recorder is None and not self.paused and not self._reset_next
+        quiet = not self.paused and not self._reset_next
         if (
             fast is not None
             and quiet
@@ -372,13 +377,33 @@ class Session:
         """``run`` on the device's own loop; False (nothing done) where it cannot."""
         n = self.n_steps
         tell = None if progress is None else (lambda k: progress(k, n))
+        recorder = self.recorder
+        record = None
+        if recorder is not None:
+            first_weights = self._weights("rlnn_weights_start.npz")
+
+            def record(block: PeriodBlock) -> None:
+                if not recorder.started:
+                    recorder.alarm = self._recording_alarms.append  # from the writer thread
+                    recorder.start(first_weights)
+                self._record_events(recorder)
+                if not recorder.periods(block) and recorder.stats.dropped == len(block):
+                    self._event(
+                        float(block.t[0]), "recording_dropped", "the recording queue was full"
+                    )
+
         try:
-            if not fast(self.loop, n, self.safety.seq_after(n), tell):
-                return False
+            done = fast(self.loop, n, self.safety.seq_after(n), tell, record)
         except BaseException:
             self.device.close()
+            if recorder is not None and recorder.started:
+                self._finish_recording(recorder)
             raise
+        if not done:
+            return False
         self.device.close()
+        if recorder is not None:
+            self._finish_recording(recorder)
         self.safety.count_commands(n)
         self.steps_done = self.periods_elapsed = n
         self.t = (n - 1) * self.period_s

@@ -70,7 +70,7 @@ from mcap.records import (
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from core.blocks import INTERNALS
-from core.step_record import StepRecord
+from core.step_record import PeriodBlock, StepRecord
 
 STATE = "/amadeo/state"
 COMMAND = "/amadeo/command"
@@ -201,6 +201,136 @@ def _json_list(values: np.ndarray) -> list[float | None]:
     return [float(v) if np.isfinite(v) else None for v in values]
 
 
+# How each recorded number is written: to the sensors' resolution (0.01 mm, 0.01 N)
+# where it is a position, force or speed, to 4 significant digits where it is a
+# learning quantity.
+_FORMATS = {
+    "aan_case": "%d",
+    "pid_output_mm": "%.3f",
+    "critic_j": "%.4g",
+    "td_error": "%.4g",
+    "learning_rate": "%.4g",
+    "online_error": "%.4g",
+}
+_FIVE = ", ".join(["%s"] * 5)
+
+
+def _template(head: str, fields: list[tuple[str, str]]) -> str:
+    """A message's JSON with ``%`` placeholders: ``head`` (the scalar fields), then
+    five values of each of ``fields`` (key, format)."""
+    parts = [f'"{key}": [' + _FIVE.replace("%s", fmt) + "]" for key, fmt in fields]
+    return "{" + head + ", " + ", ".join(parts) + "}"
+
+
+_STATE_TEMPLATE = _template(
+    '"t": %r, "device_time_us": %d, "seq": %d, "ack": %d, "status": %d, "mode": %d',
+    [("position", "%.2f"), ("force", "%.2f")],
+)
+_COMMAND_TEMPLATE = _template(
+    '"t": %r, "seq": %d, "ack": %d, "mode": %d, "flags": %d',
+    [("position_setpoint", "%.2f"), ("velocity_setpoint", "%.2f")],
+)
+_CONTROLLER_KEYS = ["target_mm", *(key for key, _, _ in CONTROLLER_FIELDS)]
+_CONTROLLER_TEMPLATE = _template(
+    '"t": %r', [(key, _FORMATS.get(key, "%.2f")) for key in _CONTROLLER_KEYS]
+)
+
+
+def _rounded(values: np.ndarray, fmt: str) -> list[float | int | None]:
+    """Values as their message writes them; a NaN or infinity is null (JSON has no NaN;
+    Foxglove and every JSON parser but Python's would refuse the message)."""
+    if fmt == "%d":
+        return [int(v) for v in values]
+    return [float(fmt % v) if math.isfinite(v) else None for v in values]
+
+
+def encode_periods(block: PeriodBlock) -> list[tuple[float, bytes, bytes, bytes]]:
+    """Each period's ``/amadeo/state``, ``/amadeo/command`` and ``/amadeo/controller``
+    messages: (t, the three JSON texts)."""
+    ints = np.stack(
+        [block.device_time_us, block.seq, block.ack, block.status, block.mode]
+    ).T.tolist()
+    cmd_ints = np.stack(
+        [block.command_seq, block.command_ack, block.command_mode, block.command_flags]
+    ).T.tolist()
+    state_f = np.concatenate([block.position, block.force], axis=1)
+    command_f = np.concatenate([block.position_setpoint, block.velocity_setpoint], axis=1)
+    ctrl_rows = [block.target_mm, block.internals[:, 0], block.aan_case]
+    ctrl_rows += [block.internals[:, i] for i in range(1, block.internals.shape[1])]
+    ctrl_f = np.concatenate(ctrl_rows, axis=1)
+    finite = [np.isfinite(a).all(axis=1) for a in (state_f, command_f, ctrl_f)]
+    times = block.t.tolist()
+    out = []
+    for k, t in enumerate(times):
+        if finite[0][k]:
+            state = _STATE_TEMPLATE % (t, *ints[k], *state_f[k].tolist())
+        else:
+            state = _message(_STATE_KEYS, (t, *ints[k]), state_f[k], ["%.2f"] * 2)
+        if finite[1][k]:
+            command = _COMMAND_TEMPLATE % (t, *cmd_ints[k], *command_f[k].tolist())
+        else:
+            command = _message(_COMMAND_KEYS, (t, *cmd_ints[k]), command_f[k], ["%.2f"] * 2)
+        row = ctrl_f[k].tolist()
+        if finite[2][k]:
+            ctrl = _CONTROLLER_TEMPLATE % (t, *row)
+        else:
+            formats = [_FORMATS.get(key, "%.2f") for key in _CONTROLLER_KEYS]
+            ctrl = _message(_CONTROLLER_HEAD, (t,), ctrl_f[k], formats)
+        out.append((t, state.encode(), command.encode(), ctrl.encode()))
+    return out
+
+
+_STATE_KEYS = (
+    ("t", "device_time_us", "seq", "ack", "status", "mode"),
+    ("position", "force"),
+)
+_COMMAND_KEYS = (("t", "seq", "ack", "mode", "flags"), ("position_setpoint", "velocity_setpoint"))
+_CONTROLLER_HEAD = (("t",), tuple(_CONTROLLER_KEYS))
+
+
+def _message(
+    keys: tuple[tuple[str, ...], tuple[str, ...]],
+    head: tuple[object, ...],
+    values: np.ndarray,
+    formats: list[str],
+) -> str:
+    """A message with a non-finite value, written by ``json`` (nulls for them)."""
+    msg: dict[str, object] = dict(zip(keys[0], head, strict=True))
+    for i, (key, fmt) in enumerate(zip(keys[1], formats, strict=True)):
+        msg[key] = _rounded(values[5 * i : 5 * i + 5], fmt)
+    return json.dumps(msg)
+
+
+def period_block(rec: StepRecord) -> PeriodBlock:
+    """One period's ``StepRecord`` as a block of one."""
+    s, c, i = rec.state, rec.command, rec.internals
+
+    def one(value: object, dtype: type = np.int64) -> np.ndarray:
+        return np.array([value], dtype=dtype)
+
+    return PeriodBlock(
+        t=one(rec.t, float),
+        device_time_us=one(s.device_time_us),
+        seq=one(s.seq),
+        ack=one(s.ack),
+        status=one(s.status),
+        mode=one(int(s.mode)),
+        position=np.asarray(s.position, dtype=float)[None],
+        force=np.asarray(s.force, dtype=float)[None],
+        command_seq=one(c.seq),
+        command_ack=one(c.ack),
+        command_mode=one(int(c.mode)),
+        command_flags=one(c.flags),
+        position_setpoint=np.asarray(c.position_setpoint, dtype=float)[None],
+        velocity_setpoint=np.asarray(c.velocity_setpoint, dtype=float)[None],
+        target_mm=np.asarray(rec.target_mm, dtype=float)[None],
+        internals=np.array(
+            [[getattr(i, attr) for key, attr, _ in CONTROLLER_FIELDS if key != "aan_case"]]
+        ),
+        aan_case=np.asarray(i.aan_case, dtype=np.int64)[None],
+    )
+
+
 class RecordingError(OSError):
     """A recording that cannot be made or read (one line: the path and why)."""
 
@@ -259,6 +389,8 @@ LOSSLESS_QUEUE = 256
 """Most periods a lossless recorder queues (about 0.1 s of the writer's work)."""
 
 LOSSLESS_WAIT_S = 5.0
+BLOCKS_QUEUED = 2
+"""A lossless recorder holds at most this many blocks of periods (``periods``)."""
 """Longest a lossless recorder waits for room before it drops (and counts) an item;
 from then on it drops rather than wait."""
 
@@ -479,6 +611,20 @@ class Recorder:
         self._queue.append(("step", record, self.wall_clock()))
         return True
 
+    def periods(self, block: PeriodBlock) -> bool:
+        """Enqueue a block of periods (a ``sim`` session's closed loop). A lossless
+        recorder holds ``BLOCKS_QUEUED`` blocks and waits for room as ``step`` does; any
+        other holds as many as its queue's periods make (one at least) and drops the
+        block when full. False if it was dropped."""
+        if self._gone:
+            return True
+        size = BLOCKS_QUEUED if self.lossless else max(1, self._queue_size // len(block))
+        if not self._room(size):
+            self.stats.dropped += len(block)
+            return False
+        self._queue.append(("block", block, self.wall_clock()))
+        return True
+
     def event(self, t: float, level: int, message: str) -> bool:
         if self._gone:
             return True
@@ -488,17 +634,19 @@ class Recorder:
         self._queue.append(("event", Event(t, level, message), self.wall_clock()))
         return True
 
-    def _room(self) -> bool:
-        """Is there room in the queue? A lossless recorder waits for the writer, at most
+    def _room(self, size: int | None = None) -> bool:
+        """Is there room in the queue (for ``size`` items: its size by default)? A
+        lossless recorder waits for the writer, at most
         ``LOSSLESS_WAIT_S``, once: a writer stuck in a hung sink never stops the loop
         for good, so past that the item is dropped and counted, and from then on the
         recorder drops (and counts) rather than wait."""
-        if len(self._queue) < self._queue_size:
+        size = self._queue_size if size is None else size
+        if len(self._queue) < size:
             return True
         if not self.lossless:
             return False
         give_up = time.monotonic() + LOSSLESS_WAIT_S
-        while len(self._queue) >= self._queue_size and not self._gone:
+        while len(self._queue) >= size and not self._gone:
             if time.monotonic() > give_up:
                 self.lossless = False
                 return False
@@ -559,10 +707,12 @@ class Recorder:
             closing = self._closing  # read before draining: what follows is all queued
             while queue:
                 kind, item, wall = queue.popleft()
-                self._chunk_for(writer, out, item.t)
                 if kind == "step":
-                    self._write_step(writer, channels, item, wall)
+                    self._write_periods(writer, out, channels, period_block(item), wall)
+                elif kind == "block":
+                    self._write_periods(writer, out, channels, item, wall)
                 else:
+                    self._chunk_for(writer, out, item.t)
                     self._write_event(writer, channels, item, wall)
             if closing is not None:
                 self._end(writer, out, closing)
@@ -708,56 +858,30 @@ class Recorder:
     def _add(
         self, writer: Writer, channel: int, topic: str, msg: dict[str, Any], t: float, wall: float
     ) -> None:
+        self._add_bytes(writer, channel, topic, json.dumps(msg).encode(), t, wall)
+
+    def _add_bytes(
+        self, writer: Writer, channel: int, topic: str, data: bytes, t: float, wall: float
+    ) -> None:
         log, publish = self._times(t, wall)
         n = self._chunk[topic]
         sequence = self.stats.messages[topic] + n
-        writer.add_message(channel, log, json.dumps(msg).encode(), publish, sequence=sequence)
+        writer.add_message(channel, log, data, publish, sequence=sequence)
         self._chunk[topic] = n + 1
 
-    def _write_step(self, writer: Writer, ch: dict[str, int], rec: StepRecord, wall: float) -> None:
-        s, c, i = rec.state, rec.command, rec.internals
-        t = rec.t
-        if self._last_t is not None and t > self._last_t:
-            step = t - self._last_t
-            self._period = step if self._period == 0.0 else min(self._period, step)
-        self._last_t = t
-        self._add(
-            writer,
-            ch[STATE],
-            STATE,
-            {
-                "t": t,
-                "device_time_us": s.device_time_us,
-                "seq": s.seq,
-                "ack": s.ack,
-                "status": s.status,
-                "mode": int(s.mode),
-                "position": _json_list(s.position),
-                "force": _json_list(s.force),
-            },
-            t,
-            wall,
-        )
-        self._add(
-            writer,
-            ch[COMMAND],
-            COMMAND,
-            {
-                "t": t,
-                "seq": c.seq,
-                "ack": c.ack,
-                "mode": int(c.mode),
-                "flags": c.flags,
-                "position_setpoint": _json_list(c.position_setpoint),
-                "velocity_setpoint": _json_list(c.velocity_setpoint),
-            },
-            t,
-            wall,
-        )
-        ctrl: dict[str, object] = {"t": t, "target_mm": _json_list(rec.target_mm)}
-        for key, attr, _ in CONTROLLER_FIELDS:
-            ctrl[key] = _json_list(getattr(i, attr))
-        self._add(writer, ch[CONTROLLER], CONTROLLER, ctrl, t, wall)
+    def _write_periods(
+        self, writer: Writer, out: ChunkFile, ch: dict[str, int], block: PeriodBlock, wall: float
+    ) -> None:
+        """Each period's three messages (``encode_periods``), in its second's chunk."""
+        for t, state, command, ctrl in encode_periods(block):
+            self._chunk_for(writer, out, t)
+            if self._last_t is not None and t > self._last_t:
+                step = t - self._last_t
+                self._period = step if self._period == 0.0 else min(self._period, step)
+            self._last_t = t
+            self._add_bytes(writer, ch[STATE], STATE, state, t, wall)
+            self._add_bytes(writer, ch[COMMAND], COMMAND, command, t, wall)
+            self._add_bytes(writer, ch[CONTROLLER], CONTROLLER, ctrl, t, wall)
 
     def _write_event(self, writer: Writer, ch: dict[str, int], ev: Event, wall: float) -> None:
         log, _ = self._times(ev.t, wall)

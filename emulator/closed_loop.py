@@ -25,6 +25,7 @@ whole block: no thread waits on another within a block).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -82,11 +83,17 @@ emulator's."""
 KI = rows(
     "ClosedLoopInts",
     *names(blocks.RLNN_I),
-    "k0", "periods", "substeps", "ctrl_flags", "rl_steps", "patient_flags", "rlnn",
+    "k0", "periods", "substeps", "ctrl_flags", "rl_steps", "patient_flags", "rlnn", "trace",
 )  # fmt: skip
 """Integer settings (``ki``): the RLNN's (from the controller's ``network_args``), then
 the block's first period and length, the physics' sub-steps, the controller's and the
-patients' flags, the RLNN's periods so far and whether there is one."""
+patients' flags, the RLNN's periods so far, whether there is one, and whether the
+periods are traced (``ClosedLoopTrace``)."""
+TRACE = rows("TracedFloats", "position", "force", "setpoint", "speed", "target")
+"""The first rows of a traced period's floats: the STATE's measurement, the safe
+command, the exercise target at ``t``; the recorded internals follow."""
+TRACE_S = rows("TracedSessions", "mode", "status", "command_mode", "command_flags")
+"""A traced period's rows per session: the STATE's mode and status, the COMMAND's."""
 # Rows of the float work space (``wf``): the period's block
 # (``core.command_kernels.command_period``'s), the target, the servo's reach per
 # sub-step, then the physics' outputs (``emulator.kernels`` ``O_*``).
@@ -104,12 +111,16 @@ _IDLE = int(Mode.IDLE)
 def _chunk(
     fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p, at,
     x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf, wb,
-    case, ws, no_session,
+    case, ws, no_session, trace_f, trace_case, trace_s, traced_rows,
 ):  # fmt: skip
     """The periods of one group of whole sessions (every array holds their fingers;
-    ``wf``, ``wb``, ``case``, ``ws`` and ``no_session`` are work space)."""
+    ``wf``, ``wb``, ``case``, ``ws`` and ``no_session`` are work space). With
+    ``ki[KI.trace]`` each period's STATE, COMMAND and internals go into ``trace_f``
+    (``TRACE`` rows, then the block's ``traced_rows``), ``trace_case`` and ``trace_s``
+    (``TRACE_S`` rows, per session)."""
     n = fs.shape[1]
     rlnn = ki[KI.rlnn] != 0
+    traced = ki[KI.trace] != 0
     substeps = ki[KI.substeps]
     period = kf[KF.period]
     lead = kf[KF.lead]
@@ -144,6 +155,17 @@ def _chunk(
             xp, _ = cpm_at(t, ex[4], ex[5], ex[6], ex[7])
         for f in range(n):
             target[f] = xp if passive[f] else xa
+        if traced:  # the STATE of this period
+            for s in range(em_mode.shape[0]):
+                status = 0
+                for f in range(s * N_FINGERS, (s + 1) * N_FINGERS):
+                    if x[f] <= 0.0 or x[f] >= slk[ek.S_TRAVEL]:
+                        status |= 1 << (3 + f - s * N_FINGERS)
+                trace_s[i, TRACE_S.status, s] = status
+                trace_s[i, TRACE_S.mode, s] = em_mode[s]
+            for f in range(n):
+                trace_f[i, TRACE.position, f] = meas_x[f]
+                trace_f[i, TRACE.force, f] = meas_f[f]
         n_bad = cmd.command_period(
             t + lead, ki[KI.rl_steps] + i, meas_x, meas_f, no_target, block, case, ws,
             passive, any_passive, ctrl_mode, no_session, no_session,
@@ -155,6 +177,17 @@ def _chunk(
             for f in range(n):
                 if bad[f]:
                     events[i, f] = 1
+        if traced:  # the COMMAND and the internals
+            for s in range(em_mode.shape[0]):
+                trace_s[i, TRACE_S.command_mode, s] = ws[0, s]
+                trace_s[i, TRACE_S.command_flags, s] = ws[1, s]
+            for f in range(n):
+                trace_f[i, TRACE.setpoint, f] = safe_sp[f]
+                trace_f[i, TRACE.speed, f] = safe_speed[f]
+                trace_f[i, TRACE.target, f] = target[f]
+                trace_case[i, f] = case[f]
+                for r in range(traced_rows.shape[0]):
+                    trace_f[i, len(TRACE) + r, f] = block[traced_rows[r], f]
         # Loop.account: the measures.
         ck.metrics_update(
             meas_x, target, vel, meas_f, out[blocks.CTRL_OUT.robot_now], kf[KF.metrics_dt],
@@ -203,7 +236,7 @@ def _chunk(
 def _closed_loop(
     bounds, fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p,
     at, x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf,
-    wb, case, ws, no_session,
+    wb, case, ws, no_session, trace_f, trace_case, trace_s, traced_rows,
 ):  # fmt: skip
     """``ki[KI.periods]`` periods of every session; ``bounds`` (groups + 1,) divides
     the sessions into groups run apart (on threads, in the ``_batch`` variant)."""
@@ -218,6 +251,7 @@ def _closed_loop(
             scratch[r0:r1], p[:, f0:f1], at[f0:f1], x_int, v_int, shape, times,
             noise[:, f0:f1], events[:, f0:f1], counts[g], c, rk, sk, slk, ex, kf, ki,
             wf[:, f0:f1], wb[:, f0:f1], case[f0:f1], ws[:, s0:s1], no_session[s0:s1],
+            trace_f[:, :, f0:f1], trace_case[:, f0:f1], trace_s[:, :, s0:s1], traced_rows,
         )  # fmt: skip
 
 
@@ -280,6 +314,7 @@ def run_closed_loop(
     k0: int = 0,
     threads: int = 1,
     progress: Callable[[int], None] | None = None,
+    on_block: Callable[[ClosedLoopTrace], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run periods ``k0`` to ``k0 + n_steps - 1`` of ``loop`` against ``em`` from the
     measurement (``position``, ``force``), as ``Loop.period`` and the emulator's
@@ -287,7 +322,9 @@ def run_closed_loop(
     when it cannot). ``threads``: how many threads share the sessions (in groups of
     at most ``GROUP_SESSIONS``, each run through a whole block of periods while its
     state stays in the CPU's cache). ``progress(periods done)`` is called after each block of
-    periods (a simulated second). Returns the last measurement."""
+    periods (a simulated second); ``on_block(trace)`` too, with the block's periods
+    (``ClosedLoopTrace``: what a recording keeps of them). Returns the last
+    measurement."""
     why = unsupported(loop, em)
     if why is not None:
         raise ValueError(f"the closed loop cannot run: {why}")
@@ -320,6 +357,10 @@ def run_closed_loop(
     ki[KI.ctrl_flags] = ctrl.kernel_flags
     ki[KI.patient_flags] = em.patient.kernel_flags
     ki[KI.rlnn] = rl is not None
+    ki[KI.trace] = on_block is not None
+    traced = [i for key in TRACED_KEYS for i in blocks.INTERNALS if i.recorded == key]
+    traced_rows = np.array([i.row for i in traced], dtype=np.int64)
+    learning = np.array([r for r, i in enumerate(traced) if i.learning], dtype=np.int64)
     threads = max(1, threads)
     groups = min(ns, -(-ns // GROUP_SESSIONS))
     groups = min(ns, -(-groups // threads) * threads)  # the threads share them evenly
@@ -349,12 +390,18 @@ def run_closed_loop(
             x_int, v_int, shape, at = em.intentions(times)
             noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
             events = np.zeros((k, n), dtype=np.uint8)
+            kt = k if on_block is not None else 0
+            trace = (
+                np.zeros((kt, len(TRACE) + len(traced_rows), n)),
+                np.zeros((kt, n), dtype=np.int8),
+                np.zeros((kt, len(TRACE_S), ns), dtype=np.int64),
+                traced_rows,
+            )
             run(
                 bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
                 np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
                 noise, events, counts, ctrl.constants, rk, safety.constants, integ.kernel_constants,
-                ex, kf, ki,
-                *work,
+                ex, kf, ki, *work, *trace,
             )  # fmt: skip
             em.t = times[-1]
             em.commands_applied += k
@@ -365,6 +412,10 @@ def run_closed_loop(
                 ctrl.events.append(
                     ((k0 + done + int(period)) * ctrl.period_s, int(finger), "nan_recovery")
                 )
+            if on_block is not None:
+                if rl is None:  # the RLNN's internals of a controller without one
+                    trace[0][:, len(TRACE) + learning] = 0.0
+                on_block(ClosedLoopTrace(k0 + done, np.array(times[::substeps][:k]), *trace[:3]))
             done += k
             if progress is not None:
                 progress(done)
@@ -375,6 +426,24 @@ def run_closed_loop(
         # new arrays, as a period makes them.
         _hand_back(loop, em, fs, fb, em_mode, counts)
     return fs[FS.meas_x].copy(), fs[FS.meas_f].copy()
+
+
+TRACED_KEYS = tuple(i.recorded for i in blocks.INTERNALS if i.recorded is not None)
+"""The recorded internals a trace holds, in ``core.blocks.INTERNALS``' order."""
+
+
+@dataclass(frozen=True)
+class ClosedLoopTrace:
+    """A block of traced periods (``run_closed_loop``'s ``on_block``): the first
+    period's number, per period the emulator's time at its STATE, and the kernel's
+    ``trace_f`` (``TRACE`` rows, then the ``TRACED_KEYS`` internals), ``trace_case``
+    and ``trace_s`` (``TRACE_S`` rows)."""
+
+    k0: int
+    state_time_s: np.ndarray
+    floats: np.ndarray
+    case: np.ndarray
+    sessions: np.ndarray
 
 
 def _hand_back(

@@ -12,12 +12,9 @@ import numba
 import numpy as np
 
 from core.kernels import PARALLEL_MIN_FINGERS
-from core.protocol import (
-    Command,
-    Mode,
-    State,
-)
-from emulator.closed_loop import run_closed_loop, unsupported
+from core.protocol import SEQ_MODULUS, Command, Mode, State
+from core.step_record import PeriodBlock
+from emulator.closed_loop import TRACE, TRACE_S, ClosedLoopTrace, run_closed_loop, unsupported
 from emulator.robot import Emulator, Truth
 
 if TYPE_CHECKING:
@@ -71,16 +68,56 @@ class SimulatedDevice:
         n_steps: int,
         last_seq: int,
         progress: Callable[[int], None] | None = None,
+        record: Callable[[PeriodBlock], None] | None = None,
     ) -> bool:
         """Start, and run a whole session of ``loop`` in compiled code
         (``emulator.closed_loop``): the STATEs and COMMANDs of ``n_steps`` periods, as
         ``start``, ``send`` and ``receive`` would pass them, the last COMMAND's seq
-        ``last_seq``. False (nothing done) where the closed loop cannot run."""
+        ``last_seq``; ``record(block)`` gets them a simulated second at a time, as a
+        recording keeps them. False (nothing done) where the closed loop cannot run."""
         em = self.emulator
         if n_steps < 1 or self.keep_truth or unsupported(loop, em) is not None:
             return False  # (the truth is kept STATE by STATE)
         state = self.start()
-        run_closed_loop(loop, em, n_steps, state.position, state.force, progress=progress)
+        first_ack = int(em.applied_seq[0])
+        first_command = (last_seq - n_steps + 1) % SEQ_MODULUS
+
+        def block(trace: ClosedLoopTrace) -> None:
+            assert record is not None
+            k = np.arange(trace.k0, trace.k0 + len(trace.state_time_s))
+            command_seq = (first_command + k) % SEQ_MODULUS
+            floats = trace.floats
+            record(
+                PeriodBlock(
+                    t=k * em.period_s,
+                    device_time_us=np.rint(trace.state_time_s * 1e6).astype(np.int64),
+                    seq=state.seq + k,
+                    ack=np.where(k == 0, first_ack, (command_seq - 1) % SEQ_MODULUS),
+                    status=trace.sessions[:, TRACE_S.status, 0],
+                    mode=trace.sessions[:, TRACE_S.mode, 0],
+                    position=floats[:, TRACE.position],
+                    force=floats[:, TRACE.force],
+                    command_seq=command_seq,
+                    command_ack=state.seq + k,
+                    command_mode=trace.sessions[:, TRACE_S.command_mode, 0],
+                    command_flags=trace.sessions[:, TRACE_S.command_flags, 0],
+                    position_setpoint=floats[:, TRACE.setpoint],
+                    velocity_setpoint=floats[:, TRACE.speed],
+                    target_mm=floats[:, TRACE.target],
+                    internals=floats[:, len(TRACE) :],
+                    aan_case=trace.case.astype(np.int64),
+                )
+            )
+
+        run_closed_loop(
+            loop,
+            em,
+            n_steps,
+            state.position,
+            state.force,
+            progress=progress,
+            on_block=None if record is None else block,
+        )
         self._seq += n_steps
         em.applied_seq[0] = last_seq
         return True

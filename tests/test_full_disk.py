@@ -1,8 +1,8 @@
 """A disk that fills during a session, as a user meets it: ``amadeo run`` on a small
 disk of its own. The recording stays readable to its last complete second, the summary
 counts what the file holds, and the run fails (exit 1) with one line saying where the
-readable part ends. The disk is a real one: a 300 kB tmpfs, or where it cannot be
-mounted, a 300 kB file size limit on the process (both are the OS refusing a write)."""
+readable part ends. The disk is a real one: a 150 kB tmpfs, or where it cannot be
+mounted, a 150 kB file size limit on the process (both are the OS refusing a write)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from tests.conftest import ROOT
 from tests.test_cli import amadeo
 from tests.test_recording import READABLE, counts_by_topic
 
-DISK_BYTES = 300_000
+DISK_BYTES = 150_000
 PERIODS_PER_S = 100  # the default 10 ms period
 PAGE_BYTES = 4096
 """More room than the failure's note and the file's end need (about 0.5 kB)."""

@@ -145,10 +145,12 @@ def test_the_report_of_a_recording_is_the_sessions_summary(tmp_path: Path) -> No
     )
     rep = report(read_recording(path))
     assert rep.steps == summary.steps and rep.duration_s == pytest.approx(6.0)
+    # A recording keeps positions and forces to 0.01 (mm, N): each recorded value is
+    # within 0.005 of the session's, so is an RMS or a mean of them.
     for f, s in zip(rep.fingers, summary.fingers, strict=True):
-        assert f.tracking_rms_mm == pytest.approx(s.tracking_rms_mm, abs=1e-4)
-        assert f.mean_assist_n == pytest.approx(s.mean_assist_n, abs=1e-4)
-        assert f.participation == pytest.approx(s.participation, abs=1e-4)
+        assert f.tracking_rms_mm == pytest.approx(s.tracking_rms_mm, abs=0.005)
+        assert f.mean_assist_n == pytest.approx(s.mean_assist_n, abs=0.005)
+        assert f.participation == pytest.approx(s.participation, abs=1e-3)
         assert max(f.peak_grasp_force_n, f.peak_extension_force_n) == pytest.approx(
             s.peak_force_n, abs=1e-3
         )
@@ -280,9 +282,9 @@ def test_a_hung_disk_costs_a_sim_session_one_wait_and_its_end_one_more(
         f.tracking_rms_mm for f in expected.fingers
     ]
     rec = summary.recording
-    # The writer hung at its first chunk (a second); the queue filled (256 periods) and
-    # the rest was dropped: 1000 - 100 - 256 = 644 periods.
-    assert rec is not None and rec["dropped"] > 600
+    # The writer hung at its first chunk (a second); the queue filled (two blocks of a
+    # second) and the rest was dropped: 1000 - 200 (the writer's) - 200 = 600 periods.
+    assert rec is not None and rec["dropped"] >= 500
     assert "did not finish" in str(rec["error"])
 
 
@@ -646,3 +648,73 @@ def test_a_lossless_recorder_never_waits_for_good_on_a_hung_sink(
     finally:
         sink.release.set()
         recorder.close()
+
+
+def messages_of(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    """Per topic, each message's log time (from the recording's start) and data, in
+    the file's order."""
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with path.open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            out.setdefault(channel.topic, []).append((message.log_time, message.data))
+    start = out[STATE][0][0]
+    return {topic: [(log - start, data) for log, data in msgs] for topic, msgs in out.items()}
+
+
+@pytest.mark.parametrize("controller", ["rlnn", "pid"])
+def test_a_sim_session_records_the_same_in_one_go_as_period_by_period(
+    tmp_path: Path, controller: str
+) -> None:
+    """The closed loop hands the recorder its periods a second at a time: the file holds
+    the same messages as the period-by-period loop's, byte for byte, at the same log
+    times from the recording's start."""
+    req = SessionRequest(patient="moderate", duration_s=3.0, seed=2, controller=controller)
+    paths, summaries = [], []
+    for name, whole in (("closed", True), ("steps", False)):
+        session, _ = build_session(req)
+        recorder = attach_recorder(session, req, tmp_path / name, "P-0001")
+        if whole:
+            summaries.append(session.run())
+        else:
+            for _ in session.steps():
+                pass
+            summaries.append(session.summary())
+        paths.append(recorder.path)
+    closed, steps = (messages_of(p) for p in paths)
+    assert set(closed) == set(steps)
+    for topic in steps:
+        assert closed[topic] == steps[topic], topic
+    assert len(steps[CONTROLLER]) == 300
+    ctrl = json.loads(steps[CONTROLLER][-1][1])
+    learning = np.array(ctrl["online_error"])
+    assert (learning == 0).all() if controller == "pid" else (learning > 0).all()
+    a, b = (s.recording for s in summaries)
+    assert a is not None and b is not None
+    assert a["messages"] == b["messages"]  # (the files differ in publish times, chunks)
+
+
+def test_a_period_with_a_non_finite_value_is_written_with_nulls() -> None:
+    """The fast encoder's templates cannot write NaN: such a period's messages go
+    through json, with null for each value that is not finite."""
+    from core.recording import encode_periods
+    from core.step_record import PeriodBlock
+
+    k = 2
+    five = np.full((k, 5), 12.345)
+    ints = np.arange(k)
+    block = PeriodBlock(
+        t=np.array([0.0, 0.01]), device_time_us=ints, seq=ints + 1, ack=ints, status=ints * 0,
+        mode=ints * 0 + 2, position=five.copy(), force=five.copy(), command_seq=ints + 1,
+        command_ack=ints + 1, command_mode=ints * 0 + 2, command_flags=ints * 0,
+        position_setpoint=five.copy(), velocity_setpoint=five.copy(), target_mm=five.copy(),
+        internals=np.full((k, 10, 5), 1.2345678e-4), aan_case=np.zeros((k, 5), dtype=np.int64),
+    )  # fmt: skip
+    block.force[1, 3] = np.nan
+    block.internals[1, 0, 0] = np.inf
+    (t0, s0, c0, x0), (t1, s1, c1, x1) = encode_periods(block)
+    first, second = json.loads(s0), json.loads(s1)
+    assert first["force"] == [12.35] * 5 and first["position"] == [12.35] * 5
+    assert second["force"] == [12.35, 12.35, 12.35, None, 12.35]
+    assert json.loads(x1)["desired_assist_n"][0] is None
+    assert json.loads(x0)["online_error"] == [0.0001235] * 5  # 4 significant digits
+    assert json.loads(c0) == json.loads(c1) | {"t": 0.0, "seq": 1, "ack": 1}
