@@ -196,13 +196,16 @@ def build_session(
         # A bad weights file is refused here, before any device starts or records.
         hidden = controller_config(req, base).rlnn.hidden_units
         weights = read_weights(req.weights, hidden, N_FINGERS)
-    is_url = req.device.startswith("udp://")
-    # Built for emulator too: the patient is checked here, with a one-line error.
-    emulator = None if is_url else emulator_for(req, base)
-    patient = req.patient if emulator is None else emulator.patient.params[0].name
+    emulator = emulator_for(req, base) if req.device == "sim" else None
+    if emulator is not None:
+        patient = emulator.patient.params[0].name
+    elif req.device == "emulator":
+        # The bundled emulator runs in its own process; its patient is checked here,
+        # with a one-line error (without compiling the emulator's kernels twice).
+        patient = load(req.patient).name
+    else:
+        patient = req.patient
     device = device_for(req, emulator, base)
-    if req.device != "sim":
-        emulator = None  # the emulator that runs is in its own process
     try:
         return session_on(device, req, base, patient, weights), emulator
     except Exception:
