@@ -1084,3 +1084,55 @@ def test_a_kernel_recompiles_when_a_kernel_it_compiles_in_changes(tmp_path: Path
     assert list((tmp_path / "__pycache__").glob("outer_k.g-*.nbc"))
     inner.write_text(inner.read_text().replace("x * 2.0", "x * 5.0"))  # outer_k unchanged
     assert g_of_one() == "6.0"
+
+
+# -- 5. The RLNN's gradients against finite differences ---------------------------------
+
+
+def test_the_rlnn_learns_along_the_true_gradients_of_its_outputs() -> None:
+    """The traces a period leaves (cleared before it, so they hold that period's
+    gradients) are the derivatives of the actor's ``u`` by its weights and of the
+    critic's ``J`` by its weights, as central finite differences of the networks'
+    own outputs give them: the updates follow the true gradients, whatever formulas
+    the kernel writes them with."""
+    cfg = RLNNConfig(hidden_units=4, turn_steps=0, init_range=0.8)
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-1.0, 1.0, (F, 7))
+    outcome = rng.uniform(-0.5, 0.5, F)
+
+    def net(weights: dict[str, np.ndarray]) -> RLNN:
+        rl = RLNN(cfg, F, 0.01, np.random.default_rng(0))
+        rl.set_weights(weights)
+        return rl
+
+    base = RLNN(cfg, F, 0.01, np.random.default_rng(1)).weights()
+    probe = net(base)
+    probe.step(x, outcome)  # the first period: nothing to learn from, the traces fill
+    analytic = {
+        "wa1": probe.trace_a1.copy(),
+        "wa2": probe.trace_a2.copy(),
+        "wc1": probe.trace_c1.copy(),
+        "wc2": probe.trace_c2.copy(),
+    }
+    eps = 1e-6
+    checked = 0
+    for name, output in (("wa1", "u"), ("wa2", "u"), ("wc1", "j"), ("wc2", "j")):
+        shape = base[name].shape
+        for flat in rng.choice(int(np.prod(shape)), size=12, replace=False):
+            index = np.unravel_index(flat, shape)
+            values = []
+            for sign in (1.0, -1.0):
+                weights = {k: v.copy() for k, v in base.items()}
+                weights[name][index] += sign * eps
+                rl = net(weights)
+                rl.step(x, outcome)
+                values.append(getattr(rl, output)[index[0]])
+            numeric = (values[0] - values[1]) / (2 * eps)
+            assert analytic[name][index] == pytest.approx(numeric, rel=1e-5, abs=1e-8), (
+                name,
+                index,
+            )
+            checked += 1
+    assert checked == 48
+    # The gradients are not all zero (a test of something).
+    assert all(np.abs(g).max() > 1e-3 for g in analytic.values())
