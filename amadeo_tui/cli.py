@@ -8,8 +8,9 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -116,6 +117,31 @@ def progress_bar(label: str) -> Progress:
     )
 
 
+PREPARING_AFTER_S = 2.5
+"""Nothing to show after this long (the kernels compile on a machine's first run): say
+so."""
+PREPARING = (
+    "preparing: the first run on this machine compiles the controller (10-20 s; "
+    "later runs start at once)"
+)
+
+
+@contextlib.contextmanager
+def preparing_notice(after_s: float = PREPARING_AFTER_S) -> Iterator[Callable[[], None]]:
+    """Yields ``started``, to call when the work shows progress; if it has not been
+    called ``after_s`` after the block began, one line on stderr says what the wait
+    is (the compile of a first run)."""
+    shown = threading.Event()
+    timer = threading.Timer(after_s, lambda: shown.is_set() or err.print(PREPARING, soft_wrap=True))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield shown.set
+    finally:
+        shown.set()
+        timer.cancel()
+
+
 def summary_table(summary: Summary) -> Table:
     table = Table(
         title=f"{summary.controller} on {summary.patient}: {summary.duration_s:g} s, "
@@ -201,9 +227,14 @@ def run(
     session = build_recorded_session(req, out_dir if record else None, patient_id)
     if reset:
         session.reset()
-    with progress_bar("session") as bar:
+    with progress_bar("session") as bar, preparing_notice() as started:
         task = bar.add_task("run", total=session.n_steps)
-        summary = session.run(lambda done, _total: bar.update(task, completed=done))
+
+        def progress(done: int, _total: int) -> None:
+            started()
+            bar.update(task, completed=done)
+
+        summary = session.run(progress)
     if save_weights is not None:
         if session.controller.rlnn is None:
             fail("--save-weights needs --controller rlnn")
@@ -302,16 +333,14 @@ def batch(
         fail("--patients needs at least one patient")
     params = [load(n) for n in names for _ in range(sessions)]
     config = ControllerConfig(kind=controller)
-    with progress_bar(f"{len(params)} sessions") as bar:
+    with progress_bar(f"{len(params)} sessions") as bar, preparing_notice() as started:
         task = bar.add_task("batch", total=100)
-        result = run_many(
-            params,
-            config,
-            duration,
-            seed,
-            lambda k, n: bar.update(task, completed=100 * k / n),
-            threads=threads,
-        )
+
+        def progress(k: int, n: int) -> None:
+            started()
+            bar.update(task, completed=100 * k / n)
+
+        result = run_many(params, config, duration, seed, progress, threads=threads)
     summaries = [
         result.summary(i, SessionInfo(p.name, seed, str(controller), "sim"))
         for i, p in enumerate(params)

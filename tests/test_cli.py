@@ -221,3 +221,17 @@ def test_emulator_and_proxy_commands_serve_a_session(tmp_path: Path) -> None:
     assert f"listening on 127.0.0.1:{device}" in emulator_err
     assert "mild" in emulator_err and "owner" in emulator_err.splitlines()[-1]
     assert "loss 20 %" in proxy_err and "dropped" in proxy_err.splitlines()[-1]
+
+
+def test_a_long_wait_before_any_progress_says_why(capsys: pytest.CaptureFixture[str]) -> None:
+    """A first run compiles for seconds before the first progress: one line says so;
+    work that shows progress in time prints nothing."""
+    from amadeo_tui.cli import PREPARING, preparing_notice
+
+    with preparing_notice(after_s=0.05):
+        time.sleep(0.3)
+    assert "first run on this machine compiles" in capsys.readouterr().err
+    with preparing_notice(after_s=0.05) as started:
+        started()
+        time.sleep(0.3)
+    assert PREPARING[:20] not in capsys.readouterr().err
