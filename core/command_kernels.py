@@ -42,7 +42,7 @@ _IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
 _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
 
 
-@kernel(inline="always")
+@kernel()
 def finger_finite(f, wa, wc, u, j):
     """Are finger ``f``'s weights, ``u`` and ``J`` all finite?"""
     if not (math.isfinite(u[f]) and math.isfinite(j[f])):
@@ -63,14 +63,14 @@ def finite_fingers(wa, wc, u, j, out):
         out[f] = finger_finite(f, wa, wc, u, j)
 
 
-@kernel(inline="always")
+@kernel()
 def copy_row(src, dst, f):
     """``dst[f] = src[f]`` (element by element: no temporary array)."""
     for c in range(src.shape[1]):
         dst[f, c] = src[f, c]
 
 
-@kernel(inline="always")
+@kernel()
 def turn_flags(steps, ri):
     """The RLNN kernel's flags for the period after ``steps`` periods: which network
     learns in turn (both every period when the turn length ``ri[RLNN_I.turn]`` is 0), and

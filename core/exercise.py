@@ -41,7 +41,7 @@ class ExerciseConfig:
             raise ValueError("cpm_speed_mm_s must be in (0, 100] mm/s")
 
 
-@kernel(inline="always")
+@kernel()
 def grasp_at(t: float, lo: float, half_span: float, peak_speed: float, omega: float):
     """The grasp/release target at ``t``: ``x = lo + span / 2 (1 - cos(w t))``,
     ``v = span / 2 w sin(w t)``, resting at the extension end before ``t = 0``."""
@@ -49,7 +49,7 @@ def grasp_at(t: float, lo: float, half_span: float, peak_speed: float, omega: fl
     return lo + half_span * (1.0 - math.cos(phase)), peak_speed * math.sin(phase)
 
 
-@kernel(inline="always")
+@kernel()
 def cpm_at(t: float, lo: float, span: float, speed: float, period: float):
     """The CPM target at ``t``: a triangle wave from ``lo`` over ``span`` and back at
     ``speed``, one sweep there and back each ``period``; at ``lo`` before ``t = 0``."""

@@ -137,7 +137,7 @@ F_NEXT_CRITIC_TURN = 16
 _MAX_FLOAT = np.finfo(np.float64).max
 
 
-@kernel(inline="always")
+@kernel()
 def _sigmoid(q: float) -> float:
     """The bipolar sigmoid ``(1 - e^-q) / (1 + e^-q)`` (the paper's eq. 15, equal to
     ``tanh(q / 2)``), evaluated on ``|q|`` so ``e^-|q|`` never overflows."""
@@ -320,7 +320,7 @@ def rlnn_finger(
     return 0 if math.isfinite(total) else 1
 
 
-@kernel(inline="always")
+@kernel()
 def maximum(a: float, b: float) -> float:
     """np.maximum(a, b), bit for bit: NaN if either is, b when they are equal (0.0
     and -0.0 too)."""
@@ -329,7 +329,7 @@ def maximum(a: float, b: float) -> float:
     return b
 
 
-@kernel(inline="always")
+@kernel()
 def minimum(a: float, b: float) -> float:
     """np.minimum(a, b), bit for bit: NaN if either is, b when they are equal."""
     if a < b or a != a:
@@ -337,13 +337,13 @@ def minimum(a: float, b: float) -> float:
     return b
 
 
-@kernel(inline="always")
+@kernel()
 def clip(a: float, lo: float, hi: float) -> float:
     """np.clip(a, lo, hi) as np.minimum(np.maximum(a, lo), hi)."""
     return minimum(maximum(a, lo), hi)
 
 
-@kernel(inline="always")
+@kernel()
 def sign(a: float) -> float:
     """np.sign: 0.0 for both zeros, NaN for NaN."""
     if a > 0.0:
@@ -729,7 +729,7 @@ def controller_commanded(
         integral_out[f] = integral
 
 
-@kernel(inline="always")
+@kernel()
 def _nan_to_num(a: float) -> float:
     """np.nan_to_num: NaN 0, infinities the largest finite values."""
     if math.isnan(a):
