@@ -28,7 +28,7 @@ from core.rlnn import RLNNConfig, read_weights
 from emulator.device import BatchSimulator, SimulatedDevice
 from emulator.patient import PatientParams, load
 from emulator.robot import Emulator
-from emulator.server import STANDALONE_SPIN_S, EmulatorServer
+from emulator.server import STANDALONE_SPIN_S, EmulatorServer, bound_socket
 
 STARTUP_TIMEOUT_S = 30.0
 DEVICE_HELP = "sim (in-process), emulator (bundled, over UDP on loopback) or udp://HOST:PORT"
@@ -90,10 +90,11 @@ def serve_bundled(conn: Connection, req: SessionRequest, base: ControllerConfig 
     from amadeo_tui.cpus import keep_to_rest
 
     keep_to_rest()  # a robot has processors of its own: off the control loop's CPUs
-    server = EmulatorServer(
-        emulator_for(req, base), ("127.0.0.1", 0), spin_s=STANDALONE_SPIN_S
-    ).start()
-    conn.send(server.address)
+    # The address first: the host prepares its controller while the emulator's kernels
+    # load (compile, on a first run); its first datagrams wait in the socket.
+    sock = bound_socket(("127.0.0.1", 0))
+    conn.send(sock.getsockname())
+    server = EmulatorServer(emulator_for(req, base), spin_s=STANDALONE_SPIN_S, sock=sock).start()
     with contextlib.suppress(EOFError, OSError):
         conn.recv()
     server.stop()

@@ -90,6 +90,17 @@ class ServerStats:
         return float(p50 * 1e6), float(p99 * 1e6)
 
 
+def bound_socket(bind: tuple[str, int]) -> socket.socket:
+    """A UDP socket bound to ``bind``; a one-line OSError if it cannot be."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(bind)
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"cannot listen on {bind[0]}:{bind[1]}: {exc.strerror or exc}") from exc
+    return sock
+
+
 class EmulatorServer:
     """One emulated Amadeo on a UDP socket. ``serve`` runs it until ``stop()``."""
 
@@ -102,9 +113,12 @@ class EmulatorServer:
         watchdog_s: float = WATCHDOG_S,
         lapse_s: float = OWNERSHIP_LAPSE_S,
         spin_s: float = 0.0,
+        sock: socket.socket | None = None,
     ) -> None:
         """``spin_s``: poll, not sleep, this long before each deadline (costs CPU: for a
-        server in a process of its own, not in a thread beside the host's loop)."""
+        server in a process of its own, not in a thread beside the host's loop).
+        ``sock``: a UDP socket already bound (then ``bind`` is not used), whose address
+        a host may have had while the kernels compiled."""
         if emulator.n_sessions != 1:
             raise ValueError("an EmulatorServer serves exactly one emulated device")
         warm_up(emulator)  # the kernels are ready before the first deadline
@@ -116,12 +130,7 @@ class EmulatorServer:
         self.lapse_s = lapse_s
         self.spin_s = spin_s
         self.clock = clock
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind(bind)
-        except OSError as exc:
-            self.sock.close()
-            raise OSError(f"cannot listen on {bind[0]}:{bind[1]}: {exc.strerror or exc}") from exc
+        self.sock = sock if sock is not None else bound_socket(bind)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self.sock.setblocking(False)
         self.address: tuple[str, int] = self.sock.getsockname()
