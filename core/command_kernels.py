@@ -151,6 +151,75 @@ def _rlnn_period(steps, xb, outcome, rl_rows, sb, wa, wc, ta, tc, gwa, gwc, rk, 
 rlnn_period, rlnn_period_batch = serial_and_batch(_rlnn_period)
 
 
+@kernel()
+def keep_state(st, inputs, out):
+    """A period's results become the controller's and its PID's state: the
+    measurement used (also the last good one), the velocity, the command's offset and
+    the PID's; this period's position is ``position_now``."""
+    for f in range(st.shape[1]):
+        x, force, v = (
+            inputs[blocks.INPUT.x, f],
+            inputs[blocks.INPUT.force, f],
+            inputs[blocks.INPUT.v, f],
+        )
+        st[ST.last_good_position, f] = st[ST.prev_position, f] = st[ST.position_now, f] = x
+        st[ST.last_good_force, f] = st[ST.prev_force, f] = force
+        st[ST.velocity, f] = st[ST.prev_velocity, f] = v
+        st[ST.last_offset, f] = out[blocks.CTRL_OUT.last_offset, f]
+        st[ST.pid_offset, f] = out[blocks.CTRL_OUT.offset, f]
+        st[ST.pid_integral, f] = out[blocks.CTRL_OUT.integral, f]
+        st[ST.pid_derivative, f] = out[blocks.CTRL_OUT.derivative, f]
+        st[ST.pid_prev_measured, f] = out[blocks.CTRL_OUT.prev_measured, f]
+        st[ST.pid_rate, f] = out[blocks.CTRL_OUT.rate, f]
+
+
+@kernel()
+def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, gwa, gwc, bad):
+    """The NaN guard: a finger whose setpoint or assistance is not finite (or, ``held``,
+    whose measurement was not; with the ``rlnn``, whose weights, ``u`` or ``J`` are
+    not) drops to friction compensation toward its target (the servo's offset for
+    the friction force, full speed), its PID reset and its RLNN back to its last good
+    weights (``rlnn_restore_finger``); the period's block says so. ``bad`` marks
+    them; returns how many."""
+    inputs = block[blocks.B_INPUTS : blocks.B_INPUTS + len(blocks.INPUT)]
+    x_ref, v_ref = block[blocks.B_X_REF], block[blocks.B_V_REF]
+    out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
+    setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
+    u, j = st[ST.u], st[ST.j]
+    n_bad = 0
+    for f in range(meas_x.shape[0]):
+        ok = math.isfinite(setpoint[f]) and math.isfinite(out[blocks.CTRL_OUT.desired, f])
+        if held:
+            ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
+        if rlnn:
+            ok = ok and finger_finite(f, wa, wc, u, j)
+        bad[f] = not ok
+        n_bad += 0 if ok else 1
+    if n_bad == 0:
+        return 0
+    for f in range(meas_x.shape[0]):
+        if not bad[f]:
+            continue
+        xf = inputs[blocks.INPUT.x, f]
+        if abs(v_ref[f]) > pf[PERIOD_K.motion_threshold]:
+            direction = sign(v_ref[f])
+        else:
+            direction = sign(x_ref[f] - xf)
+        friction = pf[PERIOD_K.friction] * direction
+        out[blocks.CTRL_OUT.desired, f] = friction
+        setpoint[f] = xf + friction / pf[PERIOD_K.k_servo]
+        speed[f] = pf[PERIOD_K.max_speed]
+        st[ST.pid_integral, f] = st[ST.pid_derivative, f] = 0.0
+        st[ST.pid_offset, f] = st[ST.pid_rate, f] = 0.0
+        st[ST.pid_prev_measured, f] = np.nan
+        out[blocks.CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
+        if rlnn:
+            rlnn_restore_finger(f, wa, wc, ta, tc, gwa, gwc, sb[SB.have_prev], u, j)
+            block[blocks.B_RLNN + blocks.RLNN_OUT.j, f] = 0.0  # the period's J, as restored
+        st[ST.last_offset, f] = setpoint[f] - xf
+    return n_bad
+
+
 def _command_period(
     t_lead, steps, meas_x, meas_f, force_target, block, case, modes_out, passive,
     any_passive, ctrl_mode, idle, stop, st, sb, ex, c, ctrl_flags, pf, conv_out, bad, wa,
@@ -177,17 +246,11 @@ def _command_period(
     the fingers among threads. Returns how many fingers the NaN guard dropped."""
     n = meas_x.shape[0]
     rlnn = (ctrl_flags & ck.CF_RLNN) != 0
-    lgp, lgf, prev_x, vel = (
-        st[ST.last_good_position],
-        st[ST.last_good_force],
-        st[ST.prev_position],
-        st[ST.velocity],
-    )
-    prev_f, prev_v, last_offset, pos_now = (
-        st[ST.prev_force], st[ST.prev_velocity], st[ST.last_offset], st[ST.position_now],
-    )  # fmt: skip
+    good_x, good_f = st[ST.last_good_position], st[ST.last_good_force]
+    prev_x, vel, prev_f = st[ST.prev_position], st[ST.velocity], st[ST.prev_force]
+    prev_v, last_offset, pos_now = st[ST.prev_velocity], st[ST.last_offset], st[ST.position_now]
     pid_i, pid_d, pid_prev = st[ST.pid_integral], st[ST.pid_derivative], st[ST.pid_prev_measured]
-    pid_off, pid_rate = st[ST.pid_offset], st[ST.pid_rate]
+    pid_off = st[ST.pid_offset]
     rl_rows = st[ST_RLNN:]
     u, j, error, lr = st[ST.u], st[ST.j], st[ST.error], st[ST.learning_rate]
     have_prev, converged = sb[SB.have_prev], sb[SB.converged]
@@ -220,7 +283,7 @@ def _command_period(
             x_ref[f] = xa
             v_ref[f] = va
         held += ck.controller_inputs_finger(
-            f, meas_x, meas_f, lgp, lgf, prev_x, vel, prev_f, x_ref, v_ref, last_offset, c,
+            f, meas_x, meas_f, good_x, good_f, prev_x, vel, prev_f, x_ref, v_ref, last_offset, c,
             ctrl_flags, inputs, xb,
         )  # fmt: skip
         if rlnn:
@@ -235,48 +298,14 @@ def _command_period(
     if rlnn:
         rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc,
                     good_wa, good_wc)  # fmt: skip
-    for f in range(n):  # the controller's and the PID's new state
-        lgp[f] = prev_x[f] = inputs[blocks.INPUT.x, f]
-        lgf[f] = prev_f[f] = inputs[blocks.INPUT.force, f]
-        vel[f] = prev_v[f] = inputs[blocks.INPUT.v, f]
-        last_offset[f] = out[blocks.CTRL_OUT.last_offset, f]
-        pid_off[f] = out[blocks.CTRL_OUT.offset, f]
-        pid_i[f] = out[blocks.CTRL_OUT.integral, f]
-        pid_d[f] = out[blocks.CTRL_OUT.derivative, f]
-        pid_prev[f] = out[blocks.CTRL_OUT.prev_measured, f]
-        pid_rate[f] = out[blocks.CTRL_OUT.rate, f]
-    setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
+    keep_state(st, inputs, out)
     n_bad = 0
-    if held or bad_out or nonfinite:  # the NaN guard
-        for f in range(n):
-            ok = math.isfinite(setpoint[f]) and math.isfinite(out[blocks.CTRL_OUT.desired, f])
-            if held:
-                ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
-            if rlnn:
-                ok = ok and finger_finite(f, wa, wc, u, j)
-            bad[f] = not ok
-            n_bad += 0 if ok else 1
-        if n_bad:
-            for f in range(n):
-                xf = inputs[blocks.INPUT.x, f]
-                if bad[f]:
-                    if abs(v_ref[f]) > pf[PERIOD_K.motion_threshold]:
-                        direction = sign(v_ref[f])
-                    else:
-                        direction = sign(x_ref[f] - xf)
-                    friction = pf[PERIOD_K.friction] * direction
-                    out[blocks.CTRL_OUT.desired, f] = friction
-                    setpoint[f] = xf + friction / pf[PERIOD_K.k_servo]
-                    speed[f] = pf[PERIOD_K.max_speed]
-                    pid_i[f] = pid_d[f] = pid_off[f] = pid_rate[f] = 0.0
-                    pid_prev[f] = np.nan
-                    out[blocks.CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
-                    if rlnn:
-                        rlnn_restore_finger(f, wa, wc, ta, tc, good_wa, good_wc, have_prev, u, j)
-                        rl_out[blocks.RLNN_OUT.j, f] = 0.0  # the period's J, as restored
-                last_offset[f] = setpoint[f] - xf
-    for f in range(n):
-        pos_now[f] = inputs[blocks.INPUT.x, f]
+    if held or bad_out or nonfinite:
+        n_bad = nan_guard(
+            rlnn, held != 0, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, good_wa, good_wc,
+            bad,
+        )  # fmt: skip
+    setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
     safe_sp, safe_speed = block[RT_SAFE_SP], block[RT_SAFE_SPEED]
     ck.safety_apply(
         ctrl_mode, setpoint, speed, meas_x, meas_f, idle, stop, s_last_pos, s_last_offset,
