@@ -121,8 +121,8 @@ PREPARING_AFTER_S = 2.5
 """Nothing to show after this long (the kernels compile on a machine's first run): say
 so."""
 PREPARING = (
-    "preparing: the first run on this machine compiles the controller (10-20 s; "
-    "later runs start at once)"
+    "preparing: compiling the controller on this machine's first run (10-20 s; later "
+    "runs start at once), or waiting for the device"
 )
 
 

@@ -22,7 +22,7 @@ from core.device import Device
 from core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
 from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
-from core.protocol import N_FINGERS, Mode
+from core.protocol import N_FINGERS, Mode, State
 from core.recording import Recorder, RecordingError, new_recording_path
 from core.rlnn import RLNNConfig, read_weights
 from emulator.device import BatchSimulator, SimulatedDevice
@@ -94,7 +94,13 @@ def serve_bundled(conn: Connection, req: SessionRequest, base: ControllerConfig 
     # load (compile, on a first run); its first datagrams wait in the socket.
     sock = bound_socket(("127.0.0.1", 0))
     conn.send(sock.getsockname())
-    server = EmulatorServer(emulator_for(req, base), spin_s=STANDALONE_SPIN_S, sock=sock).start()
+    try:
+        server = EmulatorServer(emulator_for(req, base), spin_s=STANDALONE_SPIN_S, sock=sock)
+    except Exception as exc:  # noqa: BLE001 - told to the host, in one line
+        conn.send(("error", str(exc) or type(exc).__name__))
+        return
+    server.start()
+    conn.send("ready")
     with contextlib.suppress(EOFError, OSError):
         conn.recv()
     server.stop()
@@ -122,6 +128,22 @@ class BundledEmulator(UdpDevice):
             self._end_process()
             raise SetupError("the bundled emulator stopped while starting") from exc
         super().__init__(host, port, req.period_s, config=config, url="emulator")
+        self._ready = False
+
+    def start(self) -> State:
+        """Wait until the emulator has loaded its kernels (it sent its address first,
+        so the host prepared its controller meanwhile), then claim it."""
+        if not self._ready:
+            if not self._conn.poll(STARTUP_TIMEOUT_S):
+                raise SetupError(f"the bundled emulator did not start in {STARTUP_TIMEOUT_S:g} s")
+            try:
+                answer = self._conn.recv()
+            except EOFError:
+                answer = ("error", "it stopped while starting")
+            if answer != "ready":
+                raise SetupError(f"the bundled emulator could not start: {answer[1]}")
+            self._ready = True
+        return super().start()
 
     def close(self) -> None:
         try:

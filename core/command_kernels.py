@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import prange
 
-from core import blocks
+from core import blocks, layout, protocol
 from core import exercise as ex_module
 from core import kernels as ck
 from core.blocks import (
@@ -321,4 +321,7 @@ def _command_period(
 command_period, command_period_batch = serial_and_batch(_command_period)
 
 
-recompile_when_changed(globals(), ck.__file__, ex_module.__file__, blocks.__file__)  # what it reads
+# What its kernels compile in or freeze (the layouts, the protocol's modes and flags).
+recompile_when_changed(
+    globals(), ck.__file__, ex_module.__file__, blocks.__file__, layout.__file__, protocol.__file__
+)

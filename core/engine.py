@@ -386,27 +386,32 @@ class Session:
                 if not recorder.started:
                     recorder.alarm = self._recording_alarms.append  # from the writer thread
                     recorder.start(first_weights)
+                # The session's clock: the block's last period (events say when).
+                self.t = float(block.t[-1])
+                self.steps_done = self.periods_elapsed = round(self.t / self.period_s) + 1
                 self._record_events(recorder)
                 if not recorder.periods(block) and recorder.stats.dropped == len(block):
-                    self._event(
-                        float(block.t[0]), "recording_dropped", "the recording queue was full"
-                    )
+                    why = "the recording queue was full"
+                    self._event(float(block.t[0]), "recording_dropped", why)
 
         try:
             done = fast(self.loop, n, self.safety.seq_after(n), tell, record)
         except BaseException:
             self.device.close()
-            if recorder is not None and recorder.started:
-                self._finish_recording(recorder)
+            if recorder is not None:
+                if recorder.started:
+                    self._finish_recording(recorder)
+                else:
+                    recorder.discard()  # nothing ran: no empty file left behind
             raise
         if not done:
             return False
         self.device.close()
-        if recorder is not None:
-            self._finish_recording(recorder)
         self.safety.count_commands(n)
         self.steps_done = self.periods_elapsed = n
         self.t = (n - 1) * self.period_s
+        if recorder is not None:
+            self._finish_recording(recorder)
         return True
 
     def summary(self) -> Summary:

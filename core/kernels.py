@@ -710,7 +710,7 @@ def controller_commanded(
     offset_out: np.ndarray,
     integral_out: np.ndarray,
 ) -> None:
-    """``Controller.commanded``: the PID follows the offset the safety stage let
+    """The anti-windup: the PID follows the offset the safety stage let
     through where it cut it (``core.pid.PID.limit``); the RLNN's last offset."""
     for f in range(setpoint_mm.shape[0]):
         offset = setpoint_mm[f] - position_now[f]
@@ -769,4 +769,6 @@ def metrics_update(
 
 
 # The layouts the kernels here read are frozen into their compiled code.
-recompile_when_changed(globals(), str(Path(__file__).with_name("blocks.py")))
+recompile_when_changed(
+    globals(), *(str(Path(__file__).with_name(f)) for f in ("blocks.py", "layout.py"))
+)

@@ -33,7 +33,8 @@ Topics (one message per control period, but for events):
 
 ``log_time`` is the session's start (wall clock) plus the session time ``t``, so a
 sim session faster than real time still plots on its own time axis; ``publish_time``
-is the wall-clock time the period was computed.
+is the wall-clock time the period was computed (for a block of a ``sim`` session's
+periods, the time the block was handed over).
 """
 
 from __future__ import annotations
@@ -193,14 +194,6 @@ SCHEMAS: dict[str, tuple[str, dict[str, object]]] = {
 }
 
 
-def _json_list(values: np.ndarray) -> list[float | None]:
-    """Five values for JSON: a NaN or infinity is null (JSON has no NaN; Foxglove and
-    every JSON parser but Python's would refuse the message)."""
-    if np.isfinite(values).all():
-        return values.tolist()
-    return [float(v) if np.isfinite(v) else None for v in values]
-
-
 # How each recorded number is written: to the sensors' resolution (0.01 mm, 0.01 N)
 # where it is a position, force or speed, to 4 significant digits where it is a
 # learning quantity.
@@ -213,6 +206,8 @@ _FORMATS = {
     "online_error": "%.4g",
 }
 _FIVE = ", ".join(["%s"] * 5)
+_TEMPLATE_MAX = 1e300
+"""Values at least this large (or not finite) are written by ``json`` instead."""
 
 
 def _template(head: str, fields: list[tuple[str, str]]) -> str:
@@ -241,7 +236,14 @@ def _rounded(values: np.ndarray, fmt: str) -> list[float | int | None]:
     Foxglove and every JSON parser but Python's would refuse the message)."""
     if fmt == "%d":
         return [int(v) for v in values]
-    return [float(fmt % v) if math.isfinite(v) else None for v in values]
+    out: list[float | int | None] = []
+    for v in values:
+        if not math.isfinite(v):
+            out.append(None)
+            continue
+        rounded = float(fmt % v)
+        out.append(rounded if math.isfinite(rounded) else float(v))  # 1.8e308 is inf
+    return out
 
 
 def encode_periods(block: PeriodBlock) -> list[tuple[float, bytes, bytes, bytes]]:
@@ -258,7 +260,8 @@ def encode_periods(block: PeriodBlock) -> list[tuple[float, bytes, bytes, bytes]
     ctrl_rows = [block.target_mm, block.internals[:, 0], block.aan_case]
     ctrl_rows += [block.internals[:, i] for i in range(1, block.internals.shape[1])]
     ctrl_f = np.concatenate(ctrl_rows, axis=1)
-    finite = [np.isfinite(a).all(axis=1) for a in (state_f, command_f, ctrl_f)]
+    # A template writes finite values of a sane size (rounding 1.8e308 gives inf).
+    finite = [(np.abs(a) < _TEMPLATE_MAX).all(axis=1) for a in (state_f, command_f, ctrl_f)]
     times = block.t.tolist()
     out = []
     for k, t in enumerate(times):
@@ -389,10 +392,11 @@ LOSSLESS_QUEUE = 256
 """Most periods a lossless recorder queues (about 0.1 s of the writer's work)."""
 
 LOSSLESS_WAIT_S = 5.0
-BLOCKS_QUEUED = 2
-"""A lossless recorder holds at most this many blocks of periods (``periods``)."""
 """Longest a lossless recorder waits for room before it drops (and counts) an item;
 from then on it drops rather than wait."""
+BLOCKS_QUEUED = 2
+"""A lossless recorder holds at most this many blocks of periods (``periods``: a
+simulated second each)."""
 
 CLOSE_WAIT_S = 10.0
 """Longest ``Recorder.close`` waits for the writer to finish the file, s."""
@@ -534,8 +538,9 @@ class Recorder:
     ) -> None:
         """``lossless``: when the queue is full, ``step`` waits for the writer instead of
         dropping the period: for a session faster than real time (the ``sim`` device),
-        which nothing waits on; its queue holds at most ``LOSSLESS_QUEUE`` periods, so
-        what a killed session has not written is a fraction of a second. A real-time
+        which nothing waits on; its queue holds at most ``LOSSLESS_QUEUE`` periods (or
+        ``BLOCKS_QUEUED`` blocks of a simulated second), so what a killed session has
+        not written is a few seconds of session time at most. A real-time
         session drops and counts (the default). ``clock`` (monotonic, s) times
         ``flush_s``; ``wall_clock`` (epoch, s) stamps the messages."""
         self.path = path

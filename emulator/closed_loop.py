@@ -10,8 +10,9 @@ of ``closed_loop``, which calls the same functions in the same order
 ``take_command`` and ``measure``). ``test_closed_loop`` checks every session and
 batch against the engine's loop bit for bit, NaN recoveries included.
 
-What cannot change during a run is what makes it possible: no recorder, no link, no
-knob or mode change, no latch (protective stop, SAFE, hold). The engine uses it for a
+What cannot change during a run is what makes it possible: no link, no knob or mode
+change, no latch (protective stop, SAFE, hold). A recorder gets the periods it keeps
+from a trace the loop writes (``on_block``). The engine uses it for a
 ``sim`` session's ``Session.run`` and for ``run_batch``, and falls back to the
 period-by-period loop otherwise.
 
@@ -31,7 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import prange
 
-from core import blocks, convergence
+from core import blocks, convergence, layout, protocol
 from core import command_kernels as cmd
 from core import exercise as ex_module
 from core import kernels as ck
@@ -40,6 +41,7 @@ from core.exercise import ContinuousPassiveMotion, GraspRelease, cpm_at, grasp_a
 from core.kernels import kernel, recompile_when_changed, serial_and_batch
 from core.layout import names, rows
 from core.protocol import N_FINGERS, Mode
+from core.recording import second_of
 from emulator import kernels as ek
 
 if TYPE_CHECKING:
@@ -367,7 +369,6 @@ def run_closed_loop(
     bounds = np.linspace(0, ns, groups + 1).round().astype(np.int64)
     run = closed_loop_batch if threads > 1 else closed_loop
     counts = np.zeros((groups, len(blocks.SAFETY_COUNT)), dtype=np.int64)
-    block = max(1, round(1.0 / ctrl.period_s))
     work = (
         np.zeros((N_WORK, n)),
         np.zeros((len(WB), n), dtype=bool),
@@ -379,7 +380,7 @@ def run_closed_loop(
     done = 0
     try:
         while done < n_steps:
-            k = min(block, n_steps - done)
+            k = _block_length(k0 + done, k0 + n_steps, ctrl.period_s)
             ki[KI.k0] = k0 + done
             ki[KI.periods] = k
             ki[KI.rl_steps] = rl.steps if rl is not None else 0
@@ -428,6 +429,17 @@ def run_closed_loop(
     return fs[FS.meas_x].copy(), fs[FS.meas_f].copy()
 
 
+def _block_length(first: int, end: int, period_s: float) -> int:
+    """How many periods from ``first`` (before ``end``) a block runs: those of the same
+    whole second of session time (``core.recording.second_of``), so a recording's
+    blocks, and the events queued before each, fall in the chunk of their second."""
+    second = second_of(first * period_s)
+    last = first + 1
+    while last < end and second_of(last * period_s) == second:
+        last += 1
+    return last - first
+
+
 TRACED_KEYS = tuple(i.recorded for i in blocks.INTERNALS if i.recorded is not None)
 """The recorded internals a trace holds, in ``core.blocks.INTERNALS``' order."""
 
@@ -471,4 +483,6 @@ recompile_when_changed(
     ex_module.__file__,
     convergence.__file__,
     blocks.__file__,
+    layout.__file__,
+    protocol.__file__,
 )  # the kernels it compiles in

@@ -230,7 +230,7 @@ def test_a_long_wait_before_any_progress_says_why(capsys: pytest.CaptureFixture[
 
     with preparing_notice(after_s=0.05):
         time.sleep(0.3)
-    assert "first run on this machine compiles" in capsys.readouterr().err
+    assert "compiling the controller on this machine's first run" in capsys.readouterr().err
     with preparing_notice(after_s=0.05) as started:
         started()
         time.sleep(0.3)

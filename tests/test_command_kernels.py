@@ -131,6 +131,8 @@ def run_alone_and_batched(
         em.receive(mode, np.zeros(sessions, dtype=np.int64), setpoint, speed)
         em.advance()
         position, force = em.measured()
+    counted = [np.array(list(vars(loop.safety.counts).values())) for loop in alone]
+    same(state(batch)["safety.counts"], np.sum(counted, axis=0), "safety counts")
     return alone, batch, recovered
 
 
@@ -155,11 +157,37 @@ def test_a_session_is_the_same_alone_or_in_a_batch(
     run_alone_and_batched(ControllerConfig(kind=kind, rlnn=rlnn), patient, 300, 3)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered", "ignore:invalid value")
 @pytest.mark.parametrize("kind", [ControllerKind.RLNN, ControllerKind.PID])
 def test_the_threaded_batch_is_the_same_session_by_session(kind: ControllerKind) -> None:
-    """Forty sessions (200 fingers): the kernel's threaded variant."""
-    _, batch, _ = run_alone_and_batched(ControllerConfig(kind=kind), "moderate", 60, 40)
+    """Forty sessions (200 fingers): the kernel's threaded variant, with a PASSIVE
+    session, a protective stop, holds, a NaN and overflowing weights."""
+
+    def event(
+        k: int, loop: Loop, position: np.ndarray, force: np.ndarray, who: np.ndarray
+    ) -> object:
+        ctrl = loop.controller
+        for s in np.flatnonzero(who == 7):
+            if k == 10:
+                ctrl.set_mode(Mode.PASSIVE, session=int(s))
+        if k == 20:
+            loop.safety.protective_stop(who == 11)
+        if k == 30:
+            loop.safety.reset()
+        if k == 25:
+            position[(5 * 23 + 1) % len(position)] = np.nan  # the batch's: session 23
+        rl = ctrl.rlnn
+        if k == 35 and rl is not None:
+            for i in np.flatnonzero(who == 31):
+                rl.wc2[i * N_FINGERS + 4] = 1e200
+        return np.array([s % 9 == 0 and 40 <= k < 45 for s in who])
+
+    _, batch, recovered = run_alone_and_batched(
+        ControllerConfig(kind=kind), "moderate", 60, 40, event
+    )
     assert batch.controller.n >= 200
+    assert batch.safety.counts.stopped_commands == 10
+    assert recovered >= (2 if kind == ControllerKind.RLNN else 1)
 
 
 def test_knobs_modes_holds_and_stops_are_the_same_in_a_batch() -> None:
@@ -317,3 +345,61 @@ def test_a_copied_loop_runs_as_the_original() -> None:
     assert ctrl.rlnn is not None and np.shares_memory(ctrl.rlnn.u, ctrl._rows)  # noqa: SLF001
     assert np.shares_memory(twin.safety.kernel_fixed[0], twin.safety._rows)  # noqa: SLF001
     assert not np.shares_memory(ctrl._rows, loop.controller._rows)  # noqa: SLF001
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered", "ignore:invalid value")
+def test_the_nan_guard_drops_a_bad_finger_to_friction_and_restores_its_network() -> None:
+    """What the NaN guard must do, checked from outside: a finger whose measurement is
+    NaN (finger 2) or whose critic overflows (finger 1) gets the friction
+    compensation toward its target as its assistance, a reset PID and its last good
+    weights with cleared traces; every other finger runs as if nothing happened (the
+    same bits as a twin loop without the faults)."""
+    cfg = ControllerConfig()
+    faulty = Loop(cfg, 1, PERIOD_S, np.random.default_rng(3))
+    em = Emulator([preset("moderate")], GraspRelease(cfg.exercise), seed=4)
+    position, force = em.measured()
+    for k in range(150):
+        (mode, _, setpoint, speed), _ = faulty.command(k * PERIOD_S, position, force)
+        em.receive(mode, np.zeros(1, dtype=np.int64), setpoint, speed)
+        em.advance()
+        position, force = em.measured()
+    twin = copy.deepcopy(faulty)
+    rl = faulty.controller.rlnn
+    assert rl is not None
+    good = rl.good_weights()
+    held_x = faulty.controller.last_good_position[2]
+    rl.wc2[1] = 1e200  # J overflows this period
+    bad_position = position.copy()
+    bad_position[2] = np.nan
+    t = 150 * PERIOD_S
+    _, inside = faulty.command(t, bad_position, force)
+    _, clean = twin.command(t, position, force)
+
+    assert list(np.flatnonzero(inside.nan_recovered)) == [1, 2]
+    assert {(e[1], e[2]) for e in faulty.controller.events} == {
+        (1, "nan_recovery"),
+        (2, "nan_recovery"),
+    }
+    aan = cfg.aan
+    for f, x in ((1, position[1]), (2, held_x)):
+        x_ref, v_ref = inside.target_mm[f], inside.target_velocity_mm_s[f]
+        moving = abs(v_ref) > aan.motion_threshold_mm_s
+        direction = np.sign(v_ref) if moving else np.sign(x_ref - x)
+        assert direction != 0
+        assert inside.desired_assist_n[f] == aan.friction_compensation_n * direction
+        assert inside.critic_j[f] == 0.0
+        pid = faulty.controller.pid
+        assert pid.integral[f] == pid.derivative[f] == pid.offset[f] == pid.rate[f] == 0.0
+        assert np.isnan(pid.prev_measured[f])
+        for name, value in rl.weights().items():
+            assert np.array_equal(value[f], good[name][f]), name
+        for trace in (rl.trace_a1, rl.trace_a2, rl.trace_c1, rl.trace_c2):
+            assert not trace[f].any()
+        assert not rl.have_prev[f] and rl.u[f] == 0.0 and rl.j[f] == 0.0
+    others = [0, 3, 4]
+    for name in Internals.FIELDS:
+        same(getattr(inside, name)[others], getattr(clean, name)[others], name)
+    for name, value in state(faulty).items():
+        if name in ("events", "safety.counts", "rl.steps"):
+            continue
+        same(np.asarray(value)[others], np.asarray(state(twin)[name])[others], name)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -135,3 +136,22 @@ def test_same_seed_same_physics_different_seed_different_noise() -> None:
 def test_periods_outside_1_to_50_ms_are_refused(period_ms: float) -> None:
     with pytest.raises(ValueError, match="1-50 ms"):
         Emulator([preset("mild")], still, seed=1, period_s=period_ms / 1000)
+
+
+def test_a_bundled_emulator_that_cannot_start_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The bundled emulator tells its address before it builds its emulator (the host
+    prepares meanwhile); if the build fails, claiming it says why, at once."""
+    from amadeo_tui import sessions
+
+    def broken(req: object, base: object) -> object:
+        raise ValueError("no slide here")
+
+    monkeypatch.setattr(sessions, "emulator_for", broken)  # the forked child has it too
+    device = sessions.BundledEmulator(sessions.SessionRequest(device="emulator"), None)
+    try:
+        start = time.monotonic()
+        with pytest.raises(sessions.SetupError, match="could not start: no slide here"):
+            device.start()
+        assert time.monotonic() - start < 3.0  # not the link's 5 s of silence
+    finally:
+        device.close()

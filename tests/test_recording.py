@@ -572,9 +572,8 @@ def test_recover_of_a_whole_file_keeps_one_channel_per_topic(tmp_path: Path) -> 
 
 
 def test_non_finite_values_are_json_null_and_the_report_stays_finite(tmp_path: Path) -> None:
-    from core.recording import Recording, _json_list
+    from core.recording import Recording
 
-    assert _json_list(np.array([1.0, np.nan, np.inf, -np.inf, 2.0])) == [1.0, None, None, None, 2.0]
     five = [10.0, None, 30.0, 40.0, 50.0]
     state = {"t": 0.0, "device_time_us": 0, "seq": 1, "ack": 0, "status": 0, "mode": 2}
     ctrl_keys = ("target_mm", "velocity_mm_s", "robot_force_n", "desired_assist_n")
@@ -661,14 +660,19 @@ def messages_of(path: Path) -> dict[str, list[tuple[int, bytes]]]:
     return {topic: [(log - start, data) for log, data in msgs] for topic, msgs in out.items()}
 
 
-@pytest.mark.parametrize("controller", ["rlnn", "pid"])
+@pytest.mark.parametrize(
+    ("controller", "period_s"), [("rlnn", 0.01), ("pid", 0.01), ("rlnn", 0.003)]
+)
 def test_a_sim_session_records_the_same_in_one_go_as_period_by_period(
-    tmp_path: Path, controller: str
+    tmp_path: Path, controller: str, period_s: float
 ) -> None:
     """The closed loop hands the recorder its periods a second at a time: the file holds
     the same messages as the period-by-period loop's, byte for byte, at the same log
-    times from the recording's start."""
-    req = SessionRequest(patient="moderate", duration_s=3.0, seed=2, controller=controller)
+    times from the recording's start, and each chunk holds one second's (a 3 ms period
+    does not divide a second)."""
+    req = SessionRequest(
+        patient="moderate", duration_s=3.0, seed=2, controller=controller, period_s=period_s
+    )
     paths, summaries = [], []
     for name, whole in (("closed", True), ("steps", False)):
         session, _ = build_session(req)
@@ -684,7 +688,15 @@ def test_a_sim_session_records_the_same_in_one_go_as_period_by_period(
     assert set(closed) == set(steps)
     for topic in steps:
         assert closed[topic] == steps[topic], topic
-    assert len(steps[CONTROLLER]) == 300
+    assert len(steps[CONTROLLER]) == round(3.0 / period_s)
+    for path in paths:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None
+        start = min(c.message_start_time for c in summary.chunk_indexes)
+        for c in summary.chunk_indexes:
+            first, last = ((x - start) / 1e9 for x in (c.message_start_time, c.message_end_time))
+            assert int(first + 1e-6) == int(last + 1e-6), (path.name, first, last)
     ctrl = json.loads(steps[CONTROLLER][-1][1])
     learning = np.array(ctrl["online_error"])
     assert (learning == 0).all() if controller == "pid" else (learning > 0).all()
@@ -711,10 +723,13 @@ def test_a_period_with_a_non_finite_value_is_written_with_nulls() -> None:
     )  # fmt: skip
     block.force[1, 3] = np.nan
     block.internals[1, 0, 0] = np.inf
+    block.internals[1, 3, 1] = -1.7976931348623157e308  # finite, but "%.4g" of it is inf
     (t0, s0, c0, x0), (t1, s1, c1, x1) = encode_periods(block)
     first, second = json.loads(s0), json.loads(s1)
     assert first["force"] == [12.35] * 5 and first["position"] == [12.35] * 5
     assert second["force"] == [12.35, 12.35, 12.35, None, 12.35]
-    assert json.loads(x1)["desired_assist_n"][0] is None
+    second_ctrl = json.loads(x1)
+    assert second_ctrl["desired_assist_n"][0] is None
+    assert second_ctrl["critic_j"][1] == -1.7976931348623157e308  # not -Infinity
     assert json.loads(x0)["online_error"] == [0.0001235] * 5  # 4 significant digits
     assert json.loads(c0) == json.loads(c1) | {"t": 0.0, "seq": 1, "ack": 1}
