@@ -434,10 +434,11 @@ def _block_length(first: int, end: int, period_s: float) -> int:
     whole second of session time (``core.recording.second_of``), so a recording's
     blocks, and the events queued before each, fall in the chunk of their second."""
     second = second_of(first * period_s)
-    last = first + 1
+    # A period or two before the second's end (never past it), then step to it.
+    last = max(first + 1, int((second + 1) / period_s) - 2)
     while last < end and second_of(last * period_s) == second:
         last += 1
-    return last - first
+    return min(last, end) - first
 
 
 TRACED_KEYS = tuple(i.recorded for i in blocks.INTERNALS if i.recorded is not None)

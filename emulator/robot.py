@@ -55,6 +55,12 @@ class Truth:
     strength_cap_n: np.ndarray
 
 
+CHECKPOINT = (
+    "x", "v", "ref", "ref_rate", "motor", "t", "finger_force", "active_force", "resistive_force",
+)  # fmt: skip
+"""The emulator's attributes one period of physics rebinds (``Emulator.checkpoint``)."""
+
+
 class Emulator:
     """``n_sessions`` emulated devices; per-finger arrays are flat, session-major."""
 
@@ -267,35 +273,15 @@ class Emulator:
             self._pending = None
 
     def checkpoint(self) -> tuple[object, ...]:
-        """What ``integrate`` changes (it rebinds, never mutates, these arrays)."""
-        pat = self.patient
-        return (
-            self.x,
-            self.v,
-            self.ref,
-            self.ref_rate,
-            self.motor,
-            self.t,
-            pat.fatigue,
-            self.finger_force,
-            self.active_force,
-            self.resistive_force,
-        )
+        """What ``integrate`` changes (it rebinds, never mutates, these arrays): the
+        ``CHECKPOINT`` attributes, then the patient's fatigue."""
+        return (*(getattr(self, name) for name in CHECKPOINT), self.patient.fatigue)
 
     def restore(self, checkpoint: tuple[object, ...]) -> None:
         """Back to a ``checkpoint`` (to integrate the period again)."""
-        (
-            self.x,
-            self.v,
-            self.ref,
-            self.ref_rate,
-            self.motor,
-            self.t,
-            self.patient.fatigue,
-            self.finger_force,
-            self.active_force,
-            self.resistive_force,
-        ) = checkpoint  # type: ignore[assignment]
+        *values, self.patient.fatigue = checkpoint
+        for name, value in zip(CHECKPOINT, values, strict=True):
+            setattr(self, name, value)
 
     # -- measurement ----------------------------------------------------------
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
