@@ -518,6 +518,77 @@ def controller_inputs_finger(
     return held
 
 
+@kernel()
+def trusted_estimate(force, u, online_error, residual, rlnn_k, scale):
+    """The patient's force as the controller takes it: the RLNN's estimate (``u`` times
+    the force scale; with ``residual``, added to the measured force), trusted from 1
+    at the preset error down to 0 at the distrust level, the measured force for the
+    rest. Returns (trust, estimate, patient force)."""
+    e = online_error
+    if math.isnan(e):
+        e = math.inf
+    elif math.isinf(e):
+        e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
+    trust = minimum(1.0, maximum(0.0, (rlnn_k[RLNN_K.distrust] - e) / rlnn_k[RLNN_K.trust_span]))
+    estimate = force + scale * u if residual else scale * u
+    return trust, estimate, trust * estimate + (1.0 - trust) * force
+
+
+@kernel()
+def constant_assistance(error, direction, c, flags):
+    """The standard protocol's robot force: a constant intensity along the motion plus
+    a position spring, within the force limit."""
+    spring = error if flags & CF_UNIT_CONSTANT_STIFFNESS else c[CTRL_K.constant_stiffness] * error
+    desired = c[CTRL_K.constant_assist] * direction + spring
+    return minimum(c[CTRL_K.max_force], maximum(-c[CTRL_K.max_force], desired))
+
+
+@kernel()
+def slide_force(v, prev_v, c):
+    """The force the slide needs to move (its model: ``m a + F_c tanh(v / v_s) + b v``):
+    what the finger does not give, the robot does."""
+    acceleration = (v - prev_v) * c[CTRL_K.inv_dt]
+    smooth = math.tanh(v * c[CTRL_K.inv_friction_velocity])
+    return c[CTRL_K.mass] * acceleration + c[CTRL_K.friction] * smooth + c[CTRL_K.slide_damping] * v
+
+
+@kernel()
+def governed(desired, robot_est, governor):
+    """The governor: the force handed to the PID leads the anticipated one by at most
+    ``governor`` N. Returns (the PID's reference, whether it limits: the integral then
+    waits)."""
+    lead = minimum(governor, maximum(-governor, desired - robot_est))
+    return robot_est + lead, abs(lead) >= governor
+
+
+@kernel()
+def at_rest_on_target(desired, measured, v, c):
+    """The hold rule: a slide at rest whose measured force is within the hold band of
+    the desired one stays at rest."""
+    return abs(desired - measured) < c[CTRL_K.hold_band] and abs(v) < c[CTRL_K.hold_velocity]
+
+
+@kernel()
+def pid_update(error, measured, prev_measured, derivative, offset, integral, freeze, hold, c):
+    """The admittance PID's period (``core.pid``): the derivative on the filtered
+    measurement, the integral clamped and held while the output pushes into its limit
+    (or ``freeze``), the output's rate and the new offset within its limit; ``hold``
+    keeps the offset and clears the integral. Returns (offset, integral, derivative,
+    rate)."""
+    prev = measured if math.isnan(prev_measured) else prev_measured
+    d = c[CTRL_K.pid_filter] * derivative + c[CTRL_K.pid_one_minus_filter] * (prev - measured)
+    limit = c[CTRL_K.pid_limit]
+    ilimit = c[CTRL_K.pid_integral_limit]
+    grown = minimum(maximum(integral + c[CTRL_K.ki] * error, -ilimit), ilimit)
+    into_clamp = abs(offset) >= limit and error * offset > 0
+    new_integral = integral if (into_clamp or freeze) else grown
+    rate = c[CTRL_K.kp] * error + new_integral + c[CTRL_K.kd] * d
+    if hold:
+        new_integral = 0.0
+        rate = 0.0
+    return minimum(maximum(offset + rate, -limit), limit), new_integral, d, rate
+
+
 @kernel(inline="always")
 def controller_output_finger(
     f,
@@ -550,34 +621,18 @@ def controller_output_finger(
     ``case_out``. Returns 1 if its setpoint or assistance is not finite, else 0.
     """
     rlnn = (flags & CF_RLNN) != 0
-    residual = (flags & CF_RESIDUAL) != 0
     targeted = (flags & CF_FORCE_TARGET) != 0
-    constant = (flags & CF_CONSTANT) != 0
-    hold_on = (flags & CF_HOLD) != 0
-    governor = c[CTRL_K.governor]
-    scale = c[CTRL_K.scale]
-    bad = 0
     x = inputs[INPUT.x, f]
     force = inputs[INPUT.force, f]
     v = inputs[INPUT.v, f]
     error = inputs[INPUT.error, f]
     vr = v_ref[f]
     # The patient's force: the RLNN's estimate as far as its online error allows.
+    trust, estimate, patient = 0.0, force, force
     if rlnn:
-        e = online_error[f]
-        if math.isnan(e):
-            e = math.inf
-        elif math.isinf(e):
-            e = _MAX_FLOAT if e > 0 else -_MAX_FLOAT
-        trust = minimum(
-            1.0, maximum(0.0, (rlnn_k[RLNN_K.distrust] - e) / rlnn_k[RLNN_K.trust_span])
+        trust, estimate, patient = trusted_estimate(
+            force, u[f], online_error[f], (flags & CF_RESIDUAL) != 0, rlnn_k, c[CTRL_K.scale]
         )
-        estimate = force + scale * u[f] if residual else scale * u[f]
-        patient = trust * estimate + (1.0 - trust) * force
-    else:
-        trust = 0.0
-        estimate = force
-        patient = force
     # The robot force the finger needs.
     if targeted:
         desired = force_target[f]
@@ -585,60 +640,27 @@ def controller_output_finger(
     else:
         moving = abs(vr) > c[CTRL_K.motion_threshold]
         direction = sign(vr) if moving else sign(error)
-        if constant:
-            if flags & CF_UNIT_CONSTANT_STIFFNESS:
-                spring = error
-            else:
-                spring = c[CTRL_K.constant_stiffness] * error
-            desired = c[CTRL_K.constant_assist] * direction + spring
-            desired = minimum(c[CTRL_K.max_force], maximum(-c[CTRL_K.max_force], desired))
+        if flags & CF_CONSTANT:
+            desired = constant_assistance(error, direction, c, flags)
             case = _TRACK
         else:
             desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
     # The robot force now, and as the patient's estimated force leaves it.
-    acceleration = (v - prev_velocity[f]) * c[CTRL_K.inv_dt]
-    # The robot force from the slide model and the measured force: the slide needs
-    # m a + F_c tanh(v / v_s) + b v to move; what the finger does not give, the robot does.
-    smooth = math.tanh(v * c[CTRL_K.inv_friction_velocity])
-    slide = (
-        c[CTRL_K.mass] * acceleration + c[CTRL_K.friction] * smooth + c[CTRL_K.slide_damping] * v
-    )
+    slide = slide_force(v, prev_velocity[f], c)
     robot_now = slide - force
     robot_est = -patient if targeted else slide - patient
     reference = desired
     hold = False
     freeze = False
     if rlnn and trust > 0.0:
-        # The governor: the force handed to the PID leads the anticipated one by at
-        # most ``governor_n`` (and the integral waits while it limits).
-        lead = minimum(governor, maximum(-governor, desired - robot_est))
-        reference = robot_est + lead
-        freeze = abs(lead) >= governor
-        if hold_on:
+        reference, freeze = governed(desired, robot_est, c[CTRL_K.governor])
+        if flags & CF_HOLD:
             measured = -force if targeted else robot_now
-            hold = (
-                abs(desired - measured) < c[CTRL_K.hold_band] and abs(v) < c[CTRL_K.hold_velocity]
-            )
-    # The PID force loop (core.pid.PID.update).
-    pid_error = reference - robot_est
-    prev = pid_prev_measured[f]
-    if math.isnan(prev):
-        prev = robot_est
-    derivative = c[CTRL_K.pid_filter] * pid_derivative[f] + c[CTRL_K.pid_one_minus_filter] * (
-        prev - robot_est
-    )
-    offset = pid_offset[f]
-    integral = pid_integral[f]
-    limit = c[CTRL_K.pid_limit]
-    ilimit = c[CTRL_K.pid_integral_limit]
-    grown = minimum(maximum(integral + c[CTRL_K.ki] * pid_error, -ilimit), ilimit)
-    into_clamp = abs(offset) >= limit and pid_error * offset > 0
-    new_integral = integral if (into_clamp or freeze) else grown
-    rate = c[CTRL_K.kp] * pid_error + new_integral + c[CTRL_K.kd] * derivative
-    if hold:
-        new_integral = 0.0
-        rate = 0.0
-    new_offset = minimum(maximum(offset + rate, -limit), limit)
+            hold = at_rest_on_target(desired, measured, v, c)
+    new_offset, new_integral, derivative, rate = pid_update(
+        reference - robot_est, robot_est, pid_prev_measured[f], pid_derivative[f],
+        pid_offset[f], pid_integral[f], freeze, hold, c,
+    )  # fmt: skip
     setpoint = x + v * c[CTRL_K.lead_s] + new_offset
     speed = c[CTRL_K.max_speed]
     # PASSIVE: position control along the CPM profile.
@@ -646,8 +668,7 @@ def controller_output_finger(
         setpoint = x_ref[f]
         speed = c[CTRL_K.cpm_speed]
         desired = 0.0
-    if not (math.isfinite(setpoint) and math.isfinite(desired)):
-        bad = 1
+    bad = 0 if (math.isfinite(setpoint) and math.isfinite(desired)) else 1
     out[CTRL_OUT.desired, f] = desired
     out[CTRL_OUT.robot_now, f] = robot_now
     out[CTRL_OUT.estimate, f] = estimate
