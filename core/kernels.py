@@ -156,132 +156,6 @@ def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
 
 
 @kernel(inline="always")
-def actor_forward(f, wa, xb, scratch):
-    """The actor's forward pass on ``xb[f]`` (inputs and the bias 1),
-    ``u = sigma(sum_h wa2_h g_h + bias)``, ``g_h = sigma(sum_i wa1_hi x_i)``, and its
-    gradient ``du/dwa`` into the first ``wa.shape[1]`` columns of ``scratch[f]``.
-    Returns ``u``."""
-    cols_a = xb.shape[1]
-    h_units = (wa.shape[1] - 1) // (cols_a + 1)
-    o_hidden = wa.shape[1]  # the scratch row: the gradient, the hidden layer, dq
-    o_dq = o_hidden + h_units
-    base_a = h_units * cols_a
-    s = 0.0
-    for h in range(h_units):
-        q = 0.0
-        row = h * cols_a
-        for i in range(cols_a):
-            q += wa[f, row + i] * xb[f, i]
-        g = _sigmoid(q)
-        scratch[f, o_hidden + h] = g
-        s += wa[f, base_a + h] * g
-    s += wa[f, base_a + h_units]
-    u = _sigmoid(s)
-    du = (1.0 - u * u) * 0.5
-    for h in range(h_units):
-        g = scratch[f, o_hidden + h]
-        scratch[f, base_a + h] = du * g
-        scratch[f, o_dq + h] = du * wa[f, base_a + h] * 0.5 * (1.0 - g * g)
-    scratch[f, base_a + h_units] = du
-    for h in range(h_units):
-        row = h * cols_a
-        for i in range(cols_a):
-            scratch[f, row + i] = scratch[f, o_dq + h] * xb[f, i]
-    return u
-
-
-@kernel(inline="always")
-def critic_forward(f, wc, xb, u, scratch):
-    """The critic's forward pass on (inputs, ``u``, 1),
-    ``J = sum_h wc2_h p_h + bias``; its input and its gradient ``dJ/dwc`` go into the
-    last columns of ``scratch[f]``. Returns (J, dJ/du)."""
-    n_in = xb.shape[1] - 1
-    cols_c = n_in + 2
-    o_gc = scratch.shape[1] - wc.shape[1]  # the critic's gradient, last in the row
-    o_cb = o_gc - cols_c  # its input, before it
-    h_units = (wc.shape[1] - 1) // (cols_c + 1)
-    base_c = h_units * cols_c
-    for i in range(n_in):
-        scratch[f, o_cb + i] = xb[f, i]
-    scratch[f, o_cb + n_in] = u
-    scratch[f, o_cb + n_in + 1] = 1.0
-    j = 0.0
-    dj_du = 0.0
-    for h in range(h_units):
-        q = 0.0
-        row = h * cols_c
-        for i in range(cols_c):
-            q += wc[f, row + i] * scratch[f, o_cb + i]
-        p = _sigmoid(q)
-        scratch[f, o_gc + base_c + h] = p
-        j += wc[f, base_c + h] * p
-        dp = wc[f, base_c + h] * 0.5 * (1.0 - p * p)
-        for i in range(cols_c):
-            scratch[f, o_gc + row + i] = dp * scratch[f, o_cb + i]
-        dj_du += dp * wc[f, row + n_in]
-    scratch[f, o_gc + base_c + h_units] = 1.0
-    j += wc[f, base_c + h_units]
-    return j, dj_du
-
-
-@kernel()
-def running_error(e, cost, prev, k):
-    """The online error, a running mean of the cost (its first value when there was
-    none); and the value the rate and the stopping criterion use (1 for none yet,
-    infinities as the largest floats). Returns (error, error used)."""
-    if prev:
-        if math.isnan(e):
-            e = cost
-        e = k[RLNN_K.one_minus_alpha] * e + k[RLNN_K.alpha] * cost
-    e_used = e
-    if math.isnan(e_used):
-        e_used = 1.0
-    elif math.isinf(e_used):
-        e_used = _MAX_FLOAT if e_used > 0 else -_MAX_FLOAT
-    return e, e_used
-
-
-@kernel(inline="always")
-def critic_learn(f, wc, tc, scratch, k_critic, flags, lam):
-    """On a critic turn the critic steps along its trace of last period's gradient
-    (``wc -= k_critic * tc``); before a critic turn the trace takes this period's
-    gradient. Returns the sum of the critic's weights (a finiteness check)."""
-    o_gc = scratch.shape[1] - wc.shape[1]
-    total = 0.0
-    if flags & F_CRITIC_TURN:
-        for c in range(wc.shape[1]):
-            w = wc[f, c] - k_critic * tc[f, c]
-            wc[f, c] = w
-            total += w
-    else:
-        for c in range(wc.shape[1]):
-            total += wc[f, c]
-    if flags & F_NEXT_CRITIC_TURN:
-        for c in range(wc.shape[1]):
-            tc[f, c] = tc[f, c] * lam + scratch[f, o_gc + c]
-    return total
-
-
-@kernel(inline="always")
-def actor_learn(f, wa, ta, scratch, k_actor, adhdp, flags, lam):
-    """On an actor turn the actor steps by TD(lambda) on its prediction
-    (``k_actor * ta``) minus the ADHDP critic term (``adhdp * du/dwa``); its trace
-    takes this period's gradient. Returns the sum of the actor's weights."""
-    total = 0.0
-    if flags & F_ACTOR_TURN:
-        for c in range(wa.shape[1]):
-            w = wa[f, c] + (k_actor * ta[f, c] - adhdp * scratch[f, c])
-            wa[f, c] = w
-            total += w
-    else:
-        for c in range(wa.shape[1]):
-            total += wa[f, c]
-    for c in range(wa.shape[1]):
-        ta[f, c] = ta[f, c] * lam + scratch[f, c]
-    return total
-
-
-@kernel(inline="always")
 def rlnn_finger(
     f,
     wa,
@@ -322,29 +196,119 @@ def rlnn_finger(
     finger's weights and traces in place. ``scratch`` (n, ``rlnn_scratch_width``) is
     work space, a row per finger. Returns 1 if a weight, ``u`` or ``J`` is not finite
     (or the weights' sum overflows), else 0."""
-    u = actor_forward(f, wa, xb, scratch)
-    j, dj_du = critic_forward(f, wc, xb, u, scratch)
+    cols_a = xb.shape[1]
+    n_in = cols_a - 1
+    cols_c = n_in + 2
+    h_units = (wa.shape[1] - 1) // (cols_a + 1)
+    base_a = h_units * cols_a
+    base_c = h_units * cols_c
+    o_hidden = wa.shape[1]
+    o_dq = o_hidden + h_units
+    o_cb = o_dq + h_units
+    o_gc = o_cb + cols_c  # the critic's gradient of this period
+    learning = (flags & F_LEARNING) != 0
+    adaptive = (flags & F_ADAPTIVE) != 0
+    critic_turn = (flags & F_CRITIC_TURN) != 0
+    actor_turn = (flags & F_ACTOR_TURN) != 0
+    next_critic_turn = (flags & F_NEXT_CRITIC_TURN) != 0
+    # Actor: u = sigma(sum_h wa2_h g_h + bias), g_h = sigma(sum_i wa1_hi x_i).
+    s = 0.0
+    for h in range(h_units):
+        q = 0.0
+        row = h * cols_a
+        for i in range(cols_a):
+            q += wa[f, row + i] * xb[f, i]
+        g = _sigmoid(q)
+        scratch[f, o_hidden + h] = g
+        s += wa[f, base_a + h] * g
+    s += wa[f, base_a + h_units]
+    u = _sigmoid(s)
+    du = (1.0 - u * u) * 0.5
+    for h in range(h_units):
+        g = scratch[f, o_hidden + h]
+        scratch[f, base_a + h] = du * g
+        scratch[f, o_dq + h] = du * wa[f, base_a + h] * 0.5 * (1.0 - g * g)
+    scratch[f, base_a + h_units] = du
+    for h in range(h_units):
+        row = h * cols_a
+        for i in range(cols_a):
+            scratch[f, row + i] = scratch[f, o_dq + h] * xb[f, i]
+    # Critic: J = sum_h wc2_h p_h + bias on (inputs, u, 1).
+    for i in range(n_in):
+        scratch[f, o_cb + i] = xb[f, i]
+    scratch[f, o_cb + n_in] = u
+    scratch[f, o_cb + n_in + 1] = 1.0
+    j = 0.0
+    dj_du = 0.0
+    for h in range(h_units):
+        q = 0.0
+        row = h * cols_c
+        for i in range(cols_c):
+            q += wc[f, row + i] * scratch[f, o_cb + i]
+        p = _sigmoid(q)
+        scratch[f, o_gc + base_c + h] = p
+        j += wc[f, base_c + h] * p
+        dp = wc[f, base_c + h] * 0.5 * (1.0 - p * p)
+        for i in range(cols_c):
+            scratch[f, o_gc + row + i] = dp * scratch[f, o_cb + i]
+        dj_du += dp * wc[f, row + n_in]
+    scratch[f, o_gc + base_c + h_units] = 1.0
+    j += wc[f, base_c + h_units]
     # TD errors against last period's estimate and cost-to-go.
     prev = have_prev[f]
-    delta, miss = 0.0, 0.0
     if prev:
         delta = k[RLNN_K.one_minus_g] * outcome[f] + k[RLNN_K.g] * u - u_prev[f]
         miss = outcome[f] - u_prev[f]
-    cost = miss * miss  # what the critic learns to expect: the reward's negative
-    e, e_used = running_error(error[f], cost, prev, k)
+    else:
+        delta = 0.0
+        miss = 0.0
+    cost = miss * miss
+    e = error[f]
+    if prev:
+        if math.isnan(e):
+            e = cost
+        e = k[RLNN_K.one_minus_alpha] * e + k[RLNN_K.alpha] * cost
+    e_used = e
+    if math.isnan(e_used):
+        e_used = 1.0
+    elif math.isinf(e_used):
+        e_used = _MAX_FLOAT if e_used > 0 else -_MAX_FLOAT
     rate = learning_rate[f]
-    if flags & F_ADAPTIVE:
+    if adaptive:
         frac = e_used / (e_used + k[RLNN_K.half])
         rate = k[RLNN_K.rate_min] + (k[RLNN_K.rate_max] - k[RLNN_K.rate_min]) * frac
     # Stopping criterion, with hysteresis: learning resumes only above the resume level.
     conv = e_used <= k[RLNN_K.resume] if converged[f] else e_used < k[RLNN_K.preset]
-    lr = rate if ((flags & F_LEARNING) and prev and not conv) else 0.0
+    lr = rate if (learning and prev and not conv) else 0.0
     critic_error = (j_prev[f] - cost - k[RLNN_K.discount] * j) if prev else 0.0
-    # The updates; ``total`` sums the weights (a finiteness check on the way).
+    # Critic along its trace of last period's gradient. ``total`` sums the weights
+    # (a finiteness check on the way).
     total = u + j
-    total += critic_learn(f, wc, tc, scratch, lr * critic_error, flags, k[RLNN_K.lambda_critic])
-    adhdp = lr * k[RLNN_K.critic_gain] * j * dj_du
-    total += actor_learn(f, wa, ta, scratch, lr * delta, adhdp, flags, k[RLNN_K.lambda_actor])
+    if critic_turn:
+        k_critic = lr * critic_error
+        for c in range(wc.shape[1]):
+            w = wc[f, c] - k_critic * tc[f, c]
+            wc[f, c] = w
+            total += w
+    else:
+        for c in range(wc.shape[1]):
+            total += wc[f, c]
+    if next_critic_turn:
+        for c in range(wc.shape[1]):
+            tc[f, c] = tc[f, c] * k[RLNN_K.lambda_critic] + scratch[f, o_gc + c]
+    # Actor: TD(lambda) on its prediction, minus the ADHDP critic term.
+    if actor_turn:
+        k_actor = lr * delta
+        adhdp = lr * k[RLNN_K.critic_gain] * j * dj_du
+        for c in range(wa.shape[1]):
+            w = wa[f, c] + (k_actor * ta[f, c] - adhdp * scratch[f, c])
+            wa[f, c] = w
+            total += w
+    else:
+        for c in range(wa.shape[1]):
+            total += wa[f, c]
+    for c in range(wa.shape[1]):
+        ta[f, c] = ta[f, c] * k[RLNN_K.lambda_actor] + scratch[f, c]
     out[RLNN_OUT.u, f] = u
     out[RLNN_OUT.j, f] = j
     out[RLNN_OUT.td_error, f] = delta
