@@ -304,34 +304,32 @@ def _message(
     return json.dumps(msg)
 
 
-def period_block(rec: StepRecord) -> PeriodBlock:
-    """One period's ``StepRecord`` as a block of one."""
+def encode_step(rec: StepRecord) -> tuple[float, bytes, bytes, bytes]:
+    """``encode_periods`` of one period's record, without making a block of it (the
+    real-time writer's: less of the interpreter's time per period)."""
     s, c, i = rec.state, rec.command, rec.internals
-
-    def one(value: object, dtype: type = np.int64) -> np.ndarray:
-        return np.array([value], dtype=dtype)
-
-    return PeriodBlock(
-        t=one(rec.t, float),
-        device_time_us=one(s.device_time_us),
-        seq=one(s.seq),
-        ack=one(s.ack),
-        status=one(s.status),
-        mode=one(int(s.mode)),
-        position=np.asarray(s.position, dtype=float)[None],
-        force=np.asarray(s.force, dtype=float)[None],
-        command_seq=one(c.seq),
-        command_ack=one(c.ack),
-        command_mode=one(int(c.mode)),
-        command_flags=one(c.flags),
-        position_setpoint=np.asarray(c.position_setpoint, dtype=float)[None],
-        velocity_setpoint=np.asarray(c.velocity_setpoint, dtype=float)[None],
-        target_mm=np.asarray(rec.target_mm, dtype=float)[None],
-        internals=np.array(
-            [[getattr(i, attr) for key, attr, _ in CONTROLLER_FIELDS if key != "aan_case"]]
-        ),
-        aan_case=np.asarray(i.aan_case, dtype=np.int64)[None],
-    )
+    t = float(rec.t)
+    state_f = [*s.position.tolist(), *s.force.tolist()]
+    command_f = [*c.position_setpoint.tolist(), *c.velocity_setpoint.tolist()]
+    ctrl_f = [*np.asarray(rec.target_mm, dtype=float).tolist()]
+    for _, attr, _ in CONTROLLER_FIELDS:
+        ctrl_f += getattr(i, attr).tolist()
+    head = (t, s.device_time_us, s.seq, s.ack, s.status, int(s.mode))
+    if all(abs(v) < _TEMPLATE_MAX for v in state_f):  # False for NaN too
+        state = _STATE_TEMPLATE % (*head, *state_f)
+    else:
+        state = _message(_STATE_KEYS, head, np.array(state_f), ["%.2f"] * 2)
+    cmd_head = (t, c.seq, c.ack, int(c.mode), c.flags)
+    if all(abs(v) < _TEMPLATE_MAX for v in command_f):
+        command = _COMMAND_TEMPLATE % (*cmd_head, *command_f)
+    else:
+        command = _message(_COMMAND_KEYS, cmd_head, np.array(command_f), ["%.2f"] * 2)
+    if all(abs(v) < _TEMPLATE_MAX for v in ctrl_f):
+        ctrl = _CONTROLLER_TEMPLATE % (t, *ctrl_f)
+    else:
+        formats = [_FORMATS.get(key, "%.2f") for key in _CONTROLLER_KEYS]
+        ctrl = _message(_CONTROLLER_HEAD, (t,), np.array(ctrl_f, dtype=float), formats)
+    return t, state.encode(), command.encode(), ctrl.encode()
 
 
 class RecordingError(OSError):
@@ -713,9 +711,9 @@ class Recorder:
             while queue:
                 kind, item, wall = queue.popleft()
                 if kind == "step":
-                    self._write_periods(writer, out, channels, period_block(item), wall)
+                    self._write_periods(writer, out, channels, [encode_step(item)], wall)
                 elif kind == "block":
-                    self._write_periods(writer, out, channels, item, wall)
+                    self._write_periods(writer, out, channels, encode_periods(item), wall)
                 else:
                     self._chunk_for(writer, out, item.t)
                     self._write_event(writer, channels, item, wall)
@@ -875,10 +873,15 @@ class Recorder:
         self._chunk[topic] = n + 1
 
     def _write_periods(
-        self, writer: Writer, out: ChunkFile, ch: dict[str, int], block: PeriodBlock, wall: float
+        self,
+        writer: Writer,
+        out: ChunkFile,
+        ch: dict[str, int],
+        encoded: list[tuple[float, bytes, bytes, bytes]],
+        wall: float,
     ) -> None:
         """Each period's three messages (``encode_periods``), in its second's chunk."""
-        for t, state, command, ctrl in encode_periods(block):
+        for t, state, command, ctrl in encoded:
             self._chunk_for(writer, out, t)
             if self._last_t is not None and t > self._last_t:
                 step = t - self._last_t
