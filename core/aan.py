@@ -26,8 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-import numpy as np
-
 
 class AANCase(IntEnum):
     TRACK = 0
@@ -62,12 +60,3 @@ class AANConfig:
             < 0
         ):
             raise ValueError("AAN parameters must be >= 0")
-
-
-def motion_direction(
-    x: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, cfg: AANConfig
-) -> np.ndarray:
-    """+1 toward grasp, -1 toward extension: the target's direction, or toward the target
-    (the NaN guard's friction compensation uses it; the kernel has its own per finger)."""
-    moving = np.abs(v_ref) > cfg.motion_threshold_mm_s
-    return np.where(moving, np.sign(v_ref), np.sign(x_ref - x))

@@ -52,7 +52,7 @@ CTRL_K = rows(
     "hold_velocity", "max_force", "constant_assist", "constant_stiffness", "cpm_speed",
     "max_speed", "scale", "inv_input_force", "tunnel", "ramp", "stiffness",
     "tracking_damping", "force_threshold", "motion_threshold", "kp", "ki", "kd",
-    "pid_filter", "pid_one_minus_filter", "pid_limit", "pid_integral_limit",
+    "pid_filter", "pid_one_minus_filter", "pid_limit", "pid_integral_limit", "servo_stiffness",
 )  # fmt: skip
 """The controller's constants (``Controller._kernel_constants``)."""
 
@@ -96,9 +96,6 @@ with ``pid_``) and its RLNN's (``RLNN_OUT``'s order)."""
 ST_PID, ST_RLNN = ST.pid_integral, ST.u
 SB = rows("RLNNFlags", "have_prev", "converged")
 """Rows of the RLNN's boolean state block."""
-PERIOD_K = rows("PeriodConstants", "lead", "k_servo", "friction", "motion_threshold", "max_speed")
-"""The period's float settings (``pf``): the controller's lead (s), the servo's
-stiffness, the friction compensation, the motion threshold, the largest speed."""
 RLNN_I = rows("RLNNInts", "flags", "turn", "snapshot", "adaptive")
 """The RLNN's integer settings (``ri``): its kernel flags, the turn length (0: both
 networks learn every period), the snapshot interval, self-adaptive learning rate?"""

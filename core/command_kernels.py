@@ -26,7 +26,6 @@ from core import blocks, layout, protocol
 from core import exercise as ex_module
 from core import kernels as ck
 from core.blocks import (
-    PERIOD_K,
     RLNN_I,
     RT_SAFE_SP,
     RT_SAFE_SPEED,
@@ -35,7 +34,7 @@ from core.blocks import (
     ST_RLNN,
 )
 from core.exercise import cpm_at, grasp_at
-from core.kernels import kernel, recompile_when_changed, serial_and_batch, sign
+from core.kernels import kernel, recompile_when_changed, serial_and_batch
 from core.protocol import N_FINGERS, Flag, Mode
 
 _IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
@@ -174,7 +173,7 @@ def keep_state(st, inputs, out):
 
 
 @kernel()
-def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, gwa, gwc, bad):
+def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, c, wa, wc, ta, tc, gwa, gwc, bad):
     """The NaN guard: a finger whose setpoint or assistance is not finite (or, ``held``,
     whose measurement was not; with the ``rlnn``, whose weights, ``u`` or ``J`` are
     not) drops to friction compensation toward its target (the servo's offset for
@@ -182,7 +181,7 @@ def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, gwa
     weights (``rlnn_restore_finger``); the period's block says so. ``bad`` marks
     them; returns how many."""
     inputs = block[blocks.B_INPUTS : blocks.B_INPUTS + len(blocks.INPUT)]
-    x_ref, v_ref = block[blocks.B_X_REF], block[blocks.B_V_REF]
+    v_ref = block[blocks.B_V_REF]
     out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
     setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
     u, j = st[ST.u], st[ST.j]
@@ -201,14 +200,13 @@ def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, gwa
         if not bad[f]:
             continue
         xf = inputs[blocks.INPUT.x, f]
-        if abs(v_ref[f]) > pf[PERIOD_K.motion_threshold]:
-            direction = sign(v_ref[f])
-        else:
-            direction = sign(x_ref[f] - xf)
-        friction = pf[PERIOD_K.friction] * direction
+        direction = ck.motion_direction(
+            v_ref[f], inputs[blocks.INPUT.error, f], c[blocks.CTRL_K.motion_threshold]
+        )
+        friction = c[blocks.CTRL_K.friction] * direction
         out[blocks.CTRL_OUT.desired, f] = friction
-        setpoint[f] = xf + friction / pf[PERIOD_K.k_servo]
-        speed[f] = pf[PERIOD_K.max_speed]
+        setpoint[f] = xf + friction / c[blocks.CTRL_K.servo_stiffness]
+        speed[f] = c[blocks.CTRL_K.max_speed]
         st[ST.pid_integral, f] = st[ST.pid_derivative, f] = 0.0
         st[ST.pid_offset, f] = st[ST.pid_rate, f] = 0.0
         st[ST.pid_prev_measured, f] = np.nan
@@ -222,7 +220,7 @@ def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, gwa
 
 def _command_period(
     t_lead, steps, meas_x, meas_f, force_target, block, case, modes_out, passive,
-    any_passive, ctrl_mode, idle, stop, st, sb, ex, c, ctrl_flags, pf, conv_out, bad, wa,
+    any_passive, ctrl_mode, idle, stop, st, sb, ex, c, ctrl_flags, conv_out, bad, wa,
     wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ri, s_last_pos, s_last_offset, sk,
     counts,
 ):  # fmt: skip
@@ -302,7 +300,7 @@ def _command_period(
     n_bad = 0
     if held or bad_out or nonfinite:
         n_bad = nan_guard(
-            rlnn, held != 0, meas_x, meas_f, block, st, sb, pf, wa, wc, ta, tc, good_wa, good_wc,
+            rlnn, held != 0, meas_x, meas_f, block, st, sb, c, wa, wc, ta, tc, good_wa, good_wc,
             bad,
         )  # fmt: skip
     setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
@@ -313,7 +311,15 @@ def _command_period(
         safe_speed, counts,
     )  # fmt: skip
     ck.controller_commanded(
-        safe_sp, pos_now, vel, pid_off, pid_i, pf[PERIOD_K.lead], last_offset, pid_off, pid_i
+        safe_sp,
+        pos_now,
+        vel,
+        pid_off,
+        pid_i,
+        c[blocks.CTRL_K.lead_s],
+        last_offset,
+        pid_off,
+        pid_i,
     )
     return n_bad
 

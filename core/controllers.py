@@ -269,14 +269,6 @@ class Controller:
         self._none_bad.flags.writeable = False
         self._all_passive = np.ones(self.n, dtype=bool)
         self._no_learning = None if self.rlnn is not None else _read_only(np.zeros(self.n))
-        pf = np.zeros(len(blocks.PERIOD_K))
-        pf[blocks.PERIOD_K.lead] = self.lead_s
-        pf[blocks.PERIOD_K.k_servo] = self.k_servo
-        pf[blocks.PERIOD_K.friction] = cfg.aan.friction_compensation_n
-        pf[blocks.PERIOD_K.motion_threshold] = cfg.aan.motion_threshold_mm_s
-        pf[blocks.PERIOD_K.max_speed] = VELOCITY_MAX_CM_S
-        self.period_floats = pf
-        """``core.command_kernels``' ``pf``: the period's float settings."""
         self._bad_work = np.zeros(self.n, dtype=bool)
         self._conv_work = np.zeros(self.n, dtype=bool)  # the RLNN's convergence
         if self.rlnn is None:
@@ -331,6 +323,7 @@ class Controller:
         k[blocks.CTRL_K.pid_one_minus_filter] = 1.0 - pid.cfg.derivative_filter
         k[blocks.CTRL_K.pid_limit] = pid.cfg.output_limit_mm
         k[blocks.CTRL_K.pid_integral_limit] = pid.cfg.integral_limit_mm
+        k[blocks.CTRL_K.servo_stiffness] = self.k_servo
         return k
 
     def _passive_fingers(self, count: int, mask: np.ndarray | None) -> np.ndarray:
@@ -534,7 +527,6 @@ class Controller:
             self._ex,
             self._k,
             flags,
-            self.period_floats,
             self._conv_work,
             self._bad_work,
             *self.network_args(),

@@ -519,6 +519,13 @@ def controller_inputs_finger(
 
 
 @kernel()
+def motion_direction(v_ref, error, threshold):
+    """+1 toward grasp, -1 toward extension: the target's direction while it moves
+    faster than ``threshold``, else toward the target (``error``: target - position)."""
+    return sign(v_ref) if abs(v_ref) > threshold else sign(error)
+
+
+@kernel()
 def trusted_estimate(force, u, online_error, residual, rlnn_k, scale):
     """The patient's force as the controller takes it: the RLNN's estimate (``u`` times
     the force scale; with ``residual``, added to the measured force), trusted from 1
@@ -638,8 +645,7 @@ def controller_output_finger(
         desired = force_target[f]
         case = _SUPPLY
     else:
-        moving = abs(vr) > c[CTRL_K.motion_threshold]
-        direction = sign(vr) if moving else sign(error)
+        direction = motion_direction(vr, error, c[CTRL_K.motion_threshold])
         if flags & CF_CONSTANT:
             desired = constant_assistance(error, direction, c, flags)
             case = _TRACK

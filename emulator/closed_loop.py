@@ -77,11 +77,9 @@ FB = rows("ClosedLoopFlags", *names(blocks.SB), "passive")
 """Rows of the boolean block: the RLNN's boolean state block, then the PASSIVE mask."""
 KF = rows(
     "ClosedLoopFloats",
-    *names(blocks.PERIOD_K),
     "period", "preset", "hold_s", "h", "position_resolution", "force_resolution", "metrics_dt",
 )  # fmt: skip
-"""Float settings (``kf``): the controller's ``period_floats``, then the loop's and the
-emulator's."""
+"""Float settings (``kf``): the loop's and the emulator's."""
 KI = rows(
     "ClosedLoopInts",
     *names(blocks.RLNN_I),
@@ -125,7 +123,7 @@ def _chunk(
     traced = ki[KI.trace] != 0
     substeps = ki[KI.substeps]
     period = kf[KF.period]
-    lead = kf[KF.lead]
+    lead = c[blocks.CTRL_K.lead_s]
     # Rows as arrays.
     meas_x, meas_f, vel = fs[FS.meas_x], fs[FS.meas_f], fs[FS.velocity]
     error = fs[FS.error]
@@ -171,7 +169,7 @@ def _chunk(
         n_bad = cmd.command_period(
             t + lead, ki[KI.rl_steps] + i, meas_x, meas_f, no_target, block, case, ws,
             passive, any_passive, ctrl_mode, no_session, no_session,
-            fs[FS_CTRL : FS_CTRL + len(blocks.ST)], sb, ex, c, ki[KI.ctrl_flags], kf, conv_out,
+            fs[FS_CTRL : FS_CTRL + len(blocks.ST)], sb, ex, c, ki[KI.ctrl_flags], conv_out,
             bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ki, s_last_pos,
             s_last_offset, sk, counts,
         )  # fmt: skip
@@ -345,7 +343,6 @@ def run_closed_loop(
     ex = ctrl.exercise_constants()
     slide, integ = em.slide, em.integrator
     kf = np.zeros(len(KF))
-    kf[: len(blocks.PERIOD_K)] = ctrl.period_floats
     kf[KF.period] = ctrl.period_s
     kf[KF.preset] = rl.cfg.preset_error if rl is not None else 0.0
     kf[KF.hold_s] = loop.convergence.hold_s
