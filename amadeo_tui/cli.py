@@ -239,6 +239,12 @@ def run(
         if session.controller.rlnn is None:
             fail("--save-weights needs --controller rlnn")
         save_npz(session.controller.rlnn, save_weights, summary.patient)
+    report_session(summary, as_json, reset)
+
+
+def report_session(summary: Summary, as_json: bool, reset: bool) -> None:
+    """A session's summary (as JSON or a table), a warning if the device was STOPPED
+    before it, and an ``error:`` line per problem (exit 1 if any)."""
     if as_json:
         print(json.dumps(summary.to_json()))
     else:

@@ -45,6 +45,9 @@ SAFETY_COUNT = rows(
     "stopped",
 )  # fmt: skip
 """What the safety stage changed, counted (``safety_apply``)."""
+SAFETY_ST = rows("SafetyState", "last_position", "last_offset")
+"""Rows of the safety stage's state block: per finger the last finite measured position
+(mm, NaN: none) and the last command's offset from it (mm)."""
 
 CTRL_K = rows(
     "ControllerConstants", "filter", "one_minus_filter", "dt", "inv_dt", "lead_s", "mass",
@@ -96,6 +99,17 @@ with ``pid_``) and its RLNN's (``RLNN_OUT``'s order)."""
 ST_PID, ST_RLNN = ST.pid_integral, ST.u
 SB = rows("RLNNFlags", "have_prev", "converged")
 """Rows of the RLNN's boolean state block."""
+FINGER = rows("FingerFlags", *names(SB), "converged_now", "bad")
+"""Rows of the controller's boolean block: the RLNN's boolean state block, then a
+period's: the RLNN's convergence (work space) and the fingers the NaN guard dropped."""
+NET = rows("NetworkBlock", "weights", "traces", "good")
+"""Per finger, the layers of a network's block ((n, 3, parameters), each in
+``core.rlnn``'s packed layout): its weights, their eligibility traces, the last good
+weights."""
+SESSION = rows("SessionBlock", "mode", "idle", "stop", "safe_mode", "safe_flags")
+"""Rows of a period's per-session block (int64): the controller's mode, commanded IDLE
+(stopped or on hold)?, the protective stop (STOP flag)?; the safety stage writes the
+safe mode and flags."""
 RLNN_I = rows("RLNNInts", "flags", "turn", "snapshot", "adaptive")
 """The RLNN's integer settings (``ri``): its kernel flags, the turn length (0: both
 networks learn every period), the snapshot interval, self-adaptive learning rate?"""

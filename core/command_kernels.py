@@ -26,56 +26,70 @@ from core import blocks, layout, protocol
 from core import exercise as ex_module
 from core import kernels as ck
 from core.blocks import (
+    B_INPUTS,
+    B_OUT,
+    B_RLNN,
+    B_V_REF,
+    B_X_REF,
+    CTRL_K,
+    CTRL_OUT,
+    FINGER,
+    INPUT,
+    NET,
     RLNN_I,
+    RLNN_OUT,
     RT_SAFE_SP,
     RT_SAFE_SPEED,
     SB,
+    SESSION,
     ST,
     ST_RLNN,
 )
 from core.exercise import cpm_at, grasp_at
 from core.kernels import kernel, recompile_when_changed, serial_and_batch
-from core.protocol import N_FINGERS, Flag, Mode
+from core.protocol import N_FINGERS, Mode
 
-_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
+_PASSIVE = int(Mode.PASSIVE)
 _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN
 
 
 @kernel()
-def finger_finite(f, wa, wc, u, j):
-    """Are finger ``f``'s weights, ``u`` and ``J`` all finite?"""
-    if not (math.isfinite(u[f]) and math.isfinite(j[f])):
+def finger_finite(f, actor, critic, rl_state):
+    """Are finger ``f``'s weights, ``u`` and ``J`` (``rl_state``'s ``RLNN_OUT`` rows)
+    all finite?"""
+    if not (math.isfinite(rl_state[RLNN_OUT.u, f]) and math.isfinite(rl_state[RLNN_OUT.j, f])):
         return False
-    for c in range(wa.shape[1]):
-        if not math.isfinite(wa[f, c]):
+    for c in range(actor.shape[2]):
+        if not math.isfinite(actor[f, NET.weights, c]):
             return False
-    for c in range(wc.shape[1]):  # noqa: SIM110 (numba: no generators)
-        if not math.isfinite(wc[f, c]):
+    for c in range(critic.shape[2]):  # noqa: SIM110 (numba: no generators)
+        if not math.isfinite(critic[f, NET.weights, c]):
             return False
     return True
 
 
 @kernel()
-def finite_fingers(wa, wc, u, j, out):
+def finite_fingers(actor, critic, rl_state, out):
     """``finger_finite`` for every finger, into ``out``."""
     for f in range(out.shape[0]):
-        out[f] = finger_finite(f, wa, wc, u, j)
+        out[f] = finger_finite(f, actor, critic, rl_state)
 
 
 @kernel()
-def copy_row(src, dst, f):
-    """``dst[f] = src[f]`` (element by element: no temporary array)."""
-    for c in range(src.shape[1]):
-        dst[f, c] = src[f, c]
+def copy_layer(net, f, src, dst):
+    """Finger ``f``'s layer ``dst`` of a network block becomes its layer ``src`` (element
+    by element: no temporary array)."""
+    for c in range(net.shape[2]):
+        net[f, dst, c] = net[f, src, c]
 
 
 @kernel()
-def turn_flags(steps, ri):
+def turn_flags(steps, rlnn_i):
     """The RLNN kernel's flags for the period after ``steps`` periods: which network
-    learns in turn (both every period when the turn length ``ri[RLNN_I.turn]`` is 0), and
+    learns in turn (both every period when the turn length ``rlnn_i[RLNN_I.turn]`` is 0), and
     whether the critic learns next period (for its trace, kept one period ahead)."""
-    turn = ri[RLNN_I.turn]
-    flags = ri[RLNN_I.flags]
+    turn = rlnn_i[RLNN_I.turn]
+    flags = rlnn_i[RLNN_I.flags]
     if turn == 0:
         return flags | _BOTH_TURNS
     flags |= ck.F_CRITIC_TURN if (steps // turn) % 2 == 1 else ck.F_ACTOR_TURN
@@ -85,113 +99,129 @@ def turn_flags(steps, ri):
 
 
 @kernel(inline="always")
-def rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc, gwa, gwc):
-    """The RLNN's period, taken (``rl_out``, ``conv_out``: the kernel's outputs; ``steps``:
-    the periods before it): its outputs become its state (``rl_rows``: ``ST.u`` on, the
-    learning rate only with the self-adaptive rate), and every ``ri[RLNN_I.snapshot]``
-    periods each finger whose weights, ``u`` and ``J`` are finite keeps its weights as
-    the good ones."""
+def rlnn_commit(steps, rl_out, converged_now, rl_state, sb, rlnn_i, actor, critic):
+    """The RLNN's period, taken (``rl_out``, ``converged_now``: the kernel's outputs;
+    ``steps``: the periods before it): its outputs become its state (``rl_state``,
+    ``RLNN_OUT`` rows: ``u`` on, the learning rate only with the self-adaptive rate;
+    ``sb``: ``SB`` rows), and every ``rlnn_i[RLNN_I.snapshot]`` periods each finger whose
+    weights, ``u`` and ``J`` are finite keeps its weights as the good ones."""
+    have_prev, converged = sb[SB.have_prev], sb[SB.converged]
     n = have_prev.shape[0]
-    kept = len(blocks.RLNN_OUT) if ri[RLNN_I.adaptive] else blocks.RLNN_OUT.learning_rate
+    kept = len(RLNN_OUT) if rlnn_i[RLNN_I.adaptive] else RLNN_OUT.learning_rate
     for f in range(n):
         for r in range(kept):
-            rl_rows[r, f] = rl_out[r, f]
-        converged[f] = conv_out[f]
+            rl_state[r, f] = rl_out[r, f]
+        converged[f] = converged_now[f]
         have_prev[f] = True
-    if (steps + 1) % ri[RLNN_I.snapshot] == 0:
-        u, j = rl_rows[blocks.RLNN_OUT.u], rl_rows[blocks.RLNN_OUT.j]
+    if (steps + 1) % rlnn_i[RLNN_I.snapshot] == 0:
         for f in range(n):
-            if finger_finite(f, wa, wc, u, j):
-                copy_row(wa, gwa, f)
-                copy_row(wc, gwc, f)
+            if finger_finite(f, actor, critic, rl_state):
+                copy_layer(actor, f, NET.weights, NET.good)
+                copy_layer(critic, f, NET.weights, NET.good)
 
 
 @kernel(inline="always")
-def rlnn_restore_finger(f, wa, wc, ta, tc, gwa, gwc, have_prev, u, j):
+def rlnn_restore_finger(f, actor, critic, sb, rl_state):
     """Finger ``f`` back to its last good weights, its traces cleared, no previous
     period to learn from, ``u`` and ``J`` zero."""
-    copy_row(gwa, wa, f)
-    copy_row(gwc, wc, f)
-    for c in range(ta.shape[1]):
-        ta[f, c] = 0.0
-    for c in range(tc.shape[1]):
-        tc[f, c] = 0.0
-    have_prev[f] = False
-    u[f] = 0.0
-    j[f] = 0.0
+    for net in (actor, critic):
+        copy_layer(net, f, NET.good, NET.weights)
+        for c in range(net.shape[2]):
+            net[f, NET.traces, c] = 0.0
+    sb[SB.have_prev, f] = False
+    rl_state[RLNN_OUT.u, f] = 0.0
+    rl_state[RLNN_OUT.j, f] = 0.0
 
 
 @kernel()
-def rlnn_restore(mask, wa, wc, ta, tc, gwa, gwc, have_prev, u, j):
+def rlnn_restore(mask, actor, critic, sb, rl_state):
     """``rlnn_restore_finger`` for each finger in ``mask``."""
     for f in range(mask.shape[0]):
         if mask[f]:
-            rlnn_restore_finger(f, wa, wc, ta, tc, gwa, gwc, have_prev, u, j)
+            rlnn_restore_finger(f, actor, critic, sb, rl_state)
 
 
-def _rlnn_period(steps, xb, outcome, rl_rows, sb, wa, wc, ta, tc, gwa, gwc, rk, ri, scratch, out,
-                 conv_out):  # fmt: skip
+def _rlnn_period(steps, xb, outcome, rl_state, sb, actor, critic, rlnn_k, rlnn_i, scratch, out,
+                 converged_now):  # fmt: skip
     """One period of the RLNN alone (``RLNN.step``): the kernel on the inputs ``xb``
-    and the ``outcome`` for every finger (``core.kernels``' ``_rlnn_finger``), then
-    ``rlnn_commit``. ``out`` (``len(blocks.RLNN_OUT)`` rows) and ``conv_out`` are work space."""
-    n = xb.shape[0]
-    flags = turn_flags(steps, ri)
-    have_prev, converged = sb[SB.have_prev], sb[SB.converged]
-    u, j = rl_rows[blocks.RLNN_OUT.u], rl_rows[blocks.RLNN_OUT.j]
-    error, lr = rl_rows[blocks.RLNN_OUT.error], rl_rows[blocks.RLNN_OUT.learning_rate]
-    for f in prange(n):
+    and the ``outcome`` for every finger (``core.kernels.rlnn_finger``), then
+    ``rlnn_commit``. ``out`` (``RLNN_OUT`` rows) and ``converged_now`` are work space."""
+    flags = turn_flags(steps, rlnn_i)
+    for f in prange(xb.shape[0]):
         ck.rlnn_finger(
-            f, wa, wc, ta, tc, u, j, have_prev, error, converged, lr, rk, xb, outcome, flags,
-            out, conv_out, scratch,
-        )  # fmt: skip
-    rlnn_commit(steps, out, conv_out, rl_rows, have_prev, converged, ri, wa, wc, gwa, gwc)
+            f, actor, critic, rl_state, sb, rlnn_k, xb, outcome, flags, out, converged_now, scratch
+        )
+    rlnn_commit(steps, out, converged_now, rl_state, sb, rlnn_i, actor, critic)
 
 
 rlnn_period, rlnn_period_batch = serial_and_batch(_rlnn_period)
 
 
 @kernel()
-def keep_state(st, inputs, out):
-    """A period's results become the controller's and its PID's state: the
-    measurement used (also the last good one), the velocity, the command's offset and
-    the PID's; this period's position is ``position_now``."""
+def keep_state(st, block):
+    """A period's results (its ``block``) become the controller's and its PID's state
+    (``st``): the measurement used (also the last good one), the velocity, the
+    command's offset and the PID's; this period's position is ``position_now``."""
+    inputs = block[B_INPUTS : B_INPUTS + len(INPUT)]
+    out = block[B_OUT : B_OUT + len(CTRL_OUT)]
     for f in range(st.shape[1]):
-        x, force, v = (
-            inputs[blocks.INPUT.x, f],
-            inputs[blocks.INPUT.force, f],
-            inputs[blocks.INPUT.v, f],
-        )
+        x, force, v = inputs[INPUT.x, f], inputs[INPUT.force, f], inputs[INPUT.v, f]
         st[ST.last_good_position, f] = st[ST.prev_position, f] = st[ST.position_now, f] = x
         st[ST.last_good_force, f] = st[ST.prev_force, f] = force
         st[ST.velocity, f] = st[ST.prev_velocity, f] = v
-        st[ST.last_offset, f] = out[blocks.CTRL_OUT.last_offset, f]
-        st[ST.pid_offset, f] = out[blocks.CTRL_OUT.offset, f]
-        st[ST.pid_integral, f] = out[blocks.CTRL_OUT.integral, f]
-        st[ST.pid_derivative, f] = out[blocks.CTRL_OUT.derivative, f]
-        st[ST.pid_prev_measured, f] = out[blocks.CTRL_OUT.prev_measured, f]
-        st[ST.pid_rate, f] = out[blocks.CTRL_OUT.rate, f]
+        st[ST.last_offset, f] = out[CTRL_OUT.last_offset, f]
+        st[ST.pid_offset, f] = out[CTRL_OUT.offset, f]
+        st[ST.pid_integral, f] = out[CTRL_OUT.integral, f]
+        st[ST.pid_derivative, f] = out[CTRL_OUT.derivative, f]
+        st[ST.pid_prev_measured, f] = out[CTRL_OUT.prev_measured, f]
+        st[ST.pid_rate, f] = out[CTRL_OUT.rate, f]
+
+
+@kernel(inline="always")
+def finger_ok(f, rlnn, held, meas_x, meas_f, out, st, actor, critic):
+    """Is finger ``f``'s period sound: a finite setpoint and assistance (``held``: and
+    measurement; with the ``rlnn``: and weights, ``u`` and ``J``)?"""
+    ok = math.isfinite(out[CTRL_OUT.setpoint, f]) and math.isfinite(out[CTRL_OUT.desired, f])
+    if held:
+        ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
+    if rlnn:
+        ok = ok and finger_finite(f, actor, critic, st[ST_RLNN:])
+    return ok
+
+
+@kernel(inline="always")
+def drop_to_friction(f, block, st, c):
+    """Finger ``f``'s command becomes friction compensation toward its target (the
+    servo's offset for the friction force, full speed), its PID reset."""
+    inputs = block[B_INPUTS : B_INPUTS + len(INPUT)]
+    out = block[B_OUT : B_OUT + len(CTRL_OUT)]
+    xf = inputs[INPUT.x, f]
+    direction = ck.motion_direction(
+        block[B_V_REF, f], inputs[INPUT.error, f], c[CTRL_K.motion_threshold]
+    )
+    friction = c[CTRL_K.friction] * direction
+    out[CTRL_OUT.desired, f] = friction
+    out[CTRL_OUT.setpoint, f] = xf + friction / c[CTRL_K.servo_stiffness]
+    out[CTRL_OUT.speed, f] = c[CTRL_K.max_speed]
+    st[ST.pid_integral, f] = st[ST.pid_derivative, f] = 0.0
+    st[ST.pid_offset, f] = st[ST.pid_rate, f] = 0.0
+    st[ST.pid_prev_measured, f] = np.nan
+    out[CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
+    st[ST.last_offset, f] = out[CTRL_OUT.setpoint, f] - xf
 
 
 @kernel()
-def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, c, wa, wc, ta, tc, gwa, gwc, bad):
+def nan_guard(rlnn, held, meas_x, meas_f, block, st, fb, c, actor, critic):
     """The NaN guard: a finger whose setpoint or assistance is not finite (or, ``held``,
     whose measurement was not; with the ``rlnn``, whose weights, ``u`` or ``J`` are
-    not) drops to friction compensation toward its target (the servo's offset for
-    the friction force, full speed), its PID reset and its RLNN back to its last good
-    weights (``rlnn_restore_finger``); the period's block says so. ``bad`` marks
-    them; returns how many."""
-    inputs = block[blocks.B_INPUTS : blocks.B_INPUTS + len(blocks.INPUT)]
-    v_ref = block[blocks.B_V_REF]
-    out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
-    setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
-    u, j = st[ST.u], st[ST.j]
+    not) drops to friction compensation (``drop_to_friction``) and its RLNN back to
+    its last good weights (``rlnn_restore_finger``); the period's block says so. The
+    ``FINGER.bad`` row of ``fb`` marks them; returns how many."""
+    out = block[B_OUT : B_OUT + len(CTRL_OUT)]
+    bad = fb[FINGER.bad]
     n_bad = 0
     for f in range(meas_x.shape[0]):
-        ok = math.isfinite(setpoint[f]) and math.isfinite(out[blocks.CTRL_OUT.desired, f])
-        if held:
-            ok = ok and math.isfinite(meas_x[f]) and math.isfinite(meas_f[f])
-        if rlnn:
-            ok = ok and finger_finite(f, wa, wc, u, j)
+        ok = finger_ok(f, rlnn, held, meas_x, meas_f, out, st, actor, critic)
         bad[f] = not ok
         n_bad += 0 if ok else 1
     if n_bad == 0:
@@ -199,30 +229,34 @@ def nan_guard(rlnn, held, meas_x, meas_f, block, st, sb, c, wa, wc, ta, tc, gwa,
     for f in range(meas_x.shape[0]):
         if not bad[f]:
             continue
-        xf = inputs[blocks.INPUT.x, f]
-        direction = ck.motion_direction(
-            v_ref[f], inputs[blocks.INPUT.error, f], c[blocks.CTRL_K.motion_threshold]
-        )
-        friction = c[blocks.CTRL_K.friction] * direction
-        out[blocks.CTRL_OUT.desired, f] = friction
-        setpoint[f] = xf + friction / c[blocks.CTRL_K.servo_stiffness]
-        speed[f] = c[blocks.CTRL_K.max_speed]
-        st[ST.pid_integral, f] = st[ST.pid_derivative, f] = 0.0
-        st[ST.pid_offset, f] = st[ST.pid_rate, f] = 0.0
-        st[ST.pid_prev_measured, f] = np.nan
-        out[blocks.CTRL_OUT.offset, f] = 0.0  # the period's PID output, as reset
+        drop_to_friction(f, block, st, c)
         if rlnn:
-            rlnn_restore_finger(f, wa, wc, ta, tc, gwa, gwc, sb[SB.have_prev], u, j)
-            block[blocks.B_RLNN + blocks.RLNN_OUT.j, f] = 0.0  # the period's J, as restored
-        st[ST.last_offset, f] = setpoint[f] - xf
+            rlnn_restore_finger(f, actor, critic, fb, st[ST_RLNN:])
+            block[B_RLNN + RLNN_OUT.j, f] = 0.0  # the period's J, as restored
     return n_bad
 
 
+@kernel(inline="always")
+def exercise_targets(t_lead, sessions, exercise_k, block):
+    """Each finger's target and its velocity at ``t_lead`` into ``block``: the active
+    exercise's (``grasp_at``), or the passive one's (``cpm_at``) for a PASSIVE session."""
+    x_ref, v_ref = block[B_X_REF], block[B_V_REF]
+    xa, va = grasp_at(t_lead, exercise_k[0], exercise_k[1], exercise_k[2], exercise_k[3])
+    xp, vp = xa, va
+    modes = sessions[SESSION.mode]
+    for s in range(modes.shape[0]):
+        if modes[s] == _PASSIVE:
+            xp, vp = cpm_at(t_lead, exercise_k[4], exercise_k[5], exercise_k[6], exercise_k[7])
+            break
+    for f in range(x_ref.shape[0]):
+        passive = modes[f // N_FINGERS] == _PASSIVE
+        x_ref[f] = xp if passive else xa
+        v_ref[f] = vp if passive else va
+
+
 def _command_period(
-    t_lead, steps, meas_x, meas_f, force_target, block, case, modes_out, passive,
-    any_passive, ctrl_mode, idle, stop, st, sb, ex, c, ctrl_flags, conv_out, bad, wa,
-    wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ri, s_last_pos, s_last_offset, sk,
-    counts,
+    t_lead, steps, meas_x, meas_f, force_target, block, case, sessions, st, fb, exercise_k, c,
+    ctrl_flags, actor, critic, xb, scratch, rlnn_k, rlnn_i, safety_state, safety_k, counts,
 ):  # fmt: skip
     """One period's command from the measurement (``meas_x``, ``meas_f``), for every
     finger of every session: what ``core.engine.Loop.command`` does.
@@ -232,95 +266,55 @@ def _command_period(
     per finger the measurement, velocity and inputs, the RLNN's period (``steps``
     periods before it), the assistance (or ``force_target`` with ``CF_FORCE_TARGET``),
     the PID and the setpoint (``core.kernels``' ``*_finger`` functions); the RLNN's
-    and the PID's new state; the NaN guard (a finger with a non-finite measurement,
-    setpoint, assistance or weight drops to friction compensation, its PID reset and
-    its weights restored; ``bad`` marks it); the safety stage (``safety_apply``,
-    always last before the device) and the PID's anti-windup.
+    and the PID's new state; the NaN guard; the safety stage (``safety_apply``, always
+    last before the device) and the PID's anti-windup.
 
-    Writes ``block`` (``N_RT_ROWS`` rows: ``core.kernels.B_*``, then the safe setpoint
-    and speed), ``case`` and ``modes_out`` (the safe mode and flags per session);
-    updates the state blocks ``st`` (``ST_*``) and ``sb`` (``SB_*``), the weights and
-    the safety stage's state in place; ``conv_out`` is work space. ``_batch`` shares
-    the fingers among threads. Returns how many fingers the NaN guard dropped."""
+    The blocks: ``block`` (``N_RT_ROWS`` rows: ``core.blocks.B_*``, then the safe
+    setpoint and speed) and ``case`` are written; ``sessions`` (``SESSION``) gives the
+    modes and gets the safe ones; the controller's state blocks ``st`` (``ST``) and
+    ``fb`` (``FINGER``), the networks' (``actor``, ``critic``: ``NET``) and the safety
+    stage's (``safety_state``: ``SAFETY_ST``; ``counts``) are updated in place.
+    Settings: the exercises' ``exercise_k``, the controller's ``c`` and ``ctrl_flags``, the
+    RLNN's ``rlnn_k`` and ``rlnn_i``, the safety stage's ``safety_k``; ``xb`` and ``scratch`` are
+    the RLNN's work space. ``_batch`` shares the fingers among threads. Returns how
+    many fingers the NaN guard dropped."""
     n = meas_x.shape[0]
     rlnn = (ctrl_flags & ck.CF_RLNN) != 0
-    good_x, good_f = st[ST.last_good_position], st[ST.last_good_force]
-    prev_x, vel, prev_f = st[ST.prev_position], st[ST.velocity], st[ST.prev_force]
-    prev_v, last_offset, pos_now = st[ST.prev_velocity], st[ST.last_offset], st[ST.position_now]
-    pid_i, pid_d, pid_prev = st[ST.pid_integral], st[ST.pid_derivative], st[ST.pid_prev_measured]
-    pid_off = st[ST.pid_offset]
-    rl_rows = st[ST_RLNN:]
-    u, j, error, lr = st[ST.u], st[ST.j], st[ST.error], st[ST.learning_rate]
-    have_prev, converged = sb[SB.have_prev], sb[SB.converged]
-    inputs = block[blocks.B_INPUTS : blocks.B_INPUTS + len(blocks.INPUT)]
-    x_ref, v_ref = block[blocks.B_X_REF], block[blocks.B_V_REF]
-    out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
-    rl_out = block[blocks.B_RLNN : blocks.B_RLNN + len(blocks.RLNN_OUT)]
-    outcome = inputs[blocks.INPUT.outcome]
-    sens = st[ST.sensitivity]
-    online = rl_out[blocks.RLNN_OUT.error] if rlnn else error
-    given = (ctrl_flags & ck.CF_TARGETS_GIVEN) != 0
-    # The exercise at the controller's aim.
-    xa, va, xp, vp = 0.0, 0.0, 0.0, 0.0
-    if not given:
-        xa, va = grasp_at(t_lead, ex[0], ex[1], ex[2], ex[3])
-        xp, vp = xa, va
-        if any_passive:
-            xp, vp = cpm_at(t_lead, ex[4], ex[5], ex[6], ex[7])
-    rl_flags = turn_flags(steps, ri)
+    rl_state = st[ST_RLNN:]
+    rl_out = block[B_RLNN : B_RLNN + len(RLNN_OUT)]
+    outcome = block[B_INPUTS + INPUT.outcome]
+    modes = sessions[SESSION.mode]
+    converged_now = fb[FINGER.converged_now]
+    if (ctrl_flags & ck.CF_TARGETS_GIVEN) == 0:
+        exercise_targets(t_lead, sessions, exercise_k, block)
+    rl_flags = turn_flags(steps, rlnn_i)
     held = 0
     bad_out = 0
     nonfinite = 0
     for f in prange(n):
-        if given:
-            pass  # the caller wrote them
-        elif passive[f]:
-            x_ref[f] = xp
-            v_ref[f] = vp
-        else:
-            x_ref[f] = xa
-            v_ref[f] = va
-        held += ck.controller_inputs_finger(
-            f, meas_x, meas_f, good_x, good_f, prev_x, vel, prev_f, x_ref, v_ref, last_offset, c,
-            ctrl_flags, inputs, xb,
-        )  # fmt: skip
+        held += ck.controller_inputs_finger(f, meas_x, meas_f, st, block, c, ctrl_flags, xb)
         if rlnn:
             nonfinite += ck.rlnn_finger(
-                f, wa, wc, ta, tc, u, j, have_prev, error, converged, lr, rk, xb, outcome,
-                rl_flags, rl_out, conv_out, scratch,
+                f, actor, critic, rl_state, fb, rlnn_k, xb, outcome, rl_flags, rl_out,
+                converged_now, scratch,
             )  # fmt: skip
+        passive = modes[f // N_FINGERS] == _PASSIVE
         bad_out += ck.controller_output_finger(
-            f, inputs, prev_v, x_ref, v_ref, sens, passive, rl_out[blocks.RLNN_OUT.u], online, rk,
-            force_target, pid_i, pid_d, pid_prev, pid_off, c, ctrl_flags, out, case,
-        )  # fmt: skip
+            f, block, st, passive, rlnn_k, force_target, c, ctrl_flags, case
+        )
     if rlnn:
-        rlnn_commit(steps, rl_out, conv_out, rl_rows, have_prev, converged, ri, wa, wc,
-                    good_wa, good_wc)  # fmt: skip
-    keep_state(st, inputs, out)
+        rlnn_commit(steps, rl_out, converged_now, rl_state, fb, rlnn_i, actor, critic)
+    keep_state(st, block)
     n_bad = 0
     if held or bad_out or nonfinite:
-        n_bad = nan_guard(
-            rlnn, held != 0, meas_x, meas_f, block, st, sb, c, wa, wc, ta, tc, good_wa, good_wc,
-            bad,
-        )  # fmt: skip
-    setpoint, speed = out[blocks.CTRL_OUT.setpoint], out[blocks.CTRL_OUT.speed]
+        n_bad = nan_guard(rlnn, held != 0, meas_x, meas_f, block, st, fb, c, actor, critic)
+    out = block[B_OUT : B_OUT + len(CTRL_OUT)]
     safe_sp, safe_speed = block[RT_SAFE_SP], block[RT_SAFE_SPEED]
     ck.safety_apply(
-        ctrl_mode, setpoint, speed, meas_x, meas_f, idle, stop, s_last_pos, s_last_offset,
-        sk, N_FINGERS, _IDLE, _ACTIVE, _STOP, modes_out[0], modes_out[1], safe_sp,
-        safe_speed, counts,
+        sessions, out[CTRL_OUT.setpoint], out[CTRL_OUT.speed], meas_x, meas_f, safety_state,
+        safety_k, counts, safe_sp, safe_speed,
     )  # fmt: skip
-    ck.controller_commanded(
-        safe_sp,
-        pos_now,
-        vel,
-        pid_off,
-        pid_i,
-        c[blocks.CTRL_K.lead_s],
-        last_offset,
-        pid_off,
-        pid_i,
-    )
+    ck.controller_commanded(safe_sp, st, c[CTRL_K.lead_s])
     return n_bad
 
 

@@ -220,13 +220,15 @@ class Controller:
         self._rows = np.zeros((len(blocks.ST), n))
         """The state block (``core.blocks.ST``): the controller's vectors,
         its PID's and its RLNN's, which a real-time period updates in place."""
-        self._bool_rows = np.zeros((len(blocks.SB), n), dtype=bool)
+        self._bool_rows = np.zeros((len(blocks.FINGER), n), dtype=bool)
+        """The boolean block (``core.blocks.FINGER``): its RLNN's state rows, then a
+        period's work rows."""
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
         self.pid = PID(
             cfg.pid, n, period_s, self._rows[blocks.ST_PID : blocks.ST_PID + len(PID_ROWS)]
         )
         self.rlnn = (
-            RLNN(cfg.rlnn, n, period_s, rng, self._rows[blocks.ST_RLNN :], self._bool_rows)
+            RLNN(cfg.rlnn, n, period_s, rng, *self._rlnn_rows())
             if cfg.kind == ControllerKind.RLNN
             else None
         )
@@ -264,19 +266,15 @@ class Controller:
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
         batch = self.n >= kernels.PARALLEL_MIN_FINGERS  # threads share the fingers
         self._command_kernel = cmd.command_period_batch if batch else cmd.command_period
-        self._no_passive = np.zeros(self.n, dtype=bool)
         self._none_bad = np.zeros(self.n, dtype=bool)
         self._none_bad.flags.writeable = False
-        self._all_passive = np.ones(self.n, dtype=bool)
         self._no_learning = None if self.rlnn is not None else _read_only(np.zeros(self.n))
-        self._bad_work = np.zeros(self.n, dtype=bool)
-        self._conv_work = np.zeros(self.n, dtype=bool)  # the RLNN's convergence
         if self.rlnn is None:
             ri = np.zeros(len(blocks.RLNN_I), dtype=np.int64)
             ri[blocks.RLNN_I.snapshot] = 1
-            empty = np.zeros((0, 0))
+            no_net = np.zeros((0, len(blocks.NET), 0))
             no_k = np.zeros(len(blocks.RLNN_K))
-            self._no_rlnn_fixed = (*(empty,) * 6, self._xb, empty, no_k, ri)
+            self._no_rlnn_fixed = (no_net, no_net, self._xb, np.zeros((0, 0)), no_k, ri)
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """A copy (``copy.deepcopy``, pickle) copies every array apart: the PID and the
@@ -284,7 +282,11 @@ class Controller:
         self.__dict__.update(state)
         self.pid._rows = self._rows[blocks.ST_PID : blocks.ST_PID + len(PID_ROWS)]  # noqa: SLF001
         if self.rlnn is not None:
-            self.rlnn.share_rows(self._rows[blocks.ST_RLNN :], self._bool_rows)
+            self.rlnn.share_rows(*self._rlnn_rows())
+
+    def _rlnn_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """The RLNN's rows of the state blocks: its floats and its booleans."""
+        return self._rows[blocks.ST_RLNN :], self._bool_rows[: len(blocks.SB)]
 
     def _kernel_constants(self) -> np.ndarray:
         """The settings' numbers for ``core.kernels.controller_*`` (``C_*``)."""
@@ -325,12 +327,6 @@ class Controller:
         k[blocks.CTRL_K.pid_integral_limit] = pid.cfg.integral_limit_mm
         k[blocks.CTRL_K.servo_stiffness] = self.k_servo
         return k
-
-    def _passive_fingers(self, count: int, mask: np.ndarray | None) -> np.ndarray:
-        """Per finger: is its session PASSIVE (from ``_passive``'s answer)?"""
-        if count == 0:
-            return self._no_passive
-        return self._all_passive if mask is None else mask
 
     # -- knobs ------------------------------------------------------------------
     def set_sensitivity(self, finger: int, value: float, session: int = 0) -> None:
@@ -451,14 +447,15 @@ class Controller:
         return ex
 
     def network_args(self) -> tuple[object, ...]:
-        """``core.command_kernels``' arguments of the networks, ``wa`` to ``ri`` (empty
-        ones, snapshot interval 1, without the RLNN)."""
+        """``core.command_kernels``' arguments of the networks, ``actor`` to ``ri``
+        (empty ones, snapshot interval 1, without the RLNN)."""
         return self._no_rlnn_fixed if self.rlnn is None else self.rlnn.kernel_fixed
 
-    def passive_fingers(self) -> np.ndarray:
-        """Per finger: is its session PASSIVE now?"""
-        _, count, mask = self._modes
-        return self._passive_fingers(count, mask)
+    @property
+    def flags_block(self) -> np.ndarray:
+        """The boolean state block, live (``core.blocks.FINGER``'s rows: its RLNN's
+        ``have_prev`` and ``converged``, then a period's work rows)."""
+        return self._bool_rows
 
     @property
     def kernel_flags(self) -> int:
@@ -490,11 +487,9 @@ class Controller:
         and the internals."""
         n = self.n
         position, force = self._measurement(position, force)
-        modes, count, mask = self._modes  # one reading
-        mode, idle, stop = safety.sessions(modes, hold)
+        sessions = safety.sessions(self._modes[0], hold)
         block = np.empty((blocks.N_RT_ROWS, n))
         case = np.empty(n, dtype=np.int8)
-        modes_out = np.empty((2, self.n_sessions), dtype=np.int64)
         flags = self._flags
         if not self._standard:
             # An exercise of another kind: evaluated here, as it asks.
@@ -516,19 +511,12 @@ class Controller:
             target,
             block,
             case,
-            modes_out,
-            self._passive_fingers(count, mask),
-            count > 0,
-            mode,
-            idle,
-            stop,
+            sessions,
             self._rows,
             self._bool_rows,
             self._ex,
             self._k,
             flags,
-            self._conv_work,
-            self._bad_work,
             *self.network_args(),
             *safety.kernel_fixed,
         )
@@ -536,8 +524,13 @@ class Controller:
         if rl is not None:
             rl.counted(steps + 1)
         if n_bad:
-            bad = self._bad_work.copy()
+            bad = self._bool_rows[blocks.FINGER.bad].copy()
             for i in np.flatnonzero(bad):
                 self.events.append((t, int(i), "nan_recovery"))
-        safe = (modes_out[0], modes_out[1], block[blocks.RT_SAFE_SP], block[blocks.RT_SAFE_SPEED])
+        safe = (
+            sessions[blocks.SESSION.safe_mode],
+            sessions[blocks.SESSION.safe_flags],
+            block[blocks.RT_SAFE_SP],
+            block[blocks.RT_SAFE_SPEED],
+        )
         return safe, Internals(block, case, bad, self._no_learning)

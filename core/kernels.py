@@ -32,14 +32,27 @@ import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
 from core.blocks import (  # noqa: E402
+    B_INPUTS,
+    B_OUT,
+    B_RLNN,
+    B_V_REF,
+    B_X_REF,
     CTRL_K,
     CTRL_OUT,
     INPUT,
+    NET,
     RLNN_K,
     RLNN_OUT,
     SAFETY_COUNT,
     SAFETY_K,
+    SAFETY_ST,
+    SB,
+    SESSION,
+    ST,
 )
+from core.protocol import N_FINGERS, Flag, Mode  # noqa: E402
+
+_MODE_IDLE, _MODE_ACTIVE, _FLAG_STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
 
 PARALLEL_MIN_FINGERS = 200
 """From this many fingers (40 sessions) on, callers use the ``*_batch`` kernels, which
@@ -156,26 +169,8 @@ def rlnn_scratch_width(hidden_units: int, inputs: int) -> int:
 
 
 @kernel(inline="always")
-def rlnn_finger(
-    f,
-    wa,
-    wc,
-    ta,
-    tc,
-    u_prev,
-    j_prev,
-    have_prev,
-    error,
-    converged,
-    learning_rate,
-    k,
-    xb,
-    outcome,
-    flags,
-    out,
-    converged_out,
-    scratch,
-):
+def rlnn_finger(f, actor, critic, state, flags_block, k, xb, outcome, flags, out,
+                converged_out, scratch):  # fmt: skip
     """One RLNN period for finger ``f`` (the formulas of ``core.rlnn``'s docstring).
 
     The actor's forward pass on ``xb[f]`` (inputs and the bias 1) and its gradient,
@@ -189,20 +184,27 @@ def rlnn_finger(
     last period when this one is a critic turn), so no gradient is stored between
     periods.
 
-    Packed buffers (``wa``, ``ta``: (n, h * (i + 1) + h + 1); ``wc``, ``tc``:
-    (n, h * (i + 2) + h + 1)) hold layer 1 row by row, then layer 2 with its bias
-    last. Writes column ``f`` of ``out`` (``len(RLNN_OUT)`` rows: u, J, delta, miss, critic
-    error, running error, learning rate in use) and ``converged_out``; updates the
-    finger's weights and traces in place. ``scratch`` (n, ``rlnn_scratch_width``) is
-    work space, a row per finger. Returns 1 if a weight, ``u`` or ``J`` is not finite
-    (or the weights' sum overflows), else 0."""
+    ``actor`` and ``critic`` are the networks' blocks (per finger ``NET``: weights,
+    traces, good weights); each finger's parameters (actor: h * (i + 1) + h + 1; critic:
+    h * (i + 2) + h + 1) hold layer 1 row by row, then layer 2 with its bias last.
+    ``state`` holds last period's outputs (``RLNN_OUT`` rows), ``flags_block`` the
+    RLNN's boolean state (``SB`` rows). Writes column ``f`` of ``out`` (``RLNN_OUT``
+    rows: u, J, delta, miss, critic error, running error, learning rate in use) and
+    ``converged_out``; updates the finger's weights and traces in place. ``scratch``
+    (n, ``rlnn_scratch_width``) is work space, a row per finger. Returns 1 if a
+    weight, ``u`` or ``J`` is not finite (or the weights' sum overflows), else 0."""
+    wa, ta = actor[f, NET.weights], actor[f, NET.traces]
+    wc, tc = critic[f, NET.weights], critic[f, NET.traces]
+    u_prev, j_prev = state[RLNN_OUT.u], state[RLNN_OUT.j]
+    error, learning_rate = state[RLNN_OUT.error], state[RLNN_OUT.learning_rate]
+    have_prev, converged = flags_block[SB.have_prev], flags_block[SB.converged]
     cols_a = xb.shape[1]
     n_in = cols_a - 1
     cols_c = n_in + 2
-    h_units = (wa.shape[1] - 1) // (cols_a + 1)
+    h_units = (wa.shape[0] - 1) // (cols_a + 1)
     base_a = h_units * cols_a
     base_c = h_units * cols_c
-    o_hidden = wa.shape[1]
+    o_hidden = wa.shape[0]
     o_dq = o_hidden + h_units
     o_cb = o_dq + h_units
     o_gc = o_cb + cols_c  # the critic's gradient of this period
@@ -217,17 +219,17 @@ def rlnn_finger(
         q = 0.0
         row = h * cols_a
         for i in range(cols_a):
-            q += wa[f, row + i] * xb[f, i]
+            q += wa[row + i] * xb[f, i]
         g = _sigmoid(q)
         scratch[f, o_hidden + h] = g
-        s += wa[f, base_a + h] * g
-    s += wa[f, base_a + h_units]
+        s += wa[base_a + h] * g
+    s += wa[base_a + h_units]
     u = _sigmoid(s)
     du = (1.0 - u * u) * 0.5
     for h in range(h_units):
         g = scratch[f, o_hidden + h]
         scratch[f, base_a + h] = du * g
-        scratch[f, o_dq + h] = du * wa[f, base_a + h] * 0.5 * (1.0 - g * g)
+        scratch[f, o_dq + h] = du * wa[base_a + h] * 0.5 * (1.0 - g * g)
     scratch[f, base_a + h_units] = du
     for h in range(h_units):
         row = h * cols_a
@@ -244,16 +246,16 @@ def rlnn_finger(
         q = 0.0
         row = h * cols_c
         for i in range(cols_c):
-            q += wc[f, row + i] * scratch[f, o_cb + i]
+            q += wc[row + i] * scratch[f, o_cb + i]
         p = _sigmoid(q)
         scratch[f, o_gc + base_c + h] = p
-        j += wc[f, base_c + h] * p
-        dp = wc[f, base_c + h] * 0.5 * (1.0 - p * p)
+        j += wc[base_c + h] * p
+        dp = wc[base_c + h] * 0.5 * (1.0 - p * p)
         for i in range(cols_c):
             scratch[f, o_gc + row + i] = dp * scratch[f, o_cb + i]
-        dj_du += dp * wc[f, row + n_in]
+        dj_du += dp * wc[row + n_in]
     scratch[f, o_gc + base_c + h_units] = 1.0
-    j += wc[f, base_c + h_units]
+    j += wc[base_c + h_units]
     # TD errors against last period's estimate and cost-to-go.
     prev = have_prev[f]
     if prev:
@@ -286,29 +288,29 @@ def rlnn_finger(
     total = u + j
     if critic_turn:
         k_critic = lr * critic_error
-        for c in range(wc.shape[1]):
-            w = wc[f, c] - k_critic * tc[f, c]
-            wc[f, c] = w
+        for c in range(wc.shape[0]):
+            w = wc[c] - k_critic * tc[c]
+            wc[c] = w
             total += w
     else:
-        for c in range(wc.shape[1]):
-            total += wc[f, c]
+        for c in range(wc.shape[0]):
+            total += wc[c]
     if next_critic_turn:
-        for c in range(wc.shape[1]):
-            tc[f, c] = tc[f, c] * k[RLNN_K.lambda_critic] + scratch[f, o_gc + c]
+        for c in range(wc.shape[0]):
+            tc[c] = tc[c] * k[RLNN_K.lambda_critic] + scratch[f, o_gc + c]
     # Actor: TD(lambda) on its prediction, minus the ADHDP critic term.
     if actor_turn:
         k_actor = lr * delta
         adhdp = lr * k[RLNN_K.critic_gain] * j * dj_du
-        for c in range(wa.shape[1]):
-            w = wa[f, c] + (k_actor * ta[f, c] - adhdp * scratch[f, c])
-            wa[f, c] = w
+        for c in range(wa.shape[0]):
+            w = wa[c] + (k_actor * ta[c] - adhdp * scratch[f, c])
+            wa[c] = w
             total += w
     else:
-        for c in range(wa.shape[1]):
-            total += wa[f, c]
-    for c in range(wa.shape[1]):
-        ta[f, c] = ta[f, c] * k[RLNN_K.lambda_actor] + scratch[f, c]
+        for c in range(wa.shape[0]):
+            total += wa[c]
+    for c in range(wa.shape[0]):
+        ta[c] = ta[c] * k[RLNN_K.lambda_actor] + scratch[f, c]
     out[RLNN_OUT.u, f] = u
     out[RLNN_OUT.j, f] = j
     out[RLNN_OUT.td_error, f] = delta
@@ -357,95 +359,95 @@ def sign(a: float) -> float:
 
 @kernel()
 def safety_apply(
-    mode: np.ndarray,
+    sessions: np.ndarray,
     setpoint_mm: np.ndarray,
     speed_cm_s: np.ndarray,
     position_mm: np.ndarray,
     force_n: np.ndarray,
-    idle: np.ndarray,
-    stop_latched: np.ndarray,
-    last_position: np.ndarray,
-    last_offset: np.ndarray,
+    state: np.ndarray,
     k: np.ndarray,
-    fingers: int,
-    mode_idle: int,
-    mode_active: int,
-    flag_stop: int,
-    mode_out: np.ndarray,
-    flags_out: np.ndarray,
+    counts: np.ndarray,
     setpoint_out: np.ndarray,
     speed_out: np.ndarray,
-    counts: np.ndarray,
 ) -> None:
-    """The safety stage (``core.safety``'s docstring gives the order), per finger.
-
-    ``idle`` (per session): sessions commanded IDLE (stopped or on hold);
-    ``stop_latched`` (per session): those with the protective stop (STOP flag).
-    Updates ``last_position`` and ``last_offset`` in place, writes the ``*_out``
-    arrays and adds what it changed to ``counts``.
-    """
-    limit = k[SAFETY_K.max_force] / k[SAFETY_K.stiffness]
-    give = k[SAFETY_K.yield_force] / k[SAFETY_K.stiffness]
-    max_step = k[SAFETY_K.max_step]
-    p_min = k[SAFETY_K.position_min]
-    p_max = k[SAFETY_K.position_max]
-    for s in range(mode.shape[0]):
-        m = mode_idle if idle[s] else mode[s]
-        mode_out[s] = min(max(m, mode_idle), mode_active)  # integers
-        flags_out[s] = flag_stop if stop_latched[s] else 0
-        if stop_latched[s]:
-            counts[SAFETY_COUNT.stopped] += 1
+    """The safety stage (``core.safety``'s docstring gives the order): the sessions'
+    safe modes and flags (``safe_modes``), then every finger's safe command
+    (``safe_finger``). ``sessions`` is a ``SESSION`` block, ``state`` the stage's
+    ``SAFETY_ST`` block (updated in place); writes the ``*_out`` arrays and adds what
+    it changed to ``counts``."""
+    safe_modes(sessions, counts)
     for f in range(setpoint_mm.shape[0]):
-        s = f // fingers
-        pos = position_mm[f]
-        pos_ok = math.isfinite(pos)
-        if pos_ok:
-            last_position[f] = pos
-        anchor = last_position[f] if math.isfinite(last_position[f]) else 50.0
-        bad = not (
-            pos_ok
-            and math.isfinite(setpoint_mm[f])
-            and math.isfinite(speed_cm_s[f])
-            and math.isfinite(force_n[f])
-        )
-        if bad:
-            counts[SAFETY_COUNT.nan_holds] += 1
-            offset = 0.0
-            speed = 0.0
-        else:
-            offset = setpoint_mm[f] - anchor
-            speed = speed_cm_s[f]
-        # Force limit on the commanded force.
-        clamped = clip(offset, -limit, limit)
-        if clamped != offset:
-            counts[SAFETY_COUNT.force_clamps] += 1
-        offset = clamped
-        # Yield to a finger already pushing beyond the limit.
-        force = force_n[f] if math.isfinite(force_n[f]) else 0.0
-        if force > k[SAFETY_K.max_force]:
-            offset = maximum(offset, give)
-            counts[SAFETY_COUNT.yields] += 1
-        elif force < -k[SAFETY_K.max_force]:
-            offset = minimum(offset, -give)
-            counts[SAFETY_COUNT.yields] += 1
-        # Slew limit on the commanded force.
-        slewed = clip(offset, last_offset[f] - max_step, last_offset[f] + max_step)
-        if slewed != offset:
-            counts[SAFETY_COUNT.slew_limits] += 1
-        offset = slewed
-        # Range.
-        target = anchor + offset
-        ranged = clip(target, p_min, p_max)
-        speed_r = clip(speed, 0.0, k[SAFETY_K.max_velocity])
-        if ranged != target or speed_r != speed:
-            counts[SAFETY_COUNT.range_clamps] += 1
-        # Protective stop, and hold.
-        if idle[s]:
-            ranged = clip(anchor, p_min, p_max)
-            speed_r = 0.0
-        setpoint_out[f] = ranged
-        speed_out[f] = speed_r
-        last_offset[f] = 0.0 if mode_out[s] == mode_idle else ranged - anchor
+        s = f // N_FINGERS
+        setpoint_out[f], speed_out[f] = safe_finger(
+            f, sessions[SESSION.idle, s] != 0, sessions[SESSION.safe_mode, s] == _MODE_IDLE,
+            setpoint_mm[f], speed_cm_s[f], position_mm[f], force_n[f], state, k, counts,
+        )  # fmt: skip
+
+
+@kernel(inline="always")
+def safe_modes(sessions: np.ndarray, counts: np.ndarray) -> None:
+    """Per session: IDLE where commanded so, else its mode within IDLE … ACTIVE; the
+    STOP flag where the protective stop holds (counted)."""
+    for s in range(sessions.shape[1]):
+        m = _MODE_IDLE if sessions[SESSION.idle, s] else sessions[SESSION.mode, s]
+        sessions[SESSION.safe_mode, s] = min(max(m, _MODE_IDLE), _MODE_ACTIVE)  # integers
+        stopped = sessions[SESSION.stop, s] != 0
+        sessions[SESSION.safe_flags, s] = _FLAG_STOP if stopped else 0
+        if stopped:
+            counts[SAFETY_COUNT.stopped] += 1
+
+
+@kernel(inline="always")
+def safe_finger(f, idle, safe_idle, setpoint, speed, position, force, state, k, counts):
+    """Finger ``f``'s safe command (setpoint mm, speed cm/s): a non-finite input holds
+    it, then the force limit, the yield to a finger pushing beyond it, the slew limit,
+    the range; ``idle`` holds it where it is. Updates its ``state`` (``SAFETY_ST``)."""
+    stiffness = k[SAFETY_K.stiffness]
+    limit = k[SAFETY_K.max_force] / stiffness
+    give = k[SAFETY_K.yield_force] / stiffness
+    max_step = k[SAFETY_K.max_step]
+    p_min, p_max = k[SAFETY_K.position_min], k[SAFETY_K.position_max]
+    last_position, last_offset = state[SAFETY_ST.last_position], state[SAFETY_ST.last_offset]
+    pos_ok = math.isfinite(position)
+    if pos_ok:
+        last_position[f] = position
+    anchor = last_position[f] if math.isfinite(last_position[f]) else 50.0
+    if pos_ok and math.isfinite(setpoint) and math.isfinite(speed) and math.isfinite(force):
+        offset = setpoint - anchor
+    else:
+        counts[SAFETY_COUNT.nan_holds] += 1
+        offset = 0.0
+        speed = 0.0
+    # Force limit on the commanded force.
+    clamped = clip(offset, -limit, limit)
+    if clamped != offset:
+        counts[SAFETY_COUNT.force_clamps] += 1
+    offset = clamped
+    # Yield to a finger already pushing beyond the limit.
+    force = force if math.isfinite(force) else 0.0
+    if force > k[SAFETY_K.max_force]:
+        offset = maximum(offset, give)
+        counts[SAFETY_COUNT.yields] += 1
+    elif force < -k[SAFETY_K.max_force]:
+        offset = minimum(offset, -give)
+        counts[SAFETY_COUNT.yields] += 1
+    # Slew limit on the commanded force.
+    slewed = clip(offset, last_offset[f] - max_step, last_offset[f] + max_step)
+    if slewed != offset:
+        counts[SAFETY_COUNT.slew_limits] += 1
+    offset = slewed
+    # Range.
+    target = anchor + offset
+    ranged = clip(target, p_min, p_max)
+    speed_r = clip(speed, 0.0, k[SAFETY_K.max_velocity])
+    if ranged != target or speed_r != speed:
+        counts[SAFETY_COUNT.range_clamps] += 1
+    # Protective stop, and hold.
+    if idle:
+        ranged = clip(anchor, p_min, p_max)
+        speed_r = 0.0
+    last_offset[f] = 0.0 if safe_idle else ranged - anchor
+    return ranged, speed_r
 
 
 # The controller's flags.
@@ -464,43 +466,31 @@ _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
 
 
 @kernel(inline="always")
-def controller_inputs_finger(
-    f,
-    position,
-    force,
-    last_good_position,
-    last_good_force,
-    prev_position,
-    velocity,
-    prev_force,
-    x_ref,
-    v_ref,
-    last_offset,
-    c,
-    flags,
-    out,
-    xb,
-):
+def controller_inputs_finger(f, position, force, st, block, c, flags, xb):
     """The first part of a controller period for finger ``f``: the measurement (the last
     finite one where a value is not finite), the filtered velocity, the tracking
     error, the force change and (with the RLNN) its inputs into ``xb`` and the outcome
-    it learns from. Writes ``out`` (``len(INPUT)`` rows). Returns 1 if its
-    measurement is not finite, else 0."""
+    it learns from, from the controller's state block ``st`` (``ST`` rows) and the
+    targets in the period's ``block``. Writes the block's ``INPUT`` rows. Returns 1 if
+    its measurement is not finite, else 0."""
+    out = block[B_INPUTS : B_INPUTS + len(INPUT)]
+    x_ref, v_ref = block[B_X_REF], block[B_V_REF]
     rlnn = (flags & CF_RLNN) != 0
     residual = (flags & CF_RESIDUAL) != 0
     held = 0
     x = position[f]
     force_f = force[f]
     if not (math.isfinite(x) and math.isfinite(force_f)):
-        x = last_good_position[f]
-        force_f = last_good_force[f]
+        x = st[ST.last_good_position, f]
+        force_f = st[ST.last_good_force, f]
         held = 1
-    prev = prev_position[f]
+    prev = st[ST.prev_position, f]
     if math.isnan(prev):  # before the first period
         prev = x
-    v = c[CTRL_K.filter] * velocity[f] + c[CTRL_K.one_minus_filter] * (x - prev) / c[CTRL_K.dt]
+    v_filtered = c[CTRL_K.filter] * st[ST.velocity, f]
+    v = v_filtered + c[CTRL_K.one_minus_filter] * (x - prev) / c[CTRL_K.dt]
     error = x_ref[f] - x
-    df = force_f - prev_force[f]
+    df = force_f - st[ST.prev_force, f]
     out[INPUT.x, f] = x
     out[INPUT.force, f] = force_f
     out[INPUT.v, f] = v
@@ -513,7 +503,7 @@ def controller_inputs_finger(
         xb[f, 3] = df * 2.0
         xb[f, 4] = error / 20.0
         xb[f, 5] = v_ref[f] / 100.0
-        xb[f, 6] = last_offset[f] / 5.0
+        xb[f, 6] = st[ST.last_offset, f] / 5.0
         out[INPUT.outcome, f] = (df if residual else force_f) / c[CTRL_K.scale]
     return held
 
@@ -597,36 +587,21 @@ def pid_update(error, measured, prev_measured, derivative, offset, integral, fre
 
 
 @kernel(inline="always")
-def controller_output_finger(
-    f,
-    inputs,
-    prev_velocity,
-    x_ref,
-    v_ref,
-    sensitivity,
-    passive,
-    u,
-    online_error,
-    rlnn_k,
-    force_target,
-    pid_integral,
-    pid_derivative,
-    pid_prev_measured,
-    pid_offset,
-    c,
-    flags,
-    out,
-    case_out,
-):
+def controller_output_finger(f, block, st, passive, rlnn_k, force_target, c, flags, case_out):
     """The rest of a controller period after the RLNN for finger ``f``: the patient's force
     (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
     standard protocol's, or a force target), the robot-force estimate, the RLNN's
     governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
-    control. ``passive`` is per finger.
+    control (``passive``: is the finger's session PASSIVE?). Reads the period's
+    ``block`` (its inputs, targets and RLNN outputs) and the controller's state block
+    ``st`` (``ST`` rows).
 
-    Writes ``out`` (``len(CTRL_OUT)`` rows: the PID's new state among them) and
+    Writes the block's ``CTRL_OUT`` rows (the PID's new state among them) and
     ``case_out``. Returns 1 if its setpoint or assistance is not finite, else 0.
     """
+    inputs = block[B_INPUTS : B_INPUTS + len(INPUT)]
+    x_ref, v_ref = block[B_X_REF], block[B_V_REF]
+    out = block[B_OUT : B_OUT + len(CTRL_OUT)]
     rlnn = (flags & CF_RLNN) != 0
     targeted = (flags & CF_FORCE_TARGET) != 0
     x = inputs[INPUT.x, f]
@@ -637,8 +612,9 @@ def controller_output_finger(
     # The patient's force: the RLNN's estimate as far as its online error allows.
     trust, estimate, patient = 0.0, force, force
     if rlnn:
+        u, online_error = block[B_RLNN + RLNN_OUT.u, f], block[B_RLNN + RLNN_OUT.error, f]
         trust, estimate, patient = trusted_estimate(
-            force, u[f], online_error[f], (flags & CF_RESIDUAL) != 0, rlnn_k, c[CTRL_K.scale]
+            force, u, online_error, (flags & CF_RESIDUAL) != 0, rlnn_k, c[CTRL_K.scale]
         )
     # The robot force the finger needs.
     if targeted:
@@ -650,9 +626,10 @@ def controller_output_finger(
             desired = constant_assistance(error, direction, c, flags)
             case = _TRACK
         else:
-            desired, case = _assist(error, v, vr, direction, patient, sensitivity[f], c, flags)
+            sensitivity = st[ST.sensitivity, f]
+            desired, case = _assist(error, v, vr, direction, patient, sensitivity, c, flags)
     # The robot force now, and as the patient's estimated force leaves it.
-    slide = slide_force(v, prev_velocity[f], c)
+    slide = slide_force(v, st[ST.prev_velocity, f], c)
     robot_now = slide - force
     robot_est = -patient if targeted else slide - patient
     reference = desired
@@ -664,13 +641,14 @@ def controller_output_finger(
             measured = -force if targeted else robot_now
             hold = at_rest_on_target(desired, measured, v, c)
     new_offset, new_integral, derivative, rate = pid_update(
-        reference - robot_est, robot_est, pid_prev_measured[f], pid_derivative[f],
-        pid_offset[f], pid_integral[f], freeze, hold, c,
+        reference - robot_est, robot_est, st[ST.pid_prev_measured, f],
+        st[ST.pid_derivative, f], st[ST.pid_offset, f], st[ST.pid_integral, f], freeze,
+        hold, c,
     )  # fmt: skip
     setpoint = x + v * c[CTRL_K.lead_s] + new_offset
     speed = c[CTRL_K.max_speed]
     # PASSIVE: position control along the CPM profile.
-    if passive[f]:
+    if passive:
         setpoint = x_ref[f]
         speed = c[CTRL_K.cpm_speed]
         desired = 0.0
@@ -726,24 +704,15 @@ CUT_TOLERANCE_MM = 1e-9
 
 
 @kernel()
-def controller_commanded(
-    setpoint_mm: np.ndarray,
-    position_now: np.ndarray,
-    velocity: np.ndarray,
-    pid_offset: np.ndarray,
-    pid_integral: np.ndarray,
-    lead_s: float,
-    last_offset_out: np.ndarray,
-    offset_out: np.ndarray,
-    integral_out: np.ndarray,
-) -> None:
+def controller_commanded(setpoint_mm: np.ndarray, st: np.ndarray, lead_s: float) -> None:
     """The anti-windup: the PID follows the offset the safety stage let
-    through where it cut it (``core.pid.PID.limit``); the RLNN's last offset."""
+    through where it cut it (``core.pid.PID.limit``); the RLNN's last offset. Updates
+    the controller's state block ``st`` (``ST`` rows) in place."""
     for f in range(setpoint_mm.shape[0]):
-        offset = setpoint_mm[f] - position_now[f]
-        commanded = offset - velocity[f] * lead_s
-        pid = pid_offset[f]
-        integral = pid_integral[f]
+        offset = setpoint_mm[f] - st[ST.position_now, f]
+        commanded = offset - st[ST.velocity, f] * lead_s
+        pid = st[ST.pid_offset, f]
+        integral = st[ST.pid_integral, f]
         # A cut, not rounding: a setpoint passed unchanged differs from the PID's
         # offset only by rounding, and must not count as one (it would clear the
         # integral at random).
@@ -751,9 +720,9 @@ def controller_commanded(
             pid = commanded
             if integral * pid > 0:
                 integral = 0.0
-        last_offset_out[f] = offset
-        offset_out[f] = pid
-        integral_out[f] = integral
+        st[ST.last_offset, f] = offset
+        st[ST.pid_offset, f] = pid
+        st[ST.pid_integral, f] = integral
 
 
 @kernel()
@@ -797,5 +766,6 @@ def metrics_update(
 
 # The layouts the kernels here read are frozen into their compiled code.
 recompile_when_changed(
-    globals(), *(str(Path(__file__).with_name(f)) for f in ("blocks.py", "layout.py"))
+    globals(),
+    *(str(Path(__file__).with_name(f)) for f in ("blocks.py", "layout.py", "protocol.py")),
 )

@@ -276,9 +276,11 @@ class RLNNConfig:
 
 
 def _packed(n: int, h: int, cols: int) -> np.ndarray:
-    """One network's (or its trace's) parameters per finger, both layers side by side:
-    (n, h * cols + h + 1), so a per-finger update of both layers is one operation."""
-    return np.zeros((n, h * cols + h + 1))
+    """One network's block: per finger ``core.blocks.NET`` (weights, traces, good
+    weights), each with both layers side by side: (n, 3, h * cols + h + 1), so a
+    finger's network is one stretch of memory and an update of both layers one
+    operation."""
+    return np.zeros((n, len(blocks.NET), h * cols + h + 1))
 
 
 def _layers(buf: np.ndarray, h: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
@@ -360,13 +362,12 @@ class RLNN:
         self._bool_rows = own_or_given(bool_rows, len(self.BOOL_FIELDS), n, bool)
         h, i = cfg.hidden_units, N_INPUTS
         r = cfg.init_range
-        # Buffers (the named arrays are views of them, see _make_views).
-        self._wa = _packed(n, h, i + 1)
-        self._wc = _packed(n, h, i + 2)
+        # Buffers (the named arrays are views of them, see _make_views): a block per
+        # network (``core.blocks.NET``: weights, traces, good weights), the critic's
+        # trace one period ahead (core.kernels.rlnn_finger).
+        self.actor = _packed(n, h, i + 1)
+        self.critic = _packed(n, h, i + 2)
         self._xb = _ones_column(n, i + 1)  # actor input and bias
-        self._ta = _packed(n, h, i + 1)
-        self._tc = _packed(n, h, i + 2)  # one period ahead (core.kernels.rlnn_finger)
-        self.good_wa, self.good_wc = np.empty_like(self._wa), np.empty_like(self._wc)
         self._period = (
             cmd.rlnn_period_batch if n >= kernels.PARALLEL_MIN_FINGERS else cmd.rlnn_period
         )
@@ -415,27 +416,26 @@ class RLNN:
         ri[blocks.RLNN_I.turn] = cfg.turn_steps
         ri[blocks.RLNN_I.snapshot] = cfg.snapshot_steps
         ri[blocks.RLNN_I.adaptive] = cfg.adaptive_learning_rate
-        self.kernel_fixed = (
-            self._wa,
-            self._wc,
-            self._ta,
-            self._tc,
-            self.good_wa,
-            self.good_wc,
-            self._xb,
-            self.scratch,
-            k,
-            ri,
-        )
-        """``core.command_kernels.command_period``'s arguments of the networks."""
+        self._ri = ri
+
+    @property
+    def kernel_fixed(self) -> tuple[np.ndarray, ...]:
+        """``core.command_kernels.command_period``'s arguments of the networks: the
+        actor's and the critic's blocks, the input buffer, the work space, the
+        constants and the integer settings."""
+        return self.actor, self.critic, self._xb, self.scratch, self._k, self._ri
 
     def _make_views(self) -> None:
         """(Re)build every view of the buffers."""
         h, i = self.cfg.hidden_units, N_INPUTS
-        self._v_wa1, self._v_wa2 = _layers(self._wa, h, i + 1)
-        self._v_wc1, self._v_wc2 = _layers(self._wc, h, i + 2)
-        self._v_trace_a1, self._v_trace_a2 = _layers(self._ta, h, i + 1)
-        self._v_trace_c1, self._v_trace_c2 = _layers(self._tc, h, i + 2)
+        net = blocks.NET
+        self._v_wa, self._v_ta = self.actor[:, net.weights], self.actor[:, net.traces]
+        self._v_wc, self._v_tc = self.critic[:, net.weights], self.critic[:, net.traces]
+        self._v_good_wa, self._v_good_wc = self.actor[:, net.good], self.critic[:, net.good]
+        self._v_wa1, self._v_wa2 = _layers(self._v_wa, h, i + 1)
+        self._v_wc1, self._v_wc2 = _layers(self._v_wc, h, i + 2)
+        self._v_trace_a1, self._v_trace_a2 = _layers(self._v_ta, h, i + 1)
+        self._v_trace_c1, self._v_trace_c2 = _layers(self._v_tc, h, i + 2)
         self._v_x_in = self._xb[:, :N_INPUTS]
 
     def __getstate__(self) -> dict[str, object]:
@@ -444,6 +444,16 @@ class RLNN:
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         self._make_views()
+
+    @property
+    def good_wa(self) -> np.ndarray:
+        """The actor's last good weights, packed (n, parameters)."""
+        return self._v_good_wa
+
+    @property
+    def good_wc(self) -> np.ndarray:
+        """The critic's last good weights, packed (n, parameters)."""
+        return self._v_good_wc
 
     # The weights, traces and last gradient: views into the buffers. Assigning one
     # copies the values in (the buffers stay the ones the per-period work uses).
@@ -517,8 +527,8 @@ class RLNN:
         self._v_trace_c2[...] = value
 
     def _alloc_state(self) -> None:
-        self._ta[...] = 0.0
-        self._tc[...] = 0.0
+        self._v_ta[...] = 0.0
+        self._v_tc[...] = 0.0
         self._rows[...] = 0.0
         self.error = np.nan
         self.learning_rate = self.cfg.learning_rate
@@ -556,26 +566,25 @@ class RLNN:
     def snapshot(self, mask: np.ndarray | None = None) -> None:
         """Keep the weights as the good ones: every finger's, or those in ``mask``."""
         if mask is None:
-            self.good_wa[...] = self._wa
-            self.good_wc[...] = self._wc
+            self._v_good_wa[...] = self._v_wa
+            self._v_good_wc[...] = self._v_wc
         else:
-            self.good_wa[mask] = self._wa[mask]
-            self.good_wc[mask] = self._wc[mask]
+            self._v_good_wa[mask] = self._v_wa[mask]
+            self._v_good_wc[mask] = self._v_wc[mask]
 
     def good_weights(self) -> dict[str, np.ndarray]:
         """The last good weights (copies), named as ``weights`` names them."""
         h, i = self.cfg.hidden_units, N_INPUTS
-        wa1, wa2 = _layers(self.good_wa, h, i + 1)
-        wc1, wc2 = _layers(self.good_wc, h, i + 2)
+        wa1, wa2 = _layers(self._v_good_wa, h, i + 1)
+        wc1, wc2 = _layers(self._v_good_wc, h, i + 2)
         return {"wa1": wa1.copy(), "wa2": wa2.copy(), "wc1": wc1.copy(), "wc2": wc2.copy()}
 
     def restore(self, mask: np.ndarray) -> None:
         """Put back the last good weights of the fingers in ``mask`` and clear their
         traces (``core.command_kernels.rlnn_restore``)."""
         cmd.rlnn_restore(
-            np.asarray(mask, dtype=bool), self._wa, self._wc, self._ta, self._tc,
-            self.good_wa, self.good_wc, self.have_prev, self.u, self.j,
-        )  # fmt: skip
+            np.asarray(mask, dtype=bool), self.actor, self.critic, self._bool_rows, self._rows
+        )
 
     def save(self, path: str | Path, meta: dict[str, str] | None = None) -> None:
         arrays = self.weights()
@@ -637,14 +646,10 @@ class RLNN:
             np.asarray(outcome, dtype=float),
             self._rows,
             self._bool_rows,
-            self._wa,
-            self._wc,
-            self._ta,
-            self._tc,
-            self.good_wa,
-            self.good_wc,
+            self.actor,
+            self.critic,
             self._k,
-            self.kernel_fixed[-1],
+            self._ri,
             self.scratch,
             np.empty((len(blocks.RLNN_OUT), self.n)),
             np.empty(self.n, dtype=bool),
@@ -665,7 +670,7 @@ class RLNN:
     def finite_fingers(self) -> np.ndarray:
         """Per finger: are its weights, ``u`` and ``J`` all finite?"""
         out = np.empty(self.n, dtype=bool)
-        cmd.finite_fingers(self._wa, self._wc, self.u, self.j, out)
+        cmd.finite_fingers(self.actor, self.critic, self._rows, out)
         return out
 
     def all_finite(self) -> bool:

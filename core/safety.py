@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core import blocks, kernels
+from core.blocks import SESSION
 from core.protocol import (
     N_FINGERS,
     POSITION_MAX_MM,
@@ -38,9 +39,6 @@ from core.protocol import (
     next_seq,
 )
 from core.state_rows import row
-
-_IDLE, _ACTIVE, _STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
-
 
 _INT, _FLOAT, _BOOL = np.dtype(np.int64), np.dtype(np.float64), np.dtype(bool)
 
@@ -92,8 +90,13 @@ class SafetyStage:
     """Vectorised over ``n_sessions`` sessions of five fingers. Its per-finger state is
     two rows of one block (``core.state_rows``: live views, updated in place)."""
 
-    last_position = row(0, "Per finger: the last finite measured position, mm (NaN: none).")
-    last_offset = row(1, "Per finger: the last command's offset from it, mm.")
+    last_position = row(
+        blocks.SAFETY_ST.last_position,
+        "Per finger: the last finite measured position, mm (NaN: none).",
+    )
+    last_offset = row(
+        blocks.SAFETY_ST.last_offset, "Per finger: the last command's offset from it, mm."
+    )
 
     def __init__(self, cfg: SafetyConfig, n_sessions: int, period_s: float) -> None:
         self.cfg = cfg
@@ -101,7 +104,7 @@ class SafetyStage:
         n = n_sessions * N_FINGERS
         self.period_s = period_s
         self._n = n
-        self._rows = np.zeros((2, n))
+        self._rows = np.zeros((len(blocks.SAFETY_ST), n))
         self.last_position = np.nan
         self.stop_latched = np.zeros(n_sessions, dtype=bool)
         self._counts = np.zeros(len(blocks.SAFETY_COUNT), dtype=np.int64)
@@ -117,16 +120,12 @@ class SafetyStage:
         k[blocks.SAFETY_K.position_max] = cfg.position_max_mm
         k[blocks.SAFETY_K.max_velocity] = cfg.max_velocity_cm_s
         self._k = k
-        self._share()
 
-    def _share(self) -> None:
-        self.kernel_fixed = (self.last_position, self.last_offset, self._k, self._counts)
-        """``core.command_kernels.command_period``'s arguments of the stage."""
-
-    def __setstate__(self, state: dict[str, object]) -> None:
-        """A copy copies every array apart: the kernel's arguments are this copy's."""
-        self.__dict__.update(state)
-        self._share()
+    @property
+    def kernel_fixed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``core.command_kernels.command_period``'s arguments of the stage: its state
+        block (``core.blocks.SAFETY_ST``), constants and counts."""
+        return self._rows, self._k, self._counts
 
     def protective_stop(self, sessions: np.ndarray | None = None) -> None:
         """Latch the protective stop (all sessions by default)."""
@@ -155,55 +154,42 @@ class SafetyStage:
 
         ``hold`` (per session, optional): sessions that must get IDLE commands now."""
         n = self._n
-        mode, idle, stop = self.sessions(mode, hold)
+        sessions = self.sessions(mode, hold)
         # The kernel reads as many values as there are fingers: a short array is refused.
         setpoint_mm = _vector(setpoint_mm, _FLOAT, n, "values per finger input")
         speed_cm_s = _vector(speed_cm_s, _FLOAT, n, "values per finger input")
         position_mm = _vector(position_mm, _FLOAT, n, "values per finger input")
         force_n = _vector(force_n, _FLOAT, n, "values per finger input")
-        mode_out = np.empty(self.n_sessions, dtype=np.int64)
-        flags = np.empty(self.n_sessions, dtype=np.int64)
         setpoint = np.empty(n)
         speed = np.empty(n)
         kernels.safety_apply(
-            mode,
+            sessions,
             setpoint_mm,
             speed_cm_s,
             position_mm,
             force_n,
-            idle,
-            stop,
-            *self._own(),
-            mode_out,
-            flags,
+            self._rows,
+            self._k,
+            self._counts,
             setpoint,
             speed,
-            self._counts,
         )
-        return mode_out, flags, setpoint, speed
+        return sessions[SESSION.safe_mode], sessions[SESSION.safe_flags], setpoint, speed
 
-    def sessions(
-        self, mode: np.ndarray, hold: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The kernel's per-session inputs: the proposal's modes, the sessions commanded
-        IDLE (stopped or on hold), those with the protective stop (STOP flag)."""
-        stop = self.stop_latched.copy()  # one reading, whatever another thread does
+    def sessions(self, mode: np.ndarray, hold: np.ndarray | None) -> np.ndarray:
+        """A period's per-session block (``core.blocks.SESSION``): the proposal's modes,
+        the sessions commanded IDLE (stopped or on hold), those with the protective
+        stop (STOP flag); the kernel writes the safe modes and flags into it."""
         ns = self.n_sessions
-        mode = _vector(mode, _INT, ns, "session values")
-        idle = stop if hold is None else stop | _vector(hold, _BOOL, ns, "session values")
-        return mode, idle, stop
-
-    def _own(self) -> tuple[object, ...]:
-        """The kernel's arguments of the stage itself: its state, constants, the modes."""
-        return (
-            self.last_position,
-            self.last_offset,
-            self._k,
-            N_FINGERS,
-            _IDLE,
-            _ACTIVE,
-            _STOP,
-        )
+        block = np.empty((len(SESSION), ns), dtype=np.int64)
+        block[SESSION.mode] = _vector(mode, _INT, ns, "session values")
+        stop = block[SESSION.stop]
+        stop[:] = self.stop_latched  # one reading, whatever another thread does
+        if hold is None:
+            block[SESSION.idle] = stop
+        else:
+            block[SESSION.idle] = stop | _vector(hold, _BOOL, ns, "session values")
+        return block
 
     @property
     def constants(self) -> np.ndarray:

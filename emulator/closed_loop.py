@@ -53,7 +53,7 @@ GROUP_SESSIONS = 8
 traces, good weights, work space) stay within a core's level-2 cache for a block."""
 
 OWNED_ROWS = (
-    ("safety", "safety_", ("last_position", "last_offset")),
+    ("safety", "safety_", names(blocks.SAFETY_ST)),
     ("metrics", "", ("sq_error", "assist_abs", "robot_work", "patient_work", "peak_force")),
     ("convergence", "", ("below_since", "first")),
     ("emulator", "", ("x", "v", "ref", "ref_rate", "motor")),
@@ -73,19 +73,25 @@ FS = rows(
 """Rows of the per-finger state block (float64): the measurement, the controller's
 state block (``core.command_kernels.ST``, from ``FS_CTRL`` on), then ``OWNED_ROWS``."""
 FS_CTRL = FS.last_good_position
-FB = rows("ClosedLoopFlags", *names(blocks.SB), "passive")
-"""Rows of the boolean block: the RLNN's boolean state block, then the PASSIVE mask."""
+FS_SAFETY = FS.safety_last_position
+FB = rows("ClosedLoopFlags", *names(blocks.FINGER), "powered")
+"""Rows of the boolean block: the controller's (``core.blocks.FINGER``), then which
+fingers' slides are powered this period."""
+CS = rows("ClosedLoopSessions", *names(blocks.SESSION), "device_mode")
+"""Rows of the per-session block (int64): a period's (``core.blocks.SESSION``: the
+controller's mode, never held or stopped; the safe mode and flags), then the
+emulated device's mode."""
 KF = rows(
     "ClosedLoopFloats",
     "period", "preset", "hold_s", "h", "position_resolution", "force_resolution", "metrics_dt",
 )  # fmt: skip
-"""Float settings (``kf``): the loop's and the emulator's."""
+"""Float settings (``loop_k``): the loop's and the emulator's."""
 KI = rows(
     "ClosedLoopInts",
     *names(blocks.RLNN_I),
     "k0", "periods", "substeps", "ctrl_flags", "rl_steps", "patient_flags", "rlnn", "trace",
 )  # fmt: skip
-"""Integer settings (``ki``): the RLNN's (from the controller's ``network_args``), then
+"""Integer settings (``loop_i``): the RLNN's (from the controller's ``network_args``), then
 the block's first period and length, the physics' sub-steps, the controller's and the
 patients' flags, the RLNN's periods so far, whether there is one, and whether the
 periods are traced (``ClosedLoopTrace``)."""
@@ -99,159 +105,190 @@ TRACE_S = rows("TracedSessions", "mode", "status", "command_mode", "command_flag
 # sub-step, then the physics' outputs (``emulator.kernels`` ``O_*``).
 W_TARGET = blocks.N_RT_ROWS
 W_REACH = W_TARGET + 1
-W_EO = W_TARGET + 2
-N_WORK = W_EO + ek.N_OUT
-WB = rows("ClosedLoopWork", "converged", "bad", "powered")
-"""Rows of the boolean work space (``wb``)."""
+W_PHYSICS = W_TARGET + 2
+N_WORK = W_PHYSICS + ek.N_OUT
 
-_IDLE = int(Mode.IDLE)
+_IDLE, _PASSIVE = int(Mode.IDLE), int(Mode.PASSIVE)
+
+
+@kernel(inline="always")
+def exercise_at(t, sessions, exercise_k, target):
+    """Each finger's exercise target at ``t`` (the measures'; the controller aims at
+    ``t`` plus its lead) into ``target``."""
+    xa, _ = grasp_at(t, exercise_k[0], exercise_k[1], exercise_k[2], exercise_k[3])
+    xp = xa
+    modes = sessions[CS.mode]
+    for s in range(modes.shape[0]):
+        if modes[s] == _PASSIVE:
+            xp, _ = cpm_at(t, exercise_k[4], exercise_k[5], exercise_k[6], exercise_k[7])
+            break
+    for f in range(target.shape[0]):
+        target[f] = xp if modes[f // N_FINGERS] == _PASSIVE else xa
+
+
+@kernel(inline="always")
+def trace_state(i, fs, sessions, travel, trace_f, trace_s):
+    """Period ``i``'s STATE into the trace: per session the device's mode and status
+    (a finger at an end stop), per finger the measurement."""
+    x = fs[FS.x]
+    for s in range(sessions.shape[1]):
+        status = 0
+        for f in range(s * N_FINGERS, (s + 1) * N_FINGERS):
+            if x[f] <= 0.0 or x[f] >= travel:
+                status |= 1 << (3 + f - s * N_FINGERS)
+        trace_s[i, TRACE_S.status, s] = status
+        trace_s[i, TRACE_S.mode, s] = sessions[CS.device_mode, s]
+    for f in range(x.shape[0]):
+        trace_f[i, TRACE.position, f] = fs[FS.meas_x, f]
+        trace_f[i, TRACE.force, f] = fs[FS.meas_f, f]
+
+
+@kernel(inline="always")
+def trace_command(i, sessions, wf, case, trace_f, trace_case, trace_s, traced_rows):
+    """Period ``i``'s COMMAND, target and recorded internals (``traced_rows`` of its
+    block) into the trace."""
+    for s in range(sessions.shape[1]):
+        trace_s[i, TRACE_S.command_mode, s] = sessions[CS.safe_mode, s]
+        trace_s[i, TRACE_S.command_flags, s] = sessions[CS.safe_flags, s]
+    for f in range(case.shape[0]):
+        trace_f[i, TRACE.setpoint, f] = wf[blocks.RT_SAFE_SP, f]
+        trace_f[i, TRACE.speed, f] = wf[blocks.RT_SAFE_SPEED, f]
+        trace_f[i, TRACE.target, f] = wf[W_TARGET, f]
+        trace_case[i, f] = case[f]
+        for r in range(traced_rows.shape[0]):
+            trace_f[i, len(TRACE) + r, f] = wf[traced_rows[r], f]
+
+
+@kernel(inline="always")
+def measures(t, fs, wf, loop_k, rlnn):
+    """``Loop.account``: the period's measures and (with the RLNN) the convergence."""
+    robot_now = wf[blocks.B_OUT + blocks.CTRL_OUT.robot_now]
+    ck.metrics_update(
+        fs[FS.meas_x], wf[W_TARGET], fs[FS.velocity], fs[FS.meas_f], robot_now,
+        loop_k[KF.metrics_dt], fs[FS.sq_error], fs[FS.assist_abs], fs[FS.robot_work],
+        fs[FS.patient_work], fs[FS.peak_force],
+    )  # fmt: skip
+    if rlnn:
+        watch_convergence(
+            t, fs[FS.error], loop_k[KF.preset], loop_k[KF.hold_s], fs[FS.below_since], fs[FS.first]
+        )
+
+
+@kernel(inline="always")
+def device_period(row, fs, fb, sessions, wf, p, at, x_int, v_int, shape, times, noise,
+                  slide_k, loop_k, loop_i):  # fmt: skip
+    """The emulated device's period: its physics under the command applied at its start
+    (sub-steps ``row`` on of the intentions), the command answering this period's
+    STATE applied at its end, then the next STATE's measurement."""
+    n = fs.shape[1]
+    substeps = loop_i[KI.substeps]
+    powered, reach = fb[FB.powered], wf[W_REACH]
+    physics = wf[W_PHYSICS : W_PHYSICS + ek.N_OUT]
+    em_mode = sessions[CS.device_mode]
+    x, ref = fs[FS.x], fs[FS.ref]
+    n_on = 0
+    for f in range(n):
+        powered[f] = em_mode[f // N_FINGERS] != _IDLE
+        n_on += 1 if powered[f] else 0
+        reach[f] = fs[FS.speed_mm_s, f] * loop_k[KF.h]
+    flags = loop_i[KI.patient_flags]
+    if n_on:
+        flags |= ek.F_ANY_ON | (ek.F_ALL_ON if n_on == n else 0)
+    end = row + substeps + 1
+    ek.integrate(
+        x, fs[FS.v], ref, fs[FS.ref_rate], fs[FS.fatigue], powered, fs[FS.setpoint], reach,
+        x_int[row:end], v_int[row:end], shape[row:end], at, times[row:end], p, slide_k, substeps,
+        flags, physics,
+    )  # fmt: skip
+    for r_out, r_state in _PHYSICS_ROWS:
+        for f in range(n):
+            fs[r_state, f] = physics[r_out, f]
+    ek.take_command(
+        sessions[CS.safe_mode], wf[blocks.RT_SAFE_SP], wf[blocks.RT_SAFE_SPEED], em_mode, x,
+        ref, _IDLE, em_mode, fs[FS.setpoint], fs[FS.speed_mm_s], ref,
+    )  # fmt: skip
+    ek.measure(
+        x, fs[FS.finger_force], noise, loop_k[KF.position_resolution], loop_k[KF.force_resolution],
+        fs[FS.meas_x], fs[FS.meas_f],
+    )  # fmt: skip
+
+
+_PHYSICS_ROWS = (
+    (ek.O_X, FS.x),
+    (ek.O_V, FS.v),
+    (ek.O_REF, FS.ref),
+    (ek.O_REF_RATE, FS.ref_rate),
+    (ek.O_MOTOR, FS.motor),
+    (ek.O_FATIGUE, FS.fatigue),
+    (ek.O_FINGER, FS.finger_force),
+    (ek.O_ACTIVE, FS.active_force),
+    (ek.O_RESIST, FS.resistive_force),
+)
+"""The physics' outputs (``emulator.kernels`` ``O_*``) and the state rows they become."""
 
 
 @kernel()
 def _chunk(
-    fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p, at,
-    x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf, wb,
-    case, ws, no_session, trace_f, trace_case, trace_s, traced_rows,
+    fs, fb, sessions, actor, critic, xb, scratch, p, at, x_int, v_int, shape, times, noise,
+    events, counts, c, rlnn_k, safety_k, slide_k, exercise_k, loop_k, loop_i, wf, case,
+    trace_f, trace_case, trace_s, traced_rows,
 ):  # fmt: skip
     """The periods of one group of whole sessions (every array holds their fingers;
-    ``wf``, ``wb``, ``case``, ``ws`` and ``no_session`` are work space). With
-    ``ki[KI.trace]`` each period's STATE, COMMAND and internals go into ``trace_f``
-    (``TRACE`` rows, then the block's ``traced_rows``), ``trace_case`` and ``trace_s``
-    (``TRACE_S`` rows, per session)."""
-    n = fs.shape[1]
-    rlnn = ki[KI.rlnn] != 0
-    traced = ki[KI.trace] != 0
-    substeps = ki[KI.substeps]
-    period = kf[KF.period]
+    ``wf`` and ``case`` are work space): ``closed_loop``'s work. With ``loop_i[KI.trace]``
+    each period's STATE, COMMAND and internals go into ``trace_f`` (``TRACE`` rows,
+    then the block's ``traced_rows``), ``trace_case`` and ``trace_s`` (``TRACE_S``
+    rows, per session)."""
+    rlnn = loop_i[KI.rlnn] != 0
+    traced = loop_i[KI.trace] != 0
+    substeps = loop_i[KI.substeps]
+    period = loop_k[KF.period]
     lead = c[blocks.CTRL_K.lead_s]
-    # Rows as arrays.
-    meas_x, meas_f, vel = fs[FS.meas_x], fs[FS.meas_f], fs[FS.velocity]
-    error = fs[FS.error]
-    sb, passive = fb[: len(blocks.SB)], fb[FB.passive]
-    s_last_pos, s_last_offset = fs[FS.safety_last_position], fs[FS.safety_last_offset]
-    below, first = fs[FS.below_since], fs[FS.first]
-    x, v, ref, ref_rate = fs[FS.x], fs[FS.v], fs[FS.ref], fs[FS.ref_rate]
-    fatigue, finger = fs[FS.fatigue], fs[FS.finger_force]
-    em_setpoint, em_speed = fs[FS.setpoint], fs[FS.speed_mm_s]
-    # The period's work space.
+    st = fs[FS_CTRL : FS_CTRL + len(blocks.ST)]
+    safety_state = fs[FS_SAFETY : FS_SAFETY + len(blocks.SAFETY_ST)]
     block = wf[: blocks.N_RT_ROWS]
-    out = block[blocks.B_OUT : blocks.B_OUT + len(blocks.CTRL_OUT)]
-    target = wf[W_TARGET]
-    safe_sp, safe_speed = block[blocks.RT_SAFE_SP], block[blocks.RT_SAFE_SPEED]
-    reach = wf[W_REACH]
-    eo = wf[W_EO : W_EO + ek.N_OUT]
-    conv_out, bad, powered = wb[WB.converged], wb[WB.bad], wb[WB.powered]
-    mode_out = ws[0]
-    no_target = kf[:0]
-    any_passive = False
-    for f in range(n):
-        any_passive = any_passive or passive[f]
-    for i in range(ki[KI.periods]):
-        t = (ki[KI.k0] + i) * period
-        # The exercise at t (the measures'; the controller aims at t + lead).
-        xa, _ = grasp_at(t, ex[0], ex[1], ex[2], ex[3])
-        xp = xa
-        if any_passive:
-            xp, _ = cpm_at(t, ex[4], ex[5], ex[6], ex[7])
-        for f in range(n):
-            target[f] = xp if passive[f] else xa
-        if traced:  # the STATE of this period
-            for s in range(em_mode.shape[0]):
-                status = 0
-                for f in range(s * N_FINGERS, (s + 1) * N_FINGERS):
-                    if x[f] <= 0.0 or x[f] >= slk[ek.S_TRAVEL]:
-                        status |= 1 << (3 + f - s * N_FINGERS)
-                trace_s[i, TRACE_S.status, s] = status
-                trace_s[i, TRACE_S.mode, s] = em_mode[s]
-            for f in range(n):
-                trace_f[i, TRACE.position, f] = meas_x[f]
-                trace_f[i, TRACE.force, f] = meas_f[f]
+    bad = fb[FB.bad]
+    no_target = loop_k[:0]
+    for i in range(loop_i[KI.periods]):
+        t = (loop_i[KI.k0] + i) * period
+        exercise_at(t, sessions, exercise_k, wf[W_TARGET])
+        if traced:
+            trace_state(i, fs, sessions, slide_k[ek.S_TRAVEL], trace_f, trace_s)
         n_bad = cmd.command_period(
-            t + lead, ki[KI.rl_steps] + i, meas_x, meas_f, no_target, block, case, ws,
-            passive, any_passive, ctrl_mode, no_session, no_session,
-            fs[FS_CTRL : FS_CTRL + len(blocks.ST)], sb, ex, c, ki[KI.ctrl_flags], conv_out,
-            bad, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, rk, ki, s_last_pos,
-            s_last_offset, sk, counts,
+            t + lead, loop_i[KI.rl_steps] + i, fs[FS.meas_x], fs[FS.meas_f], no_target, block,
+            case, sessions, st, fb, exercise_k, c, loop_i[KI.ctrl_flags], actor, critic, xb,
+            scratch, rlnn_k, loop_i, safety_state, safety_k, counts,
         )  # fmt: skip
         if n_bad:
-            for f in range(n):
+            for f in range(bad.shape[0]):
                 if bad[f]:
                     events[i, f] = 1
-        if traced:  # the COMMAND and the internals
-            for s in range(em_mode.shape[0]):
-                trace_s[i, TRACE_S.command_mode, s] = ws[0, s]
-                trace_s[i, TRACE_S.command_flags, s] = ws[1, s]
-            for f in range(n):
-                trace_f[i, TRACE.setpoint, f] = safe_sp[f]
-                trace_f[i, TRACE.speed, f] = safe_speed[f]
-                trace_f[i, TRACE.target, f] = target[f]
-                trace_case[i, f] = case[f]
-                for r in range(traced_rows.shape[0]):
-                    trace_f[i, len(TRACE) + r, f] = block[traced_rows[r], f]
-        # Loop.account: the measures.
-        ck.metrics_update(
-            meas_x, target, vel, meas_f, out[blocks.CTRL_OUT.robot_now], kf[KF.metrics_dt],
-            fs[FS.sq_error], fs[FS.assist_abs], fs[FS.robot_work], fs[FS.patient_work],
-            fs[FS.peak_force],
+        if traced:
+            trace_command(i, sessions, wf, case, trace_f, trace_case, trace_s, traced_rows)
+        measures(t, fs, wf, loop_k, rlnn)
+        device_period(
+            i * substeps, fs, fb, sessions, wf, p, at, x_int, v_int, shape, times, noise[i],
+            slide_k, loop_k, loop_i,
         )  # fmt: skip
-        if rlnn:
-            watch_convergence(t, error, kf[KF.preset], kf[KF.hold_s], below, first)
-        # The device: a period of physics under the command applied at its start.
-        n_on = 0
-        for f in range(n):
-            powered[f] = em_mode[f // N_FINGERS] != _IDLE
-            n_on += 1 if powered[f] else 0
-            reach[f] = em_speed[f] * kf[KF.h]
-        flags = ki[KI.patient_flags]
-        if n_on:
-            flags |= ek.F_ANY_ON | (ek.F_ALL_ON if n_on == n else 0)
-        row = i * substeps
-        ek.integrate(
-            x, v, ref, ref_rate, fatigue, powered, em_setpoint, reach,
-            x_int[row : row + substeps + 1], v_int[row : row + substeps + 1],
-            shape[row : row + substeps + 1], at, times[row : row + substeps + 1], p, slk,
-            substeps, flags, eo,
-        )  # fmt: skip
-        for f in range(n):
-            x[f] = eo[ek.O_X, f]
-            v[f] = eo[ek.O_V, f]
-            ref[f] = eo[ek.O_REF, f]
-            ref_rate[f] = eo[ek.O_REF_RATE, f]
-            fs[FS.motor, f] = eo[ek.O_MOTOR, f]
-            fatigue[f] = eo[ek.O_FATIGUE, f]
-            finger[f] = eo[ek.O_FINGER, f]
-            fs[FS.active_force, f] = eo[ek.O_ACTIVE, f]
-            fs[FS.resistive_force, f] = eo[ek.O_RESIST, f]
-        # The command answering this period's STATE, applied at its end.
-        ek.take_command(
-            mode_out, safe_sp, safe_speed, em_mode, x, ref, _IDLE, em_mode, em_setpoint,
-            em_speed, ref,
-        )  # fmt: skip
-        # The next STATE's measurement.
-        ek.measure(
-            x, finger, noise[i], kf[KF.position_resolution], kf[KF.force_resolution], meas_x, meas_f
-        )
 
 
 def _closed_loop(
-    bounds, fs, fb, ctrl_mode, em_mode, wa, wc, ta, tc, good_wa, good_wc, xb, scratch, p,
-    at, x_int, v_int, shape, times, noise, events, counts, c, rk, sk, slk, ex, kf, ki, wf,
-    wb, case, ws, no_session, trace_f, trace_case, trace_s, traced_rows,
+    bounds, fs, fb, sessions, actor, critic, xb, scratch, p, at, x_int, v_int, shape, times,
+    noise, events, counts, c, rlnn_k, safety_k, slide_k, exercise_k, loop_k, loop_i, wf,
+    case, trace_f, trace_case, trace_s, traced_rows,
 ):  # fmt: skip
-    """``ki[KI.periods]`` periods of every session; ``bounds`` (groups + 1,) divides
+    """``loop_i[KI.periods]`` periods of every session; ``bounds`` (groups + 1,) divides
     the sessions into groups run apart (on threads, in the ``_batch`` variant)."""
-    rlnn = ki[KI.rlnn] != 0
+    rlnn = loop_i[KI.rlnn] != 0
     for g in prange(bounds.shape[0] - 1):
         s0, s1 = bounds[g], bounds[g + 1]
         f0, f1 = s0 * N_FINGERS, s1 * N_FINGERS
         r0, r1 = (f0, f1) if rlnn else (0, 0)
         _chunk(
-            fs[:, f0:f1], fb[:, f0:f1], ctrl_mode[s0:s1], em_mode[s0:s1], wa[r0:r1],
-            wc[r0:r1], ta[r0:r1], tc[r0:r1], good_wa[r0:r1], good_wc[r0:r1], xb[r0:r1],
-            scratch[r0:r1], p[:, f0:f1], at[f0:f1], x_int, v_int, shape, times,
-            noise[:, f0:f1], events[:, f0:f1], counts[g], c, rk, sk, slk, ex, kf, ki,
-            wf[:, f0:f1], wb[:, f0:f1], case[f0:f1], ws[:, s0:s1], no_session[s0:s1],
-            trace_f[:, :, f0:f1], trace_case[:, f0:f1], trace_s[:, :, s0:s1], traced_rows,
+            fs[:, f0:f1], fb[:, f0:f1], sessions[:, s0:s1], actor[r0:r1],
+            critic[r0:r1], xb[r0:r1], scratch[r0:r1], p[:, f0:f1], at[f0:f1], x_int,
+            v_int, shape, times, noise[:, f0:f1], events[:, f0:f1], counts[g], c, rlnn_k, safety_k,
+            slide_k, exercise_k, loop_k, loop_i, wf[:, f0:f1], case[f0:f1], trace_f[:, :, f0:f1],
+            trace_case[:, f0:f1], trace_s[:, :, s0:s1], traced_rows,
         )  # fmt: skip
 
 
@@ -304,6 +341,27 @@ def unsupported(loop: Loop, em: Emulator) -> str | None:
     return None
 
 
+def _settings(loop: Loop, em: Emulator) -> tuple[np.ndarray, np.ndarray]:
+    """The closed loop's float and integer settings (``KF``, ``KI``) of the loop and the
+    emulator; the RLNN's and the tracing's are the caller's to fill."""
+    ctrl, rl = loop.controller, loop.controller.rlnn
+    slide = em.slide
+    loop_k = np.zeros(len(KF))
+    loop_k[KF.period] = ctrl.period_s
+    loop_k[KF.preset] = rl.cfg.preset_error if rl is not None else 0.0
+    loop_k[KF.hold_s] = loop.convergence.hold_s
+    loop_k[KF.h] = em.integrator.h
+    loop_k[KF.position_resolution] = slide.position_resolution_mm
+    loop_k[KF.force_resolution] = slide.force_resolution_n
+    loop_k[KF.metrics_dt] = loop.metrics.period_s
+    loop_i = np.zeros(len(KI), dtype=np.int64)
+    loop_i[KI.substeps] = slide.substeps
+    loop_i[KI.ctrl_flags] = ctrl.kernel_flags
+    loop_i[KI.patient_flags] = em.patient.kernel_flags
+    loop_i[KI.rlnn] = rl is not None
+    return loop_k, loop_i
+
+
 def run_closed_loop(
     loop: Loop,
     em: Emulator,
@@ -334,57 +392,32 @@ def run_closed_loop(
     _take(loop, em, fs)
     fs[FS.meas_x], fs[FS.meas_f] = position, force
     fb = np.zeros((len(FB), n), dtype=bool)
-    fb[FB.passive] = ctrl.passive_fingers()
-    if rl is not None:
-        fb[FB.have_prev], fb[FB.converged] = rl.have_prev, rl.converged
-    *nets, rk, ri = ctrl.network_args()  # wa, ..., scratch; the RLNN's constants, ints
-    ctrl_mode = ctrl.mode.copy()
-    em_mode = em.mode.copy()
-    ex = ctrl.exercise_constants()
-    slide, integ = em.slide, em.integrator
-    kf = np.zeros(len(KF))
-    kf[KF.period] = ctrl.period_s
-    kf[KF.preset] = rl.cfg.preset_error if rl is not None else 0.0
-    kf[KF.hold_s] = loop.convergence.hold_s
-    kf[KF.h] = integ.h
-    kf[KF.position_resolution] = slide.position_resolution_mm
-    kf[KF.force_resolution] = slide.force_resolution_n
-    kf[KF.metrics_dt] = loop.metrics.period_s
-    ki = np.zeros(len(KI), dtype=np.int64)
-    ki[: len(blocks.RLNN_I)] = ri
-    ki[KI.substeps] = slide.substeps
-    ki[KI.ctrl_flags] = ctrl.kernel_flags
-    ki[KI.patient_flags] = em.patient.kernel_flags
-    ki[KI.rlnn] = rl is not None
-    ki[KI.trace] = on_block is not None
+    fb[: len(blocks.FINGER)] = ctrl.flags_block
+    sessions = np.zeros((len(CS), ns), dtype=np.int64)  # never held or stopped
+    sessions[CS.mode] = ctrl.mode
+    sessions[CS.device_mode] = em.mode
+    actor, critic, xb, scratch, rlnn_k, rlnn_i = ctrl.network_args()
+    exercise_k = ctrl.exercise_constants()
+    loop_k, loop_i = _settings(loop, em)
+    loop_i[: len(blocks.RLNN_I)] = rlnn_i
+    loop_i[KI.trace] = on_block is not None
     traced = [i for key in TRACED_KEYS for i in blocks.INTERNALS if i.recorded == key]
     traced_rows = np.array([i.row for i in traced], dtype=np.int64)
     learning = np.array([r for r, i in enumerate(traced) if i.learning], dtype=np.int64)
-    threads = max(1, threads)
-    groups = min(ns, -(-ns // GROUP_SESSIONS))
-    groups = min(ns, -(-groups // threads) * threads)  # the threads share them evenly
-    bounds = np.linspace(0, ns, groups + 1).round().astype(np.int64)
+    bounds = _group_bounds(ns, max(1, threads))
     run = closed_loop_batch if threads > 1 else closed_loop
-    counts = np.zeros((groups, len(blocks.SAFETY_COUNT)), dtype=np.int64)
-    work = (
-        np.zeros((N_WORK, n)),
-        np.zeros((len(WB), n), dtype=bool),
-        np.zeros(n, dtype=np.int8),
-        np.zeros((2, ns), dtype=np.int64),
-        np.zeros(ns, dtype=bool),  # no session is held or stopped
-    )
+    counts = np.zeros((len(bounds) - 1, len(blocks.SAFETY_COUNT)), dtype=np.int64)
+    wf, case = np.zeros((N_WORK, n)), np.zeros(n, dtype=np.int8)
+    slide, integ = em.slide, em.integrator
     substeps, h = slide.substeps, integ.h
     done = 0
     try:
         while done < n_steps:
             k = _block_length(k0 + done, k0 + n_steps, ctrl.period_s)
-            ki[KI.k0] = k0 + done
-            ki[KI.periods] = k
-            ki[KI.rl_steps] = rl.steps if rl is not None else 0
-            # The times of the block's sub-steps, accumulated as the emulator does.
-            times = [em.t]
-            for _ in range(k * substeps):
-                times.append(times[-1] + h)
+            loop_i[KI.k0] = k0 + done
+            loop_i[KI.periods] = k
+            loop_i[KI.rl_steps] = rl.steps if rl is not None else 0
+            times = _substep_times(em.t, k * substeps, h)
             x_int, v_int, shape, at = em.intentions(times)
             noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
             events = np.zeros((k, n), dtype=np.uint8)
@@ -396,20 +429,12 @@ def run_closed_loop(
                 traced_rows,
             )
             run(
-                bounds, fs, fb, ctrl_mode, em_mode, *nets, em.patient.kernel_params,
+                bounds, fs, fb, sessions, actor, critic, xb, scratch, em.patient.kernel_params,
                 np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
-                noise, events, counts, ctrl.constants, rk, safety.constants, integ.kernel_constants,
-                ex, kf, ki, *work, *trace,
+                noise, events, counts, ctrl.constants, rlnn_k, safety.constants,
+                integ.kernel_constants, exercise_k, loop_k, loop_i, wf, case, *trace,
             )  # fmt: skip
-            em.t = times[-1]
-            em.commands_applied += k
-            if rl is not None:
-                rl.steps += k
-            loop.metrics.steps += k
-            for period, finger in zip(*np.nonzero(events), strict=True):
-                ctrl.events.append(
-                    ((k0 + done + int(period)) * ctrl.period_s, int(finger), "nan_recovery")
-                )
+            _count_block(loop, em, k0 + done, k, times[-1], events)
             if on_block is not None:
                 if rl is None:  # the RLNN's internals of a controller without one
                     trace[0][:, len(TRACE) + learning] = 0.0
@@ -422,8 +447,39 @@ def run_closed_loop(
         # so far are then all the objects have seen): the controller's, PID's, RLNN's
         # and safety stage's rows are copied into their state blocks, the others are
         # new arrays, as a period makes them.
-        _hand_back(loop, em, fs, fb, em_mode, counts)
+        _hand_back(loop, em, fs, fb, sessions[CS.device_mode].copy(), counts)
     return fs[FS.meas_x].copy(), fs[FS.meas_f].copy()
+
+
+def _group_bounds(ns: int, threads: int) -> np.ndarray:
+    """The first session of each group, then ``ns``: groups of at most
+    ``GROUP_SESSIONS`` sessions, as many as the threads share evenly."""
+    groups = min(ns, -(-ns // GROUP_SESSIONS))
+    groups = min(ns, -(-groups // threads) * threads)
+    return np.linspace(0, ns, groups + 1).round().astype(np.int64)
+
+
+def _substep_times(t0: float, count: int, h: float) -> list[float]:
+    """The times of a block's sub-steps from ``t0``, accumulated as the emulator does."""
+    times = [t0]
+    for _ in range(count):
+        times.append(times[-1] + h)
+    return times
+
+
+def _count_block(
+    loop: Loop, em: Emulator, first: int, k: int, t_end: float, events: np.ndarray
+) -> None:
+    """A block of ``k`` periods from period ``first`` ran: the objects' clocks and
+    counters move on, and its NaN recoveries become the controller's events."""
+    ctrl = loop.controller
+    em.t = t_end
+    em.commands_applied += k
+    if ctrl.rlnn is not None:
+        ctrl.rlnn.steps += k
+    loop.metrics.steps += k
+    for period, finger in zip(*np.nonzero(events), strict=True):
+        ctrl.events.append(((first + int(period)) * ctrl.period_s, int(finger), "nan_recovery"))
 
 
 def _block_length(first: int, end: int, period_s: float) -> int:
@@ -465,12 +521,11 @@ def _hand_back(
     counts: np.ndarray,
 ) -> None:
     """``run_closed_loop``'s state blocks back into the objects."""
-    rl, safety = loop.controller.rlnn, loop.safety
+    safety = loop.safety
     _give_back(loop, em, fs)
     em.mode = em_mode
     safety.add_counts(counts.sum(axis=0))
-    if rl is not None:
-        rl.have_prev, rl.converged = fb[FB.have_prev].copy(), fb[FB.converged].copy()
+    loop.controller.flags_block[...] = fb[: len(blocks.FINGER)]
 
 
 recompile_when_changed(

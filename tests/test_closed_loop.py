@@ -78,7 +78,7 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
             state[f"rlnn.{k}"] = getattr(rl, k)
         for k, w in rl.weights().items():
             state[f"rlnn.{k}"] = w
-        for k in ("_ta", "_tc", "_xb"):  # traces, and the last inputs
+        for k in ("actor", "critic", "_xb"):  # weights, traces, good ones; the last inputs
             state[f"rlnn.{k}"] = getattr(rl, k)
         state["rlnn.steps"] = np.array(rl.steps)
     return state

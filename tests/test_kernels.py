@@ -990,11 +990,7 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
 def commanded(ctrl: Controller, setpoint: np.ndarray) -> None:
     """The anti-windup of a period (``kernels.controller_commanded``) on ``ctrl``'s live
     state rows."""
-    pid = ctrl.pid
-    kernels.controller_commanded(
-        setpoint, ctrl.position_now, ctrl.velocity, pid.offset, pid.integral, ctrl.lead_s,
-        ctrl.last_offset, pid.offset, pid.integral,
-    )  # fmt: skip
+    kernels.controller_commanded(setpoint, ctrl.state_block, ctrl.lead_s)
 
 
 def test_an_unchanged_setpoint_is_not_a_cut() -> None:
