@@ -237,21 +237,21 @@ def nan_guard(rlnn, held, meas_x, meas_f, block, st, fb, c, actor, critic):
 
 
 @kernel(inline="always")
-def exercise_targets(t_lead, sessions, exercise_k, block):
-    """Each finger's target and its velocity at ``t_lead`` into ``block``: the active
-    exercise's (``grasp_at``), or the passive one's (``cpm_at``) for a PASSIVE session."""
-    x_ref, v_ref = block[B_X_REF], block[B_V_REF]
-    xa, va = grasp_at(t_lead, exercise_k[0], exercise_k[1], exercise_k[2], exercise_k[3])
+def exercise_targets(t, sessions, exercise_k, x_out, v_out):
+    """Each finger's target and its velocity at ``t`` into ``x_out`` and ``v_out``: the
+    active exercise's (``grasp_at``), or the passive one's (``cpm_at``) for a PASSIVE
+    session (``sessions``: a ``SESSION`` block)."""
+    xa, va = grasp_at(t, exercise_k[0], exercise_k[1], exercise_k[2], exercise_k[3])
     xp, vp = xa, va
     modes = sessions[SESSION.mode]
     for s in range(modes.shape[0]):
         if modes[s] == _PASSIVE:
-            xp, vp = cpm_at(t_lead, exercise_k[4], exercise_k[5], exercise_k[6], exercise_k[7])
+            xp, vp = cpm_at(t, exercise_k[4], exercise_k[5], exercise_k[6], exercise_k[7])
             break
-    for f in range(x_ref.shape[0]):
+    for f in range(x_out.shape[0]):
         passive = modes[f // N_FINGERS] == _PASSIVE
-        x_ref[f] = xp if passive else xa
-        v_ref[f] = vp if passive else va
+        x_out[f] = xp if passive else xa
+        v_out[f] = vp if passive else va
 
 
 def _command_period(
@@ -286,7 +286,7 @@ def _command_period(
     modes = sessions[SESSION.mode]
     converged_now = fb[FINGER.converged_now]
     if (ctrl_flags & ck.CF_TARGETS_GIVEN) == 0:
-        exercise_targets(t_lead, sessions, exercise_k, block)
+        exercise_targets(t_lead, sessions, exercise_k, block[B_X_REF], block[B_V_REF])
     rl_flags = turn_flags(steps, rlnn_i)
     held = 0
     bad_out = 0

@@ -37,7 +37,7 @@ from core import command_kernels as cmd
 from core import exercise as ex_module
 from core import kernels as ck
 from core.convergence import watch_convergence
-from core.exercise import ContinuousPassiveMotion, GraspRelease, cpm_at, grasp_at
+from core.exercise import ContinuousPassiveMotion, GraspRelease
 from core.kernels import kernel, recompile_when_changed, serial_and_batch
 from core.layout import names, rows
 from core.protocol import N_FINGERS, Mode
@@ -101,29 +101,15 @@ command, the exercise target at ``t``; the recorded internals follow."""
 TRACE_S = rows("TracedSessions", "mode", "status", "command_mode", "command_flags")
 """A traced period's rows per session: the STATE's mode and status, the COMMAND's."""
 # Rows of the float work space (``wf``): the period's block
-# (``core.command_kernels.command_period``'s), the target, the servo's reach per
-# sub-step, then the physics' outputs (``emulator.kernels`` ``O_*``).
+# (``core.command_kernels.command_period``'s), the target and its velocity, the servo's
+# reach per sub-step, then the physics' outputs (``emulator.kernels`` ``O_*``).
 W_TARGET = blocks.N_RT_ROWS
-W_REACH = W_TARGET + 1
-W_PHYSICS = W_TARGET + 2
+W_TARGET_V = W_TARGET + 1
+W_REACH = W_TARGET + 2
+W_PHYSICS = W_TARGET + 3
 N_WORK = W_PHYSICS + ek.N_OUT
 
-_IDLE, _PASSIVE = int(Mode.IDLE), int(Mode.PASSIVE)
-
-
-@kernel(inline="always")
-def exercise_at(t, sessions, exercise_k, target):
-    """Each finger's exercise target at ``t`` (the measures'; the controller aims at
-    ``t`` plus its lead) into ``target``."""
-    xa, _ = grasp_at(t, exercise_k[0], exercise_k[1], exercise_k[2], exercise_k[3])
-    xp = xa
-    modes = sessions[CS.mode]
-    for s in range(modes.shape[0]):
-        if modes[s] == _PASSIVE:
-            xp, _ = cpm_at(t, exercise_k[4], exercise_k[5], exercise_k[6], exercise_k[7])
-            break
-    for f in range(target.shape[0]):
-        target[f] = xp if modes[f // N_FINGERS] == _PASSIVE else xa
+_IDLE = int(Mode.IDLE)
 
 
 @kernel(inline="always")
@@ -250,7 +236,8 @@ def _chunk(
     no_target = loop_k[:0]
     for i in range(loop_i[KI.periods]):
         t = (loop_i[KI.k0] + i) * period
-        exercise_at(t, sessions, exercise_k, wf[W_TARGET])
+        # The exercise at t (the measures'; the controller aims at t + lead).
+        cmd.exercise_targets(t, sessions, exercise_k, wf[W_TARGET], wf[W_TARGET_V])
         if traced:
             trace_state(i, fs, sessions, slide_k[ek.S_TRAVEL], trace_f, trace_s)
         n_bad = cmd.command_period(
@@ -421,13 +408,7 @@ def run_closed_loop(
             x_int, v_int, shape, at = em.intentions(times)
             noise = em.rng.normal(0.0, slide.force_noise_n, (k, n))
             events = np.zeros((k, n), dtype=np.uint8)
-            kt = k if on_block is not None else 0
-            trace = (
-                np.zeros((kt, len(TRACE) + len(traced_rows), n)),
-                np.zeros((kt, n), dtype=np.int8),
-                np.zeros((kt, len(TRACE_S), ns), dtype=np.int64),
-                traced_rows,
-            )
+            trace = _new_trace(k if on_block is not None else 0, traced_rows, n, ns)
             run(
                 bounds, fs, fb, sessions, actor, critic, xb, scratch, em.patient.kernel_params,
                 np.ascontiguousarray(at, dtype=np.int64), x_int, v_int, shape, np.array(times),
@@ -449,6 +430,19 @@ def run_closed_loop(
         # new arrays, as a period makes them.
         _hand_back(loop, em, fs, fb, sessions[CS.device_mode].copy(), counts)
     return fs[FS.meas_x].copy(), fs[FS.meas_f].copy()
+
+
+def _new_trace(
+    periods: int, traced_rows: np.ndarray, n: int, ns: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A block's trace for ``periods`` periods (0: untraced): ``_chunk``'s ``trace_f``,
+    ``trace_case``, ``trace_s`` and ``traced_rows``."""
+    return (
+        np.zeros((periods, len(TRACE) + len(traced_rows), n)),
+        np.zeros((periods, n), dtype=np.int8),
+        np.zeros((periods, len(TRACE_S), ns), dtype=np.int64),
+        traced_rows,
+    )
 
 
 def _group_bounds(ns: int, threads: int) -> np.ndarray:
