@@ -31,13 +31,14 @@ from amadeo_tui.sessions import (
     run_many,
 )
 from amadeo_tui.termplot import line_plot
-from core.controllers import ControllerConfig, ControllerKind
+from core.controllers import ControllerConfig, Estimate
 from core.engine import SafePolicy, Session, SessionInfo, Summary
 from core.link import LinkError
 from core.protocol import FINGERS, N_FINGERS, Mode
 from core.recording import Recording, RecordingError, read_recording, recover
 from core.report import SessionReport, report, series, write_csv
 from core.rlnn import RLNN, RLNNConfig, WeightsFileError
+from core.variants import Variant
 from emulator.patient import PatientFileError, load
 
 UI_NICENESS = 10
@@ -75,6 +76,52 @@ PatientIdOption = Annotated[
     str, typer.Option(help="Pseudonymous patient id stored in the recording.")
 ]
 """Options ``run`` and ``console`` share."""
+
+
+ControllerOption = Annotated[
+    str,
+    typer.Option(
+        help="rlnn (RLNN+PID), pid or constant, with modifiers: rlnn+frozen, rlnn+zero, "
+        "rlnn+persistence, pid+shared (governor and hold), +governor, +no-hold...",
+    ),
+]
+FrozenOption = Annotated[
+    bool, typer.Option("--frozen", help="rlnn: no learning (an ablation; modifier +frozen).")
+]
+ZeroOption = Annotated[
+    bool,
+    typer.Option("--zero-weights", help="rlnn: start from all-zero weights (an ablation; +zero)."),
+]
+EstimateOption = Annotated[
+    Estimate,
+    typer.Option(
+        help="rlnn: the patient force the AAN uses: the network's estimate, or the last "
+        "measured one (persistence, an ablation; +persistence).",
+    ),
+]
+
+
+def controller_variant(
+    controller: str,
+    frozen: bool = False,
+    zero_weights: bool = False,
+    estimate: Estimate = Estimate.NETWORK,
+) -> Variant:
+    """``--controller`` with the ablation flags as its modifiers (one-line error)."""
+    extra = [
+        name
+        for name, on in (
+            ("frozen", frozen),
+            ("zero", zero_weights),
+            ("persistence", estimate == Estimate.PERSISTENCE),
+        )
+        if on
+    ]
+    try:
+        return Variant.parse("+".join([controller, *extra]))
+    except ValueError as exc:
+        fail(f"--controller: {exc}")
+        raise  # not reached: fail exits
 
 
 class ModeName(StrEnum):
@@ -170,9 +217,10 @@ def summary_table(summary: Summary) -> Table:
 def run(
     device: DeviceOption = "sim",
     patient: PatientOption = "moderate",
-    controller: Annotated[
-        ControllerKind, typer.Option(help="rlnn (RLNN+PID), pid, or constant (standard protocol).")
-    ] = ControllerKind.RLNN,
+    controller: ControllerOption = "rlnn",
+    frozen: FrozenOption = False,
+    zero_weights: ZeroOption = False,
+    estimate: EstimateOption = Estimate.NETWORK,
     duration: Annotated[float, typer.Option(help="Session length, s.", min=0.01)] = 60.0,
     seed: Annotated[
         int, typer.Option(help="Seed of every random thing in the session.", min=0)
@@ -213,7 +261,7 @@ def run(
     req = SessionRequest(
         device=device,
         patient=patient,
-        controller=controller,
+        controller=controller_variant(controller, frozen, zero_weights, estimate),
         duration_s=duration,
         seed=seed,
         mode=Mode.PASSIVE if mode == ModeName.passive else Mode.ACTIVE,
@@ -315,9 +363,10 @@ def batch(
     patients: Annotated[
         str, typer.Option(help="Comma-separated presets or .toml files.")
     ] = "healthy,mild,moderate,severe,flaccid",
-    controller: Annotated[
-        ControllerKind, typer.Option(help="rlnn, pid or constant.")
-    ] = ControllerKind.RLNN,
+    controller: ControllerOption = "rlnn",
+    frozen: FrozenOption = False,
+    zero_weights: ZeroOption = False,
+    estimate: EstimateOption = Estimate.NETWORK,
     sessions: Annotated[int, typer.Option(help="Sessions per patient.", min=1, max=10000)] = 1,
     duration: Annotated[float, typer.Option(help="Session length, s.", min=0.01)] = 60.0,
     seed: Annotated[int, typer.Option(help="Seed of the batch.", min=0)] = 1,
@@ -337,8 +386,9 @@ def batch(
     names = [p.strip() for p in patients.split(",") if p.strip()]
     if not names:
         fail("--patients needs at least one patient")
+    variant = controller_variant(controller, frozen, zero_weights, estimate)
     params = [load(n) for n in names for _ in range(sessions)]
-    config = ControllerConfig(kind=controller)
+    config = variant.apply(ControllerConfig())
     with progress_bar(f"{len(params)} sessions") as bar, preparing_notice() as started:
         task = bar.add_task("batch", total=100)
 
@@ -348,13 +398,13 @@ def batch(
 
         result = run_many(params, config, duration, seed, progress, threads=threads)
     summaries = [
-        result.summary(i, SessionInfo(p.name, seed, str(controller), "sim"))
+        result.summary(i, SessionInfo(p.name, seed, variant.name, "sim"))
         for i, p in enumerate(params)
     ]
     if as_json:
         print(json.dumps([s.to_json() for s in summaries]))
         return
-    table = Table(title=f"{controller}: {len(params)} sessions of {duration:g} s")
+    table = Table(title=f"{variant}: {len(params)} sessions of {duration:g} s")
     for col in (
         "session",
         "patient",
@@ -717,9 +767,7 @@ def read_report(path: Path) -> tuple[Recording, SessionReport]:
 def console_cmd(
     device: DeviceOption = "emulator",
     patient: PatientOption = "moderate",
-    controller: Annotated[
-        ControllerKind, typer.Option(help="rlnn (RLNN+PID), pid, or constant.")
-    ] = ControllerKind.RLNN,
+    controller: ControllerOption = "rlnn",
     duration: Annotated[float, typer.Option(help="Session length, s.", min=1.0)] = 300.0,
     seed: Annotated[int, typer.Option(help="Seed of every random thing.", min=0)] = 1,
     period_ms: PeriodOption = 10.0,
@@ -734,7 +782,7 @@ def console_cmd(
     req = SessionRequest(
         device=device,
         patient=patient,
-        controller=controller,
+        controller=controller_variant(controller),
         duration_s=duration,
         seed=seed,
         period_s=period_ms / 1000.0,

@@ -25,6 +25,7 @@ from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from core.protocol import N_FINGERS, Mode, State
 from core.recording import Recorder, RecordingError, new_recording_path
 from core.rlnn import RLNNConfig, read_weights
+from core.variants import Variant
 from emulator.device import BatchSimulator, SimulatedDevice
 from emulator.patient import PatientParams, load
 from emulator.robot import Emulator
@@ -42,7 +43,9 @@ class SetupError(ValueError):
 class SessionRequest:
     device: str = "sim"
     patient: str = "moderate"
-    controller: ControllerKind = ControllerKind.RLNN
+    controller: Variant | ControllerKind | str = ControllerKind.RLNN
+    """The controller and its modifiers (``core.variants``: ``rlnn``, ``pid+shared``...);
+    a kind or a name is read as its ``Variant``."""
     duration_s: float = 60.0
     seed: int = 1
     mode: Mode = Mode.ACTIVE
@@ -53,15 +56,17 @@ class SessionRequest:
     rlnn: RLNNConfig | None = None
     """The RLNN's settings (hidden units, learning); None: those of ``base``."""
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "controller", Variant.parse(self.controller))
+
 
 def controller_config(
     req: SessionRequest, base: ControllerConfig | None = None
 ) -> ControllerConfig:
     base = base or ControllerConfig()
     rlnn = base.rlnn if req.rlnn is None else req.rlnn
-    return replace(
-        base, kind=req.controller, mode=req.mode, sensitivity=tuple(req.sensitivity), rlnn=rlnn
-    )
+    config = replace(base, mode=req.mode, sensitivity=tuple(req.sensitivity), rlnn=rlnn)
+    return Variant.parse(req.controller).apply(config)
 
 
 def intention_for(config: ControllerConfig) -> GraspRelease | ContinuousPassiveMotion:

@@ -50,6 +50,13 @@ class ControllerKind(StrEnum):
     CONSTANT = "constant"
 
 
+class Estimate(StrEnum):
+    """Where an rlnn controller's patient force comes from."""
+
+    NETWORK = "network"
+    PERSISTENCE = "persistence"
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     kind: ControllerKind = ControllerKind.RLNN
@@ -68,19 +75,28 @@ class ControllerConfig:
     velocity_filter: float = 0.5
     lead_periods: float = 1.5
     """How far ahead (in periods) setpoints aim: the command's latency."""
+    governor: bool | None = None
+    """Use the governor (``governor_n``)? None: for rlnn only (``uses_governor``). Any
+    controller may: a comparison then credits the RLNN with what the network does."""
+    hold: bool | None = None
+    """Use the hold rule (``hold_band_n``)? None: for rlnn only (``uses_hold``)."""
+    estimate: Estimate = Estimate.NETWORK
+    """rlnn: the patient's force the AAN works from: the network's estimate, trusted
+    by its online error, or ``persistence`` (the last measured force, as ``pid``; the
+    network still learns, unused: an ablation)."""
     governor_n: float = 2.25
-    """rlnn: how far the force handed to the PID may lead the anticipated force, N.
+    """How far the force handed to the PID may lead the anticipated force, N.
     While the governor limits the lead the PID's integral does not grow (conditional
     integration: no windup to carry the force past the target)."""
     hold_band_n: float = 0.25
-    """rlnn: a slide at rest whose measured force is within this of the desired force
+    """A slide at rest whose measured force is within this of the desired force
     stays at rest (the PID holds its offset and clears its integral), N. Against the
     slides' stiction (2.4 N static, 2.0 N kinetic) a resting slide only moves in
     stick-slip jumps, about 2 (2.4 - 2.0) k_f / (k_f + k_s) = 0.4 N on the isometric
     2 N/mm finger plus what the servo adds during the slip (~0.5 N): a correction
     smaller than half a jump cannot be made, only hunted for. 0: off."""
     hold_velocity_mm_s: float = 1.0
-    """rlnn: below this speed a slide counts as at rest for ``hold_band_n``, mm/s."""
+    """Below this speed a slide counts as at rest for ``hold_band_n``, mm/s."""
     slide_mass_kg: float = 0.25
     """Moving mass of a slide (the device's data), for the robot-force estimate, kg."""
     friction_velocity_mm_s: float = 3.0
@@ -95,6 +111,20 @@ class ControllerConfig:
             raise ValueError("hold_band_n and hold_velocity_mm_s must be >= 0")
         if not 0.0 <= self.constant_assist_n <= self.safety.max_force_n:
             raise ValueError("constant_assist_n must be within 0 and the safety force limit")
+        if not self.governor_n > 0:
+            raise ValueError("governor_n must be > 0")
+
+    @property
+    def uses_governor(self) -> bool:
+        """Is the governor on (``governor``, or by default for rlnn)?"""
+        return self.kind == ControllerKind.RLNN if self.governor is None else self.governor
+
+    @property
+    def uses_hold(self) -> bool:
+        """Is the hold rule on (``hold``, or by default for rlnn; never with a zero band
+        or speed)?"""
+        on = self.kind == ControllerKind.RLNN if self.hold is None else self.hold
+        return on and self.hold_band_n > 0 and self.hold_velocity_mm_s > 0
 
 
 class _BlockRow:
@@ -248,7 +278,6 @@ class Controller:
         """The settings' constants (computed once: the settings do not change after
         construction)."""
         cfg = self.cfg
-        self._hold_on = cfg.hold_band_n > 0 and cfg.hold_velocity_mm_s > 0
         self._unit_stiffness = cfg.constant_stiffness_n_per_mm == 1.0  # x * 1.0 is x
         self._cpm_speed = min(VELOCITY_MAX_CM_S, (1.5 * cfg.exercise.cpm_speed_mm_s + 5.0) / 10.0)
         self._k = self._kernel_constants()
@@ -257,7 +286,9 @@ class Controller:
             (kernels.CF_RLNN if self.rlnn is not None else 0)
             | (kernels.CF_RESIDUAL if cfg.rlnn.residual else 0)
             | (kernels.CF_CONSTANT if cfg.kind == ControllerKind.CONSTANT else 0)
-            | (kernels.CF_HOLD if self._hold_on else 0)
+            | (kernels.CF_HOLD if cfg.uses_hold else 0)
+            | (kernels.CF_GOVERNOR if cfg.uses_governor else 0)
+            | (kernels.CF_PERSISTENCE if cfg.estimate == Estimate.PERSISTENCE else 0)
             | (kernels.CF_UNIT_STIFFNESS if aan.tracking_stiffness_n_per_mm == 1.0 else 0)
             | (kernels.CF_UNIT_RAMP if aan.ramp_mm == 1.0 else 0)
             | (kernels.CF_UNIT_CONSTANT_STIFFNESS if self._unit_stiffness else 0)

@@ -460,6 +460,8 @@ CF_UNIT_STIFFNESS = 32
 CF_UNIT_RAMP = 64
 CF_UNIT_CONSTANT_STIFFNESS = 128
 CF_TARGETS_GIVEN = 256
+CF_GOVERNOR = 512
+CF_PERSISTENCE = 1024
 
 # AAN cases (core.aan.AANCase).
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
@@ -589,12 +591,13 @@ def pid_update(error, measured, prev_measured, derivative, offset, integral, fre
 @kernel(inline="always")
 def controller_output_finger(f, block, st, passive, rlnn_k, force_target, c, flags, case_out):
     """The rest of a controller period after the RLNN for finger ``f``: the patient's force
-    (the RLNN's estimate, trusted by its online error), the AAN assistance (or the
-    standard protocol's, or a force target), the robot-force estimate, the RLNN's
-    governor and hold, the PID force loop, the setpoint and speed, PASSIVE's position
-    control (``passive``: is the finger's session PASSIVE?). Reads the period's
-    ``block`` (its inputs, targets and RLNN outputs) and the controller's state block
-    ``st`` (``ST`` rows).
+    (the RLNN's estimate, trusted by its online error; the measured force without the
+    RLNN or with ``CF_PERSISTENCE``), the AAN assistance (or the standard protocol's,
+    or a force target), the robot-force estimate, the governor (``CF_GOVERNOR``) and
+    the hold rule (``CF_HOLD``), which any controller may use, the PID force loop, the
+    setpoint and speed, PASSIVE's position control (``passive``: is the finger's
+    session PASSIVE?). Reads the period's ``block`` (its inputs, targets and RLNN
+    outputs) and the controller's state block ``st`` (``ST`` rows).
 
     Writes the block's ``CTRL_OUT`` rows (the PID's new state among them) and
     ``case_out``. Returns 1 if its setpoint or assistance is not finite, else 0.
@@ -611,7 +614,7 @@ def controller_output_finger(f, block, st, passive, rlnn_k, force_target, c, fla
     vr = v_ref[f]
     # The patient's force: the RLNN's estimate as far as its online error allows.
     trust, estimate, patient = 0.0, force, force
-    if rlnn:
+    if rlnn and not flags & CF_PERSISTENCE:
         u, online_error = block[B_RLNN + RLNN_OUT.u, f], block[B_RLNN + RLNN_OUT.error, f]
         trust, estimate, patient = trusted_estimate(
             force, u, online_error, (flags & CF_RESIDUAL) != 0, rlnn_k, c[CTRL_K.scale]
@@ -635,11 +638,11 @@ def controller_output_finger(f, block, st, passive, rlnn_k, force_target, c, fla
     reference = desired
     hold = False
     freeze = False
-    if rlnn and trust > 0.0:
+    if flags & CF_GOVERNOR:
         reference, freeze = governed(desired, robot_est, c[CTRL_K.governor])
-        if flags & CF_HOLD:
-            measured = -force if targeted else robot_now
-            hold = at_rest_on_target(desired, measured, v, c)
+    if flags & CF_HOLD:
+        measured = -force if targeted else robot_now
+        hold = at_rest_on_target(desired, measured, v, c)
     new_offset, new_integral, derivative, rate = pid_update(
         reference - robot_est, robot_est, st[ST.pid_prev_measured, f],
         st[ST.pid_derivative, f], st[ST.pid_offset, f], st[ST.pid_integral, f], freeze,

@@ -110,11 +110,28 @@ def test_a_corrupt_weights_file_is_refused(tmp_path: Path) -> None:
 
 
 def test_a_wrong_option_value_is_a_usage_error() -> None:
-    res = amadeo("run", "--controller", "magic")
+    res = amadeo("run", "--mode", "magic")
     assert res.returncode == 2
     assert "Traceback" not in res.stderr
     errors = [line for line in res.stderr.splitlines() if line.startswith("Error:")]
     assert len(errors) == 1 and "'magic' is not one of" in errors[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--controller", "magic"), "unknown controller 'magic' (known: rlnn, pid, constant)"),
+        (("--controller", "pid", "--frozen"), "'frozen' is an rlnn modifier, not pid's"),
+        (("--controller", "rlnn+turbo"), "unknown modifier 'turbo'"),
+    ],
+)
+def test_a_wrong_controller_is_one_error_line(args: tuple[str, ...], message: str) -> None:
+    for command in ("run", "batch"):
+        res = amadeo(command, *args, "--duration", "1")
+        assert res.returncode == 2, res.stderr
+        assert "Traceback" not in res.stderr
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"error: --controller: {message}")
 
 
 @pytest.mark.parametrize("command", ["", "run", "batch", "step-response", "train"])

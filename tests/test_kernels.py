@@ -772,7 +772,9 @@ def assist_from_error(
 
 class RefController:
     """``Controller.step`` and ``commanded`` of 2d95fbf for the PID and CONSTANT kinds
-    (with ``core.pid.PID.update``, ``limit`` and ``reset``)."""
+    (with ``core.pid.PID.update``, ``limit`` and ``reset``), with the governor and the
+    hold rule written from their definitions (``ControllerConfig.governor_n``,
+    ``hold_band_n``)."""
 
     def __init__(self, cfg: ControllerConfig, n_sessions: int, period_s: float) -> None:
         n = n_sessions * F
@@ -829,8 +831,19 @@ class RefController:
             + aan.slide_damping_n_s_per_mm * v
         )
         robot = slide - f
+        # The governor: the PID's reference leads the robot force by at most governor_n,
+        # and its integral waits while it does. The hold rule: a slide at rest within
+        # hold_band_n of the desired force keeps its offset, its integral cleared.
+        reference, freeze, hold = desired, np.zeros(len(x), bool), np.zeros(len(x), bool)
+        if cfg.uses_governor:
+            lead = np.clip(desired - robot, -cfg.governor_n, cfg.governor_n)
+            reference, freeze = robot + lead, np.abs(lead) >= cfg.governor_n
+        if cfg.uses_hold:
+            hold = (np.abs(desired - robot) < cfg.hold_band_n) & (
+                np.abs(v) < cfg.hold_velocity_mm_s
+            )
         # PID.update on the force error, derivative on the measurement.
-        pid_error = desired - robot
+        pid_error = reference - robot
         prev_m = np.where(np.isnan(self.prev_measured), robot, self.prev_measured)
         b = pc.derivative_filter
         self.derivative = b * self.derivative + (1.0 - b) * (prev_m - robot)
@@ -839,8 +852,10 @@ class RefController:
         unclipped = self.integral + self.ki * pid_error
         grown = np.clip(unclipped, -ilim, ilim)
         into_clamp = (np.abs(self.offset) >= lim) & (pid_error * self.offset > 0)
-        self.integral = np.where(into_clamp, self.integral, grown)
+        self.integral = np.where(into_clamp | freeze, self.integral, grown)
         rate = self.kp * pid_error + self.integral + self.kd * self.derivative
+        self.integral = np.where(hold, 0.0, self.integral)
+        rate = np.where(hold, 0.0, rate)
         self.offset = np.clip(self.offset + rate, -lim, lim)
         setpoint = x + v * self.lead + self.offset
         speed = np.full(len(x), 10.0)
@@ -864,6 +879,8 @@ class RefController:
             ("integral limit", grown != unclipped),
             ("passive", passive),
             ("nan", bad),
+            ("governor", freeze & ~passive),
+            ("hold", hold & ~passive),
         ):
             if hit.any():
                 self.seen.add(label)
@@ -907,6 +924,16 @@ CONTROLLER_CASES = {
         pid=PIDConfig(derivative_filter=0.3, output_limit_mm=6.0, integral_limit_mm=0.03),
         velocity_filter=0.3,
         lead_periods=2.0,
+    ),
+    "pid-shared": ControllerConfig(  # the RLNN path's governor and hold rule, on a PID
+        kind=ControllerKind.PID,
+        sensitivity=(1.0, 0.9, 0.7, 0.5, 1.0),
+        governor=True,
+        hold=True,
+        governor_n=1.5,
+        hold_band_n=0.6,
+        hold_velocity_mm_s=3.0,
+        pid=PIDConfig(output_limit_mm=1.0),
     ),
     "constant": ControllerConfig(
         kind=ControllerKind.CONSTANT,
@@ -984,6 +1011,10 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
         expected.add("integral limit")
     if cfg.kind == ControllerKind.PID:
         expected |= {f"case {c}" for c in (TRACK, SUPPLY, FRICTION, ADEQUATE)}
+    if cfg.uses_governor:
+        expected.add("governor")
+    if cfg.uses_hold:
+        expected.add("hold")
     assert expected <= ref.seen, expected - ref.seen
 
 

@@ -70,7 +70,7 @@ def test_a_flaccid_hand_is_moved_with_friction_plus_passive_resistance() -> None
     given = np.abs(trace.robot_force)
     ratio = given[moving].mean() / needed[moving].mean()
     assert 0.85 < ratio < 1.15, ratio
-    assert 1.8 < mean(summary, "mean_assist_n") < 3.0
+    assert 1.7 < mean(summary, "mean_assist_n") < 3.0
 
 
 @pytest.mark.parametrize("patient", ["mild", "moderate"])

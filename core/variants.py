@@ -1,0 +1,91 @@
+"""Controllers by name, with their ablations: ``rlnn``, ``rlnn+frozen``, ``pid+shared``.
+
+A variant is a controller kind and modifiers, each of which changes one mechanism, so
+a comparison of two variants credits each mechanism with what it does:
+
+=============  ======================================================================
+modifier       what it changes
+=============  ======================================================================
+frozen         rlnn: no learning (the network as initialised, or as loaded)
+zero           rlnn: every weight starts at zero (only the output biases can learn)
+persistence    rlnn: the AAN's patient force is the last measured one, as ``pid``'s
+               (the network still learns, unused)
+governor       the governor on (``ControllerConfig.governor_n``); ``no-governor`` off
+hold           the hold rule on (``ControllerConfig.hold_band_n``); ``no-hold`` off
+shared         governor and hold on: the mechanisms ``rlnn`` has by default
+=============  ======================================================================
+
+``rlnn+persistence`` and ``pid+shared`` command the same setpoints bit for bit
+(``tests/test_ablations.py``): the network acts only through its estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from core.controllers import ControllerConfig, ControllerKind, Estimate
+
+_RLNN_ONLY = ("frozen", "zero", "persistence")
+MODIFIERS = (*_RLNN_ONLY, "governor", "no-governor", "hold", "no-hold", "shared")
+"""Every modifier a variant may name (the module's table says what each does)."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A controller kind and its modifiers (``parse`` reads ``kind+modifier+...``)."""
+
+    kind: ControllerKind = ControllerKind.RLNN
+    modifiers: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", ControllerKind(self.kind))
+        for m in self.modifiers:
+            if m not in MODIFIERS:
+                raise ValueError(f"unknown modifier {m!r} (known: {', '.join(MODIFIERS)})")
+            if m in _RLNN_ONLY and self.kind != ControllerKind.RLNN:
+                raise ValueError(f"{m!r} is an rlnn modifier, not {self.kind}'s")
+        for on, off in (("governor", "no-governor"), ("hold", "no-hold")):
+            for named in (on, "shared"):
+                if off in self.modifiers and named in self.modifiers:
+                    raise ValueError(f"{named!r} and {off!r} contradict each other")
+
+    @classmethod
+    def parse(cls, spec: str | ControllerKind | Variant) -> Variant:
+        """``rlnn``, ``pid+shared``, ``rlnn+frozen+zero``...; a ValueError names what is
+        wrong."""
+        if isinstance(spec, Variant):
+            return spec
+        kind, *mods = str(spec).strip().lower().split("+")
+        kinds = ", ".join(k.value for k in ControllerKind)
+        try:
+            controller = ControllerKind(kind)
+        except ValueError:
+            raise ValueError(f"unknown controller {kind!r} (known: {kinds})") from None
+        return cls(controller, tuple(m.strip() for m in mods))
+
+    @property
+    def name(self) -> str:
+        return "+".join((self.kind.value, *self.modifiers))
+
+    def __str__(self) -> str:
+        return self.name
+
+    def apply(self, config: ControllerConfig) -> ControllerConfig:
+        """``config`` as this variant: its kind, then each modifier."""
+        config = replace(config, kind=self.kind)
+        mods = set(self.modifiers)
+        if "frozen" in mods:
+            config = replace(config, rlnn=replace(config.rlnn, learning=False))
+        if "zero" in mods:
+            config = replace(config, rlnn=replace(config.rlnn, init_range=0.0))
+        if "persistence" in mods:
+            config = replace(config, estimate=Estimate.PERSISTENCE)
+        if mods & {"governor", "shared"}:
+            config = replace(config, governor=True)
+        if "no-governor" in mods:
+            config = replace(config, governor=False)
+        if mods & {"hold", "shared"}:
+            config = replace(config, hold=True)
+        if "no-hold" in mods:
+            config = replace(config, hold=False)
+        return config

@@ -1,0 +1,108 @@
+"""Controller variants and ablations (``core.variants``): every mechanism the RLNN path
+uses is available to the other controllers, and each ablation removes one thing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from amadeo_tui.sessions import SessionRequest, controller_config, run_many
+from core.controllers import Controller, ControllerConfig, ControllerKind, Estimate
+from core.engine import Summary
+from core.variants import Variant
+from emulator.patient import preset
+
+
+def batch_summaries(spec: str, patients: tuple[str, ...], seconds: float) -> list[Summary]:
+    """Sim sessions of one variant on ``patients`` (seed 3), in one batch."""
+    from core.engine import SessionInfo
+
+    config = Variant.parse(spec).apply(ControllerConfig())
+    params = [preset(p) for p in patients]
+    result = run_many(params, config, seconds, seed=3)
+    return [result.summary(i, SessionInfo(p, 3, spec, "sim")) for i, p in enumerate(patients)]
+
+
+def figures(summary: Summary) -> list[tuple[float, ...]]:
+    return [
+        (f.tracking_rms_mm, f.mean_assist_n, f.robot_work_j, f.patient_work_j, f.peak_force_n)
+        for f in summary.fingers
+    ]
+
+
+def test_the_network_acts_only_through_its_estimate() -> None:
+    """With the estimate replaced by the measured force, an RLNN controller commands
+    exactly what a PID with the same mechanisms (governor, hold) commands, though its
+    network keeps learning; with its estimate it commands something else."""
+    patients = ("moderate", "severe")
+    persistence = batch_summaries("rlnn+persistence", patients, 30.0)
+    shared_pid = batch_summaries("pid+shared", patients, 30.0)
+    rlnn = batch_summaries("rlnn", patients, 30.0)
+    plain_pid = batch_summaries("pid", patients, 30.0)
+    for a, b in zip(persistence, shared_pid, strict=True):
+        assert figures(a) == figures(b)
+    for a, b in zip(rlnn, persistence, strict=True):
+        assert figures(a) != figures(b)  # the estimate changes the commands
+    for a, b in zip(shared_pid, plain_pid, strict=True):
+        assert figures(a) != figures(b)  # the governor and hold change them too
+
+
+def test_each_modifier_changes_its_one_setting() -> None:
+    base = ControllerConfig()
+    frozen = Variant.parse("rlnn+frozen").apply(base)
+    assert not frozen.rlnn.learning and frozen.rlnn.init_range == base.rlnn.init_range
+    assert Variant.parse("rlnn+zero").apply(base).rlnn.init_range == 0.0
+    assert Variant.parse("rlnn+persistence").apply(base).estimate == Estimate.PERSISTENCE
+    pid = Variant.parse("pid").apply(base)
+    assert pid.kind == ControllerKind.PID and not pid.uses_governor and not pid.uses_hold
+    shared = Variant.parse("pid+shared").apply(base)
+    assert shared.uses_governor and shared.uses_hold
+    rlnn = Variant.parse("rlnn+no-governor").apply(base)
+    assert not rlnn.uses_governor and rlnn.uses_hold
+    assert Variant.parse(" RLNN+Frozen ").name == "rlnn+frozen"
+    assert str(Variant.parse(ControllerKind.PID)) == "pid"
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("foo", "unknown controller 'foo'"),
+        ("pid+frozen", "'frozen' is an rlnn modifier"),
+        ("rlnn+fast", "unknown modifier 'fast'"),
+        ("pid+shared+no-hold", "'shared' and 'no-hold' contradict"),
+        ("rlnn+governor+no-governor", "'governor' and 'no-governor' contradict"),
+    ],
+)
+def test_a_wrong_variant_is_refused_with_its_reason(spec: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        Variant.parse(spec)
+
+
+def test_frozen_weights_stay_and_zero_weights_start_at_zero() -> None:
+    rng = np.random.default_rng(0)
+    frozen = Controller(Variant.parse("rlnn+frozen").apply(ControllerConfig()), 1, 0.01, rng)
+    learning = Controller(ControllerConfig(), 1, 0.01, np.random.default_rng(0))
+    zero = Controller(Variant.parse("rlnn+zero").apply(ControllerConfig()), 1, 0.01, rng)
+    assert frozen.rlnn is not None and learning.rlnn is not None and zero.rlnn is not None
+    assert all(not w.any() for w in zero.rlnn.weights().values())
+    before = frozen.rlnn.weights()
+    from core.safety import SafetyStage
+
+    stages = [SafetyStage(c.cfg.safety, 1, 0.01) for c in (frozen, learning)]
+    position = np.full(5, 30.0)
+    for k in range(300):
+        force = np.sin(0.05 * k + np.arange(5)) * 2.0
+        for ctrl, stage in zip((frozen, learning), stages, strict=True):
+            ctrl.command(k * 0.01, position, force, stage)
+    after = frozen.rlnn.weights()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+    assert any(
+        not np.array_equal(learning.rlnn.initial[k], v) for k, v in learning.rlnn.weights().items()
+    )
+
+
+def test_a_session_request_reads_its_controller_as_a_variant() -> None:
+    req = SessionRequest(controller="rlnn+frozen")
+    assert req.controller == Variant(ControllerKind.RLNN, ("frozen",))
+    assert not controller_config(req).rlnn.learning
+    assert SessionRequest(controller=ControllerKind.PID).controller.name == "pid"
