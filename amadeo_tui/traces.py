@@ -51,13 +51,24 @@ def estimate_error_windows(
     trace: Trace, early: tuple[float, float], late: tuple[float, float]
 ) -> tuple[float, float]:
     """Mean |estimate - next measured force| over two time windows (s), N."""
-    error = np.abs(trace.estimate[:-1] - trace.force[1:])
+    return _prediction_error(trace, trace.estimate, early, late)
+
+
+def persistence_error_windows(
+    trace: Trace, early: tuple[float, float], late: tuple[float, float]
+) -> tuple[float, float]:
+    """The same for persistence, the last measured force as the prediction of the next
+    (what ``estimate_error_windows``' estimate must beat to be worth using), N."""
+    return _prediction_error(trace, trace.force, early, late)
+
+
+def _prediction_error(
+    trace: Trace, prediction: np.ndarray, *windows: tuple[float, float]
+) -> tuple[float, ...]:
+    """Mean |prediction - next measured force| in each window (s), N."""
+    error = np.abs(prediction[:-1] - trace.force[1:])
     t = trace.t[1:]
-
-    def window(lo: float, hi: float) -> float:
-        return float(error[(t >= lo) & (t < hi)].mean())
-
-    return window(*early), window(*late)
+    return tuple(float(error[(t >= lo) & (t < hi)].mean()) for lo, hi in windows)
 
 
 def window_means(trace: Trace, width_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from amadeo_tui.experiments import TrainConfig, step_response, train  # noqa: E402
 from amadeo_tui.sessions import SessionRequest, run_many  # noqa: E402
-from amadeo_tui.traces import estimate_error_windows, run_traced, window_means  # noqa: E402
+from amadeo_tui.traces import (  # noqa: E402
+    estimate_error_windows,
+    persistence_error_windows,
+    run_traced,
+    window_means,
+)
 from core.controllers import ControllerConfig, ControllerKind  # noqa: E402
 from core.engine import SessionInfo, Summary  # noqa: E402
 from emulator.patient import preset  # noqa: E402
@@ -74,6 +79,7 @@ def main() -> None:
 
     trace, summary = run_traced(SessionRequest(patient="mild", duration_s=30.0, seed=1))
     early, late = estimate_error_windows(trace, (0.0, 2.0), (10.0, 12.0))
+    p_early, p_late = persistence_error_windows(trace, (0.0, 2.0), (10.0, 12.0))
     print("\n## Online learning from random weights (mild, seed 1)\n")
     print(
         "| MAE estimate vs measured, 0-2 s (N) | 10-12 s (N) | ratio | online error first stays below preset (s, per finger) |"
@@ -81,6 +87,10 @@ def main() -> None:
     print("|---:|---:|---:|---|")
     conv = ", ".join("never" if c is None else f"{c:.1f}" for c in summary.converged_s)
     print(f"| {early:.3f} | {late:.3f} | {late / early:.2f} | {conv} (in 30 s) |")
+    print(
+        f"\npersistence (the last measured force as the estimate): {p_early:.3f} N (0-2 s), "
+        f"{p_late:.3f} N (10-12 s)"
+    )
 
     print("\n## Fatigue: assistance follows the need (mean of 5 fingers, 10 s windows)\n")
     print("| patient file | window | strength cap (N) | mean assist (N) |")
