@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from emulator.patient import PARAMETER_NAMES, PRESETS, PatientFileError, load, preset
-from tests.conftest import EXAMPLES
+from tests.conftest import EXAMPLES, traced
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -78,3 +78,22 @@ def test_scaled_copies_only_change_what_is_asked() -> None:
     q = p.scaled(strength_n=0.5)
     assert np.allclose(q.array("strength_n"), 0.5 * p.array("strength_n"))
     assert q.gain_n_per_mm == p.gain_n_per_mm
+
+
+def ends_to_middle(patient: str) -> float:
+    """The robot's mean force on the slide (the emulator's truth) near the ends of the
+    travel (< 20 or > 75 mm) over that in mid-range (35-55 mm), after 4 s."""
+    trace, _ = traced(patient, 20.0)
+    after = trace.t > 4.0
+    x, motor = trace.position[after], np.abs(trace.true_motor[after])
+    middle = (x > 35.0) & (x < 55.0)
+    ends = (x < 20.0) | (x > 75.0)
+    return float(motor[ends].mean() / motor[middle].mean())
+
+
+def test_the_end_range_weak_patient_needs_help_at_the_ends_not_in_the_middle() -> None:
+    """``end_range_weak`` (strong inside 30-60 mm, nothing beyond) needs the robot most
+    near the ends; ``moderate`` (active over 15-80 mm) about evenly (measured: 2.6
+    against 1.0)."""
+    weak_ends = ends_to_middle(str(EXAMPLES / "end_range_weak.toml"))
+    assert weak_ends > 2.0 * ends_to_middle("moderate"), weak_ends
