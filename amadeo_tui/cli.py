@@ -21,6 +21,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from amadeo_tui.compare import DEFAULT_VARIANTS, MEASURES, Comparison, compare
 from amadeo_tui.cpus import keep_to_control, keep_to_rest
 from amadeo_tui.sessions import (
     DEVICE_HELP,
@@ -427,6 +428,95 @@ def batch(
     out.print(table)
 
 
+@app.command("compare")
+def compare_cmd(
+    controllers: Annotated[
+        str, typer.Option(help="Comma-separated controllers, with modifiers (see run).")
+    ] = ",".join(DEFAULT_VARIANTS),
+    patients: Annotated[
+        str, typer.Option(help="Comma-separated presets or .toml files.")
+    ] = "mild,moderate,severe",
+    baseline: Annotated[
+        str, typer.Option(help="The controller the others are paired against.")
+    ] = "rlnn",
+    seeds: Annotated[
+        int, typer.Option(help="Paired sessions per patient and controller.", min=2, max=1000)
+    ] = 10,
+    duration: Annotated[float, typer.Option(help="Session length, s.", min=0.1)] = 60.0,
+    seed: Annotated[int, typer.Option(help="Seed of the batches.", min=0)] = 1,
+    threads: Annotated[
+        int | None, typer.Option(help="CPU threads (default: all); same results.", min=1)
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")] = False,
+    csv_path: Annotated[
+        Path | None, typer.Option("--csv", help="Write every session's measures to FILE.")
+    ] = None,
+) -> None:
+    """Compare controllers over patients and paired seeds: means, 95 % intervals and
+    paired differences against a baseline (* where the interval excludes zero)."""
+    variants = [controller_variant(c.strip()) for c in controllers.split(",") if c.strip()]
+    names = [p.strip() for p in patients.split(",") if p.strip()]
+    if not variants or not names:
+        fail("--controllers and --patients need at least one each")
+    base = controller_variant(baseline)
+    with progress_bar(f"{len(names)} patients x {len(variants)} controllers") as bar:
+        task = bar.add_task("compare", total=1000)
+        with preparing_notice() as started:
+
+            def progress(fraction: float) -> None:
+                started()
+                bar.update(task, completed=1000 * fraction)
+
+            try:
+                result = compare(names, variants, base, seeds, duration, seed, threads, progress)
+            except ValueError as exc:  # a bad patient (PatientFileError) or controller
+                fail(str(exc))
+    if csv_path is not None:
+        try:
+            result.write_csv(csv_path)
+        except OSError as exc:
+            fail(f"cannot write {csv_path}: {exc}")
+    if as_json:
+        print(json.dumps(result.to_json()))
+        return
+    for table in comparison_tables(result):
+        out.print(table)
+
+
+def comparison_tables(result: Comparison) -> list[Table]:
+    """Per patient, per measure and controller: the mean with its 95 % interval, and the
+    paired difference against the baseline with its interval and p (* where the
+    interval excludes zero)."""
+    tables = []
+    for patient in result.patients:
+        table = Table(
+            title=f"{patient}: {result.seeds} paired seeds x {result.duration_s:g} s, "
+            f"against {result.baseline}"
+        )
+        for col in ("measure", "controller", "mean [95 %]", "difference [95 %]", "p"):
+            table.add_column(col, justify="left" if col in ("measure", "controller") else "right")
+        for m, measure in enumerate(MEASURES):
+            label = f"{measure.name} ({measure.unit})" if measure.unit else measure.name
+            for k, variant in enumerate(result.variants):
+                iv = result.interval(patient, variant, m)
+                diff, p = "", ""
+                if variant != result.baseline:
+                    d = result.difference(patient, variant, m)
+                    mark = " *" if d.excludes_zero else ""
+                    diff = f"{d.mean:+.3g} [{d.low:+.3g}, {d.high:+.3g}]{mark}"
+                    p = f"{d.p:.2g}"
+                table.add_row(
+                    label if k == 0 else "",
+                    variant,
+                    f"{iv.mean:.3g} [{iv.low:.3g}, {iv.high:.3g}]",
+                    diff,
+                    p,
+                    end_section=k == len(result.variants) - 1,
+                )
+        tables.append(table)
+    return tables
+
+
 @app.command("step-response")
 def step_response_cmd(
     target: Annotated[float, typer.Option(help="Force step, N.", min=0.5, max=20.0)] = 10.0,
@@ -511,8 +601,15 @@ def train_cmd(
     ] = Path("sessions/rlnn_weights.npz"),
     max_epochs: Annotated[int, typer.Option(help="Stop after this many epochs.", min=1)] = 1000,
     preset_error: Annotated[
-        float, typer.Option(help="Stop once an epoch's error is below this.", min=0.0)
+        float,
+        typer.Option(
+            help="Stop once the median error of the last --stop-window epochs is below this.",
+            min=0.0,
+        ),
     ] = 5e-5,
+    stop_window: Annotated[
+        int, typer.Option(help="Epochs the stopping criterion's median spans.", min=1)
+    ] = 10,
     hidden: Annotated[int, typer.Option(help="Hidden units per network.", min=1, max=200)] = 10,
     learning_rate: Annotated[
         float, typer.Option(help="Learning rate (manual).", min=1e-6, max=1.0)
@@ -537,25 +634,30 @@ def train_cmd(
             if not err.is_terminal and (log.epoch % 50 == 0 or log.epoch == 1):
                 err.print(f"epoch {log.epoch}: error {log.error:.3e}", highlight=False)
 
-        res = train(config, TrainConfig(max_epochs=max_epochs, seed=seed), on_epoch)
+        tcfg = TrainConfig(max_epochs=max_epochs, seed=seed, stop_window=stop_window)
+        res = train(config, tcfg, on_epoch)
     assert res.rig.controller.rlnn is not None
     out_path.parent.mkdir(parents=True, exist_ok=True)
     save_npz(res.rig.controller.rlnn, out_path, "isometric")
     table = Table(title="training (every 10th epoch and the last)")
-    for col in ("epoch", "error", "reward difference", "policy-update difference"):
+    for col in ("epoch", "error", "median error", "reward difference", "policy difference"):
         table.add_column(col, justify="right")
     shown = logs[::10] + ([logs[-1]] if (len(logs) - 1) % 10 else [])
     for log in shown:
         table.add_row(
             str(log.epoch),
             f"{log.error:.3e}",
+            f"{log.smoothed_error:.3e}",
             f"{log.reward_difference:.3e}",
             f"{log.policy_difference:.3e}",
         )
     out.print(table)
     out.print(
         line_plot(
-            {"error": ([e.epoch for e in logs], [e.error for e in logs])},
+            {
+                "error": ([e.epoch for e in logs], [e.error for e in logs]),
+                "median": ([e.epoch for e in logs], [e.smoothed_error for e in logs]),
+            },
             x_label="epoch",
             y_label="training error",
             width=plot_width(),
@@ -564,7 +666,11 @@ def train_cmd(
         highlight=False,
         markup=False,
     )
-    verdict = "reached the preset error" if res.reached_preset else "stopped at max epochs"
+    verdict = (
+        f"the median error of {stop_window} epochs reached the preset error"
+        if res.reached_preset
+        else "stopped at max epochs"
+    )
     out.print(f"{verdict} after {len(logs)} epochs; weights saved to {out_path}")
 
 

@@ -102,6 +102,9 @@ class TrainConfig:
     """Each target is held for a random time in this range, s."""
     settle_s: float = 0.1
     """The training error skips this long after each target switch (unforeseeable), s."""
+    stop_window: int = 10
+    """Training stops when the median error of this many last epochs is below the
+    preset error (one lucky epoch is not convergence: epoch errors scatter by 2x)."""
     seed: int = 1
 
     def __post_init__(self) -> None:
@@ -111,6 +114,8 @@ class TrainConfig:
             raise ValueError("epoch_s and target_max_n must be > 0")
         if not 0 < self.hold_s[0] <= self.hold_s[1]:
             raise ValueError("hold_s needs 0 < min <= max")
+        if self.stop_window < 1:
+            raise ValueError("stop_window must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,9 @@ class EpochLog:
     """Change of the critic's mean value J from the previous epoch."""
     policy_difference: float
     """RMS change of the actor's weights over the epoch."""
+    smoothed_error: float
+    """The median error of the last ``TrainConfig.stop_window`` epochs (of all so far
+    before there are that many): what the stopping criterion reads."""
 
 
 @dataclass(frozen=True)
@@ -151,7 +159,8 @@ def train(
     tcfg: TrainConfig,
     on_epoch: Callable[[EpochLog], None] | None = None,
 ) -> TrainResult:
-    """Pre-train the RLNN on the emulator until the preset error or max epochs."""
+    """Pre-train the RLNN on the emulator until the median error of the last
+    ``stop_window`` epochs is below the preset error, or max epochs."""
     if config.kind != ControllerKind.RLNN:
         config = replace(config, kind=ControllerKind.RLNN)
     rig = ForceRig(config, tcfg.seed)
@@ -178,17 +187,20 @@ def train(
             np.mean(np.concatenate([(after[k] - before[k]).ravel() for k in ("wa1", "wa2")]) ** 2)
         )
         mean_j = float(values.mean())
+        error = float(costs[settled].mean()) if settled.any() else float(costs.mean())
+        recent = [e.error for e in logs[-(tcfg.stop_window - 1) :]] if tcfg.stop_window > 1 else []
         log = EpochLog(
             epoch=epoch,
-            error=float(costs[settled].mean()) if settled.any() else float(costs.mean()),
+            error=error,
             reward_difference=0.0 if prev_j is None else abs(mean_j - prev_j),
             policy_difference=float(change),
+            smoothed_error=float(np.median([*recent, error])),
         )
         prev_j = mean_j
         logs.append(log)
         if on_epoch is not None:
             on_epoch(log)
-        if log.error < config.rlnn.preset_error:
+        if epoch >= tcfg.stop_window and log.smoothed_error < config.rlnn.preset_error:
             reached = True
             break
     return TrainResult(logs, reached, rig)

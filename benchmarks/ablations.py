@@ -11,9 +11,8 @@ gives the mean of each measure over the seeds with its 95 % interval; then each
 variant's paired difference against the baseline (``--baseline``, default ``rlnn``),
 mean and 95 % interval (paired t), marked * where the interval excludes zero.
 
-The measures are the session summary's: tracking RMS (mm, mean of the five fingers),
-robot work (J, the five fingers' sum), participation (mean), mean assistance (N) and
-peak force (N, the largest finger's).
+The measures are ``amadeo_tui.compare.MEASURES`` (``amadeo compare`` runs the same
+comparison, with a progress bar, ``--json`` and ``--csv``).
 """
 
 from __future__ import annotations
@@ -23,17 +22,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from amadeo_tui.sessions import run_many  # noqa: E402
+from amadeo_tui.compare import MEASURES, Comparison, compare  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
-from core.controllers import ControllerConfig  # noqa: E402
-from core.engine import SessionInfo  # noqa: E402
-from core.stats import mean_interval, paired  # noqa: E402
+from core.stats import Interval  # noqa: E402
 from core.variants import Variant  # noqa: E402
-from emulator.patient import load  # noqa: E402
 
 VARIANTS = (
     "rlnn",
@@ -44,36 +38,32 @@ VARIANTS = (
     "pid",
     "constant",
 )
-MEASURES = (
-    ("tracking RMS (mm)", lambda fs: np.mean([f.tracking_rms_mm for f in fs])),
-    ("robot work (J)", lambda fs: sum(f.robot_work_j for f in fs)),
-    ("participation", lambda fs: np.mean([f.participation for f in fs])),
-    ("mean assist (N)", lambda fs: np.mean([f.mean_assist_n for f in fs])),
-    ("peak force (N)", lambda fs: max(f.peak_force_n for f in fs)),
-)
 
 
-def measures(spec: str, patient: str, seeds: int, seconds: float, seed: int) -> np.ndarray:
-    """(seeds, measures): one batch of ``seeds`` sessions of ``patient``."""
-    config = Variant.parse(spec).apply(ControllerConfig())
-    params = [load(patient)] * seeds
-    result = run_many(params, config, seconds, seed)
-    rows = []
-    for i in range(seeds):
-        fingers = result.summary(i, SessionInfo(patient, seed, spec, "sim")).fingers
-        rows.append([fn(fingers) for _, fn in MEASURES])
-    return np.array(rows)
-
-
-def cell(values: np.ndarray) -> str:
-    iv = mean_interval(values)
+def cell(iv: Interval) -> str:
     return f"{iv.mean:.3f} [{iv.low:.3f}, {iv.high:.3f}]"
 
 
-def diff_cell(values: np.ndarray, baseline: np.ndarray) -> str:
-    iv = paired(values, baseline)
+def diff_cell(iv: Interval) -> str:
     mark = " *" if iv.excludes_zero else ""
     return f"{iv.mean:+.3f} [{iv.low:+.3f}, {iv.high:+.3f}]{mark}"
+
+
+def print_patient(result: Comparison, patient: str, label: str) -> None:
+    names = [f"{m.name} ({m.unit})" if m.unit else m.name for m in MEASURES]
+    ms = range(len(MEASURES))
+    print(f"\n### {label}: mean [95 % interval]\n")
+    print("| variant | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    for v in result.variants:
+        print(f"| {v} | " + " | ".join(cell(result.interval(patient, v, m)) for m in ms) + " |")
+    print(f"\n### {label}: paired difference against {result.baseline}\n")
+    print("| variant | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    for v in result.variants:
+        if v != result.baseline:
+            row = [diff_cell(result.difference(patient, v, m)) for m in ms]
+            print(f"| {v} | " + " | ".join(row) + " |")
 
 
 def main() -> None:
@@ -97,25 +87,17 @@ def main() -> None:
         f"- {args.seeds} seeds (batch seed {args.seed}) x {args.duration:g} s per patient and "
         f"variant; baseline {baseline}; * : the paired 95 % interval excludes zero"
     )
-    names = [name for name, _ in MEASURES]
-    for patient in patients:
-        data = {}
-        for v in variants:
-            data[v] = measures(v, patient, args.seeds, args.duration, args.seed)
-            print(f"  {patient}: {v} done", file=sys.stderr)
-        print(f"\n### {patient}: mean [95 % interval]\n")
-        print("| variant | " + " | ".join(names) + " |")
-        print("|---|" + "---|" * len(names))
-        for v in variants:
-            print(f"| {v} | " + " | ".join(cell(data[v][:, m]) for m in range(len(names))) + " |")
-        print(f"\n### {patient}: paired difference against {baseline}\n")
-        print("| variant | " + " | ".join(names) + " |")
-        print("|---|" + "---|" * len(names))
-        for v in variants:
-            if v == baseline:
-                continue
-            row = [diff_cell(data[v][:, m], data[baseline][:, m]) for m in range(len(names))]
-            print(f"| {v} | " + " | ".join(row) + " |")
+    result = compare(
+        patients,
+        [Variant.parse(v) for v in variants],
+        Variant.parse(baseline),
+        args.seeds,
+        args.duration,
+        args.seed,
+        progress=lambda f: print(f"  {100 * f:.0f} %", file=sys.stderr),
+    )
+    for spec, patient in zip(patients, result.patients, strict=True):
+        print_patient(result, patient, spec)
     print(f"\nwall: {time.perf_counter() - started:.1f} s")
 
 

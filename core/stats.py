@@ -80,12 +80,16 @@ def _incomplete_beta(a: float, b: float, x: float) -> float:
 
 @dataclass(frozen=True)
 class Interval:
-    """A mean and its 95 % confidence interval."""
+    """A mean, its confidence interval and the two-sided t test of mean zero (for a
+    paired difference: the paired t test)."""
 
     mean: float
     low: float
     high: float
     n: int
+    p: float
+    """P(|T| >= |t|) under mean zero, t = mean / (sd / √n) with n - 1 degrees of
+    freedom (1 when every value is zero, 0 when they are all one nonzero value)."""
 
     @property
     def excludes_zero(self) -> bool:
@@ -99,8 +103,13 @@ def mean_interval(values: np.ndarray, level: float = 0.95) -> Interval:
     if n < 2:
         raise ValueError("an interval needs at least two values")
     mean = float(v.mean())
-    half = student_t_quantile(0.5 + level / 2.0, n - 1) * float(v.std(ddof=1)) / math.sqrt(n)
-    return Interval(mean, mean - half, mean + half, n)
+    se = float(v.std(ddof=1)) / math.sqrt(n)
+    half = student_t_quantile(0.5 + level / 2.0, n - 1) * se
+    if se > 0.0:
+        p = 2.0 * (1.0 - student_t_cdf(abs(mean) / se, n - 1))
+    else:
+        p = 1.0 if mean == 0.0 else 0.0
+    return Interval(mean, mean - half, mean + half, n, p)
 
 
 def paired(values: np.ndarray, baseline: np.ndarray, level: float = 0.95) -> Interval:

@@ -47,3 +47,12 @@ def test_a_paired_difference_pairs_the_values() -> None:
         paired(shifted[:3], base)
     with pytest.raises(ValueError, match="two values"):
         mean_interval(np.array([1.0]))
+
+
+def test_the_paired_t_test_p_value() -> None:
+    """t = 2.262 on 10 pairs is the two-sided 5 % point: p = 0.05."""
+    d = np.array([-1.0, 1.0] * 5)  # mean 0, sd 1.054
+    d = d + 2.262 * d.std(ddof=1) / np.sqrt(10)
+    assert mean_interval(d).p == pytest.approx(0.05, abs=1e-4)
+    assert mean_interval(np.zeros(4)).p == 1.0
+    assert mean_interval(np.full(4, 0.5)).p == 0.0

@@ -41,3 +41,22 @@ def test_rlnn_removes_the_pids_overshoot() -> None:
     assert rlnn.overshoot_pct < pid.overshoot_pct / 10
     assert rlnn.rise_time_s <= 1.5 * pid.rise_time_s  # the stretch goal
     assert abs(rlnn.final_n - 10.0) < 0.2 and abs(pid.final_n - 10.0) < 0.2
+
+
+def test_training_stops_on_the_median_of_its_last_epochs_not_on_one() -> None:
+    """Every epoch's error is below a preset of 0.9, yet training runs until the
+    window of 4 epochs is full; each epoch's smoothed error is the median of the
+    last 4 errors (of all of them before there are 4)."""
+    from core.rlnn import RLNNConfig
+
+    config = ControllerConfig(rlnn=RLNNConfig(preset_error=0.9))
+    res = train(config, TrainConfig(max_epochs=20, epoch_s=0.5, stop_window=4, seed=2))
+    errors = [log.error for log in res.logs]
+    assert res.reached_preset and len(res.logs) == 4 and max(errors) < 0.9
+    for k, log in enumerate(res.logs):
+        assert log.smoothed_error == float(np.median(errors[max(0, k - 3) : k + 1]))
+    strict = train(
+        ControllerConfig(rlnn=RLNNConfig(preset_error=1e-9)),
+        TrainConfig(max_epochs=6, epoch_s=0.5, stop_window=4, seed=2),
+    )
+    assert not strict.reached_preset and len(strict.logs) == 6

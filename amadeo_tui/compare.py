@@ -1,0 +1,170 @@
+"""Controllers × patients × seeds, compared with paired intervals (``amadeo compare``).
+
+Each controller variant (``core.variants``) runs every patient in one batch of
+``seeds`` sim sessions with the same batch seed: session ``i`` of a patient meets the
+same sensor noise and intention whatever the controller, and an RLNN starts from the
+same random weights, so the sessions pair. Per patient, variant and measure the
+comparison holds the mean over the seeds with its 95 % t interval, and the paired
+difference against the baseline variant with its interval and paired t test
+(``core.stats``).
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from amadeo_tui.sessions import run_many
+from core.controllers import ControllerConfig
+from core.engine import SessionInfo
+from core.metrics import FingerSummary
+from core.stats import Interval, mean_interval, paired
+from core.variants import Variant
+from emulator.patient import load
+
+
+@dataclass(frozen=True)
+class Measure:
+    name: str
+    unit: str
+    of: Callable[[Sequence[FingerSummary]], float]
+    """The session's figure from its five fingers' summaries."""
+
+
+MEASURES = (
+    Measure("tracking RMS", "mm", lambda fs: float(np.mean([f.tracking_rms_mm for f in fs]))),
+    Measure("robot work", "J", lambda fs: float(sum(f.robot_work_j for f in fs))),
+    Measure("participation", "", lambda fs: float(np.mean([f.participation for f in fs]))),
+    Measure("mean assist", "N", lambda fs: float(np.mean([f.mean_assist_n for f in fs]))),
+    Measure("peak force", "N", lambda fs: float(max(f.peak_force_n for f in fs))),
+)
+"""The session summary's measures: tracking RMS (mean of the fingers), robot work (their
+sum), participation and mean assistance (means), peak force (the largest finger's)."""
+
+DEFAULT_VARIANTS = ("rlnn", "rlnn+frozen", "rlnn+persistence", "pid+shared", "pid", "constant")
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """What ``compare`` measured: ``values[patient, variant]`` is (seeds, measures)."""
+
+    patients: tuple[str, ...]
+    variants: tuple[str, ...]
+    baseline: str
+    seeds: int
+    duration_s: float
+    seed: int
+    values: dict[tuple[str, str], np.ndarray]
+
+    def interval(self, patient: str, variant: str, measure: int) -> Interval:
+        return mean_interval(self.values[patient, variant][:, measure])
+
+    def difference(self, patient: str, variant: str, measure: int) -> Interval:
+        """``variant`` minus the baseline, paired by seed."""
+        return paired(
+            self.values[patient, variant][:, measure],
+            self.values[patient, self.baseline][:, measure],
+        )
+
+    def to_json(self) -> dict[str, object]:
+        rows = []
+        for patient in self.patients:
+            for variant in self.variants:
+                for m, measure in enumerate(MEASURES):
+                    iv = self.interval(patient, variant, m)
+                    row: dict[str, object] = {
+                        "patient": patient,
+                        "controller": variant,
+                        "measure": measure.name,
+                        "unit": measure.unit,
+                        "mean": iv.mean,
+                        "ci95": [iv.low, iv.high],
+                    }
+                    if variant != self.baseline:
+                        d = self.difference(patient, variant, m)
+                        row["difference"] = {"mean": d.mean, "ci95": [d.low, d.high], "p": d.p}
+                    rows.append(row)
+        return {
+            "seeds": self.seeds,
+            "duration_s": self.duration_s,
+            "seed": self.seed,
+            "baseline": self.baseline,
+            "results": rows,
+        }
+
+    def write_csv(self, path: Path) -> None:
+        """One row per session: patient, controller, seed index, every measure."""
+        with path.open("w", newline="", encoding="utf-8") as fh:
+            out = csv.writer(fh)
+            out.writerow(["patient", "controller", "session", *(m.name for m in MEASURES)])
+            for patient in self.patients:
+                for variant in self.variants:
+                    for i, row in enumerate(self.values[patient, variant]):
+                        out.writerow([patient, variant, i, *(f"{v:.6g}" for v in row)])
+
+
+def compare(
+    patients: Sequence[str],
+    variants: Sequence[Variant],
+    baseline: Variant,
+    seeds: int = 10,
+    duration_s: float = 60.0,
+    seed: int = 1,
+    threads: int | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> Comparison:
+    """Run every variant on every patient (presets or TOML files), ``seeds`` sessions
+    each. ``progress(fraction)`` says how much of the work is done, 0-1. The baseline joins the
+    variants if they lack it. A bad patient raises ``PatientFileError`` before
+    anything runs."""
+    if seeds < 2:
+        raise ValueError("a comparison needs at least 2 seeds")
+    params = {spec: load(spec) for spec in patients}
+    if len({p.name for p in params.values()}) != len(params):
+        raise ValueError("two patients have the same name")
+    names = [v.name for v in variants]
+    if baseline.name not in names:
+        variants = [baseline, *variants]
+        names.insert(0, baseline.name)
+    if len(set(names)) != len(names):
+        raise ValueError("a controller is named twice")
+    batches = len(params) * len(variants)
+    values: dict[tuple[str, str], np.ndarray] = {}
+    for b, (patient, variant) in enumerate(
+        (patient, variant) for patient in params.values() for variant in variants
+    ):
+
+        def tell(k: int, n: int, b: int = b) -> None:
+            if progress is not None:
+                progress((b + k / max(1, n)) / batches)
+
+        config = variant.apply(ControllerConfig())
+        result = run_many([patient] * seeds, config, duration_s, seed, tell, threads=threads)
+        values[patient.name, variant.name] = np.array(
+            [
+                [
+                    m.of(
+                        result.summary(
+                            i, SessionInfo(patient.name, seed, variant.name, "sim")
+                        ).fingers
+                    )
+                    for m in MEASURES
+                ]
+                for i in range(seeds)
+            ]
+        )
+    if progress is not None:
+        progress(1.0)
+    return Comparison(
+        tuple(p.name for p in params.values()),
+        tuple(names),
+        baseline.name,
+        seeds,
+        duration_s,
+        seed,
+        values,
+    )
