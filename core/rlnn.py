@@ -12,7 +12,7 @@ Each finger has its own pair of one-hidden-layer networks with bipolar-sigmoid u
 * the **critic** maps state and action to ``J``, the discounted cost-to-go of the
   actor's squared prediction error in its output units,
   ``U = ((F_next - F_hat) / force_scale_n)^2`` (the preset error is in these units:
-  5e-5 is an RMS error of 0.14 N at the default 20 N scale).
+  5e-5 is an RMS error of 0.07 N at the default 10 N scale).
 
 Learning, every period (eqs. 6, 8-9, 12-13, 17-20):
 
@@ -60,7 +60,7 @@ WEIGHT_LIMIT = 1e3
 """The largest weight magnitude ``check_weights`` accepts.
 
 Learned weights stay near their initial range (``init_range``, 0.5): after ``amadeo
-train`` (285 epochs to the preset error) and after 60 s to 600 s sessions on every
+train`` (285 epochs) and after 60 s to 600 s sessions on every
 preset at learning rates 0.05-0.3, the largest was 0.74. A learning rate of 0.5 or more
 diverges: the critic's weights reach 1e74 to 1e308 within 600 s (and the NaN guard's
 "good" weights are those). 1e3 lies three orders of magnitude above the one and seventy
