@@ -82,7 +82,8 @@ PatientIdOption = Annotated[
 ControllerOption = Annotated[
     str,
     typer.Option(
-        help="rlnn (RLNN+PID), pid or constant, with modifiers: rlnn+frozen, rlnn+zero, "
+        help="rlnn (RLNN+PID), pid, emken (pid plus a force learned repetition by "
+        "repetition) or constant, with modifiers: rlnn+frozen, rlnn+zero, "
         "rlnn+persistence, pid+shared (governor and hold), +governor, +no-hold...",
     ),
 ]
@@ -640,7 +641,7 @@ def train_cmd(
     out_path.parent.mkdir(parents=True, exist_ok=True)
     save_npz(res.rig.controller.rlnn, out_path, "isometric")
     table = Table(title="training (every 10th epoch and the last)")
-    for col in ("epoch", "error", "median error", "reward difference", "policy difference"):
+    for col in ("epoch", "error", "median", "reward difference", "policy-update difference"):
         table.add_column(col, justify="right")
     shown = logs[::10] + ([logs[-1]] if (len(logs) - 1) % 10 else [])
     for log in shown:

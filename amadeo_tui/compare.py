@@ -45,7 +45,9 @@ MEASURES = (
 """The session summary's measures: tracking RMS (mean of the fingers), robot work (their
 sum), participation and mean assistance (means), peak force (the largest finger's)."""
 
-DEFAULT_VARIANTS = ("rlnn", "rlnn+frozen", "rlnn+persistence", "pid+shared", "pid", "constant")
+DEFAULT_VARIANTS = (
+    "rlnn", "rlnn+frozen", "rlnn+persistence", "pid+shared", "pid", "emken", "constant",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)

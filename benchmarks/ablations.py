@@ -36,6 +36,7 @@ VARIANTS = (
     "rlnn+persistence",
     "pid+shared",
     "pid",
+    "emken",
     "constant",
 )
 

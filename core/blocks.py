@@ -56,6 +56,7 @@ CTRL_K = rows(
     "max_speed", "scale", "inv_input_force", "tunnel", "ramp", "stiffness",
     "tracking_damping", "force_threshold", "motion_threshold", "kp", "ki", "kd",
     "pid_filter", "pid_one_minus_filter", "pid_limit", "pid_integral_limit", "servo_stiffness",
+    "emken_forgetting", "emken_gain",
 )  # fmt: skip
 """The controller's constants (``Controller._kernel_constants``)."""
 
@@ -84,19 +85,32 @@ N_STEP_ROWS = B_RLNN + len(RLNN_OUT)
 
 PID_ROWS = rows("PIDState", "integral", "derivative", "prev_measured", "offset", "rate")
 """Rows of a PID's state block (the controller's state block holds them as ``pid_*``)."""
+EMKEN_BINS = 40
+"""Phase bins of the ``emken`` controller's learned force, per repetition of the
+exercise (0.1 s each at the default 4 s grasp/release cycle)."""
 CONTROLLER_STATE = (
     "last_good_position", "last_good_force", "prev_position", "velocity", "prev_force",
     "prev_velocity", "last_offset", "position_now", "sensitivity",
 )  # fmt: skip
+EMKEN_STATE = (
+    "emken_bin", "emken_error_sum", "emken_count",
+    *(f"emken_force_{b}" for b in range(EMKEN_BINS)),
+)  # fmt: skip
 ST = rows(
     "ControllerState",
     *CONTROLLER_STATE,
+    *EMKEN_STATE,
     *(f"pid_{name}" for name in names(PID_ROWS)),
     *names(RLNN_OUT),
 )
-"""Rows of the controller's state block: the Controller's, its PID's (``PID.FIELDS``
-with ``pid_``) and its RLNN's (``RLNN_OUT``'s order)."""
+"""Rows of the controller's state block: the Controller's, the ``emken`` controller's,
+its PID's (``PID.FIELDS`` with ``pid_``) and its RLNN's (``RLNN_OUT``'s order)."""
 ST_PID, ST_RLNN = ST.pid_integral, ST.u
+ST_EMKEN_FORCE = ST.emken_force_0
+"""The first of the ``emken`` controller's ``EMKEN_BINS`` learned-force rows (N): the
+bin's row is ``ST_EMKEN_FORCE + bin``. ``emken_bin`` is the bin of the last period,
+``emken_error_sum`` and ``emken_count`` its tracking errors so far (a bin left without
+any is not updated)."""
 SB = rows("RLNNFlags", "have_prev", "converged")
 """Rows of the RLNN's boolean state block."""
 FINGER = rows("FingerFlags", *names(SB), "converged_now", "bad")

@@ -33,6 +33,7 @@ from core.blocks import (
     B_X_REF,
     CTRL_K,
     CTRL_OUT,
+    EMKEN_BINS,
     FINGER,
     INPUT,
     NET,
@@ -254,6 +255,14 @@ def exercise_targets(t, sessions, exercise_k, x_out, v_out):
         v_out[f] = vp if passive else va
 
 
+@kernel()
+def exercise_phase_bin(t, omega):
+    """Which of ``EMKEN_BINS`` equal parts of the grasp/release cycle (angular
+    frequency ``omega``) ``t`` falls in (the cycle starts at ``t = 0``; 0 before)."""
+    cycles = omega * (t if t > 0.0 else 0.0) / (2.0 * math.pi)
+    return min(int((cycles - math.floor(cycles)) * EMKEN_BINS), EMKEN_BINS - 1)
+
+
 def _command_period(
     t_lead, steps, meas_x, meas_f, force_target, block, case, sessions, st, fb, exercise_k, c,
     ctrl_flags, actor, critic, xb, scratch, rlnn_k, rlnn_i, safety_state, safety_k, counts,
@@ -288,6 +297,7 @@ def _command_period(
     if (ctrl_flags & ck.CF_TARGETS_GIVEN) == 0:
         exercise_targets(t_lead, sessions, exercise_k, block[B_X_REF], block[B_V_REF])
     rl_flags = turn_flags(steps, rlnn_i)
+    phase_bin = exercise_phase_bin(t_lead, exercise_k[3])
     held = 0
     bad_out = 0
     nonfinite = 0
@@ -300,7 +310,7 @@ def _command_period(
             )  # fmt: skip
         passive = modes[f // N_FINGERS] == _PASSIVE
         bad_out += ck.controller_output_finger(
-            f, block, st, passive, rlnn_k, force_target, c, ctrl_flags, case
+            f, block, st, passive, rlnn_k, force_target, c, ctrl_flags, case, phase_bin
         )
     if rlnn:
         rlnn_commit(steps, rl_out, converged_now, rl_state, fb, rlnn_i, actor, critic)

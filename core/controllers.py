@@ -1,13 +1,17 @@
-"""The three controllers, vectorised over fingers and sessions.
+"""The controllers, vectorised over fingers and sessions.
 
 * ``rlnn``: assist-as-needed with the RLNN predicting each finger's force, over the
   PID force loop (the paper's system);
 * ``pid``: the same assist-as-needed logic and PID force loop on the last measured
   force, without the RLNN (the paper's comparison);
 * ``constant``: position control along the exercise with a constant assistive force
-  intensity (the Amadeo standard protocol the paper improves on).
+  intensity (the Amadeo standard protocol the paper improves on);
+* ``emken``: ``pid``'s assistance plus a force learned from repetition to repetition
+  with forgetting (Emken, Bobrow, Reinkensmeyer 2007): at each phase of the exercise
+  it is last repetition's there, times ``emken_forgetting``, plus
+  ``emken_gain_n_per_mm`` times the tracking error found there.
 
-All three turn a desired robot force into position and velocity setpoints the same
+All turn a desired robot force into position and velocity setpoints the same
 way: the setpoint leads the finger's predicted position by an offset that the
 admittance PID integrates from the error between the desired and the estimated robot
 force (the device's servo turns the offset into force). PASSIVE mode is the CPM
@@ -48,6 +52,7 @@ class ControllerKind(StrEnum):
     RLNN = "rlnn"
     PID = "pid"
     CONSTANT = "constant"
+    EMKEN = "emken"
 
 
 class Estimate(StrEnum):
@@ -72,6 +77,13 @@ class ControllerConfig:
     """The standard protocol's constant assistive force intensity, N."""
     constant_stiffness_n_per_mm: float = 1.0
     """Position-control stiffness of the standard protocol, N/mm."""
+    emken_forgetting: float = 0.9
+    """emken: the forgetting factor f of ``u_{i+1} = f u_i + g e_i`` (< 1: assistance
+    the patient does not need fades, repetition by repetition)."""
+    emken_gain_n_per_mm: float = 0.1
+    """emken: the error gain g, N of robot force per mm of tracking error, per
+    repetition (0.3 and 0.5 made the error grow from repetition to repetition on
+    ``examples/patients/end_range_weak.toml``; 0.1 made it shrink)."""
     velocity_filter: float = 0.5
     lead_periods: float = 1.5
     """How far ahead (in periods) setpoints aim: the command's latency."""
@@ -113,6 +125,8 @@ class ControllerConfig:
             raise ValueError("constant_assist_n must be within 0 and the safety force limit")
         if not self.governor_n > 0:
             raise ValueError("governor_n must be > 0")
+        if not (0.0 <= self.emken_forgetting < 1.0 and self.emken_gain_n_per_mm >= 0.0):
+            raise ValueError("need 0 <= emken_forgetting < 1 and emken_gain_n_per_mm >= 0")
 
     @property
     def uses_governor(self) -> bool:
@@ -286,6 +300,7 @@ class Controller:
             (kernels.CF_RLNN if self.rlnn is not None else 0)
             | (kernels.CF_RESIDUAL if cfg.rlnn.residual else 0)
             | (kernels.CF_CONSTANT if cfg.kind == ControllerKind.CONSTANT else 0)
+            | (kernels.CF_EMKEN if cfg.kind == ControllerKind.EMKEN else 0)
             | (kernels.CF_HOLD if cfg.uses_hold else 0)
             | (kernels.CF_GOVERNOR if cfg.uses_governor else 0)
             | (kernels.CF_PERSISTENCE if cfg.estimate == Estimate.PERSISTENCE else 0)
@@ -357,6 +372,8 @@ class Controller:
         k[blocks.CTRL_K.pid_limit] = pid.cfg.output_limit_mm
         k[blocks.CTRL_K.pid_integral_limit] = pid.cfg.integral_limit_mm
         k[blocks.CTRL_K.servo_stiffness] = self.k_servo
+        k[blocks.CTRL_K.emken_forgetting] = cfg.emken_forgetting
+        k[blocks.CTRL_K.emken_gain] = cfg.emken_gain_n_per_mm
         return k
 
     # -- knobs ------------------------------------------------------------------
@@ -483,6 +500,14 @@ class Controller:
         return self._no_rlnn_fixed if self.rlnn is None else self.rlnn.kernel_fixed
 
     @property
+    def emken_state(self) -> np.ndarray:
+        """The ``emken`` controller's rows of the state block, live
+        (``core.blocks.EMKEN_STATE``: the last phase bin, its error sum and count, then
+        the learned force per bin, N; zeros for the other controllers)."""
+        start = blocks.ST.emken_bin
+        return self._rows[start : start + len(blocks.EMKEN_STATE)]
+
+    @property
     def flags_block(self) -> np.ndarray:
         """The boolean state block, live (``core.blocks.FINGER``'s rows: its RLNN's
         ``have_prev`` and ``converged``, then a period's work rows)."""
@@ -523,6 +548,8 @@ class Controller:
         case = np.empty(n, dtype=np.int8)
         flags = self._flags
         if not self._standard:
+            if self.cfg.kind == ControllerKind.EMKEN:
+                raise ValueError("emken learns along the grasp/release exercise's phase only")
             # An exercise of another kind: evaluated here, as it asks.
             block[_B_X_REF], block[_B_V_REF] = self.reference(t + self.lead_s)
             flags |= kernels.CF_TARGETS_GIVEN

@@ -49,6 +49,7 @@ from core.blocks import (  # noqa: E402
     SB,
     SESSION,
     ST,
+    ST_EMKEN_FORCE,
 )
 from core.protocol import N_FINGERS, Flag, Mode  # noqa: E402
 
@@ -462,6 +463,7 @@ CF_UNIT_CONSTANT_STIFFNESS = 128
 CF_TARGETS_GIVEN = 256
 CF_GOVERNOR = 512
 CF_PERSISTENCE = 1024
+CF_EMKEN = 2048
 
 # AAN cases (core.aan.AANCase).
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
@@ -589,15 +591,43 @@ def pid_update(error, measured, prev_measured, derivative, offset, integral, fre
 
 
 @kernel(inline="always")
-def controller_output_finger(f, block, st, passive, rlnn_k, force_target, c, flags, case_out):
+def emken_assistance(f, phase_bin, error, st, c):
+    """The ``emken`` controller's learned force (Emken, Bobrow, Reinkensmeyer 2007),
+    added to the AAN's: at a phase of the exercise it is what it was there one
+    repetition ago, forgotten by ``f`` and corrected by ``g`` times the tracking error
+    found there, ``u_{i+1}(phase) = f u_i(phase) + g e_i(phase)``. A bin's force is
+    updated when the exercise leaves it, with the mean error over its periods. Returns
+    this period's force (N, within the force limit); updates finger ``f``'s rows of
+    ``st``."""
+    last = st[ST.emken_bin, f]
+    if last != phase_bin:
+        if st[ST.emken_count, f] > 0.0:
+            row = ST_EMKEN_FORCE + int(last)
+            mean_error = st[ST.emken_error_sum, f] / st[ST.emken_count, f]
+            learned = c[CTRL_K.emken_forgetting] * st[row, f] + c[CTRL_K.emken_gain] * mean_error
+            st[row, f] = minimum(c[CTRL_K.max_force], maximum(-c[CTRL_K.max_force], learned))
+        st[ST.emken_bin, f] = phase_bin
+        st[ST.emken_error_sum, f] = 0.0
+        st[ST.emken_count, f] = 0.0
+    st[ST.emken_error_sum, f] += error
+    st[ST.emken_count, f] += 1.0
+    return st[ST_EMKEN_FORCE + phase_bin, f]
+
+
+@kernel(inline="always")
+def controller_output_finger(
+    f, block, st, passive, rlnn_k, force_target, c, flags, case_out, phase_bin
+):
     """The rest of a controller period after the RLNN for finger ``f``: the patient's force
     (the RLNN's estimate, trusted by its online error; the measured force without the
-    RLNN or with ``CF_PERSISTENCE``), the AAN assistance (or the standard protocol's,
-    or a force target), the robot-force estimate, the governor (``CF_GOVERNOR``) and
-    the hold rule (``CF_HOLD``), which any controller may use, the PID force loop, the
-    setpoint and speed, PASSIVE's position control (``passive``: is the finger's
-    session PASSIVE?). Reads the period's ``block`` (its inputs, targets and RLNN
-    outputs) and the controller's state block ``st`` (``ST`` rows).
+    RLNN or with ``CF_PERSISTENCE``), the AAN assistance (plus, for ``emken``, its
+    learned force at the exercise's ``phase_bin``; or the standard protocol's, or a
+    force target), the
+    robot-force estimate, the governor (``CF_GOVERNOR``) and the hold rule
+    (``CF_HOLD``), which any controller may use, the PID force loop, the setpoint and
+    speed, PASSIVE's position control (``passive``: is the finger's session PASSIVE?).
+    Reads the period's ``block`` (its inputs, targets and RLNN outputs) and the
+    controller's state block ``st`` (``ST`` rows).
 
     Writes the block's ``CTRL_OUT`` rows (the PID's new state among them) and
     ``case_out``. Returns 1 if its setpoint or assistance is not finite, else 0.
@@ -631,6 +661,8 @@ def controller_output_finger(f, block, st, passive, rlnn_k, force_target, c, fla
         else:
             sensitivity = st[ST.sensitivity, f]
             desired, case = _assist(error, v, vr, direction, patient, sensitivity, c, flags)
+            if flags & CF_EMKEN and not passive:
+                desired += emken_assistance(f, phase_bin, error, st, c)
     # The robot force now, and as the patient's estimated force leaves it.
     slide = slide_force(v, st[ST.prev_velocity, f], c)
     robot_now = slide - force

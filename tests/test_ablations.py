@@ -3,6 +3,8 @@ uses is available to the other controllers, and each ablation removes one thing.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -106,3 +108,43 @@ def test_a_session_request_reads_its_controller_as_a_variant() -> None:
     assert req.controller == Variant(ControllerKind.RLNN, ("frozen",))
     assert not controller_config(req).rlnn.learning
     assert SessionRequest(controller=ControllerKind.PID).controller.name == "pid"
+
+
+def repetition_rms(trace: object, cycle_s: float) -> np.ndarray:
+    """Tracking RMS (mm, all fingers) of each repetition of the exercise."""
+    from core.exercise import ExerciseConfig, GraspRelease
+
+    target, _ = GraspRelease(ExerciseConfig(cycle_s=cycle_s))(trace.t)  # type: ignore[attr-defined]
+    error = trace.position - target[:, None]  # type: ignore[attr-defined]
+    reps = int(trace.t[-1] // cycle_s)  # type: ignore[attr-defined]
+    return np.array(
+        [
+            np.sqrt(np.mean(error[(trace.t >= k * cycle_s) & (trace.t < (k + 1) * cycle_s)] ** 2))  # type: ignore[attr-defined]
+            for k in range(reps)
+        ]
+    )
+
+
+def test_emken_learns_from_repetition_to_repetition_and_without_gain_is_pid() -> None:
+    """On a patient who needs help at the ends of the range, emken's tracking error falls
+    from its first repetitions to its last while pid's stays; with a zero gain it
+    learns nothing and commands what pid does."""
+    from amadeo_tui.traces import run_traced
+    from tests.conftest import EXAMPLES
+
+    patient = str(EXAMPLES / "end_range_weak.toml")
+    cycle = ControllerConfig().exercise.cycle_s
+    emken, _ = run_traced(SessionRequest(patient=patient, controller="emken", duration_s=60.0))
+    pid, _ = run_traced(SessionRequest(patient=patient, controller="pid", duration_s=60.0))
+    e, p = repetition_rms(emken, cycle), repetition_rms(pid, cycle)
+    assert e[-3:].mean() < 0.85 * e[:2].mean(), e
+    assert p[-3:].mean() > 0.95 * p[:2].mean(), p
+    no_gain = replace(ControllerConfig(kind=ControllerKind.EMKEN), emken_gain_n_per_mm=0.0)
+    params = [preset("moderate")] * 2
+    a = run_many(params, no_gain, 20.0, seed=3)
+    b = run_many(params, ControllerConfig(kind=ControllerKind.PID), 20.0, seed=3)
+    from core.engine import SessionInfo
+
+    for i in range(2):
+        sa, sb = (r.summary(i, SessionInfo("moderate", 3, "x", "sim")) for r in (a, b))
+        assert figures(sa) == figures(sb)

@@ -120,7 +120,10 @@ def test_a_wrong_option_value_is_a_usage_error() -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (("--controller", "magic"), "unknown controller 'magic' (known: rlnn, pid, constant)"),
+        (
+            ("--controller", "magic"),
+            "unknown controller 'magic' (known: rlnn, pid, constant, emken)",
+        ),
         (("--controller", "pid", "--frozen"), "'frozen' is an rlnn modifier, not pid's"),
         (("--controller", "rlnn+turbo"), "unknown modifier 'turbo'"),
     ],

@@ -53,6 +53,7 @@ def state_arrays(loop: Loop, em: Emulator) -> dict[str, object]:
         loop.metrics,
     )
     state: dict[str, object] = {f"controller.{k}": getattr(ctrl, k) for k in Controller.FIELDS}
+    state["controller.emken_state"] = ctrl.emken_state
     state |= {f"pid.{k}": getattr(pid, k) for k in pid.FIELDS}
     state |= {f"safety.{k}": getattr(safety, k) for k in ("last_position", "last_offset")}
     state["safety.counts"] = np.array(list(vars(safety.counts).values()))
@@ -134,6 +135,7 @@ def check(a: Session, b: Session) -> None:
         SessionRequest(controller=ControllerKind.RLNN, duration_s=12.0),
         SessionRequest(controller=ControllerKind.PID, patient="spastic", duration_s=6.0),
         SessionRequest(controller=ControllerKind.CONSTANT, patient="severe", duration_s=6.0),
+        SessionRequest(controller="emken+shared", patient="moderate", duration_s=12.0),
         SessionRequest(controller=ControllerKind.RLNN, mode=Mode.PASSIVE, duration_s=6.0),
         SessionRequest(
             controller=ControllerKind.RLNN, patient="healthy", period_s=0.004, duration_s=3.0
@@ -162,6 +164,7 @@ def check(a: Session, b: Session) -> None:
         "rlnn",
         "pid-spastic",
         "constant",
+        "emken-shared",
         "passive",
         "4ms",
         "knobs",
@@ -250,6 +253,7 @@ def batch_both(
     [
         (3, ControllerKind.RLNN, None),
         (3, ControllerKind.PID, None),
+        (3, ControllerKind.EMKEN, None),
         (48, ControllerKind.RLNN, 1),  # 240 fingers: the batch kernels' path
         (48, ControllerKind.RLNN, None),  # ... and the sessions shared among threads
         (9, ControllerKind.RLNN, None),  # two groups of sessions, 5 and 4

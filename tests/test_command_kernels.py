@@ -43,6 +43,7 @@ def same(a: object, b: object, what: str) -> None:
 def state(loop: Loop) -> dict[str, object]:
     ctrl, rl, safety = loop.controller, loop.controller.rlnn, loop.safety
     out: dict[str, object] = {f"ctrl.{k}": getattr(ctrl, k) for k in Controller.FIELDS}
+    out["ctrl.emken_state"] = ctrl.emken_state.T  # fingers first, as the others
     out |= {f"pid.{k}": getattr(ctrl.pid, k) for k in ctrl.pid.FIELDS}
     out |= {f"safety.{k}": getattr(safety, k) for k in ("last_position", "last_offset")}
     out["safety.counts"] = np.array(list(vars(safety.counts).values()))

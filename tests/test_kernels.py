@@ -31,6 +31,7 @@ import pytest
 
 from core import kernels
 from core.aan import AANConfig
+from core.blocks import EMKEN_BINS
 from core.controllers import Controller, ControllerConfig, ControllerKind
 from core.exercise import ExerciseConfig
 from core.pid import PIDConfig
@@ -792,6 +793,10 @@ class RefController:
         self.position_now = np.full(n, 50.0)
         self.integral, self.derivative, self.offset = np.zeros(n), np.zeros(n), np.zeros(n)
         self.prev_measured = np.full(n, np.nan)
+        # emken: per finger a learned force per phase bin, the last bin and its errors.
+        self.learned = np.zeros((n, EMKEN_BINS))
+        self.last_bin = np.zeros(n, dtype=int)
+        self.error_sum, self.error_count = np.zeros(n), np.zeros(n)
         self.seen: set[str] = set()
 
     def step(self, t: float, position: np.ndarray, force: np.ndarray) -> dict[str, np.ndarray]:
@@ -822,6 +827,8 @@ class RefController:
             case = np.full(len(x), TRACK, dtype=np.int8)
         else:
             desired, case = assist_from_error(error, v, v_ref, f, self.sensitivity, direction, aan)
+            if cfg.kind == ControllerKind.EMKEN:
+                desired = desired + self.emken(t + self.lead, error, ~passive)
         # The slide model m a + F_c tanh(v / v_s) + b v, less the finger's force.
         acceleration = (v - self.prev_velocity) * (1.0 / self.dt)
         self.prev_velocity = v
@@ -900,6 +907,31 @@ class RefController:
             "bad": bad,
         }
 
+    def emken(self, t_aim: float, error: np.ndarray, learning: np.ndarray) -> np.ndarray:
+        """Emken et al. 2007: u_{i+1}(phase) = f u_i(phase) + g e_i(phase), a phase bin's
+        force updated with its mean error once the exercise leaves it; per finger of an
+        ACTIVE session (``learning``), the force of the bin ``t_aim`` is in."""
+        cfg = self.cfg
+        omega = 2.0 * np.pi / cfg.exercise.cycle_s
+        cycles = omega * max(t_aim, 0.0) / (2.0 * np.pi)
+        now = min(int((cycles - np.floor(cycles)) * EMKEN_BINS), EMKEN_BINS - 1)
+        out = np.zeros(len(error))
+        limit = cfg.safety.max_force_n
+        for i in np.flatnonzero(learning):
+            if self.last_bin[i] != now:
+                if self.error_count[i] > 0:
+                    b = self.last_bin[i]
+                    u = cfg.emken_forgetting * self.learned[i, b] + cfg.emken_gain_n_per_mm * (
+                        self.error_sum[i] / self.error_count[i]
+                    )
+                    self.learned[i, b] = min(limit, max(-limit, u))
+                    self.seen.add("emken update")
+                self.last_bin[i], self.error_sum[i], self.error_count[i] = now, 0.0, 0.0
+            self.error_sum[i] += error[i]
+            self.error_count[i] += 1.0
+            out[i] = self.learned[i, now]
+        return out
+
     def commanded(self, setpoint: np.ndarray) -> None:
         """PID.limit: where the safety stage cut the offset, the PID follows it."""
         commanded = setpoint - self.position_now - self.velocity * self.lead
@@ -934,6 +966,14 @@ CONTROLLER_CASES = {
         hold_band_n=0.6,
         hold_velocity_mm_s=3.0,
         pid=PIDConfig(output_limit_mm=1.0),
+    ),
+    "emken": ControllerConfig(
+        kind=ControllerKind.EMKEN,
+        sensitivity=(1.0, 0.8, 1.0, 0.6, 1.0),
+        emken_gain_n_per_mm=0.4,
+        emken_forgetting=0.8,
+        exercise=ExerciseConfig(cycle_s=0.8),  # 400 periods: a few repetitions
+        pid=PIDConfig(output_limit_mm=4.0),
     ),
     "constant": ControllerConfig(
         kind=ControllerKind.CONSTANT,
@@ -1011,6 +1051,8 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
         expected.add("integral limit")
     if cfg.kind == ControllerKind.PID:
         expected |= {f"case {c}" for c in (TRACK, SUPPLY, FRICTION, ADEQUATE)}
+    if cfg.kind == ControllerKind.EMKEN:
+        expected.add("emken update")
     if cfg.uses_governor:
         expected.add("governor")
     if cfg.uses_hold:
