@@ -120,9 +120,9 @@ def compare(
     progress: Callable[[float], None] | None = None,
 ) -> Comparison:
     """Run every variant on every patient (presets or TOML files), ``seeds`` sessions
-    each. ``progress(fraction)`` says how much of the work is done, 0-1. The baseline joins the
-    variants if they lack it. A bad patient raises ``PatientFileError`` before
-    anything runs."""
+    each. ``progress(fraction)`` says how much of the work is done, 0-1. The baseline
+    joins the variants if they lack it. A bad patient raises ``PatientFileError``
+    before anything runs."""
     if seeds < 2:
         raise ValueError("a comparison needs at least 2 seeds")
     params = {spec: load(spec) for spec in patients}
@@ -146,18 +146,10 @@ def compare(
 
         config = variant.apply(ControllerConfig())
         result = run_many([patient] * seeds, config, duration_s, seed, tell, threads=threads)
+        info = SessionInfo(patient.name, seed, variant.name, "sim")
+        fingers = [result.summary(i, info).fingers for i in range(seeds)]
         values[patient.name, variant.name] = np.array(
-            [
-                [
-                    m.of(
-                        result.summary(
-                            i, SessionInfo(patient.name, seed, variant.name, "sim")
-                        ).fingers
-                    )
-                    for m in MEASURES
-                ]
-                for i in range(seeds)
-            ]
+            [[m.of(fs) for m in MEASURES] for fs in fingers]
         )
     if progress is not None:
         progress(1.0)
