@@ -533,7 +533,8 @@ def step_response_cmd(
         Path | None, typer.Option("--csv", help="Write time_s,target_n,pid_n,rlnn_n here.")
     ] = None,
 ) -> None:
-    """The paper's Fig. 8: PID alone vs RLNN+PID on a force step, on the emulator."""
+    """The paper's Fig. 8: PID alone vs RLNN+PID on a force step, on the emulator,
+    with the ablations pid+shared and rlnn+persistence."""
     from amadeo_tui.experiments import TrainConfig, step_response, train
 
     config = ControllerConfig()
@@ -561,7 +562,8 @@ def step_response_cmd(
         "steady state (N)",
     ):
         table.add_column(col, justify="left" if col == "controller" else "right")
-    for name, m in (("PID alone", result.pid), ("RLNN+PID", result.rlnn)):
+    rows = [("PID alone", result.pid), ("RLNN+PID", result.rlnn), *result.ablations.items()]
+    for name, m in rows:
         table.add_row(
             name,
             f"{m.rise_time_s:.3f}",

@@ -16,6 +16,7 @@ import numpy as np
 from core.controllers import Controller, ControllerConfig, ControllerKind
 from core.protocol import N_FINGERS
 from core.safety import SafetyStage
+from core.variants import Variant
 from emulator.patient import PatientParams
 from emulator.robot import Emulator
 
@@ -229,6 +230,13 @@ class StepResult:
     rlnn_n: np.ndarray
     pid: StepMetrics
     rlnn: StepMetrics
+    ablations: dict[str, StepMetrics]
+    """What the mechanisms do apart (``core.variants``): ``pid+shared`` (the PID with
+    the governor and the hold rule ``rlnn`` has) and ``rlnn+persistence`` (the trained
+    RLNN with its estimate replaced by the measured force)."""
+
+
+STEP_ABLATIONS = ("pid+shared", "rlnn+persistence")
 
 
 SMOOTH_SAMPLES = 5
@@ -266,7 +274,8 @@ def step_response(
     duration_s: float = 5.0,
     seed: int = 1,
 ) -> StepResult:
-    """PID alone vs RLNN+PID on a force step; curves are the mean over the five fingers.
+    """PID alone vs RLNN+PID on a force step, and the ablations (``STEP_ABLATIONS``);
+    curves are the mean over the five fingers.
 
     ``rlnn_weights`` are trained weights (``train``); the RLNN keeps learning online.
     """
@@ -275,13 +284,13 @@ def step_response(
     time_s = np.arange(n) * period
     targets = np.where(time_s >= step_at_s - 1e-9, target_n, 0.0)
     curves = {}
-    for kind in (ControllerKind.PID, ControllerKind.RLNN):
-        rig = ForceRig(replace(config, kind=kind), seed)
+    for name in ("pid", "rlnn", *STEP_ABLATIONS):
+        rig = ForceRig(Variant.parse(name).apply(config), seed)
         rl = rig.controller.rlnn
         if rl is not None and rlnn_weights is not None:
             rl.set_weights(rlnn_weights)
-        curves[kind] = rig.run(targets).mean(axis=1)
-    pid, rlnn = curves[ControllerKind.PID], curves[ControllerKind.RLNN]
+        curves[name] = rig.run(targets).mean(axis=1)
+    pid, rlnn = curves["pid"], curves["rlnn"]
     return StepResult(
         time_s,
         targets,
@@ -289,4 +298,5 @@ def step_response(
         rlnn,
         step_metrics(time_s, pid, step_at_s),
         step_metrics(time_s, rlnn, step_at_s),
+        {name: step_metrics(time_s, curves[name], step_at_s) for name in STEP_ABLATIONS},
     )

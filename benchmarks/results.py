@@ -115,7 +115,16 @@ def main() -> None:
             "| controller | rise 10-90 % (s) | overshoot (%) | settling 2 % (s) | steady state (N) |"
         )
         print("|---|---:|---:|---:|---:|")
-        for label, m in (("PID alone", res.pid), ("RLNN+PID", res.rlnn)):
+        rows = (
+            ("PID alone", res.pid),
+            ("RLNN+PID", res.rlnn),
+            ("PID + governor and hold (pid+shared)", res.ablations["pid+shared"]),
+            (
+                "RLNN+PID, estimate = measured force (rlnn+persistence)",
+                res.ablations["rlnn+persistence"],
+            ),
+        )
+        for label, m in rows:
             print(
                 f"| {label} | {m.rise_time_s:.3f} | {m.overshoot_pct:.2f} | {m.settling_time_s:.2f} | {m.final_n:.2f} |"
             )

@@ -28,6 +28,9 @@ def test_step_metrics_of_known_curves() -> None:
 
 @pytest.mark.slow
 def test_rlnn_removes_the_pids_overshoot() -> None:
+    """RLNN+PID has no overshoot; neither has the PID with the governor and hold rule
+    alone (``pid+shared``), nor RLNN+PID with its estimate replaced by the measured
+    force: the governor removes the overshoot, not the network."""
     config = ControllerConfig()
     trained = train(config, TrainConfig(max_epochs=150, seed=1))
     assert trained.logs[-1].error < 0.05 * trained.logs[0].error  # it learned
@@ -41,6 +44,10 @@ def test_rlnn_removes_the_pids_overshoot() -> None:
     assert rlnn.overshoot_pct < pid.overshoot_pct / 10
     assert rlnn.rise_time_s <= 1.5 * pid.rise_time_s  # the stretch goal
     assert abs(rlnn.final_n - 10.0) < 0.2 and abs(pid.final_n - 10.0) < 0.2
+    for name in ("pid+shared", "rlnn+persistence"):
+        ablation = result.ablations[name]
+        assert ablation.overshoot_pct <= 1.0, name
+        assert ablation.rise_time_s <= 1.5 * pid.rise_time_s, name
 
 
 def test_training_stops_on_the_median_of_its_last_epochs_not_on_one() -> None:
