@@ -21,7 +21,14 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from amadeo_tui.compare import DEFAULT_VARIANTS, MEASURES, Comparison, compare
+from amadeo_tui.compare import (
+    DEFAULT_VARIANTS,
+    MEASURES,
+    ROBOT_WORK,
+    TRACKING,
+    Comparison,
+    compare,
+)
 from amadeo_tui.cpus import keep_to_control, keep_to_rest
 from amadeo_tui.sessions import (
     DEVICE_HELP,
@@ -31,7 +38,7 @@ from amadeo_tui.sessions import (
     emulator_for,
     run_many,
 )
-from amadeo_tui.termplot import line_plot
+from amadeo_tui.termplot import MARKERS, line_plot
 from core.controllers import ControllerConfig, Estimate
 from core.engine import SafePolicy, Session, SessionInfo, Summary
 from core.link import LinkError
@@ -480,8 +487,25 @@ def compare_cmd(
     if as_json:
         print(json.dumps(result.to_json()))
         return
-    for table in comparison_tables(result):
+    for patient, table in zip(result.patients, comparison_tables(result), strict=True):
         out.print(table)
+        out.print(comparison_plot(result, patient), highlight=False, markup=False)
+
+
+def comparison_plot(result: Comparison, patient: str) -> str:
+    """The assist-as-needed trade-off of one patient: each session's robot work
+    against its tracking RMS, a marker per controller (the first seven)."""
+    rms, work = MEASURES.index(TRACKING), MEASURES.index(ROBOT_WORK)
+    series = {
+        v: (result.values[patient, v][:, rms], result.values[patient, v][:, work])
+        for v in result.variants[: len(MARKERS)]
+    }
+    return line_plot(
+        series,
+        x_label=f"{patient}: tracking RMS (mm), one point per session",
+        y_label="robot work (J)",
+        width=plot_width(),
+    )
 
 
 def comparison_tables(result: Comparison) -> list[Table]:

@@ -35,9 +35,11 @@ class Measure:
     """The session's figure from its five fingers' summaries."""
 
 
+TRACKING = Measure("tracking RMS", "mm", lambda fs: float(np.mean([f.tracking_rms_mm for f in fs])))
+ROBOT_WORK = Measure("robot work", "J", lambda fs: float(sum(f.robot_work_j for f in fs)))
 MEASURES = (
-    Measure("tracking RMS", "mm", lambda fs: float(np.mean([f.tracking_rms_mm for f in fs]))),
-    Measure("robot work", "J", lambda fs: float(sum(f.robot_work_j for f in fs))),
+    TRACKING,
+    ROBOT_WORK,
     Measure("participation", "", lambda fs: float(np.mean([f.participation for f in fs]))),
     Measure("mean assist", "N", lambda fs: float(np.mean([f.mean_assist_n for f in fs]))),
     Measure("peak force", "N", lambda fs: float(max(f.peak_force_n for f in fs))),

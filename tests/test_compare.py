@@ -92,3 +92,15 @@ def test_a_bad_comparison_is_one_error_line(args: tuple[str, ...], message: str)
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(message), res.stderr
+
+
+def test_the_compare_command_draws_the_trade_off_per_patient() -> None:
+    res = amadeo(
+        "compare", "--patients", "mild,severe", "--controllers", "rlnn,pid,constant",
+        "--seeds", "2", "--duration", "2",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("robot work (J)") >= 2  # a table row and a plot per patient
+    for patient in ("mild", "severe"):
+        assert f"{patient}: tracking RMS (mm), one point per session" in res.stdout
+    assert "* rlnn   o pid   + constant" in res.stdout
