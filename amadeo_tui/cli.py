@@ -467,18 +467,18 @@ def compare_cmd(
     if not variants or not names:
         fail("--controllers and --patients need at least one each")
     base = controller_variant(baseline)
-    with progress_bar(f"{len(names)} patients x {len(variants)} controllers") as bar:
+    label = f"{len(names)} patients x {len(variants)} controllers"
+    with progress_bar(label) as bar, preparing_notice() as started:
         task = bar.add_task("compare", total=1000)
-        with preparing_notice() as started:
 
-            def progress(fraction: float) -> None:
-                started()
-                bar.update(task, completed=1000 * fraction)
+        def progress(fraction: float) -> None:
+            started()
+            bar.update(task, completed=1000 * fraction)
 
-            try:
-                result = compare(names, variants, base, seeds, duration, seed, threads, progress)
-            except ValueError as exc:  # a bad patient (PatientFileError) or controller
-                fail(str(exc))
+        try:
+            result = compare(names, variants, base, seeds, duration, seed, threads, progress)
+        except ValueError as exc:  # a bad patient (PatientFileError) or controller
+            fail(str(exc))
     if csv_path is not None:
         try:
             result.write_csv(csv_path)

@@ -77,10 +77,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     patients = [p.strip() for p in args.patients.split(",") if p.strip()]
-    variants = [Variant.parse(v).name for v in args.variants.split(",") if v.strip()]
-    baseline = Variant.parse(args.baseline).name
-    if baseline not in variants:
-        variants.insert(0, baseline)
+    variants = [Variant.parse(v) for v in args.variants.split(",") if v.strip()]
+    baseline = Variant.parse(args.baseline)  # compare() runs it first if not named
     started = time.perf_counter()
     for line in machine():
         print(f"- {line}")
@@ -90,8 +88,8 @@ def main() -> None:
     )
     result = compare(
         patients,
-        [Variant.parse(v) for v in variants],
-        Variant.parse(baseline),
+        variants,
+        baseline,
         args.seeds,
         args.duration,
         args.seed,

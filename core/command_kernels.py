@@ -297,7 +297,8 @@ def _command_period(
     if (ctrl_flags & ck.CF_TARGETS_GIVEN) == 0:
         exercise_targets(t_lead, sessions, exercise_k, block[B_X_REF], block[B_V_REF])
     rl_flags = turn_flags(steps, rlnn_i)
-    phase_bin = exercise_phase_bin(t_lead, exercise_k[3])
+    emken = (ctrl_flags & ck.CF_EMKEN) != 0
+    phase_bin = exercise_phase_bin(t_lead, exercise_k[3]) if emken else 0
     held = 0
     bad_out = 0
     nonfinite = 0

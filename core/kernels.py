@@ -622,10 +622,10 @@ def controller_output_finger(
     (the RLNN's estimate, trusted by its online error; the measured force without the
     RLNN or with ``CF_PERSISTENCE``), the AAN assistance (plus, for ``emken``, its
     learned force at the exercise's ``phase_bin``; or the standard protocol's, or a
-    force target), the
-    robot-force estimate, the governor (``CF_GOVERNOR``) and the hold rule
-    (``CF_HOLD``), which any controller may use, the PID force loop, the setpoint and
-    speed, PASSIVE's position control (``passive``: is the finger's session PASSIVE?).
+    force target), the robot-force estimate, the governor (``CF_GOVERNOR``) and the
+    hold rule (``CF_HOLD``), which any controller may use, the PID force loop, the
+    setpoint and speed, PASSIVE's position control (``passive``: is the finger's
+    session PASSIVE?).
     Reads the period's ``block`` (its inputs, targets and RLNN outputs) and the
     controller's state block ``st`` (``ST`` rows).
 
