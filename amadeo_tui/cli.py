@@ -21,21 +21,21 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from amadeo_tui.cpus import keep_to_control, keep_to_rest
-from amadeo_tui.defaults import DEFAULT_VARIANTS, DEVICE_HELP
-from amadeo_tui.logs import STATUS_EVERY_S, open_log
-from core.choices import Estimate, SafePolicy
+from amadeo_console.core.choices import Estimate, SafePolicy
+from amadeo_console.tui.cpus import keep_to_control, keep_to_rest
+from amadeo_console.tui.defaults import DEFAULT_VARIANTS, DEVICE_HELP
+from amadeo_console.tui.logs import STATUS_EVERY_S, open_log
 
 # The rest is imported where a command needs it: ``amadeo --help`` and shell completion
 # then load no numpy and no numba.
 if TYPE_CHECKING:
-    from amadeo_tui.compare import Comparison
-    from amadeo_tui.experiments import EpochLog
-    from core.engine import Summary
-    from core.recording import Recording
-    from core.report import SessionReport
-    from core.rlnn import RLNN
-    from core.variants import Variant
+    from amadeo_console.core.engine import Summary
+    from amadeo_console.core.recording import Recording
+    from amadeo_console.core.report import SessionReport
+    from amadeo_console.core.rlnn import RLNN
+    from amadeo_console.core.variants import Variant
+    from amadeo_console.tui.compare import Comparison
+    from amadeo_console.tui.experiments import EpochLog
 
 UI_NICENESS = 10
 """How much lower than the session's the console's drawing runs (``nice``)."""
@@ -52,7 +52,7 @@ err = Console(stderr=True)
 
 
 def _version(show: bool) -> None:
-    from amadeo_tui.sessions import software_version
+    from amadeo_console.tui.sessions import software_version
 
     if show:
         print(f"amadeo {software_version()}")
@@ -132,7 +132,7 @@ def controller_variant(
     estimate: Estimate = Estimate.NETWORK,
 ) -> Variant:
     """``--controller`` with the ablation flags as its modifiers (one-line error)."""
-    from core.variants import Variant
+    from amadeo_console.core.variants import Variant
 
     extra = [
         name
@@ -166,7 +166,7 @@ def fail(message: str) -> None:
 
 
 def parse_sensitivity(text: str) -> tuple[float, ...]:
-    from core.protocol import N_FINGERS
+    from amadeo_console.core.protocol import N_FINGERS
 
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if len(parts) == 1:
@@ -286,8 +286,8 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run one rehabilitation session and print its summary per finger."""
-    from amadeo_tui.sessions import SessionRequest, build_recorded_session
-    from core.protocol import Mode
+    from amadeo_console.core.protocol import Mode
+    from amadeo_console.tui.sessions import SessionRequest, build_recorded_session
 
     req = SessionRequest(
         device=device,
@@ -416,10 +416,10 @@ def batch(
     """Run many simulated sessions at once (vectorised) and tabulate them."""
     import numpy as np
 
-    from amadeo_tui.sessions import run_many
-    from core.controllers import ControllerConfig
-    from core.engine import SessionInfo
-    from emulator.patient import load
+    from amadeo_console.core.controllers import ControllerConfig
+    from amadeo_console.core.engine import SessionInfo
+    from amadeo_console.emulator.patient import load
+    from amadeo_console.tui.sessions import run_many
 
     names = [p.strip() for p in patients.split(",") if p.strip()]
     if not names:
@@ -491,7 +491,7 @@ def compare_cmd(
 ) -> None:
     """Compare controllers over patients and paired seeds: means, 95 % intervals and
     paired differences against a baseline (* where the interval excludes zero)."""
-    from amadeo_tui.compare import compare
+    from amadeo_console.tui.compare import compare
 
     variants = [controller_variant(c.strip()) for c in controllers.split(",") if c.strip()]
     names = [p.strip() for p in patients.split(",") if p.strip()]
@@ -526,8 +526,8 @@ def compare_cmd(
 def comparison_plot(result: Comparison, patient: str) -> str:
     """The assist-as-needed trade-off of one patient: each session's robot work
     against its tracking RMS, a marker per controller (the first seven)."""
-    from amadeo_tui.compare import MEASURES, ROBOT_WORK, TRACKING
-    from amadeo_tui.termplot import MARKERS, line_plot
+    from amadeo_console.tui.compare import MEASURES, ROBOT_WORK, TRACKING
+    from amadeo_console.tui.termplot import MARKERS, line_plot
 
     rms, work = MEASURES.index(TRACKING), MEASURES.index(ROBOT_WORK)
     series = {
@@ -546,7 +546,7 @@ def comparison_tables(result: Comparison) -> list[Table]:
     """Per patient, per measure and controller: the mean with its 95 % interval, and the
     paired difference against the baseline with its interval and p (* where the
     interval excludes zero)."""
-    from amadeo_tui.compare import MEASURES
+    from amadeo_console.tui.compare import MEASURES
 
     tables = []
     for patient in result.patients:
@@ -597,11 +597,11 @@ def step_response_cmd(
     with the ablations pid+shared and rlnn+persistence."""
     import numpy as np
 
-    from amadeo_tui.experiments import TrainConfig, step_response, train
-    from amadeo_tui.termplot import line_plot
-    from core.controllers import ControllerConfig
-    from core.protocol import N_FINGERS
-    from core.rlnn import RLNN
+    from amadeo_console.core.controllers import ControllerConfig
+    from amadeo_console.core.protocol import N_FINGERS
+    from amadeo_console.core.rlnn import RLNN
+    from amadeo_console.tui.experiments import TrainConfig, step_response, train
+    from amadeo_console.tui.termplot import line_plot
 
     config = ControllerConfig()
     if weights is not None:
@@ -686,10 +686,10 @@ def train_cmd(
     seed: Annotated[int, typer.Option(min=0)] = 1,
 ) -> None:
     """Offline pre-training on the emulator (the paper's figures 5 and 6)."""
-    from amadeo_tui.experiments import TrainConfig, train
-    from amadeo_tui.termplot import line_plot
-    from core.controllers import ControllerConfig
-    from core.rlnn import RLNNConfig
+    from amadeo_console.core.controllers import ControllerConfig
+    from amadeo_console.core.rlnn import RLNNConfig
+    from amadeo_console.tui.experiments import TrainConfig, train
+    from amadeo_console.tui.termplot import line_plot
 
     if preset_error <= 0:
         fail("--preset-error must be > 0")
@@ -829,9 +829,9 @@ def emulator_cmd(
     log_file: LogFileOption = None,
 ) -> None:
     """The bundled emulator as a UDP device (protocol v1), in real time."""
-    from amadeo_tui.sessions import SessionRequest, emulator_for, software_version
-    from core.protocol import Mode
-    from emulator.server import EmulatorServer
+    from amadeo_console.core.protocol import Mode
+    from amadeo_console.emulator.server import EmulatorServer
+    from amadeo_console.tui.sessions import SessionRequest, emulator_for, software_version
 
     host, port = parse_address(bind, "--bind")
     log = open_log(log_file)
@@ -884,8 +884,8 @@ def proxy_cmd(
     log_file: LogFileOption = None,
 ) -> None:
     """A seeded network-impairment proxy between a host and a device (UDP)."""
-    from amadeo_tui.sessions import software_version
-    from emulator.proxy import DOWN, UP, Impairment, ImpairmentProxy
+    from amadeo_console.emulator.proxy import DOWN, UP, Impairment, ImpairmentProxy
+    from amadeo_console.tui.sessions import software_version
 
     imp = Impairment(loss / 100, duplicate / 100, reorder / 100, delay_ms, jitter_ms)
     host, port = parse_address(listen, "--listen")
@@ -956,8 +956,8 @@ def report_table(rep: SessionReport) -> Table:
 
 
 def read_report(path: Path) -> tuple[Recording, SessionReport]:
-    from core.recording import read_recording
-    from core.report import report
+    from amadeo_console.core.recording import read_recording
+    from amadeo_console.core.report import report
 
     rec = read_recording(path)
     return rec, report(rec)
@@ -977,11 +977,11 @@ def console_cmd(
     log_file: LogFileOption = None,
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
-    from amadeo_tui.console import ConsoleApp
-    from amadeo_tui.runner import ProcessRunner
-    from amadeo_tui.sessions import SessionRequest, build_recorded_session, software_version
-    from core.engine import Session, Summary
-    from emulator.patient import load
+    from amadeo_console.core.engine import Session, Summary
+    from amadeo_console.emulator.patient import load
+    from amadeo_console.tui.console import ConsoleApp
+    from amadeo_console.tui.runner import ProcessRunner
+    from amadeo_console.tui.sessions import SessionRequest, build_recorded_session, software_version
 
     req = SessionRequest(
         device=device,
@@ -1056,7 +1056,7 @@ def report_cmd(
 ) -> None:
     """The clinical report of recorded sessions: per finger ROM, forces, assistance,
     participation, repetitions and tracking; duration and alarms."""
-    from core.report import write_csv
+    from amadeo_console.core.report import write_csv
 
     reports = []
     for path in files:
@@ -1086,7 +1086,7 @@ def recover_cmd(
     target: Annotated[Path, typer.Argument(help="Where to write the complete file (new).")],
 ) -> None:
     """Rewrite a recording cut short (a crash, a full disk) into a complete, indexed file."""
-    from core.recording import recover
+    from amadeo_console.core.recording import recover
 
     kept, was_complete = recover(source, target)
     note = "the source was already complete" if was_complete else "torn tail dropped"
@@ -1110,13 +1110,13 @@ def replay_cmd(
 ) -> None:
     """A recorded session in the console, read-only: play/pause, seek and speed (press ?
     for keys); or, with --plot, its report and a plot of one finger."""
-    from amadeo_tui.termplot import line_plot
-    from core.protocol import FINGERS
-    from core.report import series
+    from amadeo_console.core.protocol import FINGERS
+    from amadeo_console.core.report import series
+    from amadeo_console.tui.termplot import line_plot
 
     rec, rep = read_report(file)
     if not plot and sys.stdout.isatty() and sys.stdin.isatty():
-        from amadeo_tui.replay import ReplayApp, ReplayRunner
+        from amadeo_console.tui.replay import ReplayApp, ReplayRunner
 
         app = ReplayApp(ReplayRunner(rec))
         app.selected = finger - 1
@@ -1151,11 +1151,11 @@ def _terminate(signum: int, frame: object) -> None:
 def known_errors() -> tuple[type[Exception], ...]:
     """The errors a command reports in one line: imported only once one was raised, so
     ``amadeo --help`` loads none of their modules."""
-    from amadeo_tui.sessions import SetupError
-    from core.link import LinkError
-    from core.recording import RecordingError
-    from core.rlnn import WeightsFileError
-    from emulator.patient import PatientFileError
+    from amadeo_console.core.link import LinkError
+    from amadeo_console.core.recording import RecordingError
+    from amadeo_console.core.rlnn import WeightsFileError
+    from amadeo_console.emulator.patient import PatientFileError
+    from amadeo_console.tui.sessions import SetupError
 
     return (
         SetupError,

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from amadeo_tui.sessions import run_many
-from core.controllers import ControllerConfig
-from core.engine import SessionInfo
-from core.metrics import FingerSummary
-from core.stats import Interval, mean_interval, paired
-from core.variants import Variant
-from emulator.patient import load
+from amadeo_console.core.controllers import ControllerConfig
+from amadeo_console.core.engine import SessionInfo
+from amadeo_console.core.metrics import FingerSummary
+from amadeo_console.core.stats import Interval, mean_interval, paired
+from amadeo_console.core.variants import Variant
+from amadeo_console.emulator.patient import load
+from amadeo_console.tui.sessions import run_many
 
 
 @dataclass(frozen=True)

@@ -33,12 +33,12 @@ from textual.screen import ModalScreen, Screen
 from textual.widget import Widget
 from textual.widgets import Footer, Static
 
-from amadeo_tui.logs import LOGGER, log_alarms
-from amadeo_tui.runner_protocol import Runner
-from amadeo_tui.settings import Choice, SettingsScreen
-from amadeo_tui.snapshot import Snapshot
-from core.protocol import FINGERS, Mode
-from core.rlnn import learning_summary
+from amadeo_console.core.protocol import FINGERS, Mode
+from amadeo_console.core.rlnn import learning_summary
+from amadeo_console.tui.logs import LOGGER, log_alarms
+from amadeo_console.tui.runner_protocol import Runner
+from amadeo_console.tui.settings import Choice, SettingsScreen
+from amadeo_console.tui.snapshot import Snapshot
 
 FRAME_S = 1 / 20
 FORCE_RANGE_N = 20.0

@@ -13,12 +13,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from core.controllers import Controller, ControllerConfig, ControllerKind
-from core.protocol import N_FINGERS
-from core.safety import SafetyStage
-from core.variants import Variant
-from emulator.patient import PatientParams
-from emulator.robot import Emulator
+from amadeo_console.core.controllers import Controller, ControllerConfig, ControllerKind
+from amadeo_console.core.protocol import N_FINGERS
+from amadeo_console.core.safety import SafetyStage
+from amadeo_console.core.variants import Variant
+from amadeo_console.emulator.patient import PatientParams
+from amadeo_console.emulator.robot import Emulator
 
 HOLD_POSITION_MM = 50.0
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from amadeo_tui.sessions import SessionRequest, emulator_for, session_on
-from core.engine import Session
-from core.link import LinkConfig, UdpDevice
-from emulator.proxy import Impairment, ImpairmentProxy
-from emulator.server import EmulatorServer
+from amadeo_console.core.engine import Session
+from amadeo_console.core.link import LinkConfig, UdpDevice
+from amadeo_console.emulator.proxy import Impairment, ImpairmentProxy
+from amadeo_console.emulator.server import EmulatorServer
+from amadeo_console.tui.sessions import SessionRequest, emulator_for, session_on
 
 
 @dataclass

@@ -19,12 +19,12 @@ import numpy as np
 from rich.text import Text
 from textual.binding import Binding
 
-from amadeo_tui.console import ConsoleApp
-from amadeo_tui.snapshot import HISTORY_ROWS, HISTORY_S, Snapshot
-from core.protocol import FINGERS, N_FINGERS, Mode, Status
-from core.recording import CONTROLLER, EVENTS, STATE, WARNING, Recording
-from core.report import series
-from core.rlnn import RLNNConfig
+from amadeo_console.core.protocol import FINGERS, N_FINGERS, Mode, Status
+from amadeo_console.core.recording import CONTROLLER, EVENTS, STATE, WARNING, Recording
+from amadeo_console.core.report import series
+from amadeo_console.core.rlnn import RLNNConfig
+from amadeo_console.tui.console import ConsoleApp
+from amadeo_console.tui.snapshot import HISTORY_ROWS, HISTORY_S, Snapshot
 
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 ALARM_WINDOW_S = 3.0

@@ -25,16 +25,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from amadeo_tui import lifeline
-from amadeo_tui.cpus import keep_to_control
-from amadeo_tui.snapshot import HISTORY_ROWS, HISTORY_S, Snapshot
-from core.engine import Session, warm_up
-from core.protocol import N_FINGERS, Flag, Mode
-from core.rlnn import RLNNConfig
-from core.step_record import StepRecord
+from amadeo_console.core.engine import Session, warm_up
+from amadeo_console.core.protocol import N_FINGERS, Flag, Mode
+from amadeo_console.core.rlnn import RLNNConfig
+from amadeo_console.core.step_record import StepRecord
+from amadeo_console.tui import lifeline
+from amadeo_console.tui.cpus import keep_to_control
+from amadeo_console.tui.snapshot import HISTORY_ROWS, HISTORY_S, Snapshot
 
 if TYPE_CHECKING:
-    from amadeo_tui.sessions import SessionRequest
+    from amadeo_console.tui.sessions import SessionRequest
 
 FRAME_S = 1 / 20
 REFUSED_SHOWN_S = 10.0

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from amadeo_tui.snapshot import Snapshot
-from core.protocol import Mode
-from core.rlnn import RLNNConfig
+from amadeo_console.core.protocol import Mode
+from amadeo_console.core.rlnn import RLNNConfig
+from amadeo_console.tui.snapshot import Snapshot
 
 
 class Runner(Protocol):

@@ -15,22 +15,22 @@ from pathlib import Path
 
 import numpy as np
 
-from amadeo_tui import lifeline
-from amadeo_tui.defaults import DEVICE_HELP
-from core import kernels
-from core.controllers import ControllerConfig, ControllerKind
-from core.device import Device
-from core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
-from core.exercise import ContinuousPassiveMotion, GraspRelease
-from core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
-from core.protocol import N_FINGERS, Mode, State
-from core.recording import Recorder, RecordingError, new_recording_path
-from core.rlnn import RLNNConfig, read_weights
-from core.variants import Variant
-from emulator.device import BatchSimulator, SimulatedDevice
-from emulator.patient import PatientParams, load
-from emulator.robot import Emulator
-from emulator.server import STANDALONE_SPIN_S, EmulatorServer, bound_socket
+from amadeo_console.core import kernels
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind
+from amadeo_console.core.device import Device
+from amadeo_console.core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
+from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease
+from amadeo_console.core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
+from amadeo_console.core.protocol import N_FINGERS, Mode, State
+from amadeo_console.core.recording import Recorder, RecordingError, new_recording_path
+from amadeo_console.core.rlnn import RLNNConfig, read_weights
+from amadeo_console.core.variants import Variant
+from amadeo_console.emulator.device import BatchSimulator, SimulatedDevice
+from amadeo_console.emulator.patient import PatientParams, load
+from amadeo_console.emulator.robot import Emulator
+from amadeo_console.emulator.server import STANDALONE_SPIN_S, EmulatorServer, bound_socket
+from amadeo_console.tui import lifeline
+from amadeo_console.tui.defaults import DEVICE_HELP
 
 STARTUP_TIMEOUT_S = 30.0
 
@@ -92,7 +92,7 @@ def serve_bundled(conn: Connection, req: SessionRequest, base: ControllerConfig 
     """The bundled emulator's process: serve on a free loopback port until told to stop,
     or until the parent is gone (its end of the pipe closes; the kernel's SIGTERM ends
     it too: ``amadeo_tui.lifeline``)."""
-    from amadeo_tui.cpus import keep_to_rest
+    from amadeo_console.tui.cpus import keep_to_rest
 
     keep_to_rest()  # a robot has processors of its own: off the control loop's CPUs
     # The address first: the host prepares its controller while the emulator's kernels

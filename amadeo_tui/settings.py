@@ -20,8 +20,8 @@ from textual.screen import ModalScreen
 from textual.widget import Widget
 from textual.widgets import Input, Label, Static
 
-from core.rlnn import RLNNConfig
-from emulator.patient import PRESETS, PatientFileError, load
+from amadeo_console.core.rlnn import RLNNConfig
+from amadeo_console.emulator.patient import PRESETS, PatientFileError, load
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.protocol import Mode
-from core.rlnn import RLNNConfig
+from amadeo_console.core.protocol import Mode
+from amadeo_console.core.rlnn import RLNNConfig
 
 HISTORY_S = 10.0
 """A snapshot's ``history_*`` arrays span this much of the session, s."""

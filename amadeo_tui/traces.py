@@ -7,9 +7,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from amadeo_tui.sessions import SessionRequest, emulator_for, session_on
-from core.engine import Summary
-from emulator.device import SimulatedDevice
+from amadeo_console.core.engine import Summary
+from amadeo_console.emulator.device import SimulatedDevice
+from amadeo_console.tui.sessions import SessionRequest, emulator_for, session_on
 
 
 @dataclass

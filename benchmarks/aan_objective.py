@@ -23,11 +23,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.compare import MEASURES, Comparison, compare  # noqa: E402
+use_tree()
+
+from amadeo_console.core.stats import Interval, paired_percent  # noqa: E402
+from amadeo_console.core.variants import Variant  # noqa: E402
+from amadeo_console.tui.compare import MEASURES, Comparison, compare  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
-from core.stats import Interval, paired_percent  # noqa: E402
-from core.variants import Variant  # noqa: E402
 
 PATIENTS = (
     "examples/patients/end_range_weak.toml",

@@ -33,13 +33,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.sessions import SessionRequest, build_session, run_many  # noqa: E402
+use_tree()
+
+from amadeo_console.core import kernels  # noqa: E402
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind  # noqa: E402
+from amadeo_console.core.engine import Session  # noqa: E402
+from amadeo_console.emulator.patient import PRESETS, preset  # noqa: E402
+from amadeo_console.tui.sessions import SessionRequest, build_session, run_many  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
-from core import kernels  # noqa: E402
-from core.controllers import ControllerConfig, ControllerKind  # noqa: E402
-from core.engine import Session  # noqa: E402
-from emulator.patient import PRESETS, preset  # noqa: E402
 
 
 def closed_loop_session(kind: ControllerKind, duration_s: float) -> Session:

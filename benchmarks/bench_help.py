@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--tree", type=Path, default=Path(__file__).resolve().parents[1])
     ap.add_argument("--runs", type=int, default=15)
     args = ap.parse_args()
-    command = [sys.executable, "-m", "amadeo_tui.cli", "--help"]
+    command = [sys.executable, "-m", "amadeo_console.tui.cli", "--help"]
     subprocess.run(command, cwd=args.tree, capture_output=True, check=True)  # warm the caches
     times = []
     for _ in range(args.runs):

@@ -48,11 +48,14 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.sessions import SessionRequest, emulator_for, session_on  # noqa: E402
+use_tree()
+
+from amadeo_console.core.link import UdpDevice  # noqa: E402
+from amadeo_console.emulator.server import STANDALONE_SPIN_S, EmulatorServer  # noqa: E402
+from amadeo_console.tui.sessions import SessionRequest, emulator_for, session_on  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
-from core.link import UdpDevice  # noqa: E402
-from emulator.server import STANDALONE_SPIN_S, EmulatorServer  # noqa: E402
 
 RATES = ((100, 0.010, 99.9), (1000, 0.001, 99.0))
 """(rate Hz, period s, target cycle success %)."""

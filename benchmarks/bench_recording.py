@@ -71,17 +71,20 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.sessions import (  # noqa: E402
+use_tree()
+
+from amadeo_console.core.engine import Session, Summary  # noqa: E402
+from amadeo_console.core.recording import STATE, Recorder  # noqa: E402
+from amadeo_console.core.step_record import StepRecord  # noqa: E402
+from amadeo_console.tui.sessions import (  # noqa: E402
     SessionRequest,
     attach_recorder,
     build_session,
     session_metadata,
 )
 from benchmarks.machine import machine  # noqa: E402
-from core.engine import Session, Summary  # noqa: E402
-from core.recording import STATE, Recorder  # noqa: E402
-from core.step_record import StepRecord  # noqa: E402
 
 PERIOD_S = 0.010
 SLOW_WRITE_S = 0.030

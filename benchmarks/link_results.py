@@ -27,13 +27,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.linkrig import open_rig  # noqa: E402
-from amadeo_tui.sessions import SessionRequest, build_session  # noqa: E402
-from core.engine import SafePolicy, Summary  # noqa: E402
-from core.protocol import Command, Mode, Reject, encode_command, seq_newer  # noqa: E402
-from emulator.junk import junk_commands, junk_states  # noqa: E402
-from emulator.proxy import Impairment  # noqa: E402
+use_tree()
+
+from amadeo_console.core.engine import SafePolicy, Summary  # noqa: E402
+from amadeo_console.core.protocol import Command, Mode, Reject, encode_command, seq_newer  # noqa: E402
+from amadeo_console.emulator.junk import junk_commands, junk_states  # noqa: E402
+from amadeo_console.emulator.proxy import Impairment  # noqa: E402
+from amadeo_console.tui.linkrig import open_rig  # noqa: E402
+from amadeo_console.tui.sessions import SessionRequest, build_session  # noqa: E402
 
 FIELDS = ("tracking_rms_mm", "mean_assist_n", "participation", "peak_force_n")
 

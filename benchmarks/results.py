@@ -17,18 +17,21 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.experiments import TrainConfig, step_response, train  # noqa: E402
-from amadeo_tui.sessions import SessionRequest, run_many  # noqa: E402
-from amadeo_tui.traces import (  # noqa: E402
+use_tree()
+
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind  # noqa: E402
+from amadeo_console.core.engine import SessionInfo, Summary  # noqa: E402
+from amadeo_console.emulator.patient import preset  # noqa: E402
+from amadeo_console.tui.experiments import TrainConfig, step_response, train  # noqa: E402
+from amadeo_console.tui.sessions import SessionRequest, run_many  # noqa: E402
+from amadeo_console.tui.traces import (  # noqa: E402
     estimate_error_windows,
     persistence_error_windows,
     run_traced,
     window_means,
 )
-from core.controllers import ControllerConfig, ControllerKind  # noqa: E402
-from core.engine import SessionInfo, Summary  # noqa: E402
-from emulator.patient import preset  # noqa: E402
 
 PRESETS = ("healthy", "mild", "moderate", "severe", "flaccid", "spastic")
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "patients"

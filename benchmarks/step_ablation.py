@@ -17,11 +17,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.experiments import STEP_ABLATIONS, TrainConfig, step_response, train  # noqa: E402
+use_tree()
+
+from amadeo_console.core.controllers import ControllerConfig  # noqa: E402
+from amadeo_console.core.stats import mean_interval, paired  # noqa: E402
+from amadeo_console.tui.experiments import STEP_ABLATIONS, TrainConfig, step_response, train  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
-from core.controllers import ControllerConfig  # noqa: E402
-from core.stats import mean_interval, paired  # noqa: E402
 
 
 def main() -> None:

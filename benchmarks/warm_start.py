@@ -25,13 +25,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.tree import use_tree  # noqa: E402
 
-from amadeo_tui.sessions import SessionRequest, emulator_for, session_on  # noqa: E402
-from amadeo_tui.traces import run_traced  # noqa: E402
+use_tree()
+
+from amadeo_console.core.exercise import ExerciseConfig, GraspRelease  # noqa: E402
+from amadeo_console.core.stats import paired_percent  # noqa: E402
+from amadeo_console.emulator.device import SimulatedDevice  # noqa: E402
+from amadeo_console.tui.sessions import SessionRequest, emulator_for, session_on  # noqa: E402
+from amadeo_console.tui.traces import run_traced  # noqa: E402
 from benchmarks.machine import machine  # noqa: E402
-from core.exercise import ExerciseConfig, GraspRelease  # noqa: E402
-from core.stats import paired_percent  # noqa: E402
-from emulator.device import SimulatedDevice  # noqa: E402
 
 TRAINING = ("mild", "severe")
 PATIENTS = (

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from core.layout import names, rows
+from amadeo_console.core.layout import names, rows
 
 RLNN_K = rows(
     "RLNNConstants", "one_minus_g", "g", "lambda_critic", "lambda_actor", "discount",

@@ -22,10 +22,10 @@ import math
 import numpy as np
 from numba import prange
 
-from core import blocks, layout, protocol
-from core import exercise as ex_module
-from core import kernels as ck
-from core.blocks import (
+from amadeo_console.core import blocks, layout, protocol
+from amadeo_console.core import exercise as ex_module
+from amadeo_console.core import kernels as ck
+from amadeo_console.core.blocks import (
     B_INPUTS,
     B_OUT,
     B_RLNN,
@@ -48,9 +48,9 @@ from core.blocks import (
     ST_LEARNED,
     ST_RLNN,
 )
-from core.exercise import cpm_at, grasp_at
-from core.kernels import kernel, recompile_when_changed, serial_and_batch
-from core.protocol import N_FINGERS, Mode
+from amadeo_console.core.exercise import cpm_at, grasp_at
+from amadeo_console.core.kernels import kernel, recompile_when_changed, serial_and_batch
+from amadeo_console.core.protocol import N_FINGERS, Mode
 
 _PASSIVE = int(Mode.PASSIVE)
 _BOTH_TURNS = ck.F_ACTOR_TURN | ck.F_CRITIC_TURN | ck.F_NEXT_CRITIC_TURN

@@ -32,18 +32,25 @@ from typing import Any
 
 import numpy as np
 
-from core import blocks, kernels
-from core import command_kernels as cmd
-from core.aan import AANConfig
-from core.blocks import B_INPUTS, B_OUT, B_V_REF, B_X_REF, CTRL_OUT, INPUT, INTERNALS
-from core.choices import Estimate
-from core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
-from core.fastnp import count_nonzero as _count
-from core.pid import PID, PID_ROWS, PIDConfig
-from core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
-from core.rlnn import N_INPUTS, RLNN, Reinforcement, RLNNConfig, Role, kept_per_period
-from core.safety import SafetyConfig, SafetyStage
-from core.state_rows import row
+from amadeo_console.core import blocks, kernels
+from amadeo_console.core import command_kernels as cmd
+from amadeo_console.core.aan import AANConfig
+from amadeo_console.core.blocks import B_INPUTS, B_OUT, B_V_REF, B_X_REF, CTRL_OUT, INPUT, INTERNALS
+from amadeo_console.core.choices import Estimate
+from amadeo_console.core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
+from amadeo_console.core.fastnp import count_nonzero as _count
+from amadeo_console.core.pid import PID, PID_ROWS, PIDConfig
+from amadeo_console.core.protocol import N_FINGERS, VELOCITY_MAX_CM_S, Mode
+from amadeo_console.core.rlnn import (
+    N_INPUTS,
+    RLNN,
+    Reinforcement,
+    RLNNConfig,
+    Role,
+    kept_per_period,
+)
+from amadeo_console.core.safety import SafetyConfig, SafetyStage
+from amadeo_console.core.state_rows import row
 
 _PASSIVE = np.array(int(Mode.PASSIVE), dtype=np.int64)
 # The rows of a period's block the controller reads itself.

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from core.kernels import kernel
-from core.protocol import N_FINGERS
+from amadeo_console.core.kernels import kernel
+from amadeo_console.core.protocol import N_FINGERS
 
 
 @kernel()

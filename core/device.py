@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from core.protocol import Command, State
+from amadeo_console.core.protocol import Command, State
 
 LinkEvent = tuple[float, str, str]
 """(time since the session's first STATE in s, kind, detail): link_lost, link_recovered,

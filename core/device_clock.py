@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.protocol import PERIOD_RANGE_S
+from amadeo_console.core.protocol import PERIOD_RANGE_S
 
 PERIOD_TOLERANCE = 0.02
 """The device's period (by its clock) and its clock's rate against the host's may be

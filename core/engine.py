@@ -14,18 +14,18 @@ from typing import Protocol
 
 import numpy as np
 
-from core.choices import SafePolicy
-from core.collector import quiet_collector
-from core.controllers import Controller, ControllerConfig, Internals
-from core.convergence import ConvergenceWatch
-from core.device import Device
-from core.link import LinkLost
-from core.metrics import FingerSummary, Metrics, finger_dicts
-from core.protocol import FINGERS, N_FINGERS, Mode, State, seq_diff
-from core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
-from core.rlnn import RLNNConfig, learning_summary
-from core.safety import SafetyStage
-from core.step_record import PeriodBlock, StepRecord
+from amadeo_console.core.choices import SafePolicy
+from amadeo_console.core.collector import quiet_collector
+from amadeo_console.core.controllers import Controller, ControllerConfig, Internals
+from amadeo_console.core.convergence import ConvergenceWatch
+from amadeo_console.core.device import Device
+from amadeo_console.core.link import LinkLost
+from amadeo_console.core.metrics import FingerSummary, Metrics, finger_dicts
+from amadeo_console.core.protocol import FINGERS, N_FINGERS, Mode, State, seq_diff
+from amadeo_console.core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
+from amadeo_console.core.rlnn import RLNNConfig, learning_summary
+from amadeo_console.core.safety import SafetyStage
+from amadeo_console.core.step_record import PeriodBlock, StepRecord
 
 
 @dataclass(frozen=True)

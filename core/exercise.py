@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.kernels import kernel
+from amadeo_console.core.kernels import kernel
 
 
 @dataclass(frozen=True)

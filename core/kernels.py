@@ -31,7 +31,7 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
-from core.blocks import (  # noqa: E402
+from amadeo_console.core.blocks import (  # noqa: E402
     B_INPUTS,
     B_OUT,
     B_RLNN,
@@ -53,7 +53,7 @@ from core.blocks import (  # noqa: E402
     ST_WOLBRECHT,
     WOLBRECHT_BASES,
 )
-from core.protocol import N_FINGERS, Flag, Mode  # noqa: E402
+from amadeo_console.core.protocol import N_FINGERS, Flag, Mode  # noqa: E402
 
 _MODE_IDLE, _MODE_ACTIVE, _FLAG_STOP = int(Mode.IDLE), int(Mode.ACTIVE), int(Flag.STOP)
 

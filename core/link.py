@@ -36,9 +36,14 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from core.device import LinkEvent
-from core.device_clock import PERIOD_TOLERANCE, ClockWatch, measured_period_s, period_mismatch
-from core.protocol import (
+from amadeo_console.core.device import LinkEvent
+from amadeo_console.core.device_clock import (
+    PERIOD_TOLERANCE,
+    ClockWatch,
+    measured_period_s,
+    period_mismatch,
+)
+from amadeo_console.core.protocol import (
     N_FINGERS,
     OWNERSHIP_LAPSE_S,
     Command,

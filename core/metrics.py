@@ -20,8 +20,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core import kernels
-from core.protocol import FINGERS, N_FINGERS
+from amadeo_console.core import kernels
+from amadeo_console.core.protocol import FINGERS, N_FINGERS
 
 
 @dataclass(frozen=True)

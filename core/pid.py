@@ -29,9 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.blocks import PID_ROWS
-from core.layout import names
-from core.state_rows import own_or_given, row
+from amadeo_console.core.blocks import PID_ROWS
+from amadeo_console.core.layout import names
+from amadeo_console.core.state_rows import own_or_given, row
 
 
 @dataclass(frozen=True)

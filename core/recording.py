@@ -70,8 +70,8 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from core.blocks import INTERNALS
-from core.step_record import PeriodBlock, StepRecord
+from amadeo_console.core.blocks import INTERNALS
+from amadeo_console.core.step_record import PeriodBlock, StepRecord
 
 STATE = "/amadeo/state"
 COMMAND = "/amadeo/command"

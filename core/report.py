@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.protocol import FINGERS, Mode
-from core.recording import COMMAND, CONTROLLER, EVENTS, STATE, WARNING, Recording
+from amadeo_console.core.protocol import FINGERS, Mode
+from amadeo_console.core.recording import COMMAND, CONTROLLER, EVENTS, STATE, WARNING, Recording
 
 
 @dataclass(frozen=True)

@@ -57,10 +57,10 @@ from typing import IO
 
 import numpy as np
 
-from core import blocks, kernels
-from core import command_kernels as cmd
-from core.layout import names
-from core.state_rows import own_or_given, row
+from amadeo_console.core import blocks, kernels
+from amadeo_console.core import command_kernels as cmd
+from amadeo_console.core.layout import names
+from amadeo_console.core.state_rows import own_or_given, row
 
 N_INPUTS = 7
 """Actor inputs: position, velocity, force, force change, tracking error, target

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import blocks, kernels
-from core.blocks import SESSION
-from core.protocol import (
+from amadeo_console.core import blocks, kernels
+from amadeo_console.core.blocks import SESSION
+from amadeo_console.core.protocol import (
     N_FINGERS,
     POSITION_MAX_MM,
     POSITION_MIN_MM,
@@ -38,7 +38,7 @@ from core.protocol import (
     Mode,
     next_seq,
 )
-from core.state_rows import row
+from amadeo_console.core.state_rows import row
 
 _INT, _FLOAT, _BOOL = np.dtype(np.int64), np.dtype(np.float64), np.dtype(bool)
 

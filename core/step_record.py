@@ -7,12 +7,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from core.protocol import Command, State
+from amadeo_console.core.protocol import Command, State
 
 if TYPE_CHECKING:
     # For the annotation only: the controllers load the compiled kernels, which a reader
     # of recordings does not need.
-    from core.controllers import Internals
+    from amadeo_console.core.controllers import Internals
 
 
 @dataclass(frozen=True)

@@ -29,8 +29,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from core.controllers import ControllerConfig, ControllerKind, Estimate
-from core.rlnn import Reinforcement, Role
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind, Estimate
+from amadeo_console.core.rlnn import Reinforcement, Role
 
 _RLNN_ONLY = ("frozen", "zero", "persistence", "assist", "estimate", "binary", "continuous")
 MODIFIERS = (*_RLNN_ONLY, "governor", "no-governor", "hold", "no-hold", "shared")

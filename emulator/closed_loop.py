@@ -32,21 +32,21 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import prange
 
-from core import blocks, convergence, layout, protocol
-from core import command_kernels as cmd
-from core import exercise as ex_module
-from core import kernels as ck
-from core.convergence import watch_convergence
-from core.exercise import ContinuousPassiveMotion, GraspRelease
-from core.kernels import kernel, recompile_when_changed, serial_and_batch
-from core.layout import names, rows
-from core.protocol import N_FINGERS, Mode
-from core.recording import second_of
-from emulator import kernels as ek
+from amadeo_console.core import blocks, convergence, layout, protocol
+from amadeo_console.core import command_kernels as cmd
+from amadeo_console.core import exercise as ex_module
+from amadeo_console.core import kernels as ck
+from amadeo_console.core.convergence import watch_convergence
+from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease
+from amadeo_console.core.kernels import kernel, recompile_when_changed, serial_and_batch
+from amadeo_console.core.layout import names, rows
+from amadeo_console.core.protocol import N_FINGERS, Mode
+from amadeo_console.core.recording import second_of
+from amadeo_console.emulator import kernels as ek
 
 if TYPE_CHECKING:
-    from core.engine import Loop
-    from emulator.robot import Emulator
+    from amadeo_console.core.engine import Loop
+    from amadeo_console.emulator.robot import Emulator
 
 GROUP_SESSIONS = 8
 """Sessions in one group at most: 40 fingers of RLNN state (about 6 kB each: weights,

@@ -11,14 +11,20 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
-from core.kernels import PARALLEL_MIN_FINGERS
-from core.protocol import SEQ_MODULUS, Command, Mode, State
-from core.step_record import PeriodBlock
-from emulator.closed_loop import TRACE, TRACE_S, ClosedLoopTrace, run_closed_loop, unsupported
-from emulator.robot import Emulator, Truth
+from amadeo_console.core.kernels import PARALLEL_MIN_FINGERS
+from amadeo_console.core.protocol import SEQ_MODULUS, Command, Mode, State
+from amadeo_console.core.step_record import PeriodBlock
+from amadeo_console.emulator.closed_loop import (
+    TRACE,
+    TRACE_S,
+    ClosedLoopTrace,
+    run_closed_loop,
+    unsupported,
+)
+from amadeo_console.emulator.robot import Emulator, Truth
 
 if TYPE_CHECKING:
-    from core.engine import Loop
+    from amadeo_console.core.engine import Loop
 
 
 class SimulatedDevice:

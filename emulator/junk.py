@@ -16,7 +16,7 @@ import zlib
 from collections import Counter
 from collections.abc import Callable
 
-from core.protocol import COMMAND_STRUCT, STATE_STRUCT, Reject
+from amadeo_console.core.protocol import COMMAND_STRUCT, STATE_STRUCT, Reject
 
 Maker = Callable[[], bytes]
 

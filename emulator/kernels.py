@@ -14,8 +14,15 @@ import math
 import numpy as np
 from numba import prange
 
-from core import kernels as ck
-from core.kernels import kernel, maximum, minimum, recompile_when_changed, serial_and_batch, sign
+from amadeo_console.core import kernels as ck
+from amadeo_console.core.kernels import (
+    kernel,
+    maximum,
+    minimum,
+    recompile_when_changed,
+    serial_and_batch,
+    sign,
+)
 
 # Rows of the patient parameter block (``PatientModel.kernel_params``).
 P_STRENGTH = 0

@@ -44,8 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.fastnp import count_nonzero as _count
-from emulator import kernels
+from amadeo_console.core.fastnp import count_nonzero as _count
+from amadeo_console.emulator import kernels
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 N_FINGERS = len(FINGERS)
@@ -304,7 +304,7 @@ def preset(name: str) -> PatientParams:
         raise PatientFileError(
             f"unknown patient preset {name!r} (choose from {', '.join(PRESETS)})"
         )
-    text = resources.files("emulator.presets").joinpath(f"{name}.toml").read_text()
+    text = resources.files("amadeo_console.emulator.presets").joinpath(f"{name}.toml").read_text()
     return _parse(text, name, source=f"preset {name}")
 
 

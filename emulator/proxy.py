@@ -29,7 +29,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from core.protocol import local_address_for
+from amadeo_console.core.protocol import local_address_for
 
 UP = "to_device"
 DOWN = "to_host"

@@ -16,13 +16,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.collector import quiet_collector
-from core.fastnp import count_nonzero as _count
-from core.kernels import PARALLEL_MIN_FINGERS
-from core.protocol import DEFAULT_PERIOD_S, N_FINGERS, PERIOD_RANGE_S, Flag, Mode, Status
-from emulator import kernels
-from emulator.patient import PatientModel, PatientParams, effort_shape
-from emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams
+from amadeo_console.core.collector import quiet_collector
+from amadeo_console.core.fastnp import count_nonzero as _count
+from amadeo_console.core.kernels import PARALLEL_MIN_FINGERS
+from amadeo_console.core.protocol import (
+    DEFAULT_PERIOD_S,
+    N_FINGERS,
+    PERIOD_RANGE_S,
+    Flag,
+    Mode,
+    Status,
+)
+from amadeo_console.emulator import kernels
+from amadeo_console.emulator.patient import PatientModel, PatientParams, effort_shape
+from amadeo_console.emulator.slide import TRAVEL_MM, SlideIntegrator, SlideParams
 
 # Constants as 0-d arrays: numpy combines them with arrays faster than Python scalars.
 _ZERO = np.array(0.0)

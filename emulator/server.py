@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.protocol import (
+from amadeo_console.core.protocol import (
     OWNERSHIP_LAPSE_S,
     Command,
     Mode,
@@ -49,7 +49,7 @@ from core.protocol import (
     encode_state,
     next_seq,
 )
-from emulator.robot import Emulator, warm_up
+from amadeo_console.emulator.robot import Emulator, warm_up
 
 DEFAULT_PORT = 47200
 WATCHDOG_S = 0.050

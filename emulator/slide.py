@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emulator import kernels
-from emulator.patient import ACTIVE_FADE_MM
+from amadeo_console.emulator import kernels
+from amadeo_console.emulator.patient import ACTIVE_FADE_MM
 
 KG_TO_N_S2_PER_MM = 1e-3
 TRAVEL_MM = 100.0

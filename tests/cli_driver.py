@@ -20,7 +20,7 @@ import sys
 import traceback
 import warnings
 
-from amadeo_tui import cli
+from amadeo_console.tui import cli
 
 
 def run(args: list[str]) -> dict[str, object]:

@@ -4,11 +4,25 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from amadeo_tui.sessions import SessionRequest
-from amadeo_tui.traces import Trace, run_traced
+import pytest
+
+import amadeo_console.core
+from amadeo_console.tui.sessions import SessionRequest
+from amadeo_console.tui.traces import Trace, run_traced
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples" / "patients"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The tests import ``amadeo_console`` as installed: it must be this tree's."""
+    installed = Path(amadeo_console.core.__file__).resolve().parent
+    if installed != ROOT / "core":
+        pytest.exit(
+            f"amadeo_console is installed from {installed.parent}, not this tree: "
+            f"run `pip install -e .` in {ROOT}",
+            returncode=4,
+        )
 
 
 def traced(patient: str, duration_s: float, seed: int = 1) -> tuple[Trace, object]:

@@ -11,13 +11,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from amadeo_tui.sessions import SessionRequest, emulator_for
-from core.protocol import Command, Mode, decode_command
-from emulator.server import EmulatorServer
+from amadeo_console.core.protocol import Command, Mode, decode_command
+from amadeo_console.emulator.server import EmulatorServer
+from amadeo_console.tui.sessions import SessionRequest, emulator_for
 from tests.terminal import Terminal, alive, descendants, parents
 
 ROOT = Path(__file__).resolve().parents[1]
-AMADEO = [sys.executable, "-m", "amadeo_tui.cli"]
+AMADEO = [sys.executable, "-m", "amadeo_console.tui.cli"]
 WAIT_S = 5.0
 """How long a scenario waits for a process to go before it gives up, s."""
 

@@ -12,6 +12,11 @@ The rules:
   another first-party package than the file that uses them. Dunder names are not private,
   and private names of third-party objects are outside these rules.
 
+The packages are installed under one namespace (``pyproject.toml``'s ``package-dir``:
+``amadeo_console.core`` is the folder ``core``): imports name them so, and the rules
+read those names as the folders'. An import by the folder's name (``import core.x``)
+works only from the repository's root, so it is refused too.
+
 Each check takes the parsed sources and returns one message per violation, in file and
 line order, each naming the file, the line and the offending name.
 """
@@ -19,12 +24,19 @@ line order, each naming the file, the line and the offending name.
 from __future__ import annotations
 
 import ast
+import tomllib
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 PACKAGES = ("core", "emulator", "amadeo_tui")
-"""The first-party packages, lowest layer first: each may import only those before it."""
+"""The first-party packages' folders, lowest layer first: each may import only those
+before it."""
+
+INSTALLED: dict[str, str] = tomllib.loads(
+    (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text(encoding="utf-8")
+)["tool"]["setuptools"]["package-dir"]
+"""Each package's installed name and its folder: ``amadeo_console.core`` → ``core``."""
 
 ACCESSORS = frozenset({"getattr", "setattr", "hasattr", "delattr"})
 """Builtins whose second argument names an attribute."""
@@ -89,6 +101,23 @@ def is_private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
 
 
+def local(module: str) -> str:
+    """The folder's name of an installed first-party name (``amadeo_console.core.x`` is
+    ``core.x``); any other name as it is."""
+    for installed, folder in INSTALLED.items():
+        if module == installed or module.startswith(installed + "."):
+            return folder + module[len(installed) :]
+    return module
+
+
+def installed(module: str) -> str:
+    """The installed name of a folder's module name (``core.x`` is
+    ``amadeo_console.core.x``)."""
+    top, dot, rest = module.partition(".")
+    names = {folder: name for name, folder in INSTALLED.items()}
+    return names[top] + dot + rest
+
+
 def _package_of(module: str) -> str | None:
     top = module.split(".")[0]
     return top if top in PACKAGES else None
@@ -97,7 +126,7 @@ def _package_of(module: str) -> str | None:
 def _absolute(source: Source, node: ast.ImportFrom) -> str:
     """The module a ``from ... import`` reads from, relative imports resolved."""
     if node.level == 0:
-        return node.module or ""
+        return local(node.module or "")
     base = source.module.split(".")
     if not source.is_package:
         base.pop()
@@ -115,8 +144,8 @@ def imports(source: Source, modules: frozenset[str]) -> Iterator[Import]:
     for node in ast.walk(source.tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
-                if _package_of(alias.name):
-                    yield Import(source, alias.name, node.lineno)
+                if _package_of(local(alias.name)):
+                    yield Import(source, local(alias.name), node.lineno)
         elif isinstance(node, ast.ImportFrom):
             base = _absolute(source, node)
             if not _package_of(base):
@@ -274,7 +303,7 @@ def _module_aliases(source: Source, modules: frozenset[str]) -> dict[str, str]:
     for node in ast.walk(source.tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
-                if not _package_of(alias.name):
+                if not _package_of(local(alias.name)):
                     continue
                 if alias.asname:
                     aliases[alias.asname] = alias.name
@@ -309,7 +338,7 @@ def _module_of(node: ast.expr, aliases: Mapping[str, str], modules: frozenset[st
     head, _, rest = dotted.partition(".")
     if head not in aliases:
         return None
-    module = aliases[head] + (f".{rest}" if rest else "")
+    module = local(aliases[head] + (f".{rest}" if rest else ""))
     return module if module in modules or module in PACKAGES else None
 
 
@@ -355,14 +384,14 @@ def private_crossings(sources: Iterable[Source]) -> list[str]:
                         )
             elif isinstance(node, ast.Import):
                 for alias in node.names:
-                    owner = _package_of(alias.name)
+                    owner = _package_of(local(alias.name))
                     private = [p for p in alias.name.split(".") if is_private(p)]
                     if owner is not None and owner != here and private:
                         found.append(
                             (
                                 source.path,
                                 node.lineno,
-                                f"imports private module {alias.name} ({owner})",
+                                f"imports private module {local(alias.name)} ({owner})",
                             )
                         )
         aliases = _module_aliases(source, modules)
@@ -387,4 +416,29 @@ def private_crossings(sources: Iterable[Source]) -> list[str]:
                         f"{', '.join(sorted(owners))}",
                     )
                 )
+    return _report(found)
+
+
+def folder_name_imports(sources: Iterable[Source]) -> list[str]:
+    """One message per absolute import of a first-party module by its folder's name
+    (``core.x``): installed, only ``amadeo_console.core.x`` exists."""
+    found: list[tuple[str, int, str]] = []
+    for source in sources:
+        for node in ast.walk(source.tree):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            for name in names:
+                if _package_of(name):
+                    found.append(
+                        (
+                            source.path,
+                            node.lineno,
+                            f"imports {name} by its folder's name: installed, it is "
+                            f"{installed(name)}",
+                        )
+                    )
     return _report(found)

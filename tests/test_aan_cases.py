@@ -7,11 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.aan import AANCase
-from core.controllers import Controller, ControllerConfig, ControllerKind
-from core.exercise import GraspRelease
-from core.protocol import N_FINGERS
-from core.safety import SafetyStage
+from amadeo_console.core.aan import AANCase
+from amadeo_console.core.controllers import Controller, ControllerConfig, ControllerKind
+from amadeo_console.core.exercise import GraspRelease
+from amadeo_console.core.protocol import N_FINGERS
+from amadeo_console.core.safety import SafetyStage
 
 PERIOD_S = 0.010
 QUARTER = 1.25  # s: a quarter of the 5 s cycle, the target moving toward grasp at 50 mm/s

@@ -8,16 +8,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from amadeo_tui.sessions import SessionRequest, controller_config, run_many
-from core.controllers import Controller, ControllerConfig, ControllerKind, Estimate
-from core.engine import Summary
-from core.variants import Variant
-from emulator.patient import preset
+from amadeo_console.core.controllers import Controller, ControllerConfig, ControllerKind, Estimate
+from amadeo_console.core.engine import Summary
+from amadeo_console.core.variants import Variant
+from amadeo_console.emulator.patient import preset
+from amadeo_console.tui.sessions import SessionRequest, controller_config, run_many
 
 
 def batch_summaries(spec: str, patients: tuple[str, ...], seconds: float) -> list[Summary]:
     """Sim sessions of one variant on ``patients`` (seed 3), in one batch."""
-    from core.engine import SessionInfo
+    from amadeo_console.core.engine import SessionInfo
 
     config = Variant.parse(spec).apply(ControllerConfig())
     params = [preset(p) for p in patients]
@@ -93,7 +93,7 @@ def test_frozen_weights_stay_and_zero_weights_start_at_zero() -> None:
     assert frozen.rlnn is not None and learning.rlnn is not None and zero.rlnn is not None
     assert all(not w.any() for w in zero.rlnn.weights().values())
     before = frozen.rlnn.weights()
-    from core.safety import SafetyStage
+    from amadeo_console.core.safety import SafetyStage
 
     stages = [SafetyStage(c.cfg.safety, 1, 0.01) for c in (frozen, learning)]
     position = np.full(5, 30.0)
@@ -117,7 +117,7 @@ def test_a_session_request_reads_its_controller_as_a_variant() -> None:
 
 def repetition_rms(trace: object, cycle_s: float) -> np.ndarray:
     """Tracking RMS (mm, all fingers) of each repetition of the exercise."""
-    from core.exercise import ExerciseConfig, GraspRelease
+    from amadeo_console.core.exercise import ExerciseConfig, GraspRelease
 
     target, _ = GraspRelease(ExerciseConfig(cycle_s=cycle_s))(trace.t)  # type: ignore[attr-defined]
     error = trace.position - target[:, None]  # type: ignore[attr-defined]
@@ -142,7 +142,7 @@ def test_a_learning_peer_learns_from_repetition_to_repetition_and_without_gain_i
     (emken learns per repetition; wolbrecht already within the first) and at least
     10 % below pid's there, while pid's stays; with a zero gain it learns nothing and
     commands what pid does."""
-    from amadeo_tui.traces import run_traced
+    from amadeo_console.tui.traces import run_traced
     from tests.conftest import EXAMPLES
 
     patient = str(EXAMPLES / "end_range_weak.toml")
@@ -156,7 +156,7 @@ def test_a_learning_peer_learns_from_repetition_to_repetition_and_without_gain_i
     params = [preset("moderate")] * 2
     a = run_many(params, no_gain, 20.0, seed=3)
     b = run_many(params, ControllerConfig(kind=ControllerKind.PID), 20.0, seed=3)
-    from core.engine import SessionInfo
+    from amadeo_console.core.engine import SessionInfo
 
     for i in range(2):
         sa, sb = (r.summary(i, SessionInfo("moderate", 3, "x", "sim")) for r in (a, b))
@@ -164,7 +164,7 @@ def test_a_learning_peer_learns_from_repetition_to_repetition_and_without_gain_i
 
 
 def test_role_and_reinforcement_modifiers() -> None:
-    from core.rlnn import Reinforcement, Role
+    from amadeo_console.core.rlnn import Reinforcement, Role
 
     base = ControllerConfig()
     assist = Variant.parse("rlnn+assist+binary").apply(base)

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amadeo_tui.compare import MEASURES, compare
-from core import blocks, kernels
-from core.controllers import Controller, ControllerConfig
-from core.rlnn import RLNN, RLNNConfig, Role, WeightsFileError
-from core.safety import SafetyStage
-from core.variants import Variant
+from amadeo_console.core import blocks, kernels
+from amadeo_console.core.controllers import Controller, ControllerConfig
+from amadeo_console.core.rlnn import RLNN, RLNNConfig, Role, WeightsFileError
+from amadeo_console.core.safety import SafetyStage
+from amadeo_console.core.variants import Variant
+from amadeo_console.tui.compare import MEASURES, compare
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "patients"
 TRACKING = [m.name for m in MEASURES].index("tracking RMS")

@@ -24,10 +24,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from amadeo_tui.sessions import SessionRequest, build_session
-from core.recording import STATE, TOPICS, Recorder, read_recording, recover
-from core.rlnn import RLNN, WEIGHT_LIMIT, RLNNConfig, WeightsFileError, read_weights
-from emulator.patient import (
+from amadeo_console.core.recording import STATE, TOPICS, Recorder, read_recording, recover
+from amadeo_console.core.rlnn import RLNN, WEIGHT_LIMIT, RLNNConfig, WeightsFileError, read_weights
+from amadeo_console.emulator.patient import (
     NAME_MAX_CHARS,
     PRESETS,
     RANGES,
@@ -36,6 +35,7 @@ from emulator.patient import (
     load,
     preset,
 )
+from amadeo_console.tui.sessions import SessionRequest, build_session
 from tests.conftest import EXAMPLES, ROOT
 
 RUN = ("run", "--device", "sim", "--duration", "0.2", "--no-record")
@@ -65,7 +65,7 @@ def run_cli(cases: list[list[str]]) -> list[Result]:
 def run_process(args: list[str]) -> Result:
     """One command line as a process of its own: ``python -m amadeo_tui.cli ARGS``."""
     proc = subprocess.run(
-        [sys.executable, "-m", "amadeo_tui.cli", *args],
+        [sys.executable, "-m", "amadeo_console.tui.cli", *args],
         capture_output=True,
         text=True,
         cwd=ROOT,

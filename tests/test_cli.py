@@ -36,7 +36,7 @@ def amadeo(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
     if args and args[0] == "run" and not {"--out", "--no-record", "--record"} & set(args):
         args = (*args, "--out", str(RECORDINGS))
     return subprocess.run(
-        [sys.executable, "-m", "amadeo_tui.cli", *args],
+        [sys.executable, "-m", "amadeo_console.tui.cli", *args],
         capture_output=True,
         text=True,
         cwd=cwd,
@@ -196,7 +196,7 @@ def free_udp_port() -> int:
 
 def test_emulator_and_proxy_commands_serve_a_session(tmp_path: Path) -> None:
     device, relay = free_udp_port(), free_udp_port()
-    cli = [sys.executable, "-m", "amadeo_tui.cli"]
+    cli = [sys.executable, "-m", "amadeo_console.tui.cli"]
     emulator = subprocess.Popen(
         [*cli, "emulator", "--bind", f"127.0.0.1:{device}", "--patient", "mild", "--duration", "8"],
         stderr=subprocess.PIPE,
@@ -247,7 +247,7 @@ def test_emulator_and_proxy_commands_serve_a_session(tmp_path: Path) -> None:
 def test_a_long_wait_before_any_progress_says_why(capsys: pytest.CaptureFixture[str]) -> None:
     """A first run compiles for seconds before the first progress: one line says so;
     work that shows progress in time prints nothing."""
-    from amadeo_tui.cli import PREPARING, preparing_notice
+    from amadeo_console.tui.cli import PREPARING, preparing_notice
 
     with preparing_notice(after_s=0.05):
         time.sleep(0.3)

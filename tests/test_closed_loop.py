@@ -15,17 +15,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amadeo_tui.sessions import SessionRequest, build_batch, build_session
-from core import kernels
-from core.controllers import Controller, ControllerConfig, ControllerKind
-from core.engine import BatchResult, Loop, Session, SessionInfo, run_batch
-from core.exercise import GraspRelease
-from core.protocol import Mode
-from core.rlnn import RLNNConfig
-from emulator.closed_loop import run_closed_loop
-from emulator.device import BatchSimulator
-from emulator.patient import PRESETS, preset
-from emulator.robot import Emulator
+from amadeo_console.core import kernels
+from amadeo_console.core.controllers import Controller, ControllerConfig, ControllerKind
+from amadeo_console.core.engine import BatchResult, Loop, Session, SessionInfo, run_batch
+from amadeo_console.core.exercise import GraspRelease
+from amadeo_console.core.protocol import Mode
+from amadeo_console.core.rlnn import RLNNConfig
+from amadeo_console.emulator.closed_loop import run_closed_loop
+from amadeo_console.emulator.device import BatchSimulator
+from amadeo_console.emulator.patient import PRESETS, preset
+from amadeo_console.emulator.robot import Emulator
+from amadeo_console.tui.sessions import SessionRequest, build_batch, build_session
 from tests.conftest import EXAMPLES
 
 
@@ -225,7 +225,7 @@ def test_what_one_go_cannot_run_runs_period_by_period(monkeypatch: pytest.Monkey
     def never(*_: object, **__: object) -> None:
         raise AssertionError("the closed loop ran")
 
-    monkeypatch.setattr("emulator.device.run_closed_loop", never)
+    monkeypatch.setattr("amadeo_console.emulator.device.run_closed_loop", never)
 
     def paused(session: Session) -> None:
         session.paused = True

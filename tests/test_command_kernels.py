@@ -20,13 +20,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from core.controllers import Controller, ControllerConfig, ControllerKind, Internals
-from core.engine import Loop
-from core.exercise import ContinuousPassiveMotion, GraspRelease
-from core.protocol import N_FINGERS, Mode
-from core.rlnn import RLNN, RLNNConfig
-from emulator.patient import preset
-from emulator.robot import Emulator
+from amadeo_console.core.controllers import Controller, ControllerConfig, ControllerKind, Internals
+from amadeo_console.core.engine import Loop
+from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease
+from amadeo_console.core.protocol import N_FINGERS, Mode
+from amadeo_console.core.rlnn import RLNN, RLNNConfig
+from amadeo_console.emulator.patient import preset
+from amadeo_console.emulator.robot import Emulator
 
 PERIOD_S = 0.01
 

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amadeo_tui.compare import MEASURES, compare
-from amadeo_tui.sessions import run_many
-from core.controllers import ControllerConfig, ControllerKind
-from core.engine import SessionInfo
-from core.variants import Variant
-from emulator.patient import preset
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind
+from amadeo_console.core.engine import SessionInfo
+from amadeo_console.core.variants import Variant
+from amadeo_console.emulator.patient import preset
+from amadeo_console.tui.compare import MEASURES, compare
+from amadeo_console.tui.sessions import run_many
 from tests.test_cli import amadeo
 
 

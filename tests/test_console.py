@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 from textual.widgets import Input, Static
 
-from amadeo_tui.console import ConsoleApp
-from amadeo_tui.runner import SESSION_GONE, SESSION_SILENT, STOP_NOT_SENT, SessionRunner
-from amadeo_tui.sessions import SessionRequest, build_session
-from amadeo_tui.settings import SettingsScreen
-from amadeo_tui.snapshot import Snapshot
-from core.engine import SafePolicy, Session
-from core.protocol import Mode
-from core.recording import PERIODIC, read_recording
+from amadeo_console.core.engine import SafePolicy, Session
+from amadeo_console.core.protocol import Mode
+from amadeo_console.core.recording import PERIODIC, read_recording
+from amadeo_console.tui.console import ConsoleApp
+from amadeo_console.tui.runner import SESSION_GONE, SESSION_SILENT, STOP_NOT_SENT, SessionRunner
+from amadeo_console.tui.sessions import SessionRequest, build_session
+from amadeo_console.tui.settings import SettingsScreen
+from amadeo_console.tui.snapshot import Snapshot
 from tests.conftest import ROOT
 
 

@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-from amadeo_tui.cpus import CPUS_VARIABLE, split
-from amadeo_tui.sessions import BundledEmulator, SessionRequest
+from amadeo_console.tui.cpus import CPUS_VARIABLE, split
+from amadeo_console.tui.sessions import BundledEmulator, SessionRequest
 
 ALL = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
 

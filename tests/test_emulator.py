@@ -8,10 +8,10 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from core.protocol import Flag, Mode, Status
-from emulator.patient import PatientParams, from_mapping, preset
-from emulator.robot import Emulator
-from emulator.slide import SlideParams
+from amadeo_console.core.protocol import Flag, Mode, Status
+from amadeo_console.emulator.patient import PatientParams, from_mapping, preset
+from amadeo_console.emulator.robot import Emulator
+from amadeo_console.emulator.slide import SlideParams
 
 
 def still(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -141,7 +141,7 @@ def test_periods_outside_1_to_50_ms_are_refused(period_ms: float) -> None:
 def test_a_bundled_emulator_that_cannot_start_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
     """The bundled emulator tells its address before it builds its emulator (the host
     prepares meanwhile); if the build fails, claiming it says why, at once."""
-    from amadeo_tui import sessions
+    from amadeo_console.tui import sessions
 
     def broken(req: object, base: object) -> object:
         raise ValueError("no slide here")

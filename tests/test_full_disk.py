@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from core.recording import COMMAND, CONTROLLER, STATE, read_recording
+from amadeo_console.core.recording import COMMAND, CONTROLLER, STATE, read_recording
 from tests.conftest import ROOT
 from tests.test_cli import amadeo
 from tests.test_recording import READABLE, counts_by_topic
@@ -96,7 +96,7 @@ def test_a_full_disk_leaves_the_recording_readable_to_its_last_complete_second(
 ) -> None:
     with small_disk(tmp_path) as (folder, limited):
         res = subprocess.run(
-            [*(LIMITED if limited else []), sys.executable, "-m", "amadeo_tui.cli", "run"]
+            [*(LIMITED if limited else []), sys.executable, "-m", "amadeo_console.tui.cli", "run"]
             + ["--device", device, "--duration", str(duration_s), "--out", str(folder)]
             + ["--json"],
             capture_output=True,

@@ -29,18 +29,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core import kernels
-from core.aan import AANConfig
-from core.blocks import EMKEN_BINS, WOLBRECHT_BASES
-from core.controllers import Controller, ControllerConfig, ControllerKind
-from core.exercise import ExerciseConfig
-from core.pid import PIDConfig
-from core.protocol import Flag, Mode
-from core.rlnn import N_INPUTS, RLNN, RLNNConfig
-from core.safety import SafetyConfig, SafetyCounts, SafetyStage
-from emulator.patient import PARAMETER_NAMES, PatientParams, from_mapping, preset
-from emulator.robot import Emulator
-from emulator.slide import SlideParams
+from amadeo_console.core import kernels
+from amadeo_console.core.aan import AANConfig
+from amadeo_console.core.blocks import EMKEN_BINS, WOLBRECHT_BASES
+from amadeo_console.core.controllers import Controller, ControllerConfig, ControllerKind
+from amadeo_console.core.exercise import ExerciseConfig
+from amadeo_console.core.pid import PIDConfig
+from amadeo_console.core.protocol import Flag, Mode
+from amadeo_console.core.rlnn import N_INPUTS, RLNN, RLNNConfig
+from amadeo_console.core.safety import SafetyConfig, SafetyCounts, SafetyStage
+from amadeo_console.emulator.patient import PARAMETER_NAMES, PatientParams, from_mapping, preset
+from amadeo_console.emulator.robot import Emulator
+from amadeo_console.emulator.slide import SlideParams
 
 F = 5  # fingers per session
 IDLE, PASSIVE, ACTIVE = int(Mode.IDLE), int(Mode.PASSIVE), int(Mode.ACTIVE)
@@ -1177,7 +1177,7 @@ def test_a_kernel_compiles_uncached_where_no_cache_can_be_written(
 ) -> None:
     # Where numba finds no writable cache location it refuses cache=True at decoration
     # ("no locator available"): the kernel must still be made, uncached.
-    import core.kernels as kernels_module
+    import amadeo_console.core.kernels as kernels_module
 
     real = kernels_module.njit
 
@@ -1205,15 +1205,15 @@ def test_a_kernel_recompiles_when_a_kernel_it_compiles_in_changes(tmp_path: Path
     inner = tmp_path / "inner_k.py"
     outer = tmp_path / "outer_k.py"
     inner.write_text(
-        "from core.kernels import kernel\n\n@kernel()\ndef f(x):\n    return x * 2.0\n"
+        "from amadeo_console.core.kernels import kernel\n\n"
+        "@kernel()\ndef f(x):\n    return x * 2.0\n"
     )
     outer.write_text(
-        "import inner_k\nfrom core.kernels import kernel, recompile_when_changed\n\n"
+        "import inner_k\nfrom amadeo_console.core.kernels import kernel, recompile_when_changed\n\n"
         "@kernel()\ndef g(x):\n    return inner_k.f(x) + 1.0\n\n"
         "recompile_when_changed(globals(), inner_k.__file__)\n"
     )
-    root = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{root}"}
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
 
     def g_of_one() -> str:
         run = [sys.executable, "-c", "import outer_k; print(outer_k.g(1.0))"]

@@ -1,7 +1,8 @@
 """The packages keep their layers: ``amadeo_tui`` over ``emulator`` over ``core``, no
-import cycle, no private name used across packages (``tests/layering.py`` holds the
-rules). The checks read every import, under ``if TYPE_CHECKING:`` and inside functions
-too; the tests after them feed the checker sources that break each rule."""
+import cycle, no private name used across packages, and every import names them as
+installed (``amadeo_console.core``...); ``tests/layering.py`` holds the rules. The checks
+read every import, under ``if TYPE_CHECKING:`` and inside functions too; the tests after
+them feed the checker sources that break each rule."""
 
 from __future__ import annotations
 
@@ -11,8 +12,11 @@ import pytest
 
 from tests.conftest import ROOT
 from tests.layering import (
+    INSTALLED,
+    PACKAGES,
     Source,
     first_party_sources,
+    folder_name_imports,
     import_cycles,
     parse,
     private_crossings,
@@ -41,6 +45,14 @@ def test_no_import_cycle(sources: list[Source]) -> None:
 
 def test_no_private_name_across_packages(sources: list[Source]) -> None:
     found = private_crossings(sources)
+    if found:
+        pytest.fail("\n".join(found), pytrace=False)
+
+
+def test_every_import_names_the_installed_package(sources: list[Source]) -> None:
+    assert sorted(INSTALLED.values()) == sorted(PACKAGES)
+    assert all(name.startswith("amadeo_console.") for name in INSTALLED)
+    found = folder_name_imports(sources)
     if found:
         pytest.fail("\n".join(found), pytrace=False)
 
@@ -192,3 +204,38 @@ def test_a_private_attribute_defined_only_in_another_package_is_found() -> None:
         "emulator/e.py:3: uses private attribute ctrl._passive, defined only in core",
         "emulator/e.py:4: uses private attribute ctrl._flags, defined only in core",
     ]
+
+
+def test_an_import_by_the_folders_name_is_found() -> None:
+    found = folder_name_imports(
+        modules(
+            core__a="import core.b\nfrom . import b\nimport numpy\n",
+            core__b="import amadeo_console.core.a\nfrom amadeo_console.core import a\n",
+            emulator__c="def f():\n    from emulator.d import g\n",
+            amadeo_tui__e="from amadeo_tui import cli\n",
+        )
+    )
+    assert found == [
+        "amadeo_tui/e.py:1: imports amadeo_tui by its folder's name: installed, it is "
+        "amadeo_console.tui",
+        "core/a.py:1: imports core.b by its folder's name: installed, it is amadeo_console.core.b",
+        "emulator/c.py:2: imports emulator.d by its folder's name: installed, it is "
+        "amadeo_console.emulator.d",
+    ]
+
+
+def test_the_rules_read_installed_names_as_the_folders() -> None:
+    sources = modules(
+        core__k="def _sign(x): ...\n",
+        core__a="from amadeo_console.tui.d import App\n",
+        emulator__e="import amadeo_console.core.k\namadeo_console.core.k._sign(1.0)\n",
+        amadeo_tui__d="from amadeo_console.core import a\nclass App: ...\n",
+    )
+    assert upward_imports(sources) == [
+        "core/a.py:1: core.a (core) imports amadeo_tui.d (amadeo_tui), a higher layer"
+    ]
+    assert import_cycles(sources) == [
+        "amadeo_tui/d.py:1: import cycle among amadeo_tui.d, core.a: amadeo_tui/d.py:1 "
+        "imports core.a; core/a.py:1 imports amadeo_tui.d"
+    ]
+    assert private_crossings(sources) == ["emulator/e.py:2: uses private core.k._sign (core)"]

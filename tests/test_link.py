@@ -15,11 +15,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from amadeo_tui.linkrig import LinkRig, open_rig
-from amadeo_tui.sessions import SessionRequest, build_session, emulator_for, session_on
-from core.engine import SafePolicy, Summary
-from core.link import LinkConfig, LinkError, UdpDevice
-from core.protocol import (
+from amadeo_console.core.engine import SafePolicy, Summary
+from amadeo_console.core.link import LinkConfig, LinkError, UdpDevice
+from amadeo_console.core.protocol import (
     STATE_STRUCT,
     Command,
     Mode,
@@ -27,10 +25,12 @@ from core.protocol import (
     encode_command,
     seq_newer,
 )
-from core.step_record import StepRecord
-from emulator.junk import junk_commands, junk_states
-from emulator.proxy import Impairment
-from emulator.server import EmulatorServer
+from amadeo_console.core.step_record import StepRecord
+from amadeo_console.emulator.junk import junk_commands, junk_states
+from amadeo_console.emulator.proxy import Impairment
+from amadeo_console.emulator.server import EmulatorServer
+from amadeo_console.tui.linkrig import LinkRig, open_rig
+from amadeo_console.tui.sessions import SessionRequest, build_session, emulator_for, session_on
 
 FINGER_FIELDS = ("tracking_rms_mm", "mean_assist_n", "participation", "peak_force_n")
 

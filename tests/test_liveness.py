@@ -11,12 +11,17 @@ from pathlib import Path
 
 import pytest
 
-from amadeo_tui import lifeline
-from amadeo_tui.runner import CONSOLE_SILENT_S, SESSION_SILENT_S, ProcessRunner, SessionRunner
-from amadeo_tui.sessions import SessionRequest, build_recorded_session
-from core.engine import SafePolicy, Session
-from core.protocol import Flag, Mode
-from core.recording import EVENTS, STATE, read_recording
+from amadeo_console.core.engine import SafePolicy, Session
+from amadeo_console.core.protocol import Flag, Mode
+from amadeo_console.core.recording import EVENTS, STATE, read_recording
+from amadeo_console.tui import lifeline
+from amadeo_console.tui.runner import (
+    CONSOLE_SILENT_S,
+    SESSION_SILENT_S,
+    ProcessRunner,
+    SessionRunner,
+)
+from amadeo_console.tui.sessions import SessionRequest, build_recorded_session
 from tests.kills import WatchedDevice, kill_the_command, kill_the_console, kill_the_session
 
 LEFT_S = 1.0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from amadeo_tui.logs import open_log
+from amadeo_console.tui.logs import open_log
 from tests.test_cli import amadeo
 
 LINE = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z (INFO|WARNING|ERROR) .+$")
@@ -44,7 +44,7 @@ def test_a_log_file_that_cannot_be_opened_is_one_line(tmp_path: Path) -> None:
 def test_a_long_run_logs_its_status_and_a_failure(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
     """A status line every STATUS_EVERY_S (0.3 s here), and a failure ends the run
     with an ERROR line that names it."""
-    from amadeo_tui import cli
+    from amadeo_console.tui import cli
 
     monkeypatch.setattr(cli, "STATUS_EVERY_S", 0.3)
     path = tmp_path / "run.log"
@@ -67,7 +67,7 @@ def test_a_long_run_logs_its_status_and_a_failure(tmp_path: Path, monkeypatch) -
 def test_the_consoles_alarms_are_logged_as_they_come_and_go(tmp_path: Path) -> None:
     """An alarm is logged once when it comes up (with its text; its seconds or counts
     may change while it lasts) and once when it goes."""
-    from amadeo_tui.logs import log_alarms
+    from amadeo_console.tui.logs import log_alarms
 
     path = tmp_path / "console.log"
     log = open_log(path)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from emulator.patient import PARAMETER_NAMES, PRESETS, PatientFileError, load, preset
+from amadeo_console.emulator.patient import PARAMETER_NAMES, PRESETS, PatientFileError, load, preset
 from tests.conftest import EXAMPLES, traced
 
 
@@ -104,9 +104,9 @@ def test_a_patient_who_slacks_does_less_the_more_the_robot_helps() -> None:
     patient slacking: under pid the slacking one does at least 15 % less work and the
     robot at least 15 % more; the slack ends within 0-0.9, and under the constant 3 N
     protocol, which helps more, it ends higher than under pid."""
-    from amadeo_tui.sessions import build_batch
-    from core.controllers import ControllerConfig, ControllerKind
-    from core.engine import SessionInfo, run_batch
+    from amadeo_console.core.controllers import ControllerConfig, ControllerKind
+    from amadeo_console.core.engine import SessionInfo, run_batch
+    from amadeo_console.tui.sessions import build_batch
 
     def session(patient: str, kind: ControllerKind) -> tuple[float, float, np.ndarray]:
         config = ControllerConfig(kind=kind)

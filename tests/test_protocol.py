@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.protocol import (
+from amadeo_console.core.protocol import (
     COMMAND_SIZE,
     COMMAND_STRUCT,
     STATE_SIZE,

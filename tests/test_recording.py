@@ -23,10 +23,9 @@ import pytest
 from mcap.reader import StreamReader, make_reader
 from mcap.records import Channel, Message, MessageIndex
 
-from amadeo_tui.sessions import SessionRequest, attach_recorder, build_session
-from core import recording as recording_module
-from core.engine import Session, Summary
-from core.recording import (
+from amadeo_console.core import recording as recording_module
+from amadeo_console.core.engine import Session, Summary
+from amadeo_console.core.recording import (
     COMMAND,
     CONTROLLER,
     EVENTS,
@@ -42,8 +41,9 @@ from core.recording import (
     read_recording,
     recover,
 )
-from core.report import report
-from core.rlnn import RLNN
+from amadeo_console.core.report import report
+from amadeo_console.core.rlnn import RLNN
+from amadeo_console.tui.sessions import SessionRequest, attach_recorder, build_session
 from tests.conftest import ROOT
 from tests.test_cli import amadeo
 
@@ -471,7 +471,16 @@ def test_a_second_slower_than_the_wall_clock_is_still_written_after_flush_s(
 def test_a_killed_session_loses_at_most_its_last_second(tmp_path: Path) -> None:
     out = tmp_path / "rec"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "amadeo_tui.cli", "run", "--duration", "3000", "--out", str(out)],
+        [
+            sys.executable,
+            "-m",
+            "amadeo_console.tui.cli",
+            "run",
+            "--duration",
+            "3000",
+            "--out",
+            str(out),
+        ],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -572,7 +581,7 @@ def test_recover_of_a_whole_file_keeps_one_channel_per_topic(tmp_path: Path) -> 
 
 
 def test_non_finite_values_are_json_null_and_the_report_stays_finite(tmp_path: Path) -> None:
-    from core.recording import Recording
+    from amadeo_console.core.recording import Recording
 
     five = [10.0, None, 30.0, 40.0, 50.0]
     state = {"t": 0.0, "device_time_us": 0, "seq": 1, "ack": 0, "status": 0, "mode": 2}
@@ -708,8 +717,8 @@ def test_a_sim_session_records_the_same_in_one_go_as_period_by_period(
 def test_a_period_with_a_non_finite_value_is_written_with_nulls() -> None:
     """The fast encoder's templates cannot write NaN: such a period's messages go
     through json, with null for each value that is not finite."""
-    from core.recording import encode_periods
-    from core.step_record import PeriodBlock
+    from amadeo_console.core.recording import encode_periods
+    from amadeo_console.core.step_record import PeriodBlock
 
     k = 2
     five = np.full((k, 5), 12.345)

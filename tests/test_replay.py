@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amadeo_tui.console import Knob
-from amadeo_tui.replay import ReplayApp, ReplayRunner
-from amadeo_tui.sessions import SessionRequest, build_session, session_metadata
-from core.protocol import Mode
-from core.recording import Recorder, read_recording
+from amadeo_console.core.protocol import Mode
+from amadeo_console.core.recording import Recorder, read_recording
+from amadeo_console.tui.console import Knob
+from amadeo_console.tui.replay import ReplayApp, ReplayRunner
+from amadeo_console.tui.sessions import SessionRequest, build_session, session_metadata
 
 
 def record(path: Path) -> Path:

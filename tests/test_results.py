@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from amadeo_tui.sessions import SessionRequest, build_session, run_many
-from amadeo_tui.traces import estimate_error_windows, window_means
-from core.controllers import ControllerConfig, ControllerKind
-from core.engine import SessionInfo, Summary
-from emulator.patient import preset
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind
+from amadeo_console.core.engine import SessionInfo, Summary
+from amadeo_console.emulator.patient import preset
+from amadeo_console.tui.sessions import SessionRequest, build_session, run_many
+from amadeo_console.tui.traces import estimate_error_windows, window_means
 from tests.conftest import EXAMPLES, traced
 
 PRESET_ORDER = ("flaccid", "severe", "moderate", "mild", "healthy")

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.rlnn import N_INPUTS, RLNN, RLNNConfig, Role
+from amadeo_console.core.rlnn import N_INPUTS, RLNN, RLNNConfig, Role
 
 H = 4
 EPS = 1e-6

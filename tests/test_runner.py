@@ -10,11 +10,11 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from amadeo_tui.runner import History, ProcessRunner, SessionRunner, pack, unpack
-from amadeo_tui.sessions import SessionRequest, build_session
-from amadeo_tui.snapshot import HISTORY_ROWS, Snapshot
-from core.engine import Session, Summary
-from core.protocol import N_FINGERS
+from amadeo_console.core.engine import Session, Summary
+from amadeo_console.core.protocol import N_FINGERS
+from amadeo_console.tui.runner import History, ProcessRunner, SessionRunner, pack, unpack
+from amadeo_console.tui.sessions import SessionRequest, build_session
+from amadeo_console.tui.snapshot import HISTORY_ROWS, Snapshot
 
 
 def push_rows(history: History, start: int, count: int) -> None:

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from amadeo_tui import console
-from amadeo_tui.replay import ReplayRunner
-from amadeo_tui.runner import ProcessRunner, SessionRunner
-from amadeo_tui.runner_protocol import Runner
-from amadeo_tui.snapshot import Snapshot
-from core.protocol import Mode
-from core.rlnn import RLNNConfig
+from amadeo_console.core.protocol import Mode
+from amadeo_console.core.rlnn import RLNNConfig
+from amadeo_console.tui import console
+from amadeo_console.tui.replay import ReplayRunner
+from amadeo_console.tui.runner import ProcessRunner, SessionRunner
+from amadeo_console.tui.runner_protocol import Runner
+from amadeo_console.tui.snapshot import Snapshot
 
 RUNNERS = (SessionRunner, ProcessRunner, ReplayRunner)
 

@@ -7,13 +7,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.controllers import ControllerConfig, ControllerKind
-from core.engine import Loop
-from core.exercise import GraspRelease
-from core.protocol import Command, Flag, Mode
-from core.safety import SafetyConfig, SafetyStage
-from emulator.patient import PatientParams
-from emulator.robot import Emulator
+from amadeo_console.core.controllers import ControllerConfig, ControllerKind
+from amadeo_console.core.engine import Loop
+from amadeo_console.core.exercise import GraspRelease
+from amadeo_console.core.protocol import Command, Flag, Mode
+from amadeo_console.core.safety import SafetyConfig, SafetyStage
+from amadeo_console.emulator.patient import PatientParams
+from amadeo_console.emulator.robot import Emulator
 
 SAFETY = SafetyConfig()
 K = SAFETY.servo_stiffness_n_per_mm
@@ -199,8 +199,8 @@ def test_an_absurd_finite_position_costs_one_recovery(spec: str, absurd: float) 
     the velocity filter: the NaN guard then drops that finger to friction for that one
     period and the filter restarts (before, it stayed NaN: a recovery every period for
     the rest of the session). Every command stays within the travel."""
-    from core.controllers import Controller
-    from core.variants import Variant
+    from amadeo_console.core.controllers import Controller
+    from amadeo_console.core.variants import Variant
 
     cfg = Variant.parse(spec).apply(ControllerConfig())
     ctrl = Controller(cfg, 1, 0.01, np.random.default_rng(0))

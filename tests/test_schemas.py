@@ -13,11 +13,11 @@ import pytest
 from jsonschema import Draft202012Validator
 from mcap.reader import make_reader
 
-from amadeo_tui.sessions import SessionRequest, attach_recorder, emulator_for, session_on
-from core.protocol import State
-from core.recording import FORMAT_VERSION, read_recording
-from core.report import REPORT_FORMAT, report
-from emulator.device import SimulatedDevice
+from amadeo_console.core.protocol import State
+from amadeo_console.core.recording import FORMAT_VERSION, read_recording
+from amadeo_console.core.report import REPORT_FORMAT, report
+from amadeo_console.emulator.device import SimulatedDevice
+from amadeo_console.tui.sessions import SessionRequest, attach_recorder, emulator_for, session_on
 from tests.test_cli import amadeo
 
 FOXGLOVE_LOG = {

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.stats import (
+from amadeo_console.core.stats import (
     mean_interval,
     paired,
     paired_percent,

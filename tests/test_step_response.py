@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from amadeo_tui.experiments import TrainConfig, step_metrics, step_response, train
-from core.controllers import ControllerConfig
+from amadeo_console.core.controllers import ControllerConfig
+from amadeo_console.tui.experiments import TrainConfig, step_metrics, step_response, train
 
 
 def test_step_metrics_of_known_curves() -> None:
@@ -54,7 +54,7 @@ def test_training_stops_on_the_median_of_its_last_epochs_not_on_one() -> None:
     """Every epoch's error is below a preset of 0.9, yet training runs until the
     window of 4 epochs is full; each epoch's smoothed error is the median of the
     last 4 errors (of all of them before there are 4)."""
-    from core.rlnn import RLNNConfig
+    from amadeo_console.core.rlnn import RLNNConfig
 
     config = ControllerConfig(rlnn=RLNNConfig(preset_error=0.9))
     res = train(config, TrainConfig(max_epochs=20, epoch_s=0.5, stop_window=4, seed=2))

@@ -16,12 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amadeo_tui.sessions import SessionRequest, attach_recorder, emulator_for, session_on
-from core.controllers import ControllerConfig
-from core.device import LinkEvent
-from core.engine import warm_up
-from core.link import PROBE, LinkConfig, LinkError, LinkLost, UdpDevice
-from core.protocol import (
+from amadeo_console.core.controllers import ControllerConfig
+from amadeo_console.core.device import LinkEvent
+from amadeo_console.core.engine import warm_up
+from amadeo_console.core.link import PROBE, LinkConfig, LinkError, LinkLost, UdpDevice
+from amadeo_console.core.protocol import (
     Command,
     Mode,
     State,
@@ -30,11 +29,12 @@ from core.protocol import (
     encode_command,
     encode_state,
 )
-from core.recording import EVENTS, WARNING, read_recording
-from emulator.patient import preset
-from emulator.robot import Emulator
-from emulator.robot import warm_up as warm_up_device
-from emulator.server import EmulatorServer
+from amadeo_console.core.recording import EVENTS, WARNING, read_recording
+from amadeo_console.emulator.patient import preset
+from amadeo_console.emulator.robot import Emulator
+from amadeo_console.emulator.robot import warm_up as warm_up_device
+from amadeo_console.emulator.server import EmulatorServer
+from amadeo_console.tui.sessions import SessionRequest, attach_recorder, emulator_for, session_on
 
 
 class FakeClock:
