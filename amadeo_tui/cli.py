@@ -20,8 +20,18 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from amadeo_console.core.choices import Estimate, SafePolicy
+from amadeo_console.tui.config_file import (
+    COMMANDS,
+    ConfigError,
+    config_path,
+    env_var,
+    environment,
+    with_prefix,
+)
+from amadeo_console.tui.config_file import load as load_config
 from amadeo_console.tui.cpus import keep_to_control, keep_to_rest
 from amadeo_console.tui.defaults import DEFAULT_VARIANTS, DEVICE_HELP
 from amadeo_console.tui.logs import STATUS_EVERY_S, open_log
@@ -61,6 +71,7 @@ def _version(show: bool) -> None:
 
 @app.callback()
 def _options(
+    ctx: typer.Context,
     version: Annotated[
         bool,
         typer.Option(
@@ -69,9 +80,19 @@ def _options(
     ] = False,
 ) -> None:
     """Assist-as-needed session console for the Amadeo finger robot."""
+    if ctx.invoked_subcommand in COMMANDS:
+        # The config file's values are the commands' defaults (click's default_map):
+        # an AMADEO_* variable and a flag come first.
+        try:
+            environment()
+            ctx.default_map = load_config(config_path()).default_map()
+        except ConfigError as exc:
+            fail(str(exc))
 
 
-DeviceOption = Annotated[str, typer.Option(help=f"Device URL: {DEVICE_HELP}.")]
+DeviceOption = Annotated[
+    str, typer.Option(help=f"Device URL: {DEVICE_HELP}.", envvar=env_var("device"))
+]
 LogFileOption = Annotated[
     Path | None,
     typer.Option(
@@ -86,15 +107,28 @@ PatientOption = Annotated[
         help="Preset (healthy, mild, moderate, severe, flaccid, spastic) or a .toml file."
     ),
 ]
-PeriodOption = Annotated[float, typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0)]
+PeriodOption = Annotated[
+    float,
+    typer.Option(help="Control period, ms (1-50).", min=1.0, max=50.0, envvar=env_var("period_ms")),
+]
 OutOption = Annotated[
-    Path, typer.Option("--out", help="Folder for the session's recording (.mcap).")
+    Path,
+    typer.Option(
+        "--out", help="Folder for the session's recording (.mcap).", envvar=env_var("out")
+    ),
 ]
 RecordOption = Annotated[
     bool, typer.Option("--record/--no-record", help="Record the session to MCAP.")
 ]
 PatientIdOption = Annotated[
     str, typer.Option(help="Pseudonymous patient id stored in the recording.")
+]
+PrefixOption = Annotated[
+    str,
+    typer.Option(
+        help="Put before --patient-id (a site's code; ZH- makes 0042 ZH-0042).",
+        envvar=env_var("patient_id_prefix"),
+    ),
 ]
 """Options ``run`` and ``console`` share."""
 
@@ -276,6 +310,7 @@ def run(
     out_dir: OutOption = Path("sessions"),
     record: RecordOption = True,
     patient_id: PatientIdOption = "unassigned",
+    patient_id_prefix: PrefixOption = "",
     on_safe: Annotated[
         SafePolicy,
         typer.Option(
@@ -303,6 +338,7 @@ def run(
     )
     if device != "sim":
         keep_to_control()  # real time: the last CPU is the emulator's (amadeo_tui/cpus.py)
+    patient_id = with_prefix(patient_id_prefix, patient_id)
     session = build_recorded_session(req, out_dir if record else None, patient_id)
     if reset:
         session.reset()
@@ -756,33 +792,38 @@ def parse_address(text: str, option: str) -> tuple[str, int]:
     return host, int(port)
 
 
-def warn_if_exposed(host: str) -> None:
+def warn_if_exposed(host: str, log: logging.Logger) -> None:
     if not host.startswith("127.") and host != "localhost":
-        err.print(
-            f"warning: listening on {host}, not loopback: other machines can reach this port",
-            highlight=False,
-        )
+        log.warning("listening on %s, not loopback: other machines can reach this port", host)
 
 
 def serve_until_interrupted(
     status: Callable[[], str],
     duration: float | None,
+    log: logging.Logger,
     failure: Callable[[], str | None] | None = None,
-    log: logging.Logger | None = None,
 ) -> None:
     """A live one-line status on a terminal (a line every 10 s otherwise) until Ctrl+C
-    or ``duration`` seconds; into ``log`` every ``STATUS_EVERY_S``, and at the end."""
+    or ``duration`` seconds; into ``log`` (stderr and the file) every ``STATUS_EVERY_S``,
+    and at the end."""
     end = None if duration is None else time.monotonic() + duration
     last_line = last_log = time.monotonic()
     why = "stopped: the duration is over" if duration is not None else "stopped"
+
+    def clear_live_line() -> None:
+        if err.is_terminal:
+            err.file.write("\r" + " " * (err.width - 1) + "\r")
+            err.file.flush()
+
     try:
         while end is None or time.monotonic() < end:
             time.sleep(0.25)
             if failure is not None and failure() is not None:
                 why = f"failed: {failure()}"
                 break
-            if log is not None and time.monotonic() - last_log >= STATUS_EVERY_S:
+            if time.monotonic() - last_log >= STATUS_EVERY_S:
                 last_log = time.monotonic()
+                clear_live_line()
                 log.info("status: %s", status())
             if err.is_terminal:
                 err.file.write("\r" + status()[: max(20, err.width - 1)].ljust(err.width - 1))
@@ -792,13 +833,8 @@ def serve_until_interrupted(
                 err.print(status(), highlight=False, markup=False, soft_wrap=True)
     except KeyboardInterrupt:
         why = "stopped: interrupted"
-    if err.is_terminal:
-        err.file.write("\n")
-    err.print(status(), highlight=False, markup=False, soft_wrap=True)
-    if log is not None:
-        log.log(
-            logging.ERROR if why.startswith("failed") else logging.INFO, "%s; %s", why, status()
-        )
+    clear_live_line()
+    log.log(logging.ERROR if why.startswith("failed") else logging.INFO, "%s; %s", why, status())
 
 
 @app.command("emulator")
@@ -834,7 +870,7 @@ def emulator_cmd(
     from amadeo_console.tui.sessions import SessionRequest, emulator_for, software_version
 
     host, port = parse_address(bind, "--bind")
-    log = open_log(log_file)
+    log = open_log(log_file, stream=err)
     req = SessionRequest(
         patient=patient,
         seed=seed,
@@ -843,17 +879,16 @@ def emulator_cmd(
     )
     keep_to_rest()  # off the CPUs a host on this machine keeps to (amadeo_tui/cpus.py)
     server = EmulatorServer(emulator_for(req), (host, port), spin_s=spin_us * 1e-6)
-    warn_if_exposed(host)
+    warn_if_exposed(host, log)
     name = server.emulator.patient.params[0].name
     started = (
         f"emulator: {name}, {period_ms:g} ms, seed {seed}, {mode.value}, listening on "
         f"{server.address[0]}:{server.address[1]}"
     )
-    err.print(f"{started} (Ctrl+C stops)", highlight=False)
-    log.info("%s (amadeo %s)", started, software_version())
+    log.info("%s (amadeo %s; Ctrl+C stops)", started, software_version())
     server.start()
     try:
-        serve_until_interrupted(server.status_line, duration, lambda: server.failure, log)
+        serve_until_interrupted(server.status_line, duration, log, lambda: server.failure)
     finally:
         server.stop()
     if server.failure is not None:
@@ -889,16 +924,15 @@ def proxy_cmd(
 
     imp = Impairment(loss / 100, duplicate / 100, reorder / 100, delay_ms, jitter_ms)
     host, port = parse_address(listen, "--listen")
-    log = open_log(log_file)
+    log = open_log(log_file, stream=err)
     proxy = ImpairmentProxy(parse_address(target, "--target"), imp, listen=(host, port), seed=seed)
-    warn_if_exposed(host)
+    warn_if_exposed(host, log)
     started = (
         f"proxy: {proxy.address[0]}:{proxy.address[1]} -> {target}: loss {loss:g} %, "
         f"duplicate {duplicate:g} %, reorder {reorder:g} %, delay {delay_ms:g} +/- "
         f"{jitter_ms:g} ms, seed {seed}"
     )
-    err.print(f"{started} (Ctrl+C stops)", highlight=False)
-    log.info("%s (amadeo %s)", started, software_version())
+    log.info("%s (amadeo %s; Ctrl+C stops)", started, software_version())
 
     def status() -> str:
         parts = []
@@ -912,7 +946,7 @@ def proxy_cmd(
 
     proxy.start()
     try:
-        serve_until_interrupted(status, duration, log=log)
+        serve_until_interrupted(status, duration, log)
     finally:
         proxy.stop()
 
@@ -974,6 +1008,7 @@ def console_cmd(
     out_dir: OutOption = Path("sessions"),
     record: RecordOption = True,
     patient_id: PatientIdOption = "unassigned",
+    patient_id_prefix: PrefixOption = "",
     log_file: LogFileOption = None,
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
@@ -993,6 +1028,7 @@ def console_cmd(
         safe_policy=SafePolicy.WAIT,
     )
     load(patient)  # a bad patient is a one-line error here, before anything starts
+    patient_id = with_prefix(patient_id_prefix, patient_id)
     log = open_log(log_file)
 
     def make(request: SessionRequest) -> Session:
@@ -1046,7 +1082,82 @@ def console_cmd(
         raise typer.Exit(1)
 
 
-@app.command("report")
+@app.command("config")
+def config_cmd(
+    ctx: typer.Context,
+    as_json: Annotated[bool, typer.Option("--json", help="Print it as JSON.")] = False,
+    path_only: Annotated[bool, typer.Option("--path", help="Print the file's path only.")] = False,
+    init: Annotated[
+        bool, typer.Option("--init", help="Write a file with every key commented out.")
+    ] = False,
+) -> None:
+    """The defaults run and console take: from the config file, AMADEO_* variables or
+    built in (a flag overrides them all)."""
+    from amadeo_console.tui.config_file import KEYS, TEMPLATE
+
+    path = config_path()
+    if path_only:
+        out.print(str(path), highlight=False, markup=False, soft_wrap=True)
+        return
+    if init:
+        if path.exists():
+            fail(f"{path} exists: not overwritten")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with path.open("x", encoding="utf-8") as fh:
+                fh.write(TEMPLATE)
+        except OSError as exc:
+            fail(f"cannot write {path}: {exc.strerror or exc}")
+        out.print(f"wrote {path} (every key commented out)", highlight=False, markup=False)
+        return
+    try:
+        variables = environment()
+        cfg = load_config(path)
+    except ConfigError as exc:
+        fail(str(exc))
+    group = ctx.find_root().command
+    assert isinstance(group, typer.core.TyperGroup)
+    rows = []
+    for command in COMMANDS:
+        params = {p.name: p for p in group.commands[command].params}
+        for key in KEYS:
+            got = cfg.value(command, key.name)
+            if key.name in variables:
+                value, source = variables[key.name], key.env
+            elif got is not None:
+                value, source = got
+            else:
+                default = params[key.param].default
+                value = str(default) if isinstance(default, Path) else default
+                source = "built-in"
+            rows.append({"command": command, "key": key.name, "value": value, "from": source})
+    if as_json:
+        print(json.dumps({"file": str(path), "found": cfg.found, "settings": rows}))
+        return
+    state = "read" if cfg.found else "none there: built-in defaults"
+    out.print(f"config file: {path} ({state})", highlight=False, markup=False, soft_wrap=True)
+    table = Table("command", "key", "value", "from")
+    for row in rows:
+        value = row["value"]
+        shown = f"{value:g}" if isinstance(value, float) else str(value)
+        cells = (row["command"], row["key"], shown, row["from"])
+        table.add_row(*(Text(str(cell)) for cell in cells))  # "[console]" is not markup
+    out.print(table)
+
+
+class FilesCommand(typer.core.TyperCommand):
+    """A command whose list-of-files argument reads ``FILE <path>...`` in its help:
+    typer (0.29) labels a list argument with its annotation, ``<list[Path]>``, and takes
+    no label for it."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        for param in self.params:
+            if isinstance(param, typer.core.TyperArgument) and param.nargs != 1:
+                param.display_type_rich = lambda ctx: "<path>..."  # type: ignore[method-assign]
+
+
+@app.command("report", cls=FilesCommand)
 def report_cmd(
     files: Annotated[list[Path], typer.Argument(help="Recordings (.mcap).", metavar="FILE")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the reports as JSON.")] = False,

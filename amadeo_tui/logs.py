@@ -1,10 +1,11 @@
 """The log of the long-running commands (``amadeo emulator``, ``amadeo proxy``,
 ``amadeo console``): a rotating file (``--log-file``), UTC timestamps, one line per
-record.
+record; for the emulator and the proxy, the same records on stderr too (rich's handler
+on a terminal, plain lines otherwise).
 
-Their live status stays on stderr or the screen; the log keeps what happened: the
-start with its settings, a status line every ``STATUS_EVERY_S`` (emulator, proxy), the
-console's alarms as they come and go, failures, the end.
+The live status stays on stderr's last line or the screen; the log keeps what
+happened: the start with its settings, a status line every ``STATUS_EVERY_S``
+(emulator, proxy), the console's alarms as they come and go, failures, the end.
 """
 
 from __future__ import annotations
@@ -14,6 +15,10 @@ import logging.handlers
 import re
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 LOGGER = "amadeo"
 logging.getLogger(LOGGER).addHandler(logging.NullHandler())  # silent until a log is opened
@@ -33,19 +38,26 @@ class _UTCFormatter(logging.Formatter):
 
 
 def open_log(
-    path: Path | None, max_bytes: int = MAX_BYTES, backups: int = BACKUPS
+    path: Path | None,
+    max_bytes: int = MAX_BYTES,
+    backups: int = BACKUPS,
+    stream: Console | None = None,
 ) -> logging.Logger:
     """The ``amadeo`` logger, writing to ``path`` (rotating at ``max_bytes``, keeping
-    ``backups`` old files) or, without a path, nowhere. A file that cannot be opened
-    is an OSError (a one-line error at the command line)."""
+    ``backups`` old files) and to ``stream`` (rich's handler if it is a terminal, the
+    bare messages otherwise); with neither, nowhere. A file that cannot be opened is an
+    OSError (a one-line error at the command line)."""
     logger = logging.getLogger(LOGGER)
     logger.setLevel(logging.INFO)
     logger.propagate = False
     for handler in list(logger.handlers):
         logger.removeHandler(handler)
         handler.close()
+    if stream is not None:
+        logger.addHandler(_stream_handler(stream))
     if path is None:
-        logger.addHandler(logging.NullHandler())
+        if stream is None:
+            logger.addHandler(logging.NullHandler())
         return logger
     try:
         handler = logging.handlers.RotatingFileHandler(
@@ -56,6 +68,28 @@ def open_log(
     handler.setFormatter(_UTCFormatter("%(asctime)s %(levelname)s %(message)s"))
     logger.addHandler(handler)
     return logger
+
+
+def _stream_handler(stream: Console) -> logging.Handler:
+    if stream.is_terminal:
+        from rich.logging import RichHandler
+
+        return RichHandler(
+            console=stream, show_path=False, markup=False, log_time_format="%H:%M:%S"
+        )
+    handler = logging.StreamHandler(stream.file)
+    handler.setFormatter(_BareFormatter())
+    return handler
+
+
+class _BareFormatter(logging.Formatter):
+    """The message alone; a warning or an error says so first (``warning: ...``)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        message = record.getMessage()
+        if record.levelno >= logging.WARNING:
+            return f"{record.levelname.lower()}: {message}"
+        return message
 
 
 _KIND = re.compile(r"[A-Z][A-Z ]*[A-Z]")

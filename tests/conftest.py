@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,10 @@ def pytest_configure(config: pytest.Config) -> None:
             f"run `pip install -e .` in {ROOT}",
             returncode=4,
         )
+    # No user's config file or AMADEO_* variable reaches the tests (nor their commands).
+    for name in [n for n in os.environ if n.startswith("AMADEO_")]:
+        del os.environ[name]
+    os.environ["AMADEO_CONFIG"] = os.devnull
 
 
 def traced(patient: str, duration_s: float, seed: int = 1) -> tuple[Trace, object]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -14,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import typer
 
+from amadeo_console.tui.cli import app
 from tests.conftest import ROOT
 
 FINGER_KEYS = {
@@ -138,11 +141,21 @@ def test_a_wrong_controller_is_one_error_line(args: tuple[str, ...], message: st
         assert len(lines) == 1 and lines[0].startswith(f"error: --controller: {message}")
 
 
-@pytest.mark.parametrize("command", ["", "run", "batch", "step-response", "train"])
+COMMANDS = sorted(typer.main.get_command(app).commands)  # type: ignore[attr-defined]
+
+
+def test_the_readme_lists_every_command() -> None:
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    listed = re.findall(r"^\| `amadeo ([a-z-]+)", readme, flags=re.M)
+    assert sorted(listed) == COMMANDS
+
+
+@pytest.mark.parametrize("command", ["", *COMMANDS])
 def test_every_command_has_help(command: str) -> None:
     res = amadeo(*([command] if command else []), "--help")
     assert res.returncode == 0
     assert "Usage" in res.stdout
+    assert "list[" not in res.stdout and "Traceback" not in res.stderr
 
 
 def test_weights_saved_by_one_run_start_the_next(tmp_path: Path) -> None:

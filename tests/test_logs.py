@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import re
 from pathlib import Path
+
+from rich.console import Console
 
 from amadeo_console.tui.logs import open_log
 from tests.test_cli import amadeo
@@ -57,7 +60,7 @@ def test_a_long_run_logs_its_status_and_a_failure(tmp_path: Path, monkeypatch) -
             failed["now"] = "the socket closed"
         return failed["now"]
 
-    cli.serve_until_interrupted(lambda: "all well", None, failure, log)
+    cli.serve_until_interrupted(lambda: "all well", None, log, failure)
     open_log(None)
     lines = path.read_text().splitlines()
     assert sum(" INFO status: all well" in line for line in lines) >= 3
@@ -88,3 +91,42 @@ def test_the_consoles_alarms_are_logged_as_they_come_and_go(tmp_path: Path) -> N
         "INFO alarm cleared: SESSION NOT ANSWERING",
         "INFO alarm cleared: PROTECTIVE STOP",
     ]
+
+
+def test_on_stderr_the_records_are_rich_on_a_terminal_and_bare_otherwise(tmp_path: Path) -> None:
+    """The emulator's and the proxy's records reach stderr as well as the file: through
+    rich's handler on a terminal (time and level), as the bare message in a pipe (a
+    warning or an error named first)."""
+    for terminal in (True, False):
+        buffer = io.StringIO()
+        stream = Console(file=buffer, force_terminal=terminal, width=100, color_system=None)
+        log = open_log(tmp_path / f"{terminal}.log", stream=stream)
+        log.info("emulator: moderate, listening on 127.0.0.1:47200")
+        log.warning("listening on 0.0.0.0, not loopback")
+        open_log(None)
+        shown = buffer.getvalue().splitlines()
+        if terminal:
+            assert len(shown) == 2
+            assert re.match(r"^\d\d:\d\d:\d\d INFO +emulator: moderate, listening", shown[0])
+            # rich leaves out a time that repeats the line above's
+            assert re.match(r"^(\d\d:\d\d:\d\d| {8}) WARNING +listening on 0.0.0.0", shown[1])
+        else:
+            assert shown == [
+                "emulator: moderate, listening on 127.0.0.1:47200",
+                "warning: listening on 0.0.0.0, not loopback",
+            ]
+        written = (tmp_path / f"{terminal}.log").read_text().splitlines()
+        assert [line.split(" ", 1)[1] for line in written] == [
+            "INFO emulator: moderate, listening on 127.0.0.1:47200",
+            "WARNING listening on 0.0.0.0, not loopback",
+        ]
+
+
+def test_the_emulator_warns_in_its_log_when_it_listens_beyond_loopback(tmp_path: Path) -> None:
+    path = tmp_path / "e.log"
+    res = amadeo("emulator", "--bind", "0.0.0.0:0", "--duration", "0.3", "--log-file", str(path))
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.splitlines()[0] == (
+        "warning: listening on 0.0.0.0, not loopback: other machines can reach this port"
+    )
+    assert " WARNING listening on 0.0.0.0, not loopback" in path.read_text()
