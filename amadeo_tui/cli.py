@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
 
-from amadeo_console.core.choices import Estimate, SafePolicy
+from amadeo_console.core.choices import Estimate, SafePolicy, WireProtocol
 from amadeo_console.tui.config_file import (
     COMMANDS,
     ConfigError,
@@ -839,13 +839,26 @@ def serve_until_interrupted(
 
 @app.command("emulator")
 def emulator_cmd(
-    bind: Annotated[str, typer.Option(help="HOST:PORT to listen on (loopback by default).")] = (
-        "127.0.0.1:47200"
-    ),
+    protocol: Annotated[
+        WireProtocol,
+        typer.Option(help="udp (protocol v1) or tyros (tyroS's data interface, TCP)."),
+    ] = WireProtocol.UDP,
+    bind: Annotated[
+        str | None,
+        typer.Option(
+            help="HOST:PORT to listen on (default: 127.0.0.1:47200 for udp, 127.0.0.1:61585 "
+            "for tyros)."
+        ),
+    ] = None,
     patient: PatientOption = "moderate",
     period_ms: Annotated[
-        float, typer.Option(help="The device's period, ms (1-50).", min=1.0, max=50.0)
-    ] = 10.0,
+        float | None,
+        typer.Option(
+            help="The device's period, ms (1-50; default 10 for udp, 50 for tyros: 20 Hz).",
+            min=1.0,
+            max=50.0,
+        ),
+    ] = None,
     mode: Annotated[
         ModeName, typer.Option(help="The exercise the patient follows: active or passive (CPM).")
     ] = ModeName.active,
@@ -864,11 +877,17 @@ def emulator_cmd(
     ] = 200.0,
     log_file: LogFileOption = None,
 ) -> None:
-    """The bundled emulator as a UDP device (protocol v1), in real time."""
+    """The bundled emulator as a device in real time: over UDP (protocol v1) or as tyroS."""
     from amadeo_console.core.protocol import Mode
     from amadeo_console.emulator.server import EmulatorServer
+    from amadeo_console.emulator.tyros_server import TyrosServer
     from amadeo_console.tui.sessions import SessionRequest, emulator_for, software_version
 
+    tyros = protocol == WireProtocol.TYROS
+    if bind is None:
+        bind = "127.0.0.1:61585" if tyros else "127.0.0.1:47200"
+    if period_ms is None:
+        period_ms = 50.0 if tyros else 10.0
     host, port = parse_address(bind, "--bind")
     log = open_log(log_file, stream=err)
     req = SessionRequest(
@@ -878,12 +897,16 @@ def emulator_cmd(
         mode=Mode.PASSIVE if mode == ModeName.passive else Mode.ACTIVE,
     )
     keep_to_rest()  # off the CPUs a host on this machine keeps to (amadeo_tui/cpus.py)
-    server = EmulatorServer(emulator_for(req), (host, port), spin_s=spin_us * 1e-6)
+    server: EmulatorServer | TyrosServer
+    if tyros:
+        server = TyrosServer(emulator_for(req), (host, port))
+    else:
+        server = EmulatorServer(emulator_for(req), (host, port), spin_s=spin_us * 1e-6)
     warn_if_exposed(host, log)
     name = server.emulator.patient.params[0].name
     started = (
         f"emulator: {name}, {period_ms:g} ms, seed {seed}, {mode.value}, listening on "
-        f"{server.address[0]}:{server.address[1]}"
+        f"{server.address[0]}:{server.address[1]} ({protocol.value})"
     )
     log.info("%s (amadeo %s; Ctrl+C stops)", started, software_version())
     server.start()

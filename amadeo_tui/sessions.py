@@ -182,6 +182,14 @@ def device_for(
             return UdpDevice(host, port, req.period_s, url=url)
         except LinkError as exc:
             raise SetupError(str(exc)) from exc
+    if url.startswith("tyros://"):
+        from amadeo_console.core.tyros_link import TyrosDevice, parse_tyros_url
+
+        try:
+            host, port = parse_tyros_url(url)
+            return TyrosDevice(host, port, req.period_s, url=url)
+        except LinkError as exc:
+            raise SetupError(str(exc)) from exc
     raise SetupError(f"unknown device {url!r}: use {DEVICE_HELP}")
 
 

@@ -21,3 +21,12 @@ class SafePolicy(StrEnum):
     """Answer every SAFE STATE with RESET: assistance resumes by itself (batch runs)."""
     WAIT = "wait"
     """Hold (IDLE commands) until the operator calls ``Session.reset()`` (the console)."""
+
+
+class WireProtocol(StrEnum):
+    """What a standalone emulator speaks."""
+
+    UDP = "udp"
+    """Protocol v1 over UDP (``core.protocol``)."""
+    TYROS = "tyros"
+    """Tyromotion's tyroS data interface over TCP (``core.tyros``)."""

@@ -8,6 +8,7 @@ command passes ``core.safety.SafetyStage`` last, in both.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Protocol
@@ -332,6 +333,12 @@ class Session:
         dropped = recorder.stats.dropped
         if dropped:
             recorder.event(self.t, ERROR, f"recording_dropped: {dropped} periods not recorded")
+        link = self.device.link_stats()
+        if link is not None:
+            # What the link counted (rejects by reason, losses, reconnects...), in the
+            # file as in the summary; its events are in the file already.
+            counts = {k: v for k, v in link.items() if k != "events"}
+            recorder.event(self.t, INFO, f"link_stats: {json.dumps(counts, sort_keys=True)}")
         recorder.close(self._weights("rlnn_weights_end.npz"))
         while self._recording_alarms:
             self._event(self.t, "recording_failed", self._recording_alarms.pop(0))

@@ -97,6 +97,9 @@ EVENT_LEVELS = {
     "recording_dropped": ERROR,
     "recording_failed": ERROR,
     "console_lost": ERROR,
+    "tyros_disconnected": ERROR,
+    "tyros_reconnected": WARNING,
+    "tyros_no_rom": WARNING,
 }
 """The level of each session event kind (INFO for the others)."""
 

@@ -49,8 +49,9 @@ def test_a_killed_console_stops_the_device_and_ends_its_session(
     rec = read_recording(path)
     assert rec.complete, rec.problem
     messages = [e["message"] for e in rec.messages[EVENTS]]
-    assert messages[-2] == "protective_stop: console gone"
-    assert messages[-1].startswith("console_lost: the console's process is gone")
+    assert messages[-3] == "protective_stop: console gone"
+    assert messages[-2].startswith("console_lost: the console's process is gone")
+    assert messages[-1].startswith("link_stats: ")  # what the link counted, last
     assert len(rec.messages[STATE]) > 50  # the session ran a while before the kill
 
 
@@ -210,7 +211,8 @@ def test_an_abandon_while_the_link_is_down_ends_within_a_second(tmp_path: Path) 
     assert rec.complete
     messages = [e["message"] for e in rec.messages[EVENTS]]
     assert any(m.startswith("console_lost") for m in messages)
-    assert messages[-1].startswith("link_gave_up")
+    assert messages[-2].startswith("link_gave_up")
+    assert messages[-1].startswith("link_stats: ")
 
 
 def test_a_silent_console_stops_its_session(tmp_path: Path) -> None:

@@ -1,0 +1,97 @@
+"""What tyroS's 20 Hz position-only control costs, per controller: a session over
+``tyros://`` against the emulator as tyroS (50 ms), beside the same patient and seed
+over UDP at 10 ms (the bundled emulator) and in ``sim`` at 50 ms and 10 ms.
+
+    .venv/bin/python benchmarks/tyros_results.py                   # 30 s each, ~8 min
+    .venv/bin/python benchmarks/tyros_results.py --duration 10 --controllers pid
+
+Real time for the two links (tyroS and UDP); ``sim`` is not. Prints a markdown table:
+per controller and path, tracking RMS (mean of the fingers), robot work (their sum),
+mean assistance, the safety stage's force clamps, the link's rejects and loss.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.tree import use_tree  # noqa: E402
+
+use_tree()
+
+from amadeo_console.core.engine import Summary  # noqa: E402
+from amadeo_console.core.tyros_link import TyrosDevice  # noqa: E402
+from amadeo_console.core.variants import Variant  # noqa: E402
+from amadeo_console.emulator.tyros_server import TyrosServer  # noqa: E402
+from amadeo_console.tui.sessions import (  # noqa: E402
+    SessionRequest,
+    build_session,
+    emulator_for,
+    session_on,
+)
+from benchmarks.machine import machine  # noqa: E402
+
+CONTROLLERS = ("rlnn", "rlnn+assist", "pid", "emken", "wolbrecht", "constant")
+
+
+def over_tyros(req: SessionRequest) -> Summary:
+    server = TyrosServer(emulator_for(req), ("127.0.0.1", 0)).start()
+    try:
+        host, port = server.address
+        device = TyrosDevice(host, port, req.period_s)
+        return session_on(device, req, patient_name=req.patient).run()
+    finally:
+        server.stop()
+
+
+def row(controller: str, path: str, s: Summary) -> str:
+    fingers = s.fingers
+    tracking = statistics.mean(f.tracking_rms_mm for f in fingers)
+    work = sum(f.robot_work_j for f in fingers)
+    assist = statistics.mean(f.mean_assist_n for f in fingers)
+    link = s.link or {}
+    rejects = sum(link.get("rejects", {}).values()) if link else "-"
+    loss = f"{link['loss_pct']:.1f}" if link else "-"
+    return (
+        f"| {controller} | {path} | {tracking:.2f} | {work:.2f} | {assist:.2f} | "
+        f"{s.safety.get('force_clamps', 0)} | {rejects} | {loss} |"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--patient", default="moderate")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    args = ap.parse_args()
+    for line in machine():
+        print(f"- {line}")
+    print(f"- patient {args.patient}, seed {args.seed}, {args.duration:g} s per session\n")
+    print(
+        "| controller | path | tracking RMS (mm) | robot work (J) | mean assist (N) | "
+        "force clamps | rejects | loss % |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for name in args.controllers.split(","):
+        variant = Variant.parse(name)
+
+        def req(device: str, period_s: float, variant: Variant = variant) -> SessionRequest:
+            return SessionRequest(
+                device=device, patient=args.patient, controller=variant,
+                duration_s=args.duration, seed=args.seed, period_s=period_s,
+            )  # fmt: skip
+
+        print(row(name, "tyros:// 50 ms", over_tyros(req("tyros", 0.05))), flush=True)
+        udp, _ = build_session(req("emulator", 0.01))
+        print(row(name, "udp (emulator) 10 ms", udp.run()), flush=True)
+        for period in (0.05, 0.01):
+            sim, _ = build_session(req("sim", period))
+            print(row(name, f"sim {period * 1e3:g} ms", sim.run()), flush=True)
+
+
+if __name__ == "__main__":
+    main()
