@@ -4,6 +4,8 @@ over UDP at 10 ms (the bundled emulator) and in ``sim`` at 50 ms and 10 ms.
 
     .venv/bin/python benchmarks/tyros_results.py                   # 30 s each, ~8 min
     .venv/bin/python benchmarks/tyros_results.py --duration 10 --controllers pid
+    .venv/bin/python benchmarks/tyros_results.py --velocity-max 2  # tyroS rows only, its
+                                                                   # velocity limit raised
 
 Real time for the two links (tyroS and UDP); ``sim`` is not. Prints a markdown table:
 per controller and path, tracking RMS (mean of the fingers), robot work (their sum),
@@ -22,6 +24,7 @@ from benchmarks.tree import use_tree  # noqa: E402
 
 use_tree()
 
+from amadeo_console.core import tyros  # noqa: E402
 from amadeo_console.core.engine import Summary  # noqa: E402
 from amadeo_console.core.tyros_link import TyrosDevice  # noqa: E402
 from amadeo_console.core.variants import Variant  # noqa: E402
@@ -67,7 +70,17 @@ def main() -> None:
     ap.add_argument("--patient", default="moderate")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    ap.add_argument(
+        "--velocity-max",
+        type=float,
+        help="au/s: tyroS's velocity limit (0.2) replaced, on both sides, to measure what "
+        "it costs; only the tyroS rows are run",
+    )
     args = ap.parse_args()
+    tyros_path = "tyros:// 50 ms"
+    if args.velocity_max is not None:
+        tyros.VELOCITY_MAX_AU_S = args.velocity_max  # read at each use, host and emulator
+        tyros_path += f", velocity <= {args.velocity_max:g} au/s"
     for line in machine():
         print(f"- {line}")
     print(f"- patient {args.patient}, seed {args.seed}, {args.duration:g} s per session\n")
@@ -85,7 +98,9 @@ def main() -> None:
                 duration_s=args.duration, seed=args.seed, period_s=period_s,
             )  # fmt: skip
 
-        print(row(name, "tyros:// 50 ms", over_tyros(req("tyros", 0.05))), flush=True)
+        print(row(name, tyros_path, over_tyros(req("tyros", 0.05))), flush=True)
+        if args.velocity_max is not None:
+            continue
         udp, _ = build_session(req("emulator", 0.01))
         print(row(name, "udp (emulator) 10 ms", udp.run()), flush=True)
         for period in (0.05, 0.01):

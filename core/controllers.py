@@ -108,6 +108,10 @@ class ControllerConfig:
     velocity_filter: float = 0.5
     lead_periods: float = 1.5
     """How far ahead (in periods) setpoints aim: the command's latency."""
+    max_lead_s: float = 0.015
+    """...but never more than this, s (the lead at 10 ms). The velocity lead feeds the
+    finger's motion into the setpoint: at 50 ms a 75 ms lead made every controller
+    oscillate against the force limit, 15 ms does not (``docs/results.md``)."""
     governor: bool | None = None
     """Use the governor (``governor_n``)? None: for rlnn only (``uses_governor``). Any
     controller may: a comparison then credits the RLNN with what the network does."""
@@ -146,6 +150,8 @@ class ControllerConfig:
             raise ValueError("constant_assist_n must be within 0 and the safety force limit")
         if not self.governor_n > 0:
             raise ValueError("governor_n must be > 0")
+        if not (self.lead_periods >= 0 and self.max_lead_s >= 0):
+            raise ValueError("lead_periods and max_lead_s must be >= 0")
         if not (0.0 <= self.emken_forgetting < 1.0 and self.emken_gain_n_per_mm >= 0.0):
             raise ValueError("need 0 <= emken_forgetting < 1 and emken_gain_n_per_mm >= 0")
         if not (
@@ -300,7 +306,11 @@ class Controller:
         period's work rows."""
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
         self.pid = PID(
-            cfg.pid, n, period_s, self._rows[blocks.ST_PID : blocks.ST_PID + len(PID_ROWS)]
+            cfg.pid,
+            n,
+            period_s,
+            self._rows[blocks.ST_PID : blocks.ST_PID + len(PID_ROWS)],
+            cfg.safety.servo_stiffness_n_per_mm,
         )
         self.rlnn = (
             RLNN(cfg.rlnn, n, period_s, rng, *self._rlnn_rows())
@@ -312,7 +322,7 @@ class Controller:
         self.last_good_position = 50.0
         self.position_now = 50.0
         self.events: list[tuple[float, int, str]] = []
-        self.lead_s = cfg.lead_periods * period_s
+        self.lead_s = min(cfg.lead_periods * period_s, cfg.max_lead_s)
         # Per finger: its session.
         self._session_of = np.repeat(np.arange(n_sessions), N_FINGERS)
         if self.rlnn is not None:

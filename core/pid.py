@@ -11,12 +11,17 @@ keep the paper's numbers in these units, at the nominal 10 ms period:
   measured force (derivative on the measurement: no kick on a target step).
 
 At another period the gains are rescaled so the continuous-time behaviour is the
-same. The derivative passes a first-order low-pass filter. Anti-windup: the offset is
-clamped to ``output_limit_mm``, the integral to ``integral_limit_mm``, and neither
-grows further into a clamped offset; the engine also hands back the offset the safety
-stage let through (``limit``). Two optional masks act on chosen loops for one sample:
-``hold`` rests them (their offset stays, their integral clears), ``freeze`` keeps their
-integral where it was (conditional integration).
+same, as far as the loop stays stable: the per-sample loop gain, ``kp`` times the
+servo's stiffness, is 0.4 at 10 ms and would reach 1 at 25 ms, where a loop with one
+period's latency oscillates without end. It is kept to ``max_loop_gain`` (the
+integral's gain by the square of the same factor): at 50 ms (tyroS's 20 Hz) the loop
+is then 5 times slower in seconds, not unstable. The derivative passes a first-order
+low-pass filter. Anti-windup: the offset is clamped to ``output_limit_mm``, the
+integral to ``integral_limit_mm``, and neither grows further into a clamped offset;
+the engine also hands back the offset the safety stage let through (``limit``). Two
+optional masks act on chosen loops for one sample: ``hold`` rests them (their offset
+stays, their integral clears), ``freeze`` keeps their integral where it was
+(conditional integration).
 
 The per-period update is inside the controller's kernel (``core.kernels``); this
 class holds the gains and the loops' state (rows of one block: the controller's state
@@ -46,6 +51,11 @@ class PIDConfig:
     output_limit_mm: float = 20.0
     """Largest setpoint offset, mm (the safety stage limits it further)."""
     nominal_period_s: float = 0.010
+    max_loop_gain: float = 0.6
+    """The largest per-sample loop gain (``kp`` times the servo's stiffness, N/mm). At
+    50 ms the linear rescale gives 2.0: every controller then swings its offset
+    against the safety stage's force limit (pid: 2683 clamps in 60 s, rlnn 1504);
+    capped at 0.6, none (``docs/results.md``)."""
 
     def __post_init__(self) -> None:
         if min(self.kp_um_per_n, self.ki_um_per_n_sample, self.kd_um_per_n_per_sample) < 0:
@@ -54,6 +64,8 @@ class PIDConfig:
             raise ValueError("derivative_filter must be in [0, 1)")
         if not (self.integral_limit_mm > 0 and self.output_limit_mm > 0):
             raise ValueError("PID limits must be > 0")
+        if not 0.0 < self.max_loop_gain < 1.0:
+            raise ValueError("max_loop_gain must be in (0, 1)")
 
 
 class PID:
@@ -73,11 +85,19 @@ class PID:
     rate = row(PID_ROWS.rate, "Per loop: last sample's change of the offset, mm.")
 
     def __init__(
-        self, cfg: PIDConfig, n: int, period_s: float, rows: np.ndarray | None = None
+        self,
+        cfg: PIDConfig,
+        n: int,
+        period_s: float,
+        rows: np.ndarray | None = None,
+        servo_stiffness_n_per_mm: float = 2.0,
     ) -> None:
         self.cfg = cfg
         scale = period_s / cfg.nominal_period_s
-        # The offset's rate per N must stay the same in mm/s: per-sample gains scale.
+        # The offset's rate per N must stay the same in mm/s: per-sample gains scale,
+        # as far as the loop gain allows.
+        kp = cfg.kp_um_per_n * 1e-3 * scale
+        scale *= min(1.0, cfg.max_loop_gain / (kp * servo_stiffness_n_per_mm))
         self.kp = cfg.kp_um_per_n * 1e-3 * scale
         self.ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
         self.kd = cfg.kd_um_per_n_per_sample * 1e-3

@@ -799,10 +799,14 @@ class RefController:
     def __init__(self, cfg: ControllerConfig, n_sessions: int, period_s: float) -> None:
         n = n_sessions * F
         self.cfg, self.dt = cfg, period_s
-        self.lead = cfg.lead_periods * period_s
+        self.lead = min(cfg.lead_periods * period_s, cfg.max_lead_s)
         self.mode = np.full(n_sessions, int(cfg.mode), dtype=np.int64)
         self.sensitivity = np.tile(np.asarray(cfg.sensitivity, dtype=float), n_sessions)
-        scale = period_s / cfg.pid.nominal_period_s
+        # The linear rescale of the gains, its loop gain (kp times the servo's stiffness)
+        # kept to max_loop_gain, the integral's by the square (core.pid's docstring).
+        linear = cfg.pid.kp_um_per_n * 1e-3 * period_s / cfg.pid.nominal_period_s
+        cut = min(1.0, cfg.pid.max_loop_gain / (linear * cfg.safety.servo_stiffness_n_per_mm))
+        scale = period_s / cfg.pid.nominal_period_s * cut
         self.kp = cfg.pid.kp_um_per_n * 1e-3 * scale
         self.ki = cfg.pid.ki_um_per_n_sample * 1e-3 * scale * scale
         self.kd = cfg.pid.kd_um_per_n_per_sample * 1e-3
@@ -1018,6 +1022,7 @@ CONTROLLER_CASES = {
         pid=PIDConfig(derivative_filter=0.3, output_limit_mm=6.0, integral_limit_mm=0.03),
         velocity_filter=0.3,
         lead_periods=2.0,
+        max_lead_s=0.05,  # two periods' lead at 10 ms, beyond the default cap
     ),
     "pid-shared": ControllerConfig(  # the RLNN path's governor and hold rule, on a PID
         kind=ControllerKind.PID,
