@@ -123,6 +123,15 @@ RecordOption = Annotated[
 PatientIdOption = Annotated[
     str, typer.Option(help="Pseudonymous patient id stored in the recording.")
 ]
+LslOption = Annotated[
+    bool,
+    typer.Option(
+        "--lsl/--no-lsl",
+        help="Stream positions and forces (stream 'tyroS', the lab tyroS bridge's layout) "
+        "and the events ('tyroS-markers') over Lab Streaming Layer.",
+        envvar=env_var("lsl"),
+    ),
+]
 PrefixOption = Annotated[
     str,
     typer.Option(
@@ -311,6 +320,7 @@ def run(
     record: RecordOption = True,
     patient_id: PatientIdOption = "unassigned",
     patient_id_prefix: PrefixOption = "",
+    lsl: LslOption = False,
     on_safe: Annotated[
         SafePolicy,
         typer.Option(
@@ -322,7 +332,7 @@ def run(
 ) -> None:
     """Run one rehabilitation session and print its summary per finger."""
     from amadeo_console.core.protocol import Mode
-    from amadeo_console.tui.sessions import SessionRequest, build_recorded_session
+    from amadeo_console.tui.sessions import SessionRequest, attach_lsl, build_recorded_session
 
     req = SessionRequest(
         device=device,
@@ -339,7 +349,14 @@ def run(
     if device != "sim":
         keep_to_control()  # real time: the last CPU is the emulator's (amadeo_tui/cpus.py)
     patient_id = with_prefix(patient_id_prefix, patient_id)
+    if lsl:
+        from amadeo_console.core.lsl import lsl_available
+
+        if (why := lsl_available()) is not None:
+            fail(why)  # before a recording file exists
     session = build_recorded_session(req, out_dir if record else None, patient_id)
+    if lsl:
+        attach_lsl(session, req, patient_id)
     if reset:
         session.reset()
     with progress_bar("session") as bar, preparing_notice() as started:
@@ -383,6 +400,9 @@ def summary_problems(summary: Summary) -> list[str]:
     """What makes a session's exit code 1: it ended early, or its recording failed
     (the error says where the readable part ends)."""
     problems = [] if summary.ended is None else [f"session ended early: {summary.ended}"]
+    for name, stream in (summary.streams or {}).items():
+        if stream.get("failure"):
+            problems.append(f"{name}: {stream['failure']}")
     rec = summary.recording
     return problems if rec is None or not rec["error"] else [*problems, str(rec["error"])]
 
@@ -891,6 +911,9 @@ def emulator_cmd(
     host, port = parse_address(bind, "--bind")
     log = open_log(log_file, stream=err)
     req = SessionRequest(
+        # As tyroS, the patient follows the exercise a tyros:// host runs (slowed to
+        # tyroS's velocity limit: amadeo_tui.sessions.controller_config).
+        device=f"tyros://{bind}" if tyros else "sim",
         patient=patient,
         seed=seed,
         period_s=period_ms / 1000.0,
@@ -1032,6 +1055,7 @@ def console_cmd(
     record: RecordOption = True,
     patient_id: PatientIdOption = "unassigned",
     patient_id_prefix: PrefixOption = "",
+    lsl: LslOption = False,
     log_file: LogFileOption = None,
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
@@ -1039,7 +1063,12 @@ def console_cmd(
     from amadeo_console.emulator.patient import load
     from amadeo_console.tui.console import ConsoleApp
     from amadeo_console.tui.runner import ProcessRunner
-    from amadeo_console.tui.sessions import SessionRequest, build_recorded_session, software_version
+    from amadeo_console.tui.sessions import (
+        SessionRequest,
+        attach_lsl,
+        build_recorded_session,
+        software_version,
+    )
 
     req = SessionRequest(
         device=device,
@@ -1054,8 +1083,18 @@ def console_cmd(
     patient_id = with_prefix(patient_id_prefix, patient_id)
     log = open_log(log_file)
 
+    if lsl:
+        from amadeo_console.core.lsl import lsl_available
+
+        why = lsl_available()
+        if why is not None:
+            fail(why)
+
     def make(request: SessionRequest) -> Session:
-        return build_recorded_session(request, out_dir if record else None, patient_id)
+        session = build_recorded_session(request, out_dir if record else None, patient_id)
+        if lsl:
+            attach_lsl(session, request, patient_id)
+        return session
 
     try:
         # The session runs in a process of its own: drawing never holds up its loop.

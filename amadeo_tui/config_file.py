@@ -44,6 +44,15 @@ def _text(value: object) -> str | None:
     return None if value.strip() else "must not be empty"
 
 
+_TRUTHS = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False,
+           "no": False, "off": False}  # fmt: skip
+"""What a boolean variable may say (click reads the same words)."""
+
+
+def _flag(value: object) -> str | None:
+    return None if isinstance(value, bool) else "must be true or false"
+
+
 def _prefix(value: object) -> str | None:
     if not isinstance(value, str):
         return "must be a string"
@@ -64,6 +73,8 @@ class Key:
     help: str
     number: bool = False
     """An environment variable's text is read as a number."""
+    boolean: bool = False
+    """An environment variable's text is read as true or false (1/0, yes/no, on/off)."""
 
 
 KEYS = (
@@ -77,6 +88,7 @@ KEYS = (
         _prefix,
         "put before every --patient-id (a site's code)",
     ),
+    Key("lsl", "lsl", "AMADEO_LSL", _flag, "stream over Lab Streaming Layer", boolean=True),
 )
 BY_NAME = {key.name: key for key in KEYS}
 
@@ -174,6 +186,10 @@ def environment(environ: Mapping[str, str] = os.environ) -> dict[str, str]:
                 value = float(text)
             except ValueError:
                 raise ConfigError(f"{key.env} must be a number, not {text!r}") from None
+        if key.boolean:
+            if text.strip().lower() not in _TRUTHS:
+                raise ConfigError(f"{key.env} must be true or false, not {text!r}")
+            value = _TRUTHS[text.strip().lower()]
         problem = key.check(value)
         if problem is not None:
             raise ConfigError(f"{key.env} {problem}, not {text!r}")
@@ -198,6 +214,7 @@ TEMPLATE = """\
 # out = "sessions"             # folder for the recordings          (AMADEO_OUT)
 # period_ms = 10               # control period, 1-50 ms            (AMADEO_PERIOD_MS)
 # patient_id_prefix = ""       # put before every --patient-id      (AMADEO_PATIENT_ID_PREFIX)
+# lsl = false                  # stream over Lab Streaming Layer    (AMADEO_LSL)
 
 # [console]
 # device = "udp://192.168.0.20:5005"   # the robot, for the console only

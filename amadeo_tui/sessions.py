@@ -19,7 +19,7 @@ from amadeo_console.core import kernels
 from amadeo_console.core.controllers import ControllerConfig, ControllerKind
 from amadeo_console.core.device import Device
 from amadeo_console.core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
-from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease
+from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease, within_speed
 from amadeo_console.core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from amadeo_console.core.protocol import N_FINGERS, Mode, State
 from amadeo_console.core.recording import Recorder, RecordingError, new_recording_path
@@ -66,6 +66,12 @@ def controller_config(
     base = base or ControllerConfig()
     rlnn = base.rlnn if req.rlnn is None else req.rlnn
     config = replace(base, mode=req.mode, sensitivity=tuple(req.sensitivity), rlnn=rlnn)
+    if req.device.startswith("tyros://"):
+        # tyroS moves the slides no faster than its velocity limit: the exercise keeps to it
+        # (on both sides: the emulator as tyroS serves the same, slowed exercise).
+        from amadeo_console.core.tyros import slowest_speed_mm_s
+
+        config = replace(config, exercise=within_speed(config.exercise, slowest_speed_mm_s()))
     return Variant.parse(req.controller).apply(config)
 
 
@@ -332,6 +338,26 @@ def attach_recorder(
         raise SetupError(str(exc)) from exc
     session.recorder = recorder
     return recorder
+
+
+def attach_lsl(session: Session, req: SessionRequest, patient_id: str) -> None:
+    """Stream the session over Lab Streaming Layer (``core.lsl``); a SetupError (the
+    device released) if pylsl cannot load."""
+    from amadeo_console.core.lsl import LslOutlet, lsl_available
+
+    why = lsl_available()
+    if why is not None:
+        session.device.close()
+        raise SetupError(why)
+    info = {
+        "patient_id": patient_id,
+        "patient": session.info.patient,
+        "controller": session.info.controller,
+        "device": session.info.device,
+        "software": f"amadeo {software_version()}",
+    }
+    rom = lambda: getattr(session.device, "rom", None)  # noqa: E731 - known once it starts
+    session.streams["lsl"] = LslOutlet(1.0 / req.period_s, info, rom)
 
 
 def build_recorded_session(

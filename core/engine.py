@@ -29,6 +29,18 @@ from amadeo_console.core.safety import SafetyStage
 from amadeo_console.core.step_record import PeriodBlock, StepRecord
 
 
+class Stream(Protocol):
+    """A live stream of a session (``core.lsl.LslOutlet``): never waits."""
+
+    def step(self, record: StepRecord) -> None: ...
+
+    def event(self, t: float, level: int, text: str) -> None: ...
+
+    def close(self) -> None: ...
+
+    def stats(self) -> dict[str, object]: ...
+
+
 @dataclass(frozen=True)
 class SessionInfo:
     patient: str
@@ -54,9 +66,13 @@ class Summary:
     """Why the session ended before its duration (None: it ran its whole duration)."""
     recording: dict[str, object] | None = None
     """The recording's file, message counts, drops and error (None: not recorded)."""
+    streams: dict[str, dict[str, object]] | None = None
+    """Each live stream's counts (``lsl``...; None: none)."""
 
     def to_json(self) -> dict[str, object]:
         extra: dict[str, object] = {} if self.link is None else {"link": self.link}
+        if self.streams:
+            extra["streams"] = self.streams
         if self.ended is not None:
             extra["ended"] = self.ended
         if self.recording is not None:
@@ -196,6 +212,9 @@ class Session:
         self.ended: str | None = None
         self.recorder: Recorder | None = None
         """Set before ``steps()`` to record the session (``core.recording``)."""
+        self.streams: dict[str, Stream] = {}
+        """Live streams (``core.lsl``...), by name: each period's record and every event,
+        handed over without waiting (each queues and sends from a thread of its own)."""
         self.paused = False
         """While True the session holds: IDLE commands, the session clock runs on."""
         self.t = 0.0
@@ -246,9 +265,11 @@ class Session:
 
     def _event(self, t: float, kind: str, detail: str) -> None:
         self.events.append((t, kind, detail))
+        text = f"{kind}: {detail}" if detail else kind
         if self.recorder is not None:
-            text = f"{kind}: {detail}" if detail else kind
             self.recorder.event(t, EVENT_LEVELS.get(kind, INFO), text)
+        for stream in self.streams.values():
+            stream.event(t, EVENT_LEVELS.get(kind, INFO), text)
 
     def _watch_device(self, t: float, state: State) -> None:
         """Latches, RESET policy and link events, before the period's command."""
@@ -303,6 +324,8 @@ class Session:
                 record = StepRecord(t, state, command, internals, target)
                 if recorder is not None:
                     self._record(recorder, record)
+                for stream in self.streams.values():
+                    stream.step(record)
                 yield record
                 try:
                     state = device.receive()
@@ -312,6 +335,11 @@ class Session:
                     return
         finally:
             device.close()
+            for name, stream in self.streams.items():
+                stream.close()
+                failure = stream.stats().get("failure")
+                if failure:
+                    self._event(self.t, "stream_failed", f"{name}: {failure}")
             if recorder is not None and recorder.started:
                 self._finish_recording(recorder)
             elif recorder is not None:
@@ -359,6 +387,7 @@ class Session:
         if (
             fast is not None
             and quiet
+            and not self.streams  # live streams take each period as it comes
             and self.steps_done == 0
             and self._closed_loop(fast, progress)
         ):
@@ -434,6 +463,7 @@ class Session:
             link=self.device.link_stats(),
             ended=self.ended,
             recording=None if self.recorder is None else self.recorder.summary(),
+            streams={name: s.stats() for name, s in self.streams.items()} or None,
         )
 
 

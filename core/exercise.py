@@ -14,7 +14,7 @@ a real-time period and the closed loop.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -39,6 +39,15 @@ class ExerciseConfig:
             raise ValueError("cycle_s must be above 0.5 s")
         if not 0.0 < self.cpm_speed_mm_s <= 100.0:
             raise ValueError("cpm_speed_mm_s must be in (0, 100] mm/s")
+
+
+def within_speed(cfg: ExerciseConfig, max_speed_mm_s: float, margin: float = 0.9) -> ExerciseConfig:
+    """``cfg`` slowed, if need be, so no target moves faster than ``margin`` times a
+    device's ``max_speed_mm_s``: the grasp's peak speed is pi times its range over its
+    cycle, so the cycle stretches; the CPM speed is capped."""
+    limit = margin * max_speed_mm_s
+    cycle = max(cfg.cycle_s, math.pi * (cfg.rom_max_mm - cfg.rom_min_mm) / limit)
+    return replace(cfg, cycle_s=cycle, cpm_speed_mm_s=min(cfg.cpm_speed_mm_s, limit))
 
 
 @kernel()

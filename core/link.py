@@ -139,15 +139,15 @@ def parse_udp_url(url: str) -> tuple[str, int]:
     return parts.hostname, port
 
 
-class _Ring:
-    """The newest samples of a measure, for percentiles."""
+class Ring:
+    """The newest ``size`` samples of a measure (s), for percentiles in ms."""
 
-    def __init__(self) -> None:
-        self.values = np.full(_SAMPLES, np.nan)
+    def __init__(self, size: int = _SAMPLES) -> None:
+        self.values = np.full(size, np.nan)
         self.count = 0
 
     def add(self, value: float) -> None:
-        self.values[self.count % _SAMPLES] = value
+        self.values[self.count % self.values.size] = value
         self.count += 1
 
     def percentiles_ms(self) -> dict[str, float | None]:
@@ -225,8 +225,8 @@ class UdpDevice:
         self.rejects: Counter[str] = Counter()
         self.lost_detected_s: list[float] = []
         """For each loss: time from the last valid STATE to declaring the link lost, s."""
-        self.reaction = _Ring()
-        self.round_trip = _Ring()
+        self.reaction = Ring()
+        self.round_trip = Ring()
         self._closed = False
         self._interrupted = False
 

@@ -96,8 +96,9 @@ class PID:
         scale = period_s / cfg.nominal_period_s
         # The offset's rate per N must stay the same in mm/s: per-sample gains scale,
         # as far as the loop gain allows.
-        kp = cfg.kp_um_per_n * 1e-3 * scale
-        scale *= min(1.0, cfg.max_loop_gain / (kp * servo_stiffness_n_per_mm))
+        loop_gain = cfg.kp_um_per_n * 1e-3 * scale * servo_stiffness_n_per_mm
+        if loop_gain > cfg.max_loop_gain:
+            scale *= cfg.max_loop_gain / loop_gain
         self.kp = cfg.kp_um_per_n * 1e-3 * scale
         self.ki = cfg.ki_um_per_n_sample * 1e-3 * scale * scale
         self.kd = cfg.kd_um_per_n_per_sample * 1e-3

@@ -99,7 +99,8 @@ EVENT_LEVELS = {
     "console_lost": ERROR,
     "tyros_disconnected": ERROR,
     "tyros_reconnected": WARNING,
-    "tyros_no_rom": WARNING,
+    "tyros_rom_changed": WARNING,
+    "stream_failed": ERROR,
 }
 """The level of each session event kind (INFO for the others)."""
 

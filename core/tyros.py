@@ -45,6 +45,14 @@ the limit); farther is out of range."""
 FORCE_RANGE_N = 100.0
 """A force beyond +-this is out of range (no finger pushes so; a sensor fault)."""
 VELOCITY_MAX_AU_S = 0.2
+
+
+def slowest_speed_mm_s() -> float:
+    """``VELOCITY_MAX_AU_S`` in mm/s on a ROM spanning the whole mechanical range (1 au
+    over 100 mm): the slowest any ROM gives, what an exercise must keep to."""
+    return 100.0 * VELOCITY_MAX_AU_S
+
+
 MAX_RECORD_CHARS = 4096
 """Text this long without a record's end is junk: it is dropped and counted."""
 SAMPLE_OPEN, SAMPLE_CLOSE = "<Amadeo>", "</Amadeo>"

@@ -13,14 +13,18 @@ the engine, as a protocol-v1 device would:
 
 * IDLE, a protective stop (STOPPED, latched until a RESET) and SAFE hold the slides
   where they are (velocity 0, the target the position last measured);
-* the session's time is the host's clock at each sample's arrival, in periods (the
-  samples' own clock field is not reliable): a sample that comes late skips periods,
-  as a lost STATE does;
+* the session's time counts samples, one period each (the samples' own clock field
+  is not reliable); a gap of more than 1.5 periods skips the periods it spans, as lost
+  STATEs do;
 * with no sample for ``lost_after_s`` the link is lost (an event; the engine holds the
-  session); a closed connection is lost at once, and the device reconnects every
-  ``reconnect_every_s`` (without blocking: the engine's wait is where it happens);
-  once back it is SAFE, which only the operator's RESET clears; lost for ``give_up_s``,
-  the session ends with ``LinkLost``.
+  session) and the device itself sends the hold at once and every ``hold_every_s``
+  while it lasts (the engine waits in ``receive``: tyroS has no watchdog); a closed
+  connection is lost at once, and the device reconnects every ``reconnect_every_s``
+  (without blocking: the engine's wait is where it happens); once back it is SAFE,
+  cleared by a RESET (the console's operator; ``run --on-safe reset`` sends it
+  itself); lost for ``give_up_s``, the session ends with ``LinkLost``;
+* the ROM is asked for at each connection and must come (else the session is
+  refused); one that differs during a session latches SAFE, with an event.
 
 Every record that breaks a rule (``core.tyros.Reject``), every partial read, closed
 connection, refused or failed connect is counted and shown in ``stats``; none raises.
@@ -41,11 +45,10 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from amadeo_console.core.device import LinkEvent
-from amadeo_console.core.link import LinkError, LinkLost
+from amadeo_console.core.link import LinkError, LinkLost, Ring
 from amadeo_console.core.protocol import END_STOP_SHIFT, Command, Mode, State, Status
 from amadeo_console.core.tyros import (
     DEFAULT_PORT,
-    FULL_ROM,
     N_FINGERS,
     REQUEST_ROM,
     Framer,
@@ -67,17 +70,22 @@ class TyrosConfig:
     connect_timeout_s: float = 5.0
     """How long ``start`` waits for the connection, the ROM and the first samples, s."""
     rom_timeout_s: float = 2.0
-    """Without a ROM answer this long after asking, the whole mechanical range is used
-    (an event says so), s."""
+    """Without a ROM answer this long after asking, the session is refused: without it
+    positions cannot be mapped onto the slides, s."""
     measure_samples: int = 8
     """``start`` measures the samples' period over this many."""
-    period_tolerance: float = 0.25
+    period_tolerance: float = 0.10
     """The samples' period may differ from the session's by this share (tyroS's rate is
-    "about 20 Hz")."""
+    "about 20 Hz"; the session's time counts samples, so it runs this much off)."""
     lost_after_s: float = 0.15
     """The link is lost after this long without a sample (and at least three periods)."""
     reconnect_every_s: float = 1.0
+    hold_every_s: float = 0.1
+    """While the link is lost with the connection open, the hold is sent again this
+    often (tyroS has no watchdog: the host stops the slides)."""
     give_up_s: float = 10.0
+    max_unsent_bytes: int = 65536
+    """Commands tyroS has not read, beyond which the connection counts as lost."""
 
 
 def parse_tyros_url(url: str) -> tuple[str, int]:
@@ -92,25 +100,6 @@ def parse_tyros_url(url: str) -> tuple[str, int]:
             f"device URL {url!r}: the port of tyros://HOST[:PORT] is not 1-65535"
         ) from None
     return parts.hostname, DEFAULT_PORT if port is None else port
-
-
-class _Ring:
-    """The newest values of a measure, for percentiles (ms)."""
-
-    def __init__(self, size: int = 4096) -> None:
-        self.values = np.full(size, np.nan)
-        self.count = 0
-
-    def add(self, value: float) -> None:
-        self.values[self.count % self.values.size] = value
-        self.count += 1
-
-    def percentiles_ms(self) -> dict[str, float | None]:
-        v = self.values[np.isfinite(self.values)]
-        if v.size == 0:
-            return {"p50": None, "p99": None}
-        p50, p99 = np.percentile(v, [50, 99])
-        return {"p50": round(float(p50) * 1e3, 3), "p99": round(float(p99) * 1e3, 3)}
 
 
 class TyrosDevice:
@@ -153,11 +142,18 @@ class TyrosDevice:
         self._last_sample_at = self._t0
         self._last_attempt_at = -math.inf
         self._newest: tuple[Sample, float] | None = None
-        self._position_au = np.zeros(N_FINGERS)
+        self._position_au: np.ndarray | None = None
+        """The newest sample's positions (None before any)."""
         self._velocity_sent: np.ndarray | None = None
-        self.period = _Ring()
+        self._unsent = b""
+        """Commands not yet taken by the socket: sent first, whole, in order."""
+        self._last_hold_at = -math.inf
+        self._rom_awaited = False
+        self._period = period_s
+        """The samples' period as measured (``start``); the session's time counts it."""
+        self.period = Ring(4096)
         """The time between samples as they arrive, s."""
-        self.reaction = _Ring()
+        self.reaction = Ring(4096)
         self._samples_before = 0
         """Samples read before the session's first (``start``'s), not in its periods."""
         self._interrupted = False
@@ -195,8 +191,11 @@ class TyrosDevice:
             while len(arrivals) < cfg.measure_samples or self.rom is None:
                 now = self.clock()
                 if self.rom is None and now - self._rom_asked_at >= cfg.rom_timeout_s:
-                    self.rom = FULL_ROM
-                    self._event(now, "tyros_no_rom", "no ROM answer: the whole range is used")
+                    raise LinkError(
+                        f"{self._url} did not answer <requestROM/> within "
+                        f"{cfg.rom_timeout_s:g} s: without the ROM the slides' positions "
+                        "cannot be mapped"
+                    )
                 if now >= deadline:
                     raise LinkError(
                         f"{self._url} sent {len(arrivals)} samples in "
@@ -207,7 +206,8 @@ class TyrosDevice:
                 if self.sock is None:
                     raise LinkError(self._closed_at_start(len(arrivals)))
                 if got:
-                    arrivals.append(self._newest[1] if self._newest else now)
+                    assert self._newest is not None
+                    arrivals.append(self._newest[1])
             self._check_period(arrivals)
         except BaseException:
             self.close()
@@ -216,6 +216,8 @@ class TyrosDevice:
         _, at = self._newest
         self._t0 = self._last_sample_at = at
         self._samples_before = self.counts["samples"] - 1  # the first STATE's is counted
+        self.counts["unanswered"] = 0  # start() reads many: none is the engine's to answer
+        self.seq = 0
         return self._state(at)
 
     def _closed_at_start(self, samples: int) -> str:
@@ -228,6 +230,7 @@ class TyrosDevice:
 
     def _check_period(self, arrivals: list[float]) -> None:
         measured = float(np.median(np.diff(arrivals)))
+        self._period = measured
         off = abs(measured - self._period_s) / self._period_s
         if off > self.config.period_tolerance:
             raise LinkError(
@@ -252,19 +255,26 @@ class TyrosDevice:
         if self.sock is None or self.rom is None:
             self.counts["commands_unsent"] += 1
             return
-        if self.stopped or self.safe or command.mode == Mode.IDLE:
-            velocity = np.zeros(N_FINGERS)
-            target = self._position_au
+        if self.stopped or self.safe or self.lost or command.mode == Mode.IDLE:
+            self._hold()
         else:
             velocity = self.rom.velocity_au_s(command.velocity_setpoint)
-            target = self.rom.to_au(command.position_setpoint)
-        payload = format_target(target)
-        velocity = np.round(velocity, 3)
+            self._command(velocity, self.rom.to_au(command.position_setpoint))
+        self.counts["commands_sent"] += 1
+
+    def _command(self, velocity_au_s: np.ndarray, target_au: np.ndarray | None) -> None:
+        """A velocity (when it changed) then a target (None: none)."""
+        payload = b"" if target_au is None else format_target(target_au)
+        velocity = np.round(velocity_au_s, 3)
         if self._velocity_sent is None or not np.array_equal(velocity, self._velocity_sent):
             payload = format_velocity(velocity) + payload
             self._velocity_sent = velocity
         self._send(payload)
-        self.counts["commands_sent"] += 1
+
+    def _hold(self) -> None:
+        """Velocity 0 and, once a sample came, the newest position as the target."""
+        self._last_hold_at = self.clock()
+        self._command(np.zeros(N_FINGERS), self._position_au)
 
     def receive(self) -> State:
         """The next sample as a STATE (the watchdog and the reconnects run meanwhile)."""
@@ -277,6 +287,8 @@ class TyrosDevice:
                 wake = min(wake, self._last_sample_at + self.lost_after_s)
             elif self.sock is None and self._connecting is None:
                 wake = min(wake, self._last_attempt_at + cfg.reconnect_every_s)
+            else:
+                wake = min(wake, self._last_hold_at + cfg.hold_every_s)
             if self._read(max(now, wake)):
                 break
             if self._interrupted:
@@ -285,9 +297,13 @@ class TyrosDevice:
             quiet = now - self._last_sample_at
             if not self.lost and (quiet >= self.lost_after_s or self.sock is None):
                 self.lost = True
+                self.safe = True  # back, the session resumes on a RESET only
                 self.counts["losses"] += 1
                 why = "the connection closed" if self.sock is None else "no sample"
                 self._event(now, "link_lost", f"{why} for {quiet * 1e3:.0f} ms")
+            held_late = now - self._last_hold_at >= cfg.hold_every_s
+            if self.lost and self.sock is not None and held_late:
+                self._hold()  # tyroS goes on to the last target otherwise
             if self.lost and quiet >= cfg.give_up_s:
                 raise LinkLost(f"link to {self._url} lost for {quiet:.1f} s: gave up")
             idle = self.sock is None and self._connecting is None
@@ -299,8 +315,11 @@ class TyrosDevice:
             self.lost = False
             gap = at - self._last_sample_at
             self._event(at, "link_recovered", f"after {gap * 1e3:.0f} ms")
-        self.period.add(at - self._last_sample_at)
+        gap = at - self._last_sample_at
+        self.period.add(gap)
         self._last_sample_at = at
+        # One period per sample; a gap of more than 1.5 periods spans the periods lost.
+        self.seq += max(1, round(gap / self._period)) if gap > 1.5 * self._period else 1
         return self._state(at)
 
     def close(self) -> None:
@@ -312,15 +331,24 @@ class TyrosDevice:
             self._connecting.close()
             self._connecting = None
         if self.sock is not None:
+            sock = self.sock
             try:
-                self.sock.setblocking(True)
-                self.sock.settimeout(0.2)
-                self.sock.sendall(format_velocity(np.zeros(N_FINGERS)))
-                self.sock.sendall(format_target(self._position_au))
+                sock.setblocking(True)
+                sock.settimeout(0.2)
+                hold = format_velocity(np.zeros(N_FINGERS))
+                if self._position_au is not None:
+                    hold += format_target(self._position_au)
+                sock.sendall(self._unsent + hold)
+                # Half-close and read what tyroS still sends: closing with unread data
+                # resets the connection, and a reset may discard the hold.
+                sock.shutdown(socket.SHUT_WR)
+                end = self.clock() + 0.2
+                while self.clock() < end and sock.recv(_RECV_BYTES):
+                    pass
             except OSError:
                 pass
             finally:
-                self.sock.close()
+                sock.close()
                 self.sock = None
 
     # -- connecting -------------------------------------------------------------------
@@ -372,6 +400,8 @@ class TyrosDevice:
         self.sock = sock
         self._framer = Framer()
         self._velocity_sent = None
+        self._unsent = b""
+        self._rom_awaited = True
         self.counts["connects"] += 1
         self._rom_asked_at = now
         self._send(REQUEST_ROM)
@@ -380,21 +410,31 @@ class TyrosDevice:
         if self.sock is not None:
             self.sock.close()
             self.sock = None
+        self._unsent = b""
+        # Where the slides are now is unknown until a sample says: a hold on the next
+        # connection is velocity 0 alone, never a target from before.
+        self._position_au = None
         self.counts["disconnects"] += 1
         self._event(now, "tyros_disconnected", why)
         self._last_attempt_at = now  # the first reconnect a second from now
 
     def _send(self, payload: bytes) -> None:
+        """Queue ``payload`` after what is not sent yet and send what the socket takes
+        (never waiting: tyroS may not be reading)."""
         assert self.sock is not None
+        self._unsent += payload
         try:
-            sent = self.sock.send(payload)
+            sent = self.sock.send(self._unsent)
         except BlockingIOError:
             sent = 0
         except OSError as exc:
             self._disconnected(self.clock(), f"send failed: {exc.strerror or exc}")
             return
-        if sent < len(payload):
-            self.counts["send_incomplete"] += 1  # tyroS is not reading: never wait on it
+        self._unsent = self._unsent[sent:]
+        if self._unsent:
+            self.counts["send_incomplete"] += 1
+            if len(self._unsent) > self.config.max_unsent_bytes:
+                self._disconnected(self.clock(), "tyroS does not read the commands")
 
     # -- receiving --------------------------------------------------------------------
     def _read(self, until: float) -> bool:
@@ -436,8 +476,7 @@ class TyrosDevice:
             if isinstance(record, Reject):
                 self.rejects[record] += 1
             elif isinstance(record, Rom):
-                self.rom = record
-                self._event(now, "tyros_rom", str(record.to_json()))
+                self._take_rom(record, now)
             elif isinstance(record, Sample):
                 if self._newest is not None:
                     self.counts["unanswered"] += 1
@@ -451,11 +490,30 @@ class TyrosDevice:
             self.counts["partial_reads"] += 1
         return got
 
+    def _take_rom(self, rom: Rom, now: float) -> None:
+        """A ROM answer: the mapping, as asked for; one that differs from the session's
+        latches SAFE (positions would jump); one not asked for is counted."""
+        if not self._rom_awaited:
+            self.rejects["rom_unasked"] += 1
+            return
+        self._rom_awaited = False
+        same = (
+            self.rom is not None
+            and np.array_equal(rom.extension_au, self.rom.extension_au)
+            and np.array_equal(rom.flexion_au, self.rom.flexion_au)
+        )
+        if self.rom is not None and not same:
+            self.safe = True
+            self._event(now, "tyros_rom_changed", f"{rom.to_json()}: SAFE until reset")
+        elif self.rom is None:
+            self._event(now, "tyros_rom", str(rom.to_json()))
+        self.rom = rom
+
     def _state(self, at: float) -> State:
         assert self._newest is not None and self.rom is not None
         sample, _ = self._newest
-        # Session time is the host's clock in periods: a late sample skips periods.
-        self.seq = max(self.seq + 1, 1 + round((at - self._t0) / self._period_s))
+        if self.seq == 0:
+            self.seq = 1  # the session's first STATE (start)
         latched = self.safe or self.stopped
         status = (Status.SAFE if self.safe else 0) | (Status.STOPPED if self.stopped else 0)
         p = sample.position_au

@@ -82,6 +82,7 @@ def test_top_level_keys_are_both_commands_and_a_table_one(tmp_path: Path) -> Non
         ("[emulator]\nbind = 'x'\n", "unknown key 'emulator'"),
         ("period_ms = 'fast'\n", "period_ms must be a number, not 'fast'"),
         ("period_ms = true\n", "period_ms must be a number, not True"),
+        ("lsl = 1\n", "lsl must be true or false, not 1"),
         ("period_ms = 80\n", "period_ms must be 1-50 (ms), not 80"),
         ("period_ms = nan\n", "period_ms must be 1-50 (ms), not nan"),
         ("device = 3\n", "device must be a string, not 3"),
@@ -112,6 +113,9 @@ def test_a_file_not_utf8_or_unreadable_is_refused(tmp_path: Path) -> None:
 
 def test_variables_are_checked_like_the_file() -> None:
     assert environment({"AMADEO_PERIOD_MS": "20", "HOME": "/"}) == {"period_ms": "20"}
+    assert environment({"AMADEO_LSL": "yes"}) == {"lsl": "yes"}
+    with pytest.raises(ConfigError, match=r"AMADEO_LSL must be true or false, not 'maybe'"):
+        environment({"AMADEO_LSL": "maybe"})
     with pytest.raises(ConfigError, match=r"AMADEO_PERIOD_MS must be a number, not 'x'"):
         environment({"AMADEO_PERIOD_MS": "x"})
     with pytest.raises(ConfigError, match=r"AMADEO_PERIOD_MS must be 1-50 \(ms\), not '0.5'"):
@@ -177,7 +181,7 @@ def test_a_bad_file_stops_run_and_console_in_one_line(tmp_path: Path) -> None:
 
 def test_config_shows_each_value_and_where_it_comes_from(tmp_path: Path) -> None:
     path = tmp_path / "c.toml"
-    path.write_text('out = "/data"\n[console]\ndevice = "udp://10.0.0.2:5"\n')
+    path.write_text('out = "/data"\n[console]\ndevice = "udp://10.0.0.2:5"\nlsl = true\n')
     res = amadeo("config", "--json", AMADEO_CONFIG=str(path), AMADEO_PERIOD_MS="20")
     assert res.returncode == 0, res.stderr
     shown = json.loads(res.stdout)
@@ -192,6 +196,8 @@ def test_config_shows_each_value_and_where_it_comes_from(tmp_path: Path) -> None
         ("console", "period_ms"): ("20", "AMADEO_PERIOD_MS"),
         ("run", "patient_id_prefix"): ("", "built-in"),
         ("console", "patient_id_prefix"): ("", "built-in"),
+        ("run", "lsl"): (False, "built-in"),
+        ("console", "lsl"): (True, "[console]"),
     }
     table = amadeo("config", AMADEO_CONFIG=str(path))
     assert table.returncode == 0 and str(path) in table.stdout

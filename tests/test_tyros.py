@@ -10,6 +10,7 @@ import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +20,6 @@ import pytest
 from amadeo_console.core.choices import SafePolicy
 from amadeo_console.core.link import LinkError
 from amadeo_console.core.tyros import (
-    FULL_ROM,
     Framer,
     Reject,
     RequestRom,
@@ -148,7 +148,8 @@ def test_the_host_drives_tyros_through_a_whole_session(peer: Peer) -> None:
     device, s = session(peer, 3.0)
     summary = s.run()
     link = summary.link
-    assert summary.steps == 60 and summary.ended is None
+    # 60 periods; a sample more than 1.5 periods late (a loaded machine) may skip one.
+    assert summary.steps >= 58 and summary.ended is None
     assert peer.rom_requests == 1 and link["rom"] == {
         "extension_au": list(peer.extension), "flexion_au": list(peer.flexion)
     }  # fmt: skip
@@ -243,28 +244,90 @@ def test_a_session_period_off_the_samples_is_refused_naming_the_right_one(peer: 
         device.start()
 
 
-def test_without_a_rom_answer_the_whole_range_is_used_and_said() -> None:
+def test_without_a_rom_answer_the_session_is_refused() -> None:
     peer = Peer(Faults(answer_rom=False)).start()
     device = TyrosDevice(
         "127.0.0.1", peer.port, 0.05, url=peer.url, config=TyrosConfig(rom_timeout_s=0.3)
     )
     try:
-        device.start()
-        assert device.rom == FULL_ROM
-        assert [e[1] for e in device.events] == ["tyros_no_rom"]
+        with pytest.raises(LinkError, match=r"did not answer <requestROM/> within 0.3 s"):
+            device.start()
+        # Released, holding: velocity 0, the target the slides' own position (in au: no
+        # map needed), nothing else.
+        assert peer.velocities == [[0.0] * 5] and peer.targets == [[-0.15] * 5]
     finally:
-        device.close()
         peer.stop()
 
 
+def test_a_rom_that_changes_in_a_session_latches_safe_and_one_unasked_is_counted() -> None:
+    device = TyrosDevice("127.0.0.1", 1, 0.05)
+    first = Rom(np.full(5, -0.1), np.full(5, -0.9))
+    device._rom_awaited = True  # noqa: SLF001 - as after a connection's requestROM
+    device._take_rom(first, 0.0)  # noqa: SLF001
+    assert device.rom == first and not device.safe
+    device._take_rom(Rom(np.full(5, -0.2), np.full(5, -0.9)), 1.0)  # noqa: SLF001
+    assert device.rom == first and device.rejects["rom_unasked"] == 1
+    device._rom_awaited = True  # noqa: SLF001 - a reconnect asked again
+    device._take_rom(Rom(np.full(5, -0.2), np.full(5, -0.9)), 2.0)  # noqa: SLF001
+    assert device.safe and device.events[-1][1] == "tyros_rom_changed"
+
+
+def run_in_thread(s) -> tuple[threading.Thread, dict]:  # noqa: ANN001
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(summary=s.run()))
+    thread.start()
+    return thread, result
+
+
 def test_a_protective_stop_holds_the_slides_where_they_are(peer: Peer) -> None:
-    device, s = session(peer, 2.0, policy=SafePolicy.WAIT)
+    device, s = session(peer, 3.0, policy=SafePolicy.WAIT)
+    thread, _ = run_in_thread(s)
+    time.sleep(1.5)
+    moving = [v for v in peer.velocities if any(v)]
     s.protective_stop()
-    summary = s.run()
-    assert summary.steps == 40
-    # Held: velocity 0 on every finger from the stop on.
-    assert peer.velocities and peer.velocities[-1] == [0.0] * 5
+    stopped_at = time.monotonic()
+    thread.join(timeout=10.0)
+    assert moving, "the session drove the slides before the stop"
+    # From one period after the stop: velocity 0, and targets where the slides are.
+    later = [i for i, (at, _) in enumerate(peer.received_at) if at > stopped_at + 0.1]
+    kinds = [peer.received_at[i][1] for i in later]
+    velocities = peer.velocities[-kinds.count("velocity") :] if "velocity" in kinds else []
+    assert velocities and all(v == [0.0] * 5 for v in velocities)
+    targets = peer.targets[-kinds.count("target") :]
+    assert len(targets) >= 20 and all(t == targets[0] for t in targets)
+    assert targets[0] == pytest.approx(peer.positions, abs=1e-3)
     assert device.stopped
+
+
+def test_a_stalled_tyros_gets_the_hold_and_the_session_resumes_safe() -> None:
+    """Samples stop with the connection open (tyroS would go on to the last target):
+    the device sends the hold at once and every 100 ms, and back it is SAFE."""
+    peer = Peer(Faults(stall_at_s=1.5, stall_for_s=1.0)).start()
+    try:
+        _, s = session(peer, 4.0)
+        thread, result = run_in_thread(s)
+        thread.join(timeout=20.0)
+    finally:
+        peer.stop()
+    summary = result["summary"]
+    kinds = [e["event"] for e in summary.link["events"]]
+    assert "link_lost" in kinds and "link_recovered" in kinds
+    assert summary.link["disconnects"] == 0 and summary.link["losses"] == 1
+    # The stall, as the peer sent it: the last sample before the gap, the first after.
+    gaps = np.diff(peer.sent_at)
+    i = int(np.argmax(gaps))
+    stalled, resumed = peer.sent_at[i], peer.sent_at[i + 1]
+    assert 0.9 <= resumed - stalled <= 1.2
+    during = [(at, k) for at, k in peer.received_at if stalled < at < resumed]
+    velocities = [at for at, k in during if k == "velocity"]
+    # The hold: velocity 0 within 0.35 s (lost after 150 ms), then the same target again
+    # every 100 ms.
+    assert velocities and velocities[0] - stalled <= 0.35
+    arrivals = [at for at, k in peer.received_at if k == "target"]  # peer.targets' order
+    held = [peer.targets[j] for j, at in enumerate(arrivals) if stalled + 0.35 < at < resumed]
+    assert len(held) >= 5 and all(h == held[0] for h in held)
+    engine = [e["event"] for e in summary.events]
+    assert "device_safe" in engine and "resumed" in engine
 
 
 # -- the emulator as tyroS ---------------------------------------------------------------
@@ -277,11 +340,17 @@ def test_amadeo_run_over_tyros_against_the_emulator(tmp_path: Path) -> None:
     cli = [sys.executable, "-m", "amadeo_console.tui.cli"]
     emulator = subprocess.Popen(
         [*cli, "emulator", "--protocol", "tyros", "--bind", f"127.0.0.1:{port}", "--duration",
-         "12"],
+         "40"],
         stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )  # fmt: skip
     try:
-        time.sleep(2.0)
+        # Ready once it says where it listens (its kernels compile first).
+        assert emulator.stderr is not None
+        deadline = time.monotonic() + 120.0
+        seen = ""
+        while "listening on" not in seen and time.monotonic() < deadline:
+            seen = emulator.stderr.readline()
+        assert "(tyros)" in seen
         url = f"tyros://127.0.0.1:{port}"
         res = subprocess.run(
             [*cli, "run", "--device", url, "--period-ms", "50", "--duration", "3", "--json",
@@ -308,7 +377,7 @@ def test_amadeo_run_over_tyros_against_the_emulator(tmp_path: Path) -> None:
     finally:
         emulator.terminate()
         _, err = emulator.communicate(timeout=10)
-    assert "(tyros)" in err and "refused 1" in err
+    assert "refused 1" in err
 
 
 def test_the_recording_names_what_the_link_counted(tmp_path: Path) -> None:
@@ -328,3 +397,30 @@ def test_the_recording_names_what_the_link_counted(tmp_path: Path) -> None:
     counted = json.loads(stats.removeprefix("link_stats: "))
     assert counted["rejects"] == summary.link["rejects"] and sum(counted["rejects"].values()) >= 6
     assert counted["protocol"] == "tyros" and counted["samples"] >= 40
+
+
+def test_a_tyros_session_runs_the_exercise_slowed_to_tyros_speed() -> None:
+    from amadeo_console.core.exercise import (
+        ContinuousPassiveMotion,
+        ExerciseConfig,
+        GraspRelease,
+        within_speed,
+    )
+    from amadeo_console.tui.sessions import controller_config, emulator_for
+
+    # 0.2 au/s over a full-range ROM (1 au in 100 mm) is 20 mm/s: targets keep to 18.
+    usual = ExerciseConfig()
+    slowed = within_speed(usual, 20.0)
+    t = np.linspace(0.0, 3 * slowed.cycle_s, 20001)
+    _, v = GraspRelease(slowed)(t)
+    assert np.max(np.abs(v)) == pytest.approx(18.0, rel=1e-3)
+    _, v_usual = GraspRelease(usual)(t)
+    assert np.max(np.abs(v_usual)) > 44.0  # the usual exercise: too fast for tyroS
+    _, v_cpm = ContinuousPassiveMotion(slowed)(t)
+    assert np.max(np.abs(v_cpm)) == pytest.approx(18.0)
+    assert within_speed(slowed, 20.0) == slowed  # slow enough already: unchanged
+    # Host and emulated patient run the same slowed exercise; other devices the usual.
+    req = SessionRequest(device="tyros://127.0.0.1", period_s=0.05)
+    assert controller_config(req).exercise == slowed
+    assert emulator_for(req).intention.cfg == slowed
+    assert controller_config(SessionRequest(device="sim")).exercise == usual

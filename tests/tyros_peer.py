@@ -41,6 +41,10 @@ class Faults:
     close_after_s: float | None = None
     """Close the first client's connection this long after it connected."""
     answer_rom: bool = True
+    stall_at_s: float | None = None
+    """Send no samples from this long after the first client connected..."""
+    stall_for_s: float = 1.0
+    """...for this long, the connection open (commands still read)."""
 
 
 @dataclass
@@ -55,6 +59,10 @@ class Peer:
     positions: list[float] = field(default_factory=lambda: [-0.15] * 5)
     targets: list[list[float]] = field(default_factory=list)
     velocities: list[list[float]] = field(default_factory=list)
+    received_at: list[tuple[float, str]] = field(default_factory=list)
+    sent_at: list[float] = field(default_factory=list)
+    """When each sample went out (monotonic s)."""
+    """When each command came (monotonic s) and which (target or velocity)."""
     target_texts: list[str] = field(default_factory=list)
     rom_requests: int = 0
     clients: int = 0
@@ -115,6 +123,10 @@ class Peer:
                 next_at += self.period_s
                 time.sleep(max(0.0, next_at - time.monotonic()))
                 self._move()
+                since = time.monotonic() - connected
+                stall = self.faults.stall_at_s
+                if first and stall is not None and stall <= since < stall + self.faults.stall_for_s:
+                    continue
                 self._send_sample(conn)
         except OSError:
             return
@@ -133,6 +145,7 @@ class Peer:
 
     def _send_sample(self, conn: socket.socket) -> None:
         self.samples += 1
+        self.sent_at.append(time.monotonic())
         clock = time.strftime("%H:%M:%S")
         with self._lock:
             values = [comma(p) for p in self.positions] + [comma(f, 2) for f in self.force_n]
@@ -188,6 +201,8 @@ class Peer:
                 self.bad_commands += 1
                 return
             into.append(values)
+            self.received_at.append((time.monotonic(), "target" if into is self.targets else
+                                     "velocity"))  # fmt: skip
             with self._lock:
                 if into is self.targets:
                     self.target_texts.append(m.group(1))
