@@ -132,6 +132,15 @@ LslOption = Annotated[
         envvar=env_var("lsl"),
     ),
 ]
+FoxgloveOption = Annotated[
+    str | None,
+    typer.Option(
+        "--foxglove",
+        help="Serve the session live to Foxglove (WebSocket) on HOST:PORT, e.g. "
+        "127.0.0.1:8765 (examples/foxglove-layout.json shows it).",
+        envvar=env_var("foxglove"),
+    ),
+]
 PrefixOption = Annotated[
     str,
     typer.Option(
@@ -321,6 +330,7 @@ def run(
     patient_id: PatientIdOption = "unassigned",
     patient_id_prefix: PrefixOption = "",
     lsl: LslOption = False,
+    foxglove: FoxgloveOption = None,
     on_safe: Annotated[
         SafePolicy,
         typer.Option(
@@ -332,7 +342,13 @@ def run(
 ) -> None:
     """Run one rehabilitation session and print its summary per finger."""
     from amadeo_console.core.protocol import Mode
-    from amadeo_console.tui.sessions import SessionRequest, attach_lsl, build_recorded_session
+    from amadeo_console.tui.sessions import (
+        SessionRequest,
+        SetupError,
+        attach_foxglove,
+        attach_lsl,
+        build_recorded_session,
+    )
 
     req = SessionRequest(
         device=device,
@@ -354,9 +370,18 @@ def run(
 
         if (why := lsl_available()) is not None:
             fail(why)  # before a recording file exists
+    fox_bind = None if foxglove is None else parse_address(foxglove, "--foxglove")
     session = build_recorded_session(req, out_dir if record else None, patient_id)
-    if lsl:
-        attach_lsl(session, req, patient_id)
+    try:
+        if lsl:
+            attach_lsl(session, req, patient_id)
+        if fox_bind is not None:
+            url = attach_foxglove(session, fox_bind)
+            err.print(f"foxglove: live on {url}", highlight=False)
+    except SetupError:
+        if session.recorder is not None:
+            session.recorder.discard()  # nothing ran: no empty file left behind
+        raise
     if reset:
         session.reset()
     with progress_bar("session") as bar, preparing_notice() as started:
@@ -1056,6 +1081,7 @@ def console_cmd(
     patient_id: PatientIdOption = "unassigned",
     patient_id_prefix: PrefixOption = "",
     lsl: LslOption = False,
+    foxglove: FoxgloveOption = None,
     log_file: LogFileOption = None,
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
@@ -1065,6 +1091,7 @@ def console_cmd(
     from amadeo_console.tui.runner import ProcessRunner
     from amadeo_console.tui.sessions import (
         SessionRequest,
+        attach_foxglove,
         attach_lsl,
         build_recorded_session,
         software_version,
@@ -1090,10 +1117,14 @@ def console_cmd(
         if why is not None:
             fail(why)
 
+    fox_bind = None if foxglove is None else parse_address(foxglove, "--foxglove")
+
     def make(request: SessionRequest) -> Session:
         session = build_recorded_session(request, out_dir if record else None, patient_id)
         if lsl:
             attach_lsl(session, request, patient_id)
+        if fox_bind is not None:
+            attach_foxglove(session, fox_bind)
         return session
 
     try:

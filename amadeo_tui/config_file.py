@@ -89,6 +89,7 @@ KEYS = (
         "put before every --patient-id (a site's code)",
     ),
     Key("lsl", "lsl", "AMADEO_LSL", _flag, "stream over Lab Streaming Layer", boolean=True),
+    Key("foxglove", "foxglove", "AMADEO_FOXGLOVE", _text, "serve live to Foxglove on HOST:PORT"),
 )
 BY_NAME = {key.name: key for key in KEYS}
 
@@ -215,6 +216,7 @@ TEMPLATE = """\
 # period_ms = 10               # control period, 1-50 ms            (AMADEO_PERIOD_MS)
 # patient_id_prefix = ""       # put before every --patient-id      (AMADEO_PATIENT_ID_PREFIX)
 # lsl = false                  # stream over Lab Streaming Layer    (AMADEO_LSL)
+# foxglove = "127.0.0.1:8765"  # serve live to Foxglove              (AMADEO_FOXGLOVE)
 
 # [console]
 # device = "udp://192.168.0.20:5005"   # the robot, for the console only

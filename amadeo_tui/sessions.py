@@ -360,6 +360,24 @@ def attach_lsl(session: Session, req: SessionRequest, patient_id: str) -> None:
     session.streams["lsl"] = LslOutlet(1.0 / req.period_s, info, rom)
 
 
+def attach_foxglove(session: Session, bind: tuple[str, int]) -> str:
+    """Serve the session live to Foxglove (``core.foxglove_live``); its ws:// URL. A
+    SetupError (the device released) if foxglove-sdk cannot load or the port is taken."""
+    from amadeo_console.core.foxglove_live import FoxgloveLive, foxglove_available
+
+    why = foxglove_available()
+    if why is None:
+        try:
+            live = FoxgloveLive(*bind)
+        except OSError as exc:
+            why = str(exc)
+    if why is not None:
+        session.device.close()
+        raise SetupError(why)
+    session.streams["foxglove"] = live
+    return live.url
+
+
 def build_recorded_session(
     req: SessionRequest, folder: Path | None, patient_id: str = "unassigned"
 ) -> Session:

@@ -198,6 +198,8 @@ def test_config_shows_each_value_and_where_it_comes_from(tmp_path: Path) -> None
         ("console", "patient_id_prefix"): ("", "built-in"),
         ("run", "lsl"): (False, "built-in"),
         ("console", "lsl"): (True, "[console]"),
+        ("run", "foxglove"): (None, "built-in"),
+        ("console", "foxglove"): (None, "built-in"),
     }
     table = amadeo("config", AMADEO_CONFIG=str(path))
     assert table.returncode == 0 and str(path) in table.stdout
