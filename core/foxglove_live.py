@@ -12,18 +12,14 @@ counts). Without ``foxglove-sdk`` (the ``[foxglove]`` extra), ``--foxglove`` is 
 from __future__ import annotations
 
 import json
-import queue
-import threading
 import time
 from typing import TYPE_CHECKING
 
 from amadeo_console.core.recording import EVENTS, PERIODIC, SCHEMAS, encode_step
+from amadeo_console.core.streams import QueuedStream
 
 if TYPE_CHECKING:
     from amadeo_console.core.step_record import StepRecord
-
-QUEUE_SIZE = 4096
-_STOP = object()
 
 
 def foxglove_available() -> str | None:
@@ -35,13 +31,13 @@ def foxglove_available() -> str | None:
     return None
 
 
-class FoxgloveLive:
+class FoxgloveLive(QueuedStream):
     """A Foxglove WebSocket server of one session's topics (``Session.streams``)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8765) -> None:
         import foxglove
 
-        self._foxglove = foxglove
+        super().__init__("amadeo-foxglove")
         self._context = foxglove.Context()
         try:
             self.server = foxglove.start_server(
@@ -60,10 +56,6 @@ class FoxgloveLive:
                 context=self._context,
             )
         self.sent = 0
-        self.dropped = 0
-        self.failure: str | None = None
-        self._queue: queue.Queue[object] = queue.Queue(QUEUE_SIZE)
-        self._thread = threading.Thread(target=self._serve, name="amadeo-foxglove", daemon=True)
         self._thread.start()
 
     @property
@@ -78,33 +70,15 @@ class FoxgloveLive:
         self._put(("event", level, text, time.time_ns()))
 
     def close(self) -> None:
-        if self._thread.is_alive():
-            try:
-                self._queue.put(_STOP, timeout=1.0)
-            except queue.Full:
-                self.dropped += 1
-            self._thread.join(timeout=2.0)
+        self._stop_thread()
         self.server.stop()
 
-    def _put(self, item: object) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            self.dropped += 1
-
     # -- the server's thread ----------------------------------------------------------
-    def _serve(self) -> None:
-        try:
-            while True:
-                item = self._queue.get()
-                if item is _STOP:
-                    return
-                self._send(item)
-        except Exception as exc:  # noqa: BLE001 - reported in the summary, never raised
-            self.failure = f"Foxglove stopped: {type(exc).__name__}: {exc}"
+    def _send_all(self) -> None:
+        for item in self._items():
+            self._send(*item)
 
-    def _send(self, item: object) -> None:
-        kind, *rest = item  # type: ignore[misc]
+    def _send(self, kind: object, *rest: object) -> None:
         if kind == "step":
             record, now = rest
             _, *messages = encode_step(record)

@@ -20,13 +20,12 @@ is refused at the command line.
 from __future__ import annotations
 
 import os
-import queue
-import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from amadeo_console.core.streams import QueuedStream
 from amadeo_console.core.tyros import FULL_ROM, N_FINGERS, Rom
 
 if TYPE_CHECKING:
@@ -37,11 +36,8 @@ STREAM_TYPE = "mixed"
 MARKER_NAME = "tyroS-markers"
 FINGER_NAMES = ("pollex", "index", "medius", "anularius", "minimus")
 """The public client's finger names, thumb to little."""
-QUEUE_SIZE = 4096
 LIBLSL_CONFIG = "[log]\nlevel = -2\n"
 """liblsl's settings: its log at errors only (-2)."""
-
-_STOP = object()
 
 
 def channel_labels() -> list[tuple[str, str, str]]:
@@ -60,7 +56,7 @@ def lsl_available() -> str | None:
     return None
 
 
-class LslOutlet:
+class LslOutlet(QueuedStream):
     """The two outlets of one session, fed from the engine (``Session.streams``)."""
 
     def __init__(
@@ -70,21 +66,18 @@ class LslOutlet:
         rom: Callable[[], Rom | None] = lambda: None,
         source_id: str | None = None,
     ) -> None:
+        super().__init__("amadeo-lsl")
         self.rate_hz = rate_hz
         self.session = session
         self._rom = rom
         self.source_id = source_id or f"amadeo-console-{os.getpid()}"
-        self.dropped = 0
         self.pushed = 0
         self.markers = 0
-        self.failure: str | None = None
-        self._queue: queue.Queue[object] = queue.Queue(QUEUE_SIZE)
         import pylsl  # loaded (``lsl_available``) before a session attaches one
 
         self._clock: Callable[[], float] = pylsl.local_clock
         """LSL's clock: each sample and marker is stamped when the engine hands it over."""
         self._started = False
-        self._thread = threading.Thread(target=self._serve, name="amadeo-lsl", daemon=True)
 
     # -- the engine's side (never waits) ----------------------------------------------
     def step(self, record: StepRecord) -> None:
@@ -105,27 +98,10 @@ class LslOutlet:
         if not self._started:
             return
         self._put(("marker", "session_end", self._clock()))
-        if self._thread.is_alive():
-            try:
-                self._queue.put(_STOP, timeout=1.0)
-            except queue.Full:
-                self.dropped += 1
-            self._thread.join(timeout=2.0)
-
-    def _put(self, item: object) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            self.dropped += 1
+        self._stop_thread()
 
     # -- the outlets' thread ----------------------------------------------------------
-    def _serve(self) -> None:
-        try:
-            self._push_all()
-        except Exception as exc:  # noqa: BLE001 - reported in the summary, never raised
-            self.failure = f"LSL stopped: {type(exc).__name__}: {exc}"
-
-    def _push_all(self) -> None:
+    def _send_all(self) -> None:
         import pylsl
 
         # liblsl logs to stderr from INFO up: under the console that is its screen.
@@ -136,11 +112,7 @@ class LslOutlet:
         samples = markers = None
         waiting: list[tuple[str, float]] = []
         """Markers from before the outlets opened (the start's events), sent once open."""
-        while True:
-            item = self._queue.get()
-            if item is _STOP:
-                return
-            kind, *rest = item  # type: ignore[misc]
+        for kind, *rest in self._items():
             if kind == "open":
                 rom = rest[0]
                 samples, markers = self._outlets(pylsl, rom)
