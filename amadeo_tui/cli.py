@@ -365,11 +365,6 @@ def run(
     if device != "sim":
         keep_to_control()  # real time: the last CPU is the emulator's (amadeo_tui/cpus.py)
     patient_id = with_prefix(patient_id_prefix, patient_id)
-    if lsl:
-        from amadeo_console.core.lsl import lsl_available
-
-        if (why := lsl_available()) is not None:
-            fail(why)  # before a recording file exists
     fox_bind = None if foxglove is None else parse_address(foxglove, "--foxglove")
     session = build_recorded_session(req, out_dir if record else None, patient_id)
     try:
@@ -923,10 +918,16 @@ def emulator_cmd(
     log_file: LogFileOption = None,
 ) -> None:
     """The bundled emulator as a device in real time: over UDP (protocol v1) or as tyroS."""
+    from amadeo_console.core.controllers import ControllerConfig
     from amadeo_console.core.protocol import Mode
     from amadeo_console.emulator.server import EmulatorServer
     from amadeo_console.emulator.tyros_server import TyrosServer
-    from amadeo_console.tui.sessions import SessionRequest, emulator_for, software_version
+    from amadeo_console.tui.sessions import (
+        SessionRequest,
+        at_tyros_speed,
+        emulator_for,
+        software_version,
+    )
 
     tyros = protocol == WireProtocol.TYROS
     if bind is None:
@@ -936,9 +937,6 @@ def emulator_cmd(
     host, port = parse_address(bind, "--bind")
     log = open_log(log_file, stream=err)
     req = SessionRequest(
-        # As tyroS, the patient follows the exercise a tyros:// host runs (slowed to
-        # tyroS's velocity limit: amadeo_tui.sessions.controller_config).
-        device=f"tyros://{bind}" if tyros else "sim",
         patient=patient,
         seed=seed,
         period_s=period_ms / 1000.0,
@@ -947,7 +945,8 @@ def emulator_cmd(
     keep_to_rest()  # off the CPUs a host on this machine keeps to (amadeo_tui/cpus.py)
     server: EmulatorServer | TyrosServer
     if tyros:
-        server = TyrosServer(emulator_for(req), (host, port))
+        # Its patient follows the exercise a tyros:// host runs, slowed to tyroS's speed.
+        server = TyrosServer(emulator_for(req, at_tyros_speed(ControllerConfig())), (host, port))
     else:
         server = EmulatorServer(emulator_for(req), (host, port), spin_s=spin_us * 1e-6)
     warn_if_exposed(host, log)

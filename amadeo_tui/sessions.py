@@ -67,12 +67,16 @@ def controller_config(
     rlnn = base.rlnn if req.rlnn is None else req.rlnn
     config = replace(base, mode=req.mode, sensitivity=tuple(req.sensitivity), rlnn=rlnn)
     if req.device.startswith("tyros://"):
-        # tyroS moves the slides no faster than its velocity limit: the exercise keeps to it
-        # (on both sides: the emulator as tyroS serves the same, slowed exercise).
-        from amadeo_console.core.tyros import slowest_speed_mm_s
-
-        config = replace(config, exercise=within_speed(config.exercise, slowest_speed_mm_s()))
+        config = at_tyros_speed(config)
     return Variant.parse(req.controller).apply(config)
+
+
+def at_tyros_speed(config: ControllerConfig) -> ControllerConfig:
+    """``config`` with its exercise kept to tyroS's velocity limit (tyroS moves the
+    slides no faster): what a tyros:// session runs, and the emulator as tyroS serves."""
+    from amadeo_console.core.tyros import slowest_speed_mm_s
+
+    return replace(config, exercise=within_speed(config.exercise, slowest_speed_mm_s()))
 
 
 def intention_for(config: ControllerConfig) -> GraspRelease | ContinuousPassiveMotion:

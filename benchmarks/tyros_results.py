@@ -32,12 +32,12 @@ use_tree()
 from amadeo_console.core import tyros  # noqa: E402
 from amadeo_console.core.controllers import ControllerConfig  # noqa: E402
 from amadeo_console.core.engine import Summary  # noqa: E402
-from amadeo_console.core.exercise import within_speed  # noqa: E402
 from amadeo_console.core.tyros_link import TyrosDevice  # noqa: E402
 from amadeo_console.core.variants import Variant  # noqa: E402
 from amadeo_console.emulator.tyros_server import TyrosServer  # noqa: E402
 from amadeo_console.tui.sessions import (  # noqa: E402
     SessionRequest,
+    at_tyros_speed,
     build_session,
     emulator_for,
     session_on,
@@ -89,12 +89,10 @@ def main() -> None:
     if args.velocity_max is not None:
         tyros.VELOCITY_MAX_AU_S = args.velocity_max  # read at each use, host and emulator
         tyros_path += f", velocity <= {args.velocity_max:g} au/s"
-    exercise = ControllerConfig().exercise
     if args.fast_exercise:
         tyros.slowest_speed_mm_s = lambda: math.inf  # nothing slows the exercise
-    else:
-        exercise = within_speed(exercise, tyros.slowest_speed_mm_s())
-    base = ControllerConfig(exercise=exercise)
+    base = at_tyros_speed(ControllerConfig())  # the exercise of a tyros:// session
+    exercise = base.exercise
     for line in machine():
         print(f"- {line}")
     print(

@@ -149,8 +149,8 @@ class TyrosDevice:
         """Commands not yet taken by the socket: sent first, whole, in order."""
         self._last_hold_at = -math.inf
         self._rom_awaited = False
-        self._period = period_s
-        """The samples' period as measured (``start``); the session's time counts it."""
+        self.measured_period_s: float | None = None
+        """The samples' period as ``start`` measured it; the session's time counts it."""
         self.period = Ring(4096)
         """The time between samples as they arrive, s."""
         self.reaction = Ring(4096)
@@ -230,7 +230,6 @@ class TyrosDevice:
 
     def _check_period(self, arrivals: list[float]) -> None:
         measured = float(np.median(np.diff(arrivals)))
-        self._period = measured
         off = abs(measured - self._period_s) / self._period_s
         if off > self.config.period_tolerance:
             raise LinkError(
@@ -238,7 +237,7 @@ class TyrosDevice:
                 f"period is {self._period_s * 1e3:g} ms: use --period-ms "
                 f"{round(measured * 1e3):d}"
             )
-        self.counts["measured_period_us"] = round(measured * 1e6)
+        self.measured_period_s = measured
 
     def send(self, command: Command) -> None:
         """The engine's answer to the newest sample: a velocity and a target, or, while
@@ -319,7 +318,8 @@ class TyrosDevice:
         self.period.add(gap)
         self._last_sample_at = at
         # One period per sample; a gap of more than 1.5 periods spans the periods lost.
-        self.seq += max(1, round(gap / self._period)) if gap > 1.5 * self._period else 1
+        period = self.measured_period_s or self._period_s
+        self.seq += max(1, round(gap / period)) if gap > 1.5 * period else 1
         return self._state(at)
 
     def close(self) -> None:
@@ -550,7 +550,9 @@ class TyrosDevice:
             "unanswered": c["unanswered"],
             "loss_pct": round(self._loss_pct(), 3),
             "sample_period_ms": self.period.percentiles_ms(),
-            "measured_period_ms": c["measured_period_us"] / 1e3 or None,
+            "measured_period_ms": (
+                None if self.measured_period_s is None else round(self.measured_period_s * 1e3, 3)
+            ),
             "reaction_ms": self.reaction.percentiles_ms(),
             "losses": c["losses"],
             "connects": c["connects"],

@@ -400,13 +400,14 @@ def test_the_recording_names_what_the_link_counted(tmp_path: Path) -> None:
 
 
 def test_a_tyros_session_runs_the_exercise_slowed_to_tyros_speed() -> None:
+    from amadeo_console.core.controllers import ControllerConfig
     from amadeo_console.core.exercise import (
         ContinuousPassiveMotion,
         ExerciseConfig,
         GraspRelease,
         within_speed,
     )
-    from amadeo_console.tui.sessions import controller_config, emulator_for
+    from amadeo_console.tui.sessions import at_tyros_speed, controller_config, emulator_for
 
     # 0.2 au/s over a full-range ROM (1 au in 100 mm) is 20 mm/s: targets keep to 18.
     usual = ExerciseConfig()
@@ -423,4 +424,6 @@ def test_a_tyros_session_runs_the_exercise_slowed_to_tyros_speed() -> None:
     req = SessionRequest(device="tyros://127.0.0.1", period_s=0.05)
     assert controller_config(req).exercise == slowed
     assert emulator_for(req).intention.cfg == slowed
+    # What amadeo emulator --protocol tyros serves (tyros:// or not, its own request).
+    assert at_tyros_speed(ControllerConfig()).exercise == slowed
     assert controller_config(SessionRequest(device="sim")).exercise == usual
