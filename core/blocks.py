@@ -53,11 +53,12 @@ SAFETY_ST = rows("SafetyState", "last_position", "last_offset")
 CTRL_K = rows(
     "ControllerConstants", "filter", "one_minus_filter", "dt", "inv_dt", "lead_s", "mass",
     "friction", "slide_damping", "inv_friction_velocity", "governor", "hold_band",
-    "hold_velocity", "max_force", "constant_assist", "constant_stiffness", "cpm_speed",
+    "hold_velocity", "max_force", "constant_assist", "constant_stiffness",
+    "constant_damping", "constant_fade", "cpm_speed",
     "max_speed", "scale", "inv_input_force", "tunnel", "ramp", "stiffness",
     "tracking_damping", "force_threshold", "motion_threshold", "kp", "ki", "kd",
     "pid_filter", "pid_one_minus_filter", "pid_limit", "pid_integral_limit", "servo_stiffness",
-    "emken_forgetting", "emken_gain", "assist_cost", "wolbrecht_gain",
+    "emken_forgetting", "emken_gain", "emken_lag", "assist_cost", "wolbrecht_gain",
     "wolbrecht_keep", "wolbrecht_lambda", "wolbrecht_width",
 )  # fmt: skip
 """The controller's constants (``Controller._kernel_constants``)."""

@@ -314,6 +314,7 @@ def _command_period(
     assist = (ctrl_flags & ck.CF_ASSIST) != 0
     emken = (ctrl_flags & ck.CF_EMKEN) != 0
     phase_bin = exercise_phase_bin(t_lead, exercise_k[3]) if emken else 0
+    learn_bin = exercise_phase_bin(t_lead - c[CTRL_K.emken_lag], exercise_k[3]) if emken else 0
     held = 0
     bad_out = 0
     nonfinite = 0
@@ -330,8 +331,9 @@ def _command_period(
                 rl_out, converged_now, scratch,
             )  # fmt: skip
         bad_out += ck.controller_output_finger(
-            f, block, st, passive, learns, rlnn_k, force_target, c, ctrl_flags, case, phase_bin
-        )
+            f, block, st, passive, learns, rlnn_k, force_target, c, ctrl_flags, case, phase_bin,
+            learn_bin,
+        )  # fmt: skip
     if rlnn:
         rlnn_commit(steps, rl_out, converged_now, rl_state, fb, rlnn_i, actor, critic)
     keep_state(st, block)

@@ -84,6 +84,17 @@ class ControllerConfig:
     """The standard protocol's constant assistive force intensity, N."""
     constant_stiffness_n_per_mm: float = 1.0
     """Position-control stiffness of the standard protocol, N/mm."""
+    constant_damping_n_s_per_mm: float = 0.1
+    """Position-control damping of the standard protocol, N per mm/s of the velocity
+    error. Without it the spring swings the finger about the target at 50 ms (about
+    1060 force clamps a minute, moderate patient); 0.1 is the least that holds it
+    there (0.08: up to 4 a minute) and about the most 10 ms takes (0.12: 8-18 a
+    minute). ``benchmarks/slow_period_ablation.py`` measures it."""
+    constant_fade_mm: float = 3.0
+    """While the target rests, the standard protocol's constant force points toward it
+    and fades linearly to 0 within this distance of it (0: a step at the target, which
+    chatters about a resting target: 79 force clamps a minute at 10 ms on the exercise
+    a ``tyros://`` session runs, whose target rests longer; 0.3 with it)."""
     emken_forgetting: float = 0.9
     """emken: the forgetting factor f of ``u_{i+1} = f u_i + g e_i`` (< 1: assistance
     the patient does not need fades, repetition by repetition)."""
@@ -91,6 +102,13 @@ class ControllerConfig:
     """emken: the error gain g, N of robot force per mm of tracking error, per
     repetition (0.3 and 0.5 made the error grow from repetition to repetition on
     ``examples/patients/end_range_weak.toml``; 0.1 made it shrink)."""
+    emken_lag_periods: int = 4
+    """emken: a phase's force learns from the errors measured this many periods after
+    it (iterative learning's lead: the command acts over the next period and the
+    position answers through the slide's mass). 0, the same period, is Emken's
+    ``e_i(phase)``: at 50 ms the learned force then grows, repetition by repetition,
+    into a swing against the force limit; 3 still lets 1-4 clamps a minute through, 4
+    to 6 none, and 10 ms is the same for 0 to 6 (``benchmarks/slow_period_ablation.py``)."""
     wolbrecht_gain: float = 0.01
     """wolbrecht: the adaptation gain Gamma, N of weight per second per mm/s of sliding
     error and unit basis function."""
@@ -154,6 +172,10 @@ class ControllerConfig:
             raise ValueError("lead_periods and max_lead_s must be >= 0")
         if not (0.0 <= self.emken_forgetting < 1.0 and self.emken_gain_n_per_mm >= 0.0):
             raise ValueError("need 0 <= emken_forgetting < 1 and emken_gain_n_per_mm >= 0")
+        if not (self.constant_damping_n_s_per_mm >= 0 and self.constant_fade_mm >= 0):
+            raise ValueError("constant_damping_n_s_per_mm and constant_fade_mm must be >= 0")
+        if not (isinstance(self.emken_lag_periods, int) and self.emken_lag_periods >= 0):
+            raise ValueError("emken_lag_periods must be a whole number >= 0")
         if not (
             self.wolbrecht_gain >= 0
             and self.wolbrecht_decay_s > 0
@@ -398,6 +420,8 @@ class Controller:
         k[blocks.CTRL_K.max_force] = cfg.safety.max_force_n
         k[blocks.CTRL_K.constant_assist] = cfg.constant_assist_n
         k[blocks.CTRL_K.constant_stiffness] = cfg.constant_stiffness_n_per_mm
+        k[blocks.CTRL_K.constant_damping] = cfg.constant_damping_n_s_per_mm
+        k[blocks.CTRL_K.constant_fade] = cfg.constant_fade_mm
         k[blocks.CTRL_K.cpm_speed] = self._cpm_speed
         k[blocks.CTRL_K.max_speed] = VELOCITY_MAX_CM_S
         k[blocks.CTRL_K.scale] = cfg.rlnn.force_scale_n
@@ -418,6 +442,7 @@ class Controller:
         k[blocks.CTRL_K.servo_stiffness] = self.k_servo
         k[blocks.CTRL_K.emken_forgetting] = cfg.emken_forgetting
         k[blocks.CTRL_K.emken_gain] = cfg.emken_gain_n_per_mm
+        k[blocks.CTRL_K.emken_lag] = cfg.emken_lag_periods * self.period_s
         k[blocks.CTRL_K.assist_cost] = cfg.rlnn.assist_cost
         k[blocks.CTRL_K.wolbrecht_gain] = cfg.wolbrecht_gain * self.period_s
         k[blocks.CTRL_K.wolbrecht_keep] = kept_per_period(self.period_s, cfg.wolbrecht_decay_s)

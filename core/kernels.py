@@ -596,11 +596,27 @@ def trusted_estimate(force, u, online_error, residual, rlnn_k, scale):
 
 
 @kernel()
-def constant_assistance(error, direction, c, flags):
-    """The standard protocol's robot force: a constant intensity along the motion plus
-    a position spring, within the force limit."""
+def constant_direction(v_ref, error, c):
+    """The standard protocol's direction: the target's while it moves faster than the
+    motion threshold; while it rests, toward it, fading linearly to 0 within
+    ``constant_fade`` mm of it (with 0: the error's sign)."""
+    if abs(v_ref) > c[CTRL_K.motion_threshold]:
+        return sign(v_ref)
+    fade = c[CTRL_K.constant_fade]
+    if fade <= 0.0:
+        return sign(error)
+    return minimum(1.0, maximum(-1.0, error / fade))
+
+
+@kernel()
+def constant_assistance(error, v, v_ref, c, flags):
+    """The standard protocol's robot force: a constant intensity along the motion
+    (``constant_direction``) plus position control, a spring on the error and a
+    damper on the velocity error, within the force limit."""
     spring = error if flags & CF_UNIT_CONSTANT_STIFFNESS else c[CTRL_K.constant_stiffness] * error
-    return force_limited(c[CTRL_K.constant_assist] * direction + spring, c)
+    damper = c[CTRL_K.constant_damping] * (v_ref - v)
+    along = c[CTRL_K.constant_assist] * constant_direction(v_ref, error, c)
+    return force_limited(along + spring + damper, c)
 
 
 @kernel()
@@ -662,22 +678,23 @@ def pid_update(error, measured, prev_measured, derivative, offset, integral, fre
 
 
 @kernel(inline="always")
-def emken_assistance(f, phase_bin, error, st, c):
+def emken_assistance(f, phase_bin, learn_bin, error, st, c):
     """The ``emken`` controller's learned force (Emken, Bobrow, Reinkensmeyer 2007),
     added to the AAN's: at a phase of the exercise it is what it was there one
     repetition ago, forgotten by ``f`` and corrected by ``g`` times the tracking error
-    found there, ``u_{i+1}(phase) = f u_i(phase) + g e_i(phase)``. A bin's force is
-    updated when the exercise leaves it, with the mean error over its periods. Returns
-    this period's force (N, within the force limit); updates finger ``f``'s rows of
-    ``st``."""
+    found there, ``u_{i+1}(phase) = f u_i(phase) + g e_i(phase + lag)``. A bin's force
+    is updated when the errors leave it, with their mean. Returns the force of this
+    period's ``phase_bin`` (N, within the force limit); this period's error counts
+    toward ``learn_bin``, the bin ``emken_lag`` s before (``exercise_phase_bin``).
+    Updates finger ``f``'s rows of ``st``."""
     last = st[ST.emken_bin, f]
-    if last != phase_bin:
+    if last != learn_bin:
         if st[ST.emken_count, f] > 0.0:
             row = ST_EMKEN_FORCE + int(last)
             mean_error = st[ST.emken_error_sum, f] / st[ST.emken_count, f]
             learned = c[CTRL_K.emken_forgetting] * st[row, f] + c[CTRL_K.emken_gain] * mean_error
             st[row, f] = force_limited(learned, c)
-        st[ST.emken_bin, f] = phase_bin
+        st[ST.emken_bin, f] = learn_bin
         st[ST.emken_error_sum, f] = 0.0
         st[ST.emken_count, f] = 0.0
     st[ST.emken_error_sum, f] += error
@@ -715,7 +732,7 @@ def wolbrecht_assistance(f, x, error, v, v_ref, direction, st, c):
 
 @kernel(inline="always")
 def controller_output_finger(
-    f, block, st, passive, learns, rlnn_k, force_target, c, flags, case_out, phase_bin
+    f, block, st, passive, learns, rlnn_k, force_target, c, flags, case_out, phase_bin, learn_bin
 ):
     """The rest of a controller period after the RLNN for finger ``f``: the patient's force
     (the RLNN's estimate, trusted by its online error; the measured force without the
@@ -760,7 +777,7 @@ def controller_output_finger(
     else:
         direction = motion_direction(vr, error, c[CTRL_K.motion_threshold])
         if flags & CF_CONSTANT:
-            desired = constant_assistance(error, direction, c, flags)
+            desired = constant_assistance(error, v, vr, c, flags)
             case = _TRACK
         else:
             sensitivity = st[ST.sensitivity, f]
@@ -772,7 +789,7 @@ def controller_output_finger(
             else:
                 desired, case = _assist(error, v, vr, direction, patient, sensitivity, c, flags)
             if flags & CF_EMKEN and learns:
-                desired += sensitivity * emken_assistance(f, phase_bin, error, st, c)
+                desired += sensitivity * emken_assistance(f, phase_bin, learn_bin, error, st, c)
             if flags & CF_WOLBRECHT and learns:
                 desired += sensitivity * wolbrecht_assistance(f, x, error, v, vr, direction, st, c)
     # The robot force now, and as the patient's estimated force leaves it.

@@ -847,14 +847,25 @@ class RefController:
         direction = np.where(moving, np.sign(v_ref), np.sign(error))
         # The robot force the finger needs.
         if cfg.kind == ControllerKind.CONSTANT:
-            desired = cfg.constant_assist_n * direction + cfg.constant_stiffness_n_per_mm * error
+            # Along the moving target; toward a resting one, faded within constant_fade_mm.
+            toward = np.clip(error / cfg.constant_fade_mm, -1.0, 1.0)
+            along = np.where(moving, np.sign(v_ref), toward)
+            if np.any(moving):
+                self.seen.add("constant along")
+            if np.any(~moving & (np.abs(error) < cfg.constant_fade_mm)):
+                self.seen.add("constant fade")
+            desired = (
+                cfg.constant_assist_n * along
+                + cfg.constant_stiffness_n_per_mm * error
+                + cfg.constant_damping_n_s_per_mm * (v_ref - v)
+            )
             desired = np.clip(desired, -cfg.safety.max_force_n, cfg.safety.max_force_n)
             case = np.full(len(x), TRACK, dtype=np.int8)
         else:
             desired, case = assist_from_error(error, v, v_ref, f, self.sensitivity, direction, aan)
             # The learned forces, times the sensitivity like the AAN's.
             if cfg.kind == ControllerKind.EMKEN:
-                learned = self.emken(t + self.lead, error, ~passive)
+                learned = self.emken(t + self.lead, error, ~passive, self.dt)
                 desired = desired + self.sensitivity * learned
             if cfg.kind == ControllerKind.WOLBRECHT:
                 learned = self.wolbrecht(x, error, v, v_ref, direction, ~passive)
@@ -937,14 +948,20 @@ class RefController:
             "bad": bad,
         }
 
-    def emken(self, t_aim: float, error: np.ndarray, learning: np.ndarray) -> np.ndarray:
-        """Emken et al. 2007: u_{i+1}(phase) = f u_i(phase) + g e_i(phase), a phase bin's
-        force updated with its mean error once the exercise leaves it; per finger of an
-        ACTIVE session (``learning``), the force of the bin ``t_aim`` is in."""
+    def emken(self, t_aim: float, error: np.ndarray, learning: np.ndarray, dt: float) -> np.ndarray:
+        """Emken et al. 2007 with a lead: u_{i+1}(phase) = f u_i(phase) + g e_i(phase +
+        lag), a phase bin's force updated with the mean of the errors measured
+        ``emken_lag_periods`` after it once they leave it; per finger of an ACTIVE
+        session (``learning``), the force of the bin ``t_aim`` is in."""
         cfg = self.cfg
         omega = 2.0 * np.pi / cfg.exercise.cycle_s
-        cycles = omega * max(t_aim, 0.0) / (2.0 * np.pi)
-        now = min(int((cycles - np.floor(cycles)) * EMKEN_BINS), EMKEN_BINS - 1)
+
+        def bin_of(t: float) -> int:
+            cycles = omega * max(t, 0.0) / (2.0 * np.pi)
+            return min(int((cycles - np.floor(cycles)) * EMKEN_BINS), EMKEN_BINS - 1)
+
+        force_bin = bin_of(t_aim)
+        now = bin_of(t_aim - cfg.emken_lag_periods * dt)
         out = np.zeros(len(error))
         limit = cfg.safety.max_force_n
         for i in np.flatnonzero(learning):
@@ -959,7 +976,7 @@ class RefController:
                 self.last_bin[i], self.error_sum[i], self.error_count[i] = now, 0.0, 0.0
             self.error_sum[i] += error[i]
             self.error_count[i] += 1.0
-            out[i] = self.learned[i, now]
+            out[i] = self.learned[i, force_bin]
         return out
 
     def wolbrecht(
@@ -1039,6 +1056,7 @@ CONTROLLER_CASES = {
         sensitivity=(1.0, 0.8, 1.0, 0.6, 1.0),
         emken_gain_n_per_mm=0.4,
         emken_forgetting=0.8,
+        emken_lag_periods=5,
         exercise=ExerciseConfig(cycle_s=0.8),  # 400 periods: a few repetitions
         pid=PIDConfig(output_limit_mm=4.0),
     ),
@@ -1055,6 +1073,9 @@ CONTROLLER_CASES = {
         sensitivity=(0.5, 0.6, 0.7, 0.8, 0.9),
         constant_assist_n=4.0,
         constant_stiffness_n_per_mm=0.8,
+        constant_damping_n_s_per_mm=0.05,
+        constant_fade_mm=2.0,
+        aan=AANConfig(motion_threshold_mm_s=30.0),  # the target rests at both ends
         pid=PIDConfig(output_limit_mm=5.0),
     ),
 }
@@ -1128,6 +1149,8 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
         expected |= {f"case {c}" for c in (TRACK, SUPPLY, FRICTION, ADEQUATE)}
     if cfg.kind == ControllerKind.EMKEN:
         expected.add("emken update")
+    if cfg.kind == ControllerKind.CONSTANT:
+        expected |= {"constant along", "constant fade"}
     if cfg.kind == ControllerKind.WOLBRECHT:
         expected.add("wolbrecht force")
     if cfg.uses_governor:
