@@ -431,7 +431,8 @@ class SessionRunner:
         if link == "lost":
             alarms.append("LINK LOST: no STATE from the device")
         elif link == "SAFE":
-            alarms.append("DEVICE SAFE: its watchdog latched (press r to reset)")
+            why = getattr(s.device, "safe_reason", None) or "its watchdog latched"
+            alarms.append(f"DEVICE SAFE: {why} (press r to reset)")
         if link == "STOPPED" or s.safety.stop_latched.any():
             alarms.append("PROTECTIVE STOP (press r to reset)")
         if recorder is not None and recorder.stats.error:

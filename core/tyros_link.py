@@ -46,7 +46,14 @@ import numpy as np
 
 from amadeo_console.core.device import LinkEvent
 from amadeo_console.core.link import LinkError, LinkLost, Ring
-from amadeo_console.core.protocol import END_STOP_SHIFT, Command, Mode, State, Status
+from amadeo_console.core.protocol import (
+    END_STOP_SHIFT,
+    MEASURED_POSITION_RANGE_MM,
+    Command,
+    Mode,
+    State,
+    Status,
+)
 from amadeo_console.core.tyros import (
     DEFAULT_PORT,
     N_FINGERS,
@@ -134,6 +141,8 @@ class TyrosDevice:
         self.events: list[LinkEvent] = []
         self.lost = False
         self.safe = False
+        self.safe_reason: str | None = None
+        """Why SAFE latched, for the console's alarm (tyroS has no watchdog of its own)."""
         self.stopped = False
         self.mode = Mode.IDLE
         self.seq = 0
@@ -239,11 +248,16 @@ class TyrosDevice:
             )
         self.measured_period_s = measured
 
+    def _latch_safe(self, why: str) -> None:
+        self.safe = True
+        self.safe_reason = why
+
     def send(self, command: Command) -> None:
         """The engine's answer to the newest sample: a velocity and a target, or, while
         IDLE, stopped or SAFE, the slides held where they are."""
         if command.reset:
             self.stopped = self.safe = False
+            self.safe_reason = None
         if command.stop:
             self.stopped = True
         self.mode = command.mode
@@ -296,7 +310,7 @@ class TyrosDevice:
             quiet = now - self._last_sample_at
             if not self.lost and (quiet >= self.lost_after_s or self.sock is None):
                 self.lost = True
-                self.safe = True  # back, the session resumes on a RESET only
+                self._latch_safe("the tyroS link was lost")  # back: resumes on a RESET only
                 self.counts["losses"] += 1
                 why = "the connection closed" if self.sock is None else "no sample"
                 self._event(now, "link_lost", f"{why} for {quiet * 1e3:.0f} ms")
@@ -391,7 +405,7 @@ class TyrosDevice:
             self.counts["reconnects_refused"] += 1
             return
         self._connected(sock, now)
-        self.safe = True  # after a lost link, the operator resumes (RESET)
+        self._latch_safe("the tyroS link was lost")  # the operator resumes (RESET)
         self._event(now, "tyros_reconnected", "SAFE until reset")
 
     def _connected(self, sock: socket.socket, now: float) -> None:
@@ -478,6 +492,8 @@ class TyrosDevice:
             elif isinstance(record, Rom):
                 self._take_rom(record, now)
             elif isinstance(record, Sample):
+                if self._beyond_rom(record):
+                    self.counts["beyond_rom"] += 1  # taken: the slide is there
                 if self._newest is not None:
                     self.counts["unanswered"] += 1
                 self._newest = (record, now)
@@ -489,6 +505,18 @@ class TyrosDevice:
         if self._framer.partial:
             self.counts["partial_reads"] += 1
         return got
+
+    def _beyond_rom(self, sample: Sample) -> bool:
+        """Is a position so far beyond the session's ROM that it maps outside the
+        protocol's measured range (``MEASURED_POSITION_RANGE_MM``: 5 % of the ROM past
+        either limit)? Such a sample is counted, and taken: within tyroS's own range
+        (``parse_record`` refuses the rest) it is where the slide is, and the session
+        brings it back into the ROM (the safety stage keeps every setpoint within)."""
+        if self.rom is None:
+            return False
+        lo, hi = MEASURED_POSITION_RANGE_MM
+        mm = self.rom.to_mm(sample.position_au)
+        return bool(np.any((mm < lo) | (mm > hi)))
 
     def _take_rom(self, rom: Rom, now: float) -> None:
         """A ROM answer: the mapping, as asked for; one that differs from the session's
@@ -503,7 +531,7 @@ class TyrosDevice:
             and np.array_equal(rom.flexion_au, self.rom.flexion_au)
         )
         if self.rom is not None and not same:
-            self.safe = True
+            self._latch_safe("tyroS reported another ROM")
             self._event(now, "tyros_rom_changed", f"{rom.to_json()}: SAFE until reset")
         elif self.rom is None:
             self._event(now, "tyros_rom", str(rom.to_json()))
@@ -548,6 +576,7 @@ class TyrosDevice:
             "rejects": {str(k): v for k, v in sorted(self.rejects.items())},
             "partial_reads": c["partial_reads"],
             "unanswered": c["unanswered"],
+            "beyond_rom": c["beyond_rom"],
             "loss_pct": round(self._loss_pct(), 3),
             "sample_period_ms": self.period.percentiles_ms(),
             "measured_period_ms": (

@@ -57,6 +57,12 @@ ALARM_STATES: dict[str, dict[str, object]] = {
         "alarms": ("DEVICE SAFE: its watchdog latched (press r to reset)",),
         "device": "udp://10.0.0.2:47200",
     },
+    "tyros safe": {
+        "link": "SAFE",
+        "alarms": ("DEVICE SAFE: the tyroS link was lost (press r to reset)",),
+        "device": "tyros://192.168.1.20:61585",
+        "loop_hz": 20.0,
+    },
     "stopped": {"link": "STOPPED", "alarms": ("PROTECTIVE STOP (press r to reset)",)},
     "session gone": {
         "state": "gone",
@@ -101,6 +107,9 @@ class TestScreens:
 
     def test_device_safe(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(**ALARM_STATES["safe"]))
+
+    def test_tyros_safe(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        assert snap_compare(app_for(**ALARM_STATES["tyros safe"]))
 
     def test_session_gone(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(**ALARM_STATES["session gone"]))

@@ -32,6 +32,7 @@ from amadeo_console.core.tyros import (
     parse_record,
 )
 from amadeo_console.core.tyros_link import TyrosConfig, TyrosDevice, parse_tyros_url
+from amadeo_console.tui.runner import SessionRunner
 from amadeo_console.tui.sessions import SessionRequest, session_on
 from tests.conftest import ROOT
 from tests.tyros_peer import Faults, Peer
@@ -270,6 +271,27 @@ def test_a_rom_that_changes_in_a_session_latches_safe_and_one_unasked_is_counted
     device._rom_awaited = True  # noqa: SLF001 - a reconnect asked again
     device._take_rom(Rom(np.full(5, -0.2), np.full(5, -0.9)), 2.0)  # noqa: SLF001
     assert device.safe and device.events[-1][1] == "tyros_rom_changed"
+    assert device.safe_reason == "tyroS reported another ROM"
+
+
+def test_a_position_far_beyond_the_rom_is_counted_and_taken() -> None:
+    """With a ROM of -0.1 ... -0.9 au (0.8 au wide), 0 au is 12.5 % past the extension
+    limit, beyond the protocol's measured range (-5 ... 105 mm): counted, and taken as
+    where the slide is (-12.5 mm); -0.08 au (2.5 % past) is not counted."""
+    device = TyrosDevice("127.0.0.1", 1, 0.05)
+    device._rom_awaited = True  # noqa: SLF001 - as after a connection's requestROM
+    device._take_rom(Rom(np.full(5, -0.1), np.full(5, -0.9)), 0.0)  # noqa: SLF001
+
+    def line(thumb: str) -> bytes:
+        rest = "\t-0,5" * 4 + "\t0,1" * 5
+        return f"<Amadeo>12:00:00\t{thumb}{rest}</Amadeo>\r\n".encode()
+
+    assert device._take(line("0,0"), 1.0)  # noqa: SLF001
+    assert device.counts["beyond_rom"] == 1 and not device.rejects
+    assert device._state(1.0).position[0] == pytest.approx(-12.5)  # noqa: SLF001
+    assert device._take(line("-0,08"), 1.05)  # noqa: SLF001
+    assert device.counts["samples"] == 2 and device.counts["beyond_rom"] == 1
+    assert device._state(1.05).position[0] == pytest.approx(-2.5)  # noqa: SLF001
 
 
 def run_in_thread(s) -> tuple[threading.Thread, dict]:  # noqa: ANN001
@@ -328,6 +350,34 @@ def test_a_stalled_tyros_gets_the_hold_and_the_session_resumes_safe() -> None:
     assert len(held) >= 5 and all(h == held[0] for h in held)
     engine = [e["event"] for e in summary.events]
     assert "device_safe" in engine and "resumed" in engine
+
+
+def test_the_console_names_why_tyros_is_safe_and_reset_clears_it() -> None:
+    """tyroS has no watchdog: the console's alarm says the link was lost, not that a
+    watchdog latched; r (``Session.reset``) clears it."""
+    peer = Peer(Faults(close_after_s=1.0)).start()
+    try:
+        device, s = session(peer, 30.0, policy=SafePolicy.WAIT)
+        runner = SessionRunner(s)
+        runner.start()
+        deadline = time.monotonic() + 10.0
+        alarms: tuple[str, ...] = ()
+        while time.monotonic() < deadline:
+            snap = runner.snapshot()
+            if snap.link == "SAFE":
+                alarms = snap.alarms
+                break
+            time.sleep(0.05)
+        assert alarms == ("DEVICE SAFE: the tyroS link was lost (press r to reset)",)
+        runner.reset()
+        deadline = time.monotonic() + 5.0
+        while runner.snapshot().link != "ok" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert runner.snapshot().link == "ok" and device.safe_reason is None
+        runner.stop()
+        runner.wait(timeout=10)
+    finally:
+        peer.stop()
 
 
 # -- the emulator as tyroS ---------------------------------------------------------------
