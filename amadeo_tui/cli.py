@@ -132,6 +132,24 @@ LslOption = Annotated[
         envvar=env_var("lsl"),
     ),
 ]
+AsciiOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--ascii/--unicode",
+        help="Draw with ASCII only, for a terminal without UTF-8 (default: ASCII when "
+        "the terminal's encoding is not UTF-8). NO_COLOR set: monochrome.",
+        show_default=False,
+    ),
+]
+
+
+def ascii_terminal(choice: bool | None) -> bool:
+    """``--ascii``/``--unicode`` as given, else whether stdout cannot take UTF-8."""
+    if choice is not None:
+        return choice
+    return "utf" not in (getattr(sys.stdout, "encoding", None) or "").lower()
+
+
 FoxgloveOption = Annotated[
     str | None,
     typer.Option(
@@ -1082,6 +1100,7 @@ def console_cmd(
     lsl: LslOption = False,
     foxglove: FoxgloveOption = None,
     log_file: LogFileOption = None,
+    ascii_only: AsciiOption = None,
 ) -> None:
     """The session console: live bars, knobs, mode, graph and alarms (press ? for keys)."""
     from amadeo_console.core.engine import Session, Summary
@@ -1137,7 +1156,7 @@ def console_cmd(
     with contextlib.suppress(OSError, AttributeError):
         os.nice(UI_NICENESS)
     keep_to_rest()
-    ui = ConsoleApp(runner)
+    ui = ConsoleApp(runner, ascii_only=ascii_terminal(ascii_only))
     log.info(
         "console: %s, %s, %s, %g s, patient id %s (amadeo %s)",
         device, patient, req.controller, duration, patient_id, software_version(),
@@ -1310,6 +1329,7 @@ def replay_cmd(
             "(also what happens when the output is not a terminal).",
         ),
     ] = False,
+    ascii_only: AsciiOption = None,
 ) -> None:
     """A recorded session in the console, read-only: play/pause, seek and speed (press ?
     for keys); or, with --plot, its report and a plot of one finger."""
@@ -1321,7 +1341,7 @@ def replay_cmd(
     if not plot and sys.stdout.isatty() and sys.stdin.isatty():
         from amadeo_console.tui.replay import ReplayApp, ReplayRunner
 
-        app = ReplayApp(ReplayRunner(rec))
+        app = ReplayApp(ReplayRunner(rec), ascii_only=ascii_terminal(ascii_only))
         app.selected = finger - 1
         app.run()
         return

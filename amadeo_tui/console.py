@@ -35,13 +35,21 @@ from textual.widgets import Footer, Static
 
 from amadeo_console.core.protocol import FINGERS, Mode
 from amadeo_console.core.rlnn import learning_summary
+from amadeo_console.tui import bars, braille
 from amadeo_console.tui.logs import LOGGER, log_alarms
+from amadeo_console.tui.palette import Palette, palette_for
 from amadeo_console.tui.runner_protocol import Runner
 from amadeo_console.tui.settings import Choice, SettingsScreen
 from amadeo_console.tui.snapshot import Snapshot
 
 FRAME_S = 1 / 20
 FORCE_RANGE_N = 20.0
+"""The finger panel's force bars span +-this."""
+CHART_FORCE_N = 10.0
+"""The finger's force chart spans +-this."""
+WINDOWS_S = (10.0, 5.0, 2.0)
+"""The finger's chart's windows (``w`` steps through them), s: within the snapshot's
+10 s of history."""
 ALARM_BACKGROUND = "#b00000"
 ALARM_STYLE = f"bold #ffffff on {ALARM_BACKGROUND}"
 """Alarms (the alarm line, a link that is not ok): white on dark red, a contrast of
@@ -58,47 +66,18 @@ KEYS = (
     ("m", "mode: ACTIVE / PASSIVE"),
     ("c", "settings: patient, hidden units, learning rate"),
     ("1-5", "select a finger for the graph"),
+    ("w", "the graph's window: 10, 5, 2 s"),
     ("tab", "next knob; left/right +-1 %, shift +-10 %"),
     ("?", "this help (escape closes)"),
     ("q", "quit (or ctrl+c): device IDLE, recording done"),
 )
 
 
-def bar(fraction: float, width: int, fill: str = "#", empty: str = ".") -> str:
-    n = int(round(max(0.0, min(1.0, fraction)) * width))
-    return fill * n + empty * (width - n)
-
-
-def force_bar(force: float, width: int) -> str:
-    """Extension to the left of the centre, grasp to the right."""
-    half = max(1, width // 2)
-    n = int(round(min(1.0, abs(force) / FORCE_RANGE_N) * half))
-    left = " " * half if force >= 0 else " " * (half - n) + "<" * n
-    right = ">" * n + " " * (half - n) if force > 0 else " " * half
-    return left + "|" + right
-
-
-def mini_chart(
-    series: list[tuple[np.ndarray, str]], width: int, height: int, lo: float, hi: float
-) -> list[str]:
-    """Series (values, marker) resampled to ``width`` columns on ``height`` rows."""
-    grid = [[" "] * width for _ in range(height)]
-    span = hi - lo if hi > lo else 1.0
-    for values, marker in series:
-        if len(values) == 0:
-            continue
-        cols = np.linspace(0, len(values) - 1, width).round().astype(int)
-        for c, v in enumerate(np.asarray(values)[cols]):
-            if np.isfinite(v):
-                r = int(round((hi - v) / span * (height - 1)))
-                grid[min(height - 1, max(0, r))][c] = marker
-    return ["".join(row) for row in grid]
-
-
 SPARKS = "▁▂▃▄▅▆▇█"
+ASCII_SPARKS = "_.-=*#"
 
 
-def sparkline(values: np.ndarray, width: int) -> str:
+def sparkline(values: np.ndarray, width: int, ascii_only: bool = False) -> str:
     """Positive finite ``values`` resampled to at most ``width`` columns, on a log scale
     (an error spans decades)."""
     v = np.asarray(values, dtype=float)
@@ -109,8 +88,9 @@ def sparkline(values: np.ndarray, width: int) -> str:
     logs = np.log10(v)
     lo, hi = float(logs.min()), float(logs.max())
     span = hi - lo if hi > lo else 1.0
-    idx = np.round((logs - lo) / span * (len(SPARKS) - 1)).astype(int)
-    return "".join(SPARKS[k] for k in idx).ljust(width)
+    marks = ASCII_SPARKS if ascii_only else SPARKS
+    idx = np.round((logs - lo) / span * (len(marks) - 1)).astype(int)
+    return "".join(marks[k] for k in idx).ljust(width)
 
 
 class Knob(Widget, can_focus=True):
@@ -129,10 +109,13 @@ class Knob(Widget, can_focus=True):
             self.finger = finger
             self.value = value
 
-    def __init__(self, finger: int, value: int, *, disabled: bool = False) -> None:
-        super().__init__(id=f"knob-{finger}", disabled=disabled)
+    def __init__(self, finger: int, value: int, *, read_only: bool = False) -> None:
+        super().__init__(id=f"knob-{finger}")
         self.finger = finger
         self.value = value
+        self.read_only = read_only
+        """A replay's: shown as the file has it (``show``), never focused or changed."""
+        self.can_focus = not read_only
 
     def show(self, value: int) -> None:
         """Show ``value`` without asking for it (a replay's knobs follow the file)."""
@@ -141,14 +124,25 @@ class Knob(Widget, can_focus=True):
             self.refresh()
 
     def render(self) -> Text:
-        width = max(5, self.size.width - 20)
-        mark = ">" if self.has_focus else " "
-        return Text(
-            f"{mark}{FINGERS[self.finger]:<7}{bar(self.value / 100, width, '=', '-')} "
-            f"{self.value:3d} %"
-        )
+        """A slider: the finger, a track filled to a handle at the value, the value; the
+        focused knob has a marker and is bold (and its row lit by the stylesheet)."""
+        p: Palette = getattr(self.app, "palette", palette_for())
+        g = p.glyphs
+        width = max(5, self.size.width - 15)
+        at = round(self.value / 100 * (width - 1))
+        focus = self.has_focus
+        out = Text(no_wrap=True, overflow="crop")
+        out.append("▸" if focus and not p.ascii else ">" if focus else " ", style=p.knob)
+        out.append(f"{FINGERS[self.finger]:<7}", style="bold" if focus else p.text)
+        out.append(g.knob_fill * at, style=p.knob)
+        out.append(g.knob_handle, style=f"bold {p.knob}")
+        out.append(g.knob_track * (width - 1 - at), style=p.muted)
+        out.append(f" {self.value:3d} %", style="bold" if focus else p.text)
+        return out
 
     def set_value(self, value: int) -> None:
+        if self.read_only:
+            return
         value = max(0, min(100, value))
         if value != self.value:
             self.value = value
@@ -159,14 +153,39 @@ class Knob(Widget, can_focus=True):
         self.set_value(self.value + step)
 
     def on_click(self, event: Click) -> None:
-        width = max(5, self.size.width - 20)
-        self.set_value(round((event.x - 8) / width * 100))
+        width = max(5, self.size.width - 15)
+        self.set_value(round((event.x - 8) / (width - 1) * 100))
 
     def on_focus(self) -> None:
         self.refresh()
 
     def on_blur(self) -> None:
         self.refresh()
+
+
+class ModeSwitch(Static):
+    """The mode, as a two-way switch: the mode in effect lit, the other dim; a click
+    toggles it (as ``m`` does)."""
+
+    class Toggled(Message):
+        pass
+
+    shown: Mode | None = None
+
+    def show(self, mode: Mode, p: Palette) -> None:
+        if mode == self.shown:
+            return
+        self.shown = mode
+        out = Text(no_wrap=True, overflow="crop")
+        out.append("mode ", style=p.on_bar)
+        for m in (Mode.ACTIVE, Mode.PASSIVE):
+            on = m == mode
+            style = f"bold {p.background} on {p.knob}" if on else p.on_bar
+            out.append(f" {m.name} ", style=style)
+        self.update(out)
+
+    def on_click(self) -> None:
+        self.post_message(self.Toggled())
 
 
 class HelpScreen(ModalScreen[None]):
@@ -187,6 +206,8 @@ class ConsoleApp(App[None]):
 
     CSS_PATH = "console.tcss"
     TITLE = "Amadeo console"
+    ENABLE_COMMAND_PALETTE = False
+    """Every action has its key and is in the help (``?``)."""
     KEYS = KEYS
     READ_ONLY = False
     """A replay: the knobs follow the recording and nothing is sent anywhere."""
@@ -202,6 +223,7 @@ class ConsoleApp(App[None]):
         # Textual's own ctrl+c only says how to quit: here it quits, as in a shell.
         Binding("ctrl+c", "quit", show=False, priority=True),
         *[Binding(str(i + 1), f"select({i})", show=False) for i in range(5)],
+        Binding("w", "window", show=False),
     ]
 
     def __init__(
@@ -210,8 +232,15 @@ class ConsoleApp(App[None]):
         *,
         frozen: Snapshot | None = None,
         on_exit: Callable[[], None] | None = None,
+        ascii_only: bool = False,
     ) -> None:
         super().__init__()
+        self.palette = palette_for(ascii_only=ascii_only, mono=self.no_color)
+        """Colours and glyphs (``NO_COLOR``: monochrome; ``--ascii``: no UTF-8)."""
+        self.window_s = WINDOWS_S[0]
+        self._stopped_shown = False
+        self._graph_drawn: tuple[tuple[object, ...], float] | None = None
+        """What the graph was last drawn for, and the session time then."""
         self.runner = runner
         self.frozen = frozen
         """A fixed snapshot to show instead of the live one (snapshot tests)."""
@@ -232,21 +261,58 @@ class ConsoleApp(App[None]):
 
     # -- layout -------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
-        yield Static(id="session")
+        with Horizontal(id="header"):
+            yield Static(id="session")
+            yield ModeSwitch(id="mode")
         yield Static(id="alarm")
         with Horizontal(id="main"):
             with Vertical(id="left"):
-                yield Static(id="bars")
+                yield Static(id="bars", classes="panel")
                 sens = self.snap().sensitivity
-                for i in range(5):
-                    yield Knob(i, round(sens[i] * 100), disabled=self.READ_ONLY)
+                with Vertical(id="knobs", classes="panel"):
+                    for i in range(5):
+                        yield Knob(i, round(sens[i] * 100), read_only=self.READ_ONLY)
+                yield Static(id="events", classes="panel")
             with Vertical(id="right"):
-                yield Static(id="graph")
-                yield Static(id="learning")
+                yield Static(id="graph", classes="panel")
+                yield Static(id="learning", classes="panel")
         yield Static(id="status")
         yield Footer()
 
+    def _borders(self, stopped: bool) -> None:
+        """The panels' borders: ASCII ones for ``--ascii``; heavy and red while a
+        protective stop holds."""
+        p = self.palette
+        kind = "heavy" if stopped and not p.ascii else p.glyphs.border
+        for panel in self.query(".panel"):
+            panel.styles.border = (kind, p.beyond if stopped else p.muted)
+
+    def _titles(self) -> None:
+        """The panels' borders, titles and legends."""
+        p = self.palette
+        self._borders(False)
+        for panel in self.query(".panel"):
+            panel.styles.border_title_color = p.text
+            panel.styles.border_subtitle_color = p.muted
+        g = p.glyphs
+        bars_ = self.query_one("#bars")
+        bars_.border_title = f"Fingers {g.beyond_low} ext {g.centre} grasp {g.beyond_high}"
+        full = g.eighths[8]
+        bars_.border_subtitle = (
+            f"[{p.position}]{full}[/] pos [{p.target}]{g.marker}[/] target "
+            f"[{p.force}]{full}[/] force [{p.assist}]{g.marker}[/] assist"
+        )
+        solid, dots = ("━", "┄") if not p.ascii else ("*", ".")
+        self.query_one("#graph").border_subtitle = (
+            f"[{p.position}]{solid}[/]pos [{p.target}]{dots}[/]target "
+            f"[{p.force}]{solid}[/]force [{p.assist}]{dots}[/]assist"
+        )
+        self.query_one("#knobs").border_title = "Sensitivity"
+        self.query_one("#events").border_title = "Events"
+        self.query_one("#learning").border_title = "Learning"
+
     def on_mount(self) -> None:
+        self._titles()
         if self.frozen is None:
             self.set_interval(FRAME_S, self.refresh_view)
         # Drawn again once laid out (sizes are known then), and on every resize.
@@ -279,13 +345,12 @@ class ConsoleApp(App[None]):
         self._frame_times.append(time.monotonic())
         if self._first_frame is None:
             self._first_frame = self._frame_times[-1]
-        clock = f"{s.t:6.1f} / {s.duration_s:g} s"
-        self._put(
-            "#session",
-            Text(
-                f"{s.patient}  {s.mode.name}  {s.state}  {clock}  finger {FINGERS[self.selected]}"
-            ),
-        )
+        self._put("#session", self.session_text(s))
+        self._main.query_one("#mode", ModeSwitch).show(s.mode, self.palette)
+        stopped = s.link == "STOPPED" or any("PROTECTIVE STOP" in a for a in s.alarms)
+        if stopped != self._stopped_shown:
+            self._stopped_shown = stopped
+            self._borders(stopped)
         if self.frozen is None:
             self._alarm_kinds = log_alarms(logging.getLogger(LOGGER), self._alarm_kinds, s.alarms)
         alarm = self._main.query_one("#alarm", Static)
@@ -300,8 +365,10 @@ class ConsoleApp(App[None]):
                 alarm.remove_class("on")
                 alarm.styles.clear_rule("background")
         self._put("#bars", self.bars_text(s))
-        self._put("#graph", self.graph_text(s))
+        if self._graph_due(s):
+            self._put("#graph", self.graph_text(s))
         self._put("#learning", self.learning_text(s))
+        self._put("#events", self.events_text(s))
         self._put("#status", self.status_text(s))
         if self.READ_ONLY:
             for i in range(5):
@@ -315,56 +382,137 @@ class ConsoleApp(App[None]):
             self._texts[selector] = text
             self._main.query_one(selector, Static).update(text, layout=False)
 
+    def session_text(self, s: Snapshot) -> Text:
+        """The patient, the state and the time; a protective stop as a badge."""
+        p = self.palette
+        out = Text(no_wrap=True, overflow="crop")
+        stopped = s.link == "STOPPED" or any("PROTECTIVE STOP" in a for a in s.alarms)
+        if stopped:
+            out.append(" STOPPED ", style=ALARM_STYLE)
+            out.append(" ")
+        out.append(f"{s.patient or '-'}", style="bold")
+        out.append(f"  {s.state}  ", style=p.text)
+        out.append(f"{s.t:6.1f} / {s.duration_s:g} s", style="bold")
+        return out
+
+    def _content_width(self, selector: str, least: int) -> int:
+        return max(least, self._main.query_one(selector).content_size.width)
+
     def bars_text(self, s: Snapshot) -> Text:
-        # 11 columns of label, the bar, 14 of value: every line fits its half.
-        width = max(8, self._main.query_one("#bars").size.width - 26)
-        width -= width % 2
-        lines = []
+        """Per finger: its position bar with the target marked, then its force bar
+        centred on zero with the desired assistance marked."""
+        p = self.palette
+        width = self._content_width("#bars", 24)
+        pos_cells = width - 16  # 7 of name, 9 of value
+        half = (pos_cells - 1) // 2
+        out = Text(no_wrap=True, overflow="crop")
         for i, name in enumerate(FINGERS):
-            lines.append(
-                f"{name:<7}pos {bar(s.position[i] / 100, width + 1)} {s.position[i]:5.1f} mm"
-            )
-            lines.append(f"{'':<7}ext {force_bar(s.force[i], width)} grasp {s.force[i]:+5.1f} N")
-        return Text("\n".join(lines), no_wrap=True, overflow="crop")
+            if i:
+                out.append("\n")
+            out.append(f"{name:<7}", style="bold" if i == self.selected else p.text)
+            out.append_text(bars.position_bar(s.position[i], s.target[i], pos_cells, p))
+            out.append(f" {s.position[i]:5.1f} mm", style=p.text)
+            out.append("\n" + " " * 7)
+            out.append_text(bars.force_bar(s.force[i], s.desired[i], half, FORCE_RANGE_N, p))
+            out.append(" " * (pos_cells - 2 * half - 1) + f"  {s.force[i]:+5.1f} N", style=p.text)
+        return out
+
+    def _graph_due(self, s: Snapshot) -> bool:
+        """Is the graph to be drawn again: a dot column's worth of time later (10 s over
+        60 columns: 6 times a second), or another finger, window, size or state?"""
+        graph = self._main.query_one("#graph")
+        key = (self.selected, self.window_s, graph.content_size, s.link, s.state)
+        column_s = self.window_s / max(1, 2 * (graph.content_size.width - 5))
+        last = self._graph_drawn
+        if last is not None and last[0] == key and abs(s.t - last[1]) < column_s:
+            return False
+        self._graph_drawn = (key, s.t)
+        return True
 
     def graph_text(self, s: Snapshot) -> Text:
+        """The selected finger over the window: position against target (mm), force
+        against the desired assistance (N), braille lines on a shared time axis."""
+        p = self.palette
         i = self.selected
         graph = self._main.query_one("#graph")
-        width = max(10, graph.size.width - 9)
-        rows = max(4, (graph.size.height - 2) // 2)  # two charts, a title, the error
-        pos = mini_chart(
-            [(s.history_target[:, i], "."), (s.history_position[:, i], "*")], width, rows, 0, 100
-        )
-        frc = mini_chart(
-            [(s.history_desired[:, i], "."), (s.history_force[:, i], "*")],
-            width,
-            rows,
-            -FORCE_RANGE_N / 2,
-            FORCE_RANGE_N / 2,
-        )
+        dot = "-" if p.ascii else "·"
+        title = f"{FINGERS[i]} {dot} last {self.window_s:g} s"
+        if graph.border_title != title:  # a new title repaints the border: only if new
+            graph.border_title = title
+        g = p.glyphs
+        width = max(10, graph.content_size.width - 5)
+        height = graph.content_size.height
+        rows = max(2, (height - 2) // 2)
+        t_hi = s.t
+        t_lo = t_hi - self.window_s
+        t = s.history_t
+        pos = braille.chart(
+            [
+                braille.Series(t, s.history_target[:, i], p.target, dotted=True),
+                braille.Series(t, s.history_position[:, i], p.position),
+            ],
+            width, rows, (t_lo, t_hi), (0.0, 100.0), braille=g.braille,
+        )  # fmt: skip
+        frc = braille.chart(
+            [
+                braille.Series(t, s.history_desired[:, i], p.assist, dotted=True),
+                braille.Series(t, s.history_force[:, i], p.force),
+            ],
+            width, rows, (t_lo, t_hi), (-CHART_FORCE_N, CHART_FORCE_N), braille=g.braille,
+        )  # fmt: skip
+        tick, axis = ("┤", "│") if not p.ascii else ("+", "|")
+        out = Text(no_wrap=True, overflow="crop")
+
+        def labelled(lines: list[Text], top: str, unit: str, bottom: str) -> None:
+            for r, line in enumerate(lines):
+                label = top if r == 0 else bottom if r == len(lines) - 1 else ""
+                if r == len(lines) // 2 and not label:
+                    label = unit
+                edge = tick if label and label != unit else axis
+                out.append(f"{label:>4}{edge}", style=p.muted)
+                out.append_text(line)
+                out.append("\n")
+
+        labelled(pos, "100", "mm", "0")
+        labelled(frc, f"+{CHART_FORCE_N:g}", "N", f"-{CHART_FORCE_N:g}")
+        left, right = f"-{self.window_s:g} s", "now"
+        rule = "─" if not p.ascii else "-"
+        corner = "└" if not p.ascii else "+"
+        fill = max(0, width - len(left) - len(right))
+        out.append(f"{'':4}{corner}{left}{rule * fill}{right}", style=p.muted)
         err = float(s.position[i] - s.target[i])
-        head = f"{FINGERS[i]}, 10 s: * measured . target"
-        lines = [head, "mm 100 " + pos[0], *("       " + r for r in pos[1:-1]), "     0 " + pos[-1]]
-        lines += ["N  +10 " + frc[0], *("       " + r for r in frc[1:-1]), "   -10 " + frc[-1]]
         held = s.link != "ok" or s.state == "paused"
         assist = "held (IDLE)" if held else f"{s.desired[i]:+5.2f} N"
-        lines.append(f"error {err:+5.1f} mm  assist {assist}")
-        return Text("\n".join(lines), no_wrap=True, overflow="crop")
+        out.append(f"\nerror {err:+5.1f} mm  assist {assist}", style=p.text)
+        return out
+
+    def events_text(self, s: Snapshot) -> Text:
+        """The session's latest events, newest last."""
+        events = self._main.query_one("#events")
+        rows = max(1, events.content_size.height)
+        shown = s.events[-rows:] if s.events else ("no events yet",)
+        return Text("\n".join(shown), style=self.palette.text, no_wrap=True, overflow="crop")
 
     def learning_text(self, s: Snapshot) -> Text:
         i = self.selected
         err = s.online_error[i]
+        p = self.palette
         trend = sparkline(
-            s.history_error[:, i], max(8, self._main.query_one("#learning").size.width - 30)
+            s.history_error[:, i],
+            max(4, self._content_width("#learning", 0) - 31),
+            ascii_only=p.ascii,
         )
         state = "converged" if np.isfinite(err) and err < s.rlnn.preset_error else "learning"
-        return Text(
-            f"learning {learning_summary(s.rlnn)}\n"
-            f"rate now {s.learning_rate[i]:.3g}, {s.rlnn.hidden_units} hidden units\n"
-            + (f"online error {err:.1e} {trend} {state}" if np.isfinite(err) else "online error -"),
-            no_wrap=True,
-            overflow="crop",
-        )
+        out = Text(no_wrap=True, overflow="crop", style=p.text)
+        out.append(f"{learning_summary(s.rlnn)}\n")
+        out.append(f"rate now {s.learning_rate[i]:.3g}, {s.rlnn.hidden_units} hidden units\n")
+        if np.isfinite(err):
+            out.append(f"online error {err:.1e} ")
+            out.append(trend, style=p.position)
+            out.append(f" {state}")
+        else:
+            out.append("online error -")
+        return out
 
     def frame_rate(self, recent: bool = False) -> float:
         """Frames drawn per second: over the last 40 frames, or since the first."""
@@ -428,6 +576,15 @@ class ConsoleApp(App[None]):
     def action_select(self, finger: int) -> None:
         self.selected = finger
         self.refresh_view()
+
+    def action_window(self) -> None:
+        k = WINDOWS_S.index(self.window_s)
+        self.window_s = WINDOWS_S[(k + 1) % len(WINDOWS_S)]
+        self.refresh_view()
+
+    def on_mode_switch_toggled(self, _: ModeSwitch.Toggled) -> None:
+        if not self.READ_ONLY:
+            self.action_mode()
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen(self.KEYS))

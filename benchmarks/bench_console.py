@@ -3,6 +3,8 @@
     .venv/bin/python benchmarks/bench_console.py            # 3 rounds of 20 s per rate
     .venv/bin/python benchmarks/bench_console.py --quick --rounds 1
     .venv/bin/python benchmarks/bench_console.py --seconds 60    # what the README quotes
+    .venv/bin/python benchmarks/bench_console.py --against HEAD~1 --rates 100
+                          # this tree and an older commit's, round by round, in one run
 
 For 100 Hz and 1 kHz device rates, ``amadeo console --device emulator`` runs in an
 80x24 tmux pane with a recording; the session is started with ``s`` and quit with
@@ -26,15 +28,19 @@ Needs tmux (Debian's package). Benchmarks are never run by the tests.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
+import shlex
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -44,6 +50,19 @@ from benchmarks.machine import machine  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 AMADEO = ROOT / ".venv" / "bin" / "amadeo"
 TICKS = os.sysconf("SC_CLK_TCK")
+BOOT = (
+    "import sys; sys.argv[0] = 'amadeo'; sys.path.insert(0, {tree!r}); "
+    "from benchmarks.tree import use_tree; use_tree(); "
+    "from amadeo_console.tui.cli import main; main()"
+)
+"""``amadeo`` from another tree (a worktree of an older commit), with this interpreter."""
+
+
+def amadeo(tree: Path | None) -> list[str]:
+    """The command that runs ``amadeo``: this tree's, or ``tree``'s code."""
+    if tree is None:
+        return [str(AMADEO)]
+    return [str(ROOT / ".venv" / "bin" / "python"), "-c", BOOT.format(tree=str(tree))]
 
 
 def tmux(*args: str) -> subprocess.CompletedProcess[str]:
@@ -77,11 +96,13 @@ def console_pid(pane_pid: int) -> int:
     raise RuntimeError("the console process did not appear")
 
 
-def run_console(period_ms: float, duration_s: float, out: Path) -> dict[str, float]:
+def run_console(
+    period_ms: float, duration_s: float, out: Path, tree: Path | None = None
+) -> dict[str, float]:
     name = f"bench-{os.getpid()}-{period_ms:g}"
     command = (
-        f"{AMADEO} console --device emulator --period-ms {period_ms:g} --duration 600 "
-        f"--out {out}; sleep 30"
+        f"{shlex.join(amadeo(tree))} console --device emulator --period-ms {period_ms:g} "
+        f"--duration 600 --out {out}; sleep 30"
     )
     start = time.monotonic()
     tmux("new-session", "-d", "-s", name, "-x", "80", "-y", "24", command)
@@ -122,10 +143,12 @@ def run_console(period_ms: float, duration_s: float, out: Path) -> dict[str, flo
     }
 
 
-def run_headless(period_ms: float, duration_s: float, out: Path) -> dict[str, float]:
+def run_headless(
+    period_ms: float, duration_s: float, out: Path, tree: Path | None = None
+) -> dict[str, float]:
     """The same session without the console: recorded too, as the console records."""
     res = subprocess.run(
-        [str(AMADEO), "run", "--device", "emulator", "--period-ms", f"{period_ms:g}"]
+        [*amadeo(tree), "run", "--device", "emulator", "--period-ms", f"{period_ms:g}"]
         + ["--duration", f"{duration_s + 2:g}", "--out", str(out), "--json"],
         capture_output=True,
         text=True,
@@ -134,6 +157,23 @@ def run_headless(period_ms: float, duration_s: float, out: Path) -> dict[str, fl
     )
     reaction = json.loads(res.stdout)["link"]["reaction_ms"]
     return {"reaction_p50_ms": reaction["p50"], "reaction_p99_ms": reaction["p99"]}
+
+
+@contextlib.contextmanager
+def worktree(rev: str) -> Iterator[Path]:
+    """A detached git worktree of ``rev``, removed afterwards."""
+    where = Path(tempfile.mkdtemp(prefix="bench-console-"))
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(where), rev],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    try:
+        yield where
+    finally:
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)],
+            capture_output=True,
+        )
 
 
 def main() -> None:
@@ -149,7 +189,20 @@ def main() -> None:
     parser.add_argument(
         "--rounds", type=int, default=3, help="console + headless runs per rate (median)"
     )
+    parser.add_argument(
+        "--against",
+        metavar="REV",
+        help="also measure this commit's console (a git worktree), round by round",
+    )
+    parser.add_argument(
+        "--rates", default="100,1000", help="device rates, Hz, of 100 and 1000 (comma-separated)"
+    )
     args = parser.parse_args()
+    # Killed: the finally blocks still run (the worktree, the tmux sessions go).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
+    rates = [(1000.0 / int(r), int(r)) for r in args.rates.split(",")]
+    if any(hz not in (100, 1000) for _, hz in rates):
+        sys.exit("error: --rates takes 100 and 1000")
     if shutil.which("tmux") is None:
         sys.exit("error: needs tmux (apt install tmux)")
     if args.rounds < 1:
@@ -162,40 +215,54 @@ def main() -> None:
         f"measured per run, {args.rounds} rounds (console, then headless) per rate"
     )
     print(f"- load average before the run: {os.getloadavg()[0]:.2f}\n", flush=True)
-    print(
-        "| rate | round | first frame (s) | console CPU (% of a core) | frames/s "
-        "| session process CPU (%) | reaction p50 / p99, console (ms) | headless (ms) "
-        "| p99 ratio |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---|---|---:|", flush=True)
-    summary = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for period_ms, hz in ((10.0, 100), (1.0, 1000)):
-            ratios, rows = [], []
+    with contextlib.ExitStack() as stack:
+        trees: list[tuple[str, Path | None]] = [("this", None)]
+        if args.against:
+            trees.append((args.against, stack.enter_context(worktree(args.against))))
+        print(
+            "| tree | rate | round | first frame (s) | console CPU (% of a core) | frames/s "
+            "| session process CPU (%) | reaction p50 / p99, console (ms) | headless (ms) "
+            "| p99 ratio |"
+        )
+        print("|---|---|---:|---:|---:|---:|---:|---|---|---:|", flush=True)
+        summary = []
+        tmp = stack.enter_context(tempfile.TemporaryDirectory())
+        for period_ms, hz in rates:
+            runs: dict[str, tuple[list[float], list[dict[str, float]]]] = {
+                label: ([], []) for label, _ in trees
+            }
             for k in range(args.rounds):
-                c = run_console(period_ms, duration, Path(tmp))
-                h = run_headless(period_ms, duration, Path(tmp))
-                ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
-                ratios.append(ratio)
-                rows.append(c)
-                print(
-                    f"| {hz} Hz | {k + 1} | {c['first_frame_s']:.2f} | {c['console_cpu_pct']:.1f} "
-                    f"| {c['fps']:.1f} | {c['session_cpu_pct']:.1f} "
-                    f"| {c['reaction_p50_ms']:.3f} / {c['reaction_p99_ms']:.3f} "
-                    f"| {h['reaction_p50_ms']:.3f} / {h['reaction_p99_ms']:.3f} | {ratio:.2f} |",
-                    flush=True,
-                )
-            summary.append((hz, rows, statistics.median(ratios)))
+                for label, tree in trees:  # round by round: the same machine, minutes apart
+                    c = run_console(period_ms, duration, Path(tmp), tree)
+                    h = run_headless(period_ms, duration, Path(tmp), tree)
+                    ratio = c["reaction_p99_ms"] / h["reaction_p99_ms"]
+                    runs[label][0].append(ratio)
+                    runs[label][1].append(c)
+                    print(
+                        f"| {label} | {hz} Hz | {k + 1} | {c['first_frame_s']:.2f} "
+                        f"| {c['console_cpu_pct']:.1f} | {c['fps']:.1f} "
+                        f"| {c['session_cpu_pct']:.1f} "
+                        f"| {c['reaction_p50_ms']:.3f} / {c['reaction_p99_ms']:.3f} "
+                        f"| {h['reaction_p50_ms']:.3f} / {h['reaction_p99_ms']:.3f} "
+                        f"| {ratio:.2f} |",
+                        flush=True,
+                    )
+            for label, (ratios, rows) in runs.items():
+                summary.append((label, hz, rows, statistics.median(ratios)))
     print()
-    for hz, rows, ratio in summary:
+    for label, hz, rows, ratio in summary:
         cpu = max(r["console_cpu_pct"] for r in rows)
         first = max(r["first_frame_s"] for r in rows)
         fps = min(r["fps"] for r in rows)
+        median_cpu = statistics.median(r["console_cpu_pct"] for r in rows)
+        median_first = statistics.median(r["first_frame_s"] for r in rows)
         print(
-            f"- {hz} Hz: CPU <= 30 % {'met' if cpu <= 30 else 'NOT met'} (worst {cpu:.1f} %); "
+            f"- {label}, {hz} Hz: median CPU {median_cpu:.1f} %, first frame "
+            f"{median_first:.2f} s; CPU <= 30 % {'met' if cpu <= 30 else 'NOT met'} "
+            f"(worst {cpu:.1f} %); "
             f"reaction p99 within 10 % of headless {'met' if ratio <= 1.10 else 'NOT met'} "
-            f"(median ratio {ratio:.2f}x); first frame <= 1.5 s "
-            f"{'met' if first <= 1.5 else 'NOT met'} (worst {first:.2f} s); "
+            f"(median ratio {ratio:.2f}x); first frame <= 1.0 s "
+            f"{'met' if first <= 1.0 else 'NOT met'} (worst {first:.2f} s); "
             f"{fps:.1f} frames/s or more"
         )
 

@@ -26,6 +26,7 @@ from amadeo_console.tui.sessions import SessionRequest, build_session
 from amadeo_console.tui.settings import SettingsScreen
 from amadeo_console.tui.snapshot import Snapshot
 from tests.conftest import ROOT
+from tests.test_contrast import contrast
 
 
 def frozen_snapshot(**changes: object) -> tuple[SessionRunner, Snapshot]:
@@ -41,9 +42,9 @@ def frozen_snapshot(**changes: object) -> tuple[SessionRunner, Snapshot]:
     return SessionRunner(idle), snap
 
 
-def app_for(**changes: object) -> ConsoleApp:
+def app_for(ascii_only: bool = False, **changes: object) -> ConsoleApp:
     runner, snap = frozen_snapshot(**changes)
-    return ConsoleApp(runner, frozen=snap)
+    return ConsoleApp(runner, frozen=snap, ascii_only=ascii_only)
 
 
 ALARM_STATES: dict[str, dict[str, object]] = {
@@ -119,6 +120,15 @@ class TestScreens:
 
     def test_session_not_answering(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(**ALARM_STATES["session not answering"]))
+
+    def test_ascii_80x24(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
+        # --ascii: nothing beyond ASCII on the screen, borders included.
+        app = app_for(ascii_only=True)
+        assert snap_compare(app, terminal_size=(80, 24))
+
+    def test_monochrome(self, snap_compare, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+        monkeypatch.setenv("NO_COLOR", "1")
+        assert snap_compare(app_for(**ALARM_STATES["stopped"]))
 
     def test_help_screen(self, snap_compare) -> None:  # type: ignore[no-untyped-def]
         assert snap_compare(app_for(), press=["question_mark"])
@@ -348,8 +358,8 @@ def test_the_console_runs_in_tmux_and_quits_with_a_complete_recording(tmp_path: 
         first = screen()
         time.sleep(1.5)
         second = screen()
-        bars = [ln for ln in second.splitlines() if " pos " in ln]
-        assert len(bars) == 5, second
+        bars = [ln for ln in second.splitlines() if re.search(r" mm │", ln)]
+        assert len(bars) == 5, second  # a position bar a finger, drawn with UTF-8
         assert first != second  # the bars and the clock moved
         subprocess.run(["tmux", "send-keys", "-t", name, "q"], check=True)
         deadline = time.monotonic() + 20
@@ -445,7 +455,7 @@ async def _the_learning_panel_before_any_online_error() -> None:
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
         text = str(app.query_one("#learning", Static).render())
-        assert "learning manual 0.05, preset 5e-05" in text and "10 hidden units" in text
+        assert "manual 0.05, preset 5e-05" in text and "10 hidden units" in text
         assert "online error -" in text
 
 
@@ -464,26 +474,6 @@ async def _the_stop_key_works_on_the_settings_screen() -> None:
         assert s.safety.stop_latched.all()
         assert await until(lambda: any(e[1] == "device_stopped" for e in s.events))
         assert field.value == before  # the space went to the stop, not into the field
-
-
-def relative_luminance(hex_colour: str) -> float:
-    """WCAG 2.x relative luminance of ``#rrggbb``."""
-    channels = [int(hex_colour[k : k + 2], 16) / 255 for k in (1, 3, 5)]
-    linear = [c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4 for c in channels]
-    return 0.2126 * linear[0] + 0.7152 * linear[1] + 0.0722 * linear[2]
-
-
-def contrast(a: str, b: str) -> float:
-    """WCAG contrast ratio of two colours, 1-21."""
-    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
-    return (la + 0.05) / (lb + 0.05)
-
-
-def test_the_contrast_formula() -> None:
-    # The WCAG figures: black on white 21:1, a colour on itself 1:1, #777 on white 4.48.
-    assert contrast("#000000", "#ffffff") == pytest.approx(21.0)
-    assert contrast("#ff0000", "#ff0000") == pytest.approx(1.0)
-    assert contrast("#777777", "#ffffff") == pytest.approx(4.48, abs=0.01)
 
 
 def screen_lines(svg: str) -> dict[int, list[tuple[str, str, str]]]:
@@ -535,3 +525,55 @@ async def _every_alarm_is_readable(state: str) -> None:
     assert status, lines[27]
     for text, colour, background in alarm + status:
         assert contrast(colour, background) >= 4.5, (text, colour, background)
+
+
+def test_ascii_draws_nothing_beyond_ascii() -> None:
+    asyncio.run(_ascii_draws_nothing_beyond_ascii())
+
+
+async def _ascii_draws_nothing_beyond_ascii() -> None:
+    app = app_for(ascii_only=True, **ALARM_STATES["stopped"])
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        svg = app.export_screenshot()
+    texts = [
+        html.unescape(t)
+        for t in re.findall(r'<text class="terminal-[\w-]*r\d+"[^>]*>([^<]*)<', svg)
+    ]
+    drawn = "".join(texts).replace("\xa0", " ")
+    assert "thumb" in drawn and "Sensitivity" in drawn
+    assert drawn.isascii(), sorted({c for c in drawn if not c.isascii()})
+
+
+def test_w_steps_the_graph_window_and_its_axis_says_so() -> None:
+    asyncio.run(_w_steps_the_graph_window_and_its_axis_says_so())
+
+
+async def _w_steps_the_graph_window_and_its_axis_says_so() -> None:
+    app = app_for()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        seen = []
+        for _ in range(4):
+            graph = app.query_one("#graph", Static)
+            seen.append((graph.border_title, str(graph.render()).splitlines()[-2].strip()))
+            await pilot.press("w")
+            await pilot.pause()
+    assert [title for title, _ in seen] == [
+        "middle · last 10 s", "middle · last 5 s", "middle · last 2 s", "middle · last 10 s"
+    ]  # fmt: skip
+    assert seen[1][1].startswith("└-5 s") and seen[1][1].endswith("now")
+
+
+def test_clicking_the_mode_switch_switches_the_mode() -> None:
+    asyncio.run(_clicking_the_mode_switch_switches_the_mode())
+
+
+async def _clicking_the_mode_switch_switches_the_mode() -> None:
+    app, runner = live()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("s")
+        assert await until(lambda: runner.snapshot().device_mode == Mode.ACTIVE)
+        await pilot.click("#mode")
+        assert await until(lambda: runner.snapshot().device_mode == Mode.PASSIVE)
+        await pilot.press("q")
