@@ -1275,15 +1275,34 @@ def report_cmd(
     csv_dir: Annotated[
         Path | None, typer.Option("--csv", help="Write each session's time series here.")
     ] = None,
+    html_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--html",
+            help="Write a printable report to FILE: the tables, alarms and per finger "
+            "plots (needs the report extra: matplotlib).",
+            metavar="FILE",
+        ),
+    ] = None,
 ) -> None:
     """The clinical report of recorded sessions: per finger ROM, forces, assistance,
     participation, repetitions and tracking; duration and alarms."""
-    from amadeo_console.core.report import write_csv
+    from amadeo_console.core.report import series, write_csv
 
+    if html_file is not None:
+        from amadeo_console.tui.html_report import ReportUnavailable, pyplot
+
+        try:
+            pyplot()
+        except ReportUnavailable as exc:
+            fail(str(exc))
     reports = []
+    pages = []
     for path in files:
         rec, rep = read_report(path)
         reports.append(rep)
+        if html_file is not None:
+            pages.append((rep, series(rec)))
         if csv_dir is not None:
             try:
                 csv_dir.mkdir(parents=True, exist_ok=True)
@@ -1291,6 +1310,18 @@ def report_cmd(
             except OSError as exc:
                 fail(f"cannot write the time series to {csv_dir}: {exc.strerror or exc}")
             err.print(f"wrote {written}", highlight=False, markup=False)
+    if html_file is not None:
+        from datetime import UTC, datetime
+
+        from amadeo_console.tui.html_report import render
+        from amadeo_console.tui.sessions import software_version
+
+        made = f"made {datetime.now(UTC):%Y-%m-%d %H:%M} UTC by amadeo {software_version()}"
+        try:
+            html_file.write_text(render(pages, made), encoding="utf-8")
+        except OSError as exc:
+            fail(f"cannot write {html_file}: {exc.strerror or exc}")
+        err.print(f"wrote {html_file}", highlight=False, markup=False)
     if as_json:
         print(json.dumps([r.to_json() for r in reports]))
         return
