@@ -172,4 +172,3 @@ def render(sessions: list[tuple[SessionReport, Series]], generated: str) -> str:
         f"<h1>Amadeo session report</h1><p class='note'>{html.escape(generated)}</p>"
         f"{body}<script type='application/json' id='report'>{data}</script></body></html>"
     )
-
