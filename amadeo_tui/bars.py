@@ -53,7 +53,8 @@ def position_bar(position_mm: float, target_mm: float, width: int, p: Palette) -
     g = p.glyphs
     n = eighths(position_mm / 100.0, width)
     full, part = divmod(n, 8)
-    cells = [g.eighths[8]] * full + ([g.eighths[part]] if part else [])
+    partial = g.eighths[part] if part else ""
+    cells = [g.eighths[8]] * full + ([partial if partial.strip() else g.track] if part else [])
     cells += [g.track] * (width - len(cells))
     mark = -1
     if math.isfinite(target_mm):
@@ -80,7 +81,7 @@ def force_bar(force_n: float, desired_n: float, half: int, range_n: float, p: Pa
     centre in eighths of a cell (extension left, grasp right), the desired assistance's
     cell is marked, a force beyond the range ends in a red arrow."""
     g = p.glyphs
-    n = eighths(abs(force_n) / range_n, half) if math.isfinite(force_n) else 0
+    n = eighths(abs(force_n) / range_n, half) if math.isfinite(force_n) and range_n > 0 else 0
     full, part = divmod(n, 8)
     # Per side, from the centre outward: (glyph, filled, grows toward the centre?)
     grow = [(g.eighths[8], True)] * full + ([(g.eighths[part], True)] if part else [])
@@ -89,17 +90,17 @@ def force_bar(force_n: float, desired_n: float, half: int, range_n: float, p: Pa
     right = grow if force_n > 0 else empty
     left = grow if force_n < 0 else empty
     mark = None
-    if math.isfinite(desired_n):
+    if math.isfinite(desired_n) and range_n > 0:
         k = min(half - 1, int(abs(desired_n) / range_n * half))
         mark = ("right", k) if desired_n > 0 else ("left", k) if desired_n < 0 else None
     out = Cells()
     beyond = math.isfinite(force_n) and abs(force_n) > range_n
     for k in range(half - 1, -1, -1):  # the left side, outermost first
         glyph, filled = left[k]
-        if mark == ("left", k):
-            _marked_cell(out, filled, p.assist, p)
-        elif beyond and force_n < 0 and k == half - 1:
+        if beyond and force_n < 0 and k == half - 1:  # before a mark: never hidden
             out.add(g.beyond_low, p.beyond)
+        elif mark == ("left", k):
+            _marked_cell(out, filled, p.assist, p)
         elif filled and glyph != g.eighths[8] and not p.ascii:
             # A partial cell grows from its right edge: the left block of what is not
             # filled, in the background's colour, on the force's.
@@ -109,10 +110,10 @@ def force_bar(force_n: float, desired_n: float, half: int, range_n: float, p: Pa
     out.add(g.centre, p.muted)
     for k in range(half):
         glyph, filled = right[k]
-        if mark == ("right", k):
-            _marked_cell(out, filled, p.assist, p)
-        elif beyond and force_n > 0 and k == half - 1:
+        if beyond and force_n > 0 and k == half - 1:
             out.add(g.beyond_high, p.beyond)
+        elif mark == ("right", k):
+            _marked_cell(out, filled, p.assist, p)
         else:
             out.add(glyph, p.force)
     return out.text()

@@ -66,6 +66,8 @@ def chart(
 ) -> list[Text]:
     """``height`` lines of ``width`` cells; later series are drawn over earlier ones
     (a cell takes the colour of the last series with a dot in it)."""
+    if width < 1 or height < 1 or not t_range[1] > t_range[0] or not y_range[1] > y_range[0]:
+        return [Text(" " * max(0, width)) for _ in range(max(0, height))]
     cols, rows = (2 * width, 4 * height) if braille else (width, height)
     mask = np.zeros((height, width), dtype=np.uint8)
     owner = np.full((height, width), -1, dtype=int)

@@ -290,6 +290,7 @@ class ConsoleApp(App[None]):
     def _titles(self) -> None:
         """The panels' borders, titles and legends."""
         p = self.palette
+        self.set_class(p.ascii, "ascii")  # the help and settings screens' borders too
         self._borders(False)
         for panel in self.query(".panel"):
             panel.styles.border_title_color = p.text

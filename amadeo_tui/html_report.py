@@ -13,6 +13,7 @@ from __future__ import annotations
 import html
 import io
 import json
+import re
 from pathlib import Path
 
 from amadeo_console.core.report import FingerReport, Series, SessionReport
@@ -74,8 +75,21 @@ def _thin(n: int) -> slice:
 
 
 def finger_figure(s: Series, finger: int, name: str) -> str:
-    """The finger's two plots, position (mm) over force (N) on one time axis, as SVG."""
+    """The finger's two plots, position (mm) over force (N) on one time axis, as SVG:
+    its text as text, its ids its own (``f<finger>-``: five figures share one page)
+    and the same for the same recording (no random salt, no date)."""
     plt = pyplot()
+    from matplotlib import rc_context
+
+    with rc_context({"svg.hashsalt": f"amadeo-{finger}", "svg.fonttype": "none"}):
+        svg = _finger_svg(plt, s, finger, name)
+    prefix = f"f{finger}-"
+    svg = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}{m[1]}"', svg)
+    svg = re.sub(r"url\(#([^)]+)\)", lambda m: f"url(#{prefix}{m[1]})", svg)
+    return re.sub(r'href="#([^"]+)"', lambda m: f'href="#{prefix}{m[1]}"', svg)
+
+
+def _finger_svg(plt, s: Series, finger: int, name: str) -> str:  # noqa: ANN001 - pyplot
     k = _thin(len(s.t))
     t = s.t[k]
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7.2, 3.6), sharex=True, dpi=100)

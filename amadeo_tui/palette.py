@@ -84,7 +84,8 @@ class Palette:
     muted: str = "#9e9e9e"
     """Labels and axes: 6.9:1 on the background."""
     on_bar: str = "#bdbdbd"
-    """Dim text on the header and status bars (5.5:1 on their #33424e)."""
+    """Dim text on the header and status bars (7.4:1 on their #2b2b3a; 7.0:1 as 256
+    colours show them)."""
     background: str = BACKGROUND
 
     @property

@@ -252,6 +252,7 @@ class ReplayApp(ConsoleApp, inherit_bindings=False):
         Binding("q", "quit", "quit"),
         Binding("ctrl+c", "quit", show=False, priority=True),
         *[Binding(str(i + 1), f"select({i})", show=False) for i in range(5)],
+        Binding("w", "window", show=False),
     ]
 
     def __init__(self, runner: ReplayRunner, **kwargs: object) -> None:

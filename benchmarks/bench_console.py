@@ -163,17 +163,30 @@ def run_headless(
 def worktree(rev: str) -> Iterator[Path]:
     """A detached git worktree of ``rev``, removed afterwards."""
     where = Path(tempfile.mkdtemp(prefix="bench-console-"))
-    subprocess.run(
+    made = subprocess.run(
         ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(where), rev],
-        check=True, capture_output=True,
+        capture_output=True, text=True,
     )  # fmt: skip
+    if made.returncode != 0:
+        where.rmdir()
+        sys.exit(f"error: no worktree of {rev}: {made.stderr.strip().splitlines()[-1]}")
     try:
         yield where
     finally:
-        subprocess.run(
+        gone = subprocess.run(
             ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)],
-            capture_output=True,
-        )
+            capture_output=True, text=True,
+        )  # fmt: skip
+        if gone.returncode != 0:
+            print(f"warning: worktree {where} left: {gone.stderr.strip()}", file=sys.stderr)
+
+
+def warm(tree: Path | None) -> None:
+    """One untimed session, so a tree's kernels are compiled before its rounds."""
+    subprocess.run(
+        [*amadeo(tree), "run", "--device", "sim", "--duration", "1", "--no-record"],
+        capture_output=True, cwd=ROOT, check=True,
+    )  # fmt: skip
 
 
 def main() -> None:
@@ -227,6 +240,8 @@ def main() -> None:
         print("|---|---|---:|---:|---:|---:|---:|---|---|---:|", flush=True)
         summary = []
         tmp = stack.enter_context(tempfile.TemporaryDirectory())
+        for _, tree in trees:
+            warm(tree)
         for period_ms, hz in rates:
             runs: dict[str, tuple[list[float], list[dict[str, float]]]] = {
                 label: ([], []) for label, _ in trees

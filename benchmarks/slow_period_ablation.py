@@ -5,7 +5,7 @@ damping and fade and emken's learning lag (``ControllerConfig.constant_damping_n
 ``constant_fade_mm``, ``emken_lag_periods``), at 10 and 50 ms, on the usual exercise
 and on the one a ``tyros://`` session runs (``at_tyros_speed``).
 
-    .venv/bin/python benchmarks/slow_period_ablation.py          # 10 seeds, ~4 min
+    .venv/bin/python benchmarks/slow_period_ablation.py          # 10 seeds, ~6 min
 
 ``sim`` sessions of the moderate patient, 60 s, seeds 1-10. Per controller and
 ablation: the mean force clamps (commands the safety stage cut at 20 N), tracking RMS
@@ -58,9 +58,16 @@ OWN_ABLATIONS = {
     "constant": {
         "shipped": ControllerConfig(),
         "no damping": ControllerConfig(constant_damping_n_s_per_mm=0.0),
+        "damping 0.08": ControllerConfig(constant_damping_n_s_per_mm=0.08),
+        "damping 0.12": ControllerConfig(constant_damping_n_s_per_mm=0.12),
         "no fade": ControllerConfig(constant_fade_mm=0.0),
     },
-    "emken": {"shipped": ControllerConfig(), "no lag": ControllerConfig(emken_lag_periods=0)},
+    "emken": {
+        "shipped": ControllerConfig(),
+        "no lag": ControllerConfig(emken_lag_periods=0),
+        "lag 3": ControllerConfig(emken_lag_periods=3),
+        "lag 6": ControllerConfig(emken_lag_periods=6),
+    },
 }
 """The mechanisms of one controller each, at both periods and on both exercises."""
 RUNS = (("10 ms", 0.010, "usual"), ("50 ms", 0.050, "usual"), ("10 ms", 0.010, "tyroS"),

@@ -5,8 +5,9 @@
   learns an assistive force along the exercise instead, which the AAN adds to;
 * ``pid``: the same assist-as-needed logic and PID force loop on the last measured
   force, without the RLNN (the paper's comparison);
-* ``constant``: position control along the exercise with a constant assistive force
-  intensity (the Amadeo standard protocol the paper improves on);
+* ``constant``: position control along the exercise (a spring and a damper) with a
+  constant assistive force intensity along the motion, fading toward a resting
+  target (the Amadeo standard protocol the paper improves on);
 * ``wolbrecht``: ``pid``'s assistance plus a model of the patient's need over the
   position (Gaussian radial basis functions, a set per direction of motion), adapted
   along the sliding error with a force-reducing term (Wolbrecht et al. 2008):
@@ -14,7 +15,7 @@
 * ``emken``: ``pid``'s assistance plus a force learned from repetition to repetition
   with forgetting (Emken, Bobrow, Reinkensmeyer 2007): at each phase of the exercise
   it is last repetition's there, times ``emken_forgetting``, plus
-  ``emken_gain_n_per_mm`` times the tracking error found there.
+  ``emken_gain_n_per_mm`` times the tracking error found ``emken_lag_periods`` after it.
 
 All turn a desired robot force into position and velocity setpoints the same
 way: the setpoint leads the finger's predicted position by an offset that the
@@ -86,10 +87,10 @@ class ControllerConfig:
     """Position-control stiffness of the standard protocol, N/mm."""
     constant_damping_n_s_per_mm: float = 0.1
     """Position-control damping of the standard protocol, N per mm/s of the velocity
-    error. Without it the spring swings the finger about the target at 50 ms (about
-    1060 force clamps a minute, moderate patient); 0.1 is the least that holds it
-    there (0.08: up to 4 a minute) and about the most 10 ms takes (0.12: 8-18 a
-    minute). ``benchmarks/slow_period_ablation.py`` measures it."""
+    error. Without it the spring swings the finger about the target at 50 ms (1061
+    force clamps a minute, moderate patient, mean of 10 seeds); 0.1 holds it there
+    (0.08: 0.6 a minute) and is about the most 10 ms takes (0.12: 13.3 a minute; 0.1:
+    0.3). ``benchmarks/slow_period_ablation.py`` measures each."""
     constant_fade_mm: float = 3.0
     """While the target rests, the standard protocol's constant force points toward it
     and fades linearly to 0 within this distance of it (0: a step at the target, which
@@ -107,8 +108,9 @@ class ControllerConfig:
     it (iterative learning's lead: the command acts over the next period and the
     position answers through the slide's mass). 0, the same period, is Emken's
     ``e_i(phase)``: at 50 ms the learned force then grows, repetition by repetition,
-    into a swing against the force limit; 3 still lets 1-4 clamps a minute through, 4
-    to 6 none, and 10 ms is the same for 0 to 6 (``benchmarks/slow_period_ablation.py``)."""
+    into a swing against the force limit (312 clamps a minute); 3 still lets 2.1 a
+    minute through, 4 and 6 none, and at 10 ms 0 to 6 track within 0.02 mm
+    (``benchmarks/slow_period_ablation.py``, moderate, 10 seeds)."""
     wolbrecht_gain: float = 0.01
     """wolbrecht: the adaptation gain Gamma, N of weight per second per mm/s of sliding
     error and unit basis function."""

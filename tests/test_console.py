@@ -532,16 +532,24 @@ def test_ascii_draws_nothing_beyond_ascii() -> None:
 
 
 async def _ascii_draws_nothing_beyond_ascii() -> None:
-    app = app_for(ascii_only=True, **ALARM_STATES["stopped"])
-    async with app.run_test(size=(80, 24)) as pilot:
-        await pilot.pause()
-        svg = app.export_screenshot()
+    for keys in ((), ("question_mark",), ("c",)):  # the panel, the help, the settings
+        app = app_for(ascii_only=True, rebuildable=True, **ALARM_STATES["stopped"])
+        async with app.run_test(size=(80, 24)) as pilot:
+            await pilot.pause()
+            for key in keys:
+                await pilot.press(key)
+                await pilot.pause()
+            svg = app.export_screenshot()
+        check_ascii(svg, {(): "thumb", ("question_mark",): "Keys", ("c",): "settings"}[keys])
+
+
+def check_ascii(svg: str, expect: str) -> None:
     texts = [
         html.unescape(t)
         for t in re.findall(r'<text class="terminal-[\w-]*r\d+"[^>]*>([^<]*)<', svg)
     ]
     drawn = "".join(texts).replace("\xa0", " ")
-    assert "thumb" in drawn and "Sensitivity" in drawn
+    assert expect in drawn
     assert drawn.isascii(), sorted({c for c in drawn if not c.isascii()})
 
 

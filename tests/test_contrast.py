@@ -80,12 +80,32 @@ def test_the_check_finds_a_low_contrast_run() -> None:
     assert (text, fg, bg) == ("hi", "#444444", "#121212") and contrast(fg, bg) < AA
 
 
+def in_256(colour: str) -> str:
+    """The colour a 256-colour terminal shows for ``colour`` (Rich's nearest, as
+    Textual's driver sends it there): over SSH a terminal may take no more."""
+    from rich.color import Color, ColorSystem
+
+    return Color.parse(colour).downgrade(ColorSystem.EIGHT_BIT).get_truecolor().hex
+
+
+@pytest.mark.parametrize("colours", ["truecolor", "256"])
 @pytest.mark.parametrize("svg", SNAPSHOTS, ids=[p.stem for p in SNAPSHOTS])
-def test_every_text_in_a_snapshot_has_aa_contrast(svg: Path) -> None:
+def test_every_text_in_a_snapshot_has_aa_contrast(svg: Path, colours: str) -> None:
     found = runs(svg.read_text())
     assert found, "no text read: the SVG's layout changed"
+    if colours == "256":
+        found = [(text, in_256(fg), in_256(bg)) for text, fg, bg in found]
     low = sorted(
         {(round(contrast(fg, bg), 2), fg, bg, text.strip()[:30]) for text, fg, bg in found}
     )
     low = [x for x in low if x[0] < AA]
     assert not low, f"{len(low)} runs below {AA}:1, e.g. {low[:8]}"
+
+
+def test_the_meanings_stay_apart_in_256_colours() -> None:
+    from amadeo_console.tui.palette import palette_for
+
+    p = palette_for()
+    meanings = ("position", "target", "force", "assist", "beyond", "knob", "text", "muted")
+    shown = {name: in_256(getattr(p, name)) for name in meanings}
+    assert len(set(shown.values())) == len(meanings), shown

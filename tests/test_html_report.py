@@ -65,13 +65,30 @@ def test_the_page_plots_position_and_force_per_finger(recording: Path, tmp_path:
     text = page.read_text(encoding="utf-8")
     svgs = re.findall(r"<svg.*?</svg>", text, flags=re.S)
     assert len(svgs) == 5
+    ids = [i for svg in svgs for i in re.findall(r'\bid="([^"]+)"', svg)]
+    assert len(ids) == len(set(ids))  # one page: no id twice
     for svg in svgs:
-        # Two axes, each with its two lines and their legend's labels.
-        for label in ("position (mm)", "force (N)", "time (s)"):
-            assert label.replace(" ", "") in re.sub(r"\s", "", html.unescape(svg)) or label in svg
-        assert len(re.findall(r'<g id="line2d_\d+">', svg)) >= 4
+        # The axes' labels and the legend's, as text.
+        texts = {html.unescape(t).strip() for t in re.findall(r"<text[^>]*>([^<]*)</text>", svg)}
+        labels = {"position (mm)", "force (N)", "time (s)", "target", "position"}
+        assert labels | {"desired assistance", "finger force"} <= texts, texts
+        # Four data lines, clipped to their axes, of many points each (matplotlib
+        # drops the points a smooth line does not need); ticks and grid lines have two.
+        lines = re.findall(r'<path d="M ([^"]+)"[^>]*clip-path=', svg)
+        assert sum(len(re.findall(r"\sL\s", line)) >= 20 for line in lines) >= 4
     # It stands alone: nothing fetched, no script run.
     assert not re.search(r'(src|href)="(https?:)?//', text) and "<script src" not in text
+
+
+def test_the_same_recording_gives_the_same_page_but_its_date(
+    recording: Path, tmp_path: Path
+) -> None:
+    pages = []
+    for name in ("a.html", "b.html"):
+        assert amadeo("report", "--html", str(tmp_path / name), str(recording)).returncode == 0
+        text = (tmp_path / name).read_text(encoding="utf-8")
+        pages.append(re.sub(r"made \S+ \S+ UTC", "made", text))
+    assert pages[0] == pages[1]
 
 
 def test_without_matplotlib_the_page_is_refused_with_one_line(tmp_path: Path) -> None:

@@ -848,12 +848,15 @@ class RefController:
         # The robot force the finger needs.
         if cfg.kind == ControllerKind.CONSTANT:
             # Along the moving target; toward a resting one, faded within constant_fade_mm.
-            toward = np.clip(error / cfg.constant_fade_mm, -1.0, 1.0)
+            fade = cfg.constant_fade_mm
+            toward = np.sign(error) if fade == 0 else np.clip(error / (fade or 1.0), -1.0, 1.0)
             along = np.where(moving, np.sign(v_ref), toward)
             if np.any(moving):
                 self.seen.add("constant along")
             if np.any(~moving & (np.abs(error) < cfg.constant_fade_mm)):
                 self.seen.add("constant fade")
+            if cfg.constant_fade_mm == 0 and np.any(~moving):
+                self.seen.add("constant sign")
             desired = (
                 cfg.constant_assist_n * along
                 + cfg.constant_stiffness_n_per_mm * error
@@ -1078,6 +1081,16 @@ CONTROLLER_CASES = {
         aan=AANConfig(motion_threshold_mm_s=30.0),  # the target rests at both ends
         pid=PIDConfig(output_limit_mm=5.0),
     ),
+    "constant-nofade": ControllerConfig(
+        kind=ControllerKind.CONSTANT,
+        sensitivity=(0.5, 0.6, 0.7, 0.8, 0.9),
+        constant_assist_n=4.0,
+        constant_stiffness_n_per_mm=0.8,
+        constant_damping_n_s_per_mm=0.05,
+        constant_fade_mm=0.0,
+        aan=AANConfig(motion_threshold_mm_s=30.0),  # the target rests at both ends
+        pid=PIDConfig(output_limit_mm=5.0),
+    ),
 }
 INTERNALS = {
     "target": "target_mm",
@@ -1150,7 +1163,7 @@ def test_controller_bitwise(case: str, period_s: float, n_sessions: int) -> None
     if cfg.kind == ControllerKind.EMKEN:
         expected.add("emken update")
     if cfg.kind == ControllerKind.CONSTANT:
-        expected |= {"constant along", "constant fade"}
+        expected |= {"constant along", "constant fade" if cfg.constant_fade_mm else "constant sign"}
     if cfg.kind == ControllerKind.WOLBRECHT:
         expected.add("wolbrecht force")
     if cfg.uses_governor:

@@ -117,3 +117,23 @@ def test_values_outside_the_window_or_not_finite_draw_nothing() -> None:
     v = np.array([1.0, np.nan, 1.0])
     lines = braille.chart([braille.Series(t, v, "red")], 3, 2, (0.0, 1.0), (0.0, 3.0))
     assert all(line.plain.strip() == "" for line in lines)
+
+
+def test_an_ascii_bar_has_no_hole_where_a_cell_is_less_than_half_filled() -> None:
+    # 47 mm on 20 cells: 9 cells and 3 eighths; in ASCII the partial cell is track.
+    plain = bars.position_bar(47.0, np.nan, 20, Palette(glyphs=ASCII)).plain
+    assert plain == "#" * 9 + "." * 11
+
+
+def test_a_force_beyond_the_range_shows_its_arrow_over_the_assistance_mark() -> None:
+    # The desired force at the limit (20 N) falls in the outermost cell, where a force
+    # beyond the range has its arrow: the arrow, the warning, is what shows.
+    assert bars.force_bar(25.0, 20.0, 8, 20.0, P).plain.endswith("▶")
+    assert bars.force_bar(-25.0, -20.0, 8, 20.0, P).plain.startswith("◀")
+
+
+def test_a_chart_with_no_room_or_no_span_is_blank() -> None:
+    s = braille.Series(np.arange(3.0), np.arange(3.0), "red")
+    assert [x.plain for x in braille.chart([s], 0, 2, (0.0, 2.0), (0.0, 2.0))] == ["", ""]
+    assert [x.plain for x in braille.chart([s], 3, 1, (1.0, 1.0), (0.0, 2.0))] == ["   "]
+    assert bars.force_bar(5.0, 1.0, 4, 0.0, P).plain == "    │   ▶"  # all of it beyond

@@ -5,6 +5,7 @@ through whole sessions, faults and all. These run in real time (20 Hz)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import socket
@@ -356,9 +357,12 @@ def test_the_console_names_why_tyros_is_safe_and_reset_clears_it() -> None:
     """tyroS has no watchdog: the console's alarm says the link was lost, not that a
     watchdog latched; r (``Session.reset``) clears it."""
     peer = Peer(Faults(close_after_s=1.0)).start()
+    stack = contextlib.ExitStack()
     try:
         device, s = session(peer, 30.0, policy=SafePolicy.WAIT)
         runner = SessionRunner(s)
+        stack.callback(runner.wait, timeout=10)
+        stack.callback(runner.stop)
         runner.start()
         deadline = time.monotonic() + 10.0
         alarms: tuple[str, ...] = ()
@@ -374,9 +378,8 @@ def test_the_console_names_why_tyros_is_safe_and_reset_clears_it() -> None:
         while runner.snapshot().link != "ok" and time.monotonic() < deadline:
             time.sleep(0.05)
         assert runner.snapshot().link == "ok" and device.safe_reason is None
-        runner.stop()
-        runner.wait(timeout=10)
     finally:
+        stack.close()
         peer.stop()
 
 
