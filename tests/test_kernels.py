@@ -23,7 +23,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Callable
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -1081,17 +1081,9 @@ CONTROLLER_CASES = {
         aan=AANConfig(motion_threshold_mm_s=30.0),  # the target rests at both ends
         pid=PIDConfig(output_limit_mm=5.0),
     ),
-    "constant-nofade": ControllerConfig(
-        kind=ControllerKind.CONSTANT,
-        sensitivity=(0.5, 0.6, 0.7, 0.8, 0.9),
-        constant_assist_n=4.0,
-        constant_stiffness_n_per_mm=0.8,
-        constant_damping_n_s_per_mm=0.05,
-        constant_fade_mm=0.0,
-        aan=AANConfig(motion_threshold_mm_s=30.0),  # the target rests at both ends
-        pid=PIDConfig(output_limit_mm=5.0),
-    ),
 }
+CONTROLLER_CASES["constant-nofade"] = replace(CONTROLLER_CASES["constant"], constant_fade_mm=0.0)
+"""The standard protocol with its direction a sign, as without the fade."""
 INTERNALS = {
     "target": "target_mm",
     "target_velocity": "target_velocity_mm_s",
