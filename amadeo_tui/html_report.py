@@ -74,16 +74,15 @@ def _thin(n: int) -> slice:
     return slice(None, None, max(1, -(-n // MAX_POINTS)))
 
 
-def finger_figure(s: Series, finger: int, name: str) -> str:
+def finger_figure(s: Series, finger: int, name: str, prefix: str) -> str:
     """The finger's two plots, position (mm) over force (N) on one time axis, as SVG:
-    its text as text, its ids its own (``f<finger>-``: five figures share one page)
-    and the same for the same recording (no random salt, no date)."""
+    its text as text, its ids its own (``prefix``: many figures share one page) and
+    the same for the same recording (no random salt, no date)."""
     plt = pyplot()
     from matplotlib import rc_context
 
-    with rc_context({"svg.hashsalt": f"amadeo-{finger}", "svg.fonttype": "none"}):
+    with rc_context({"svg.hashsalt": f"amadeo-{prefix}", "svg.fonttype": "none"}):
         svg = _finger_svg(plt, s, finger, name)
-    prefix = f"f{finger}-"
     svg = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}{m[1]}"', svg)
     svg = re.sub(r"url\(#([^)]+)\)", lambda m: f"url(#{prefix}{m[1]})", svg)
     return re.sub(r'href="#([^"]+)"', lambda m: f'href="#{prefix}{m[1]}"', svg)
@@ -98,7 +97,7 @@ def _finger_svg(plt, s: Series, finger: int, name: str) -> str:  # noqa: ANN001 
         top.plot(t, s.position[k, finger], color="#0b61a4", lw=1.2, label="position")
         top.set_ylabel("position (mm)")
         top.set_ylim(-5, 105)
-        top.legend(loc="upper right", fontsize=8, ncols=2, frameon=False)
+        top.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8, ncols=2, frameon=False)
         bottom.plot(
             t, s.desired_assist[k, finger], color="#b03060", lw=1.0, ls="--",
             label="desired assistance",
@@ -107,7 +106,9 @@ def _finger_svg(plt, s: Series, finger: int, name: str) -> str:  # noqa: ANN001 
         bottom.axhline(0.0, color="#777", lw=0.6)
         bottom.set_ylabel("force (N)")
         bottom.set_xlabel("time (s)")
-        bottom.legend(loc="upper right", fontsize=8, ncols=2, frameon=False)
+        bottom.legend(
+            loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8, ncols=2, frameon=False
+        )
         for ax in (top, bottom):
             ax.grid(True, color="#ddd", lw=0.5)
         fig.suptitle(name, x=0.01, ha="left", fontsize=10, fontweight="bold")
@@ -133,7 +134,7 @@ def _finger_rows(fingers: list[FingerReport]) -> str:
     return "\n".join(rows)
 
 
-def session_section(rep: SessionReport, s: Series, first: bool) -> str:
+def session_section(rep: SessionReport, s: Series, index: int) -> str:
     """One recording: what it is, its clinical table, its alarms, its plots."""
     e = html.escape
     state = "complete" if rep.complete else "torn: read to its last whole chunk"
@@ -156,13 +157,16 @@ def session_section(rep: SessionReport, s: Series, first: bool) -> str:
         if rep.alarms
         else "<p>No alarms.</p>"
     )
+    caption = (
+        ": position against the exercise's target (mm), and the finger's force against "
+        "the desired assistance (N; grasp positive)."
+    )
     figures = "".join(
-        f"<figure>{finger_figure(s, i, f.name)}<figcaption>{e(f.name)}: position against "
-        "the exercise's target (mm), and the finger's force against the desired "
-        "assistance (N; grasp positive).</figcaption></figure>"
+        f"<figure>{finger_figure(s, i, f.name, prefix=f's{index}f{i}-')}"
+        f"<figcaption>{e(f.name)}{caption}</figcaption></figure>"
         for i, f in enumerate(rep.fingers)
     )
-    cls = "first" if first else ""
+    cls = "first" if index == 0 else ""
     return (
         f"<h2 class='{cls}'>{e(Path(rep.file).name)}</h2><dl>{facts_html}</dl>"
         f"<table><tr><th>finger</th>{heads}</tr>{_finger_rows(rep.fingers)}</table>"
@@ -177,7 +181,7 @@ def session_section(rep: SessionReport, s: Series, first: bool) -> str:
 def render(sessions: list[tuple[SessionReport, Series]], generated: str) -> str:
     """The whole page. ``generated``: when and by what, for the page's foot."""
     pyplot()  # a missing matplotlib is one clear error, before any work
-    body = "".join(session_section(rep, s, k == 0) for k, (rep, s) in enumerate(sessions))
+    body = "".join(session_section(rep, s, k) for k, (rep, s) in enumerate(sessions))
     data = json.dumps([rep.to_json() for rep, _ in sessions]).replace("</", "<\\/")
     title = ", ".join(html.escape(rep.patient) for rep, _ in sessions) or "no session"
     return (

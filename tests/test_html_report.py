@@ -67,6 +67,11 @@ def test_the_page_plots_position_and_force_per_finger(recording: Path, tmp_path:
     assert len(svgs) == 5
     ids = [i for svg in svgs for i in re.findall(r'\bid="([^"]+)"', svg)]
     assert len(ids) == len(set(ids))  # one page: no id twice
+    # Two recordings on one page: still no id twice.
+    both = tmp_path / "both.html"
+    assert amadeo("report", "--html", str(both), str(recording), str(recording)).returncode == 0
+    ids = re.findall(r'\bid="([^"]+)"', both.read_text(encoding="utf-8"))
+    assert len(ids) == len(set(ids))
     for svg in svgs:
         # The axes' labels and the legend's, as text.
         texts = {html.unescape(t).strip() for t in re.findall(r"<text[^>]*>([^<]*)</text>", svg)}

@@ -242,7 +242,9 @@ def test_before_calibration_nothing_listens_and_the_message_says_so() -> None:
 
 def test_a_session_period_off_the_samples_is_refused_naming_the_right_one(peer: Peer) -> None:
     device = TyrosDevice("127.0.0.1", peer.port, 0.01, url=peer.url)
-    with pytest.raises(LinkError, match=r"every 5\d\.\d ms.*use --period-ms 5\d"):
+    # The peer sends every 50 ms; measured over 8 samples, give or take a few tenths.
+    near_50 = "(4[5-9]|5[0-5])"
+    with pytest.raises(LinkError, match=rf"every {near_50}\.\d ms.*--period-ms {near_50}$"):
         device.start()
 
 
