@@ -163,6 +163,12 @@ class Knob(Widget, can_focus=True):
         self.refresh()
 
 
+def protective_stop_holds(s: Snapshot) -> bool:
+    """Does a protective stop hold: the device says STOPPED, or the session latched
+    one (the runner's alarm line says so)?"""
+    return s.link == "STOPPED" or any("PROTECTIVE STOP" in a for a in s.alarms)
+
+
 class ModeSwitch(Static):
     """The mode, as a two-way switch: the mode in effect lit, the other dim; a click
     toggles it (as ``m`` does)."""
@@ -348,7 +354,7 @@ class ConsoleApp(App[None]):
             self._first_frame = self._frame_times[-1]
         self._put("#session", self.session_text(s))
         self._main.query_one("#mode", ModeSwitch).show(s.mode, self.palette)
-        stopped = s.link == "STOPPED" or any("PROTECTIVE STOP" in a for a in s.alarms)
+        stopped = protective_stop_holds(s)
         if stopped != self._stopped_shown:
             self._stopped_shown = stopped
             self._borders(stopped)
@@ -387,7 +393,7 @@ class ConsoleApp(App[None]):
         """The patient, the state and the time; a protective stop as a badge."""
         p = self.palette
         out = Text(no_wrap=True, overflow="crop")
-        stopped = s.link == "STOPPED" or any("PROTECTIVE STOP" in a for a in s.alarms)
+        stopped = protective_stop_holds(s)
         if stopped:
             out.append(" STOPPED ", style=ALARM_STYLE)
             out.append(" ")

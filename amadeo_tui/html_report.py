@@ -121,9 +121,14 @@ def _finger_svg(plt, s: Series, finger: int, name: str) -> str:  # noqa: ANN001 
     return svg[svg.index("<svg") :]  # inline: without the XML prolog and doctype
 
 
+def _exact(value: object, shown: str, tag: str = "span", cls: str = "") -> str:
+    """``shown`` in ``tag``, with ``value`` exact (as JSON) in its ``data-value``."""
+    attr = f' class="{cls}"' if cls else ""
+    return f'<{tag}{attr} data-value="{html.escape(json.dumps(value))}">{shown}</{tag}>'
+
+
 def _cell(value: object, fmt: str) -> str:
-    shown = fmt.format(value)
-    return f'<td class="n" data-value="{html.escape(json.dumps(value))}">{shown}</td>'
+    return _exact(value, fmt.format(value), "td", "n")
 
 
 def _finger_rows(fingers: list[FingerReport]) -> str:
@@ -142,10 +147,9 @@ def session_section(rep: SessionReport, s: Series, index: int) -> str:
         "file": rep.file,
         "patient": rep.patient,
         "controller": rep.controller,
-        "duration": f'<span data-value="{rep.duration_s!r}">{rep.duration_s:g} s</span>',
-        "periods": f'<span data-value="{rep.steps}">{rep.steps}</span>',
-        "recording": f'{state}, format <span data-value="{rep.recording_format}">'
-        f"{rep.recording_format}</span>",
+        "duration": _exact(rep.duration_s, f"{rep.duration_s:g} s"),
+        "periods": _exact(rep.steps, str(rep.steps)),
+        "recording": f"{state}, format {_exact(rep.recording_format, str(rep.recording_format))}",
     }
     raw = {"duration", "periods", "recording"}
     facts_html = "".join(

@@ -596,26 +596,26 @@ def trusted_estimate(force, u, online_error, residual, rlnn_k, scale):
 
 
 @kernel()
-def constant_direction(v_ref, error, c):
-    """The standard protocol's direction: the target's while it moves faster than the
-    motion threshold; while it rests, toward it, fading linearly to 0 within
-    ``constant_fade`` mm of it (with 0: the error's sign)."""
-    if abs(v_ref) > c[CTRL_K.motion_threshold]:
-        return sign(v_ref)
+def constant_direction(v_ref, error, direction, c):
+    """The standard protocol's direction: ``motion_direction``'s ``direction`` while the
+    target moves faster than the motion threshold; while it rests, toward it, fading
+    linearly to 0 within ``constant_fade`` mm of it (with 0: ``direction``, the
+    error's sign)."""
     fade = c[CTRL_K.constant_fade]
-    if fade <= 0.0:
-        return sign(error)
+    if fade <= 0.0 or abs(v_ref) > c[CTRL_K.motion_threshold]:
+        return direction
     return minimum(1.0, maximum(-1.0, error / fade))
 
 
 @kernel()
-def constant_assistance(error, v, v_ref, c, flags):
+def constant_assistance(error, v, v_ref, direction, c, flags):
     """The standard protocol's robot force: a constant intensity along the motion
-    (``constant_direction``) plus position control, a spring on the error and a
-    damper on the velocity error, within the force limit."""
+    (``constant_direction`` of ``motion_direction``'s ``direction``) plus position
+    control, a spring on the error and a damper on the velocity error, within the
+    force limit."""
     spring = error if flags & CF_UNIT_CONSTANT_STIFFNESS else c[CTRL_K.constant_stiffness] * error
     damper = c[CTRL_K.constant_damping] * (v_ref - v)
-    along = c[CTRL_K.constant_assist] * constant_direction(v_ref, error, c)
+    along = c[CTRL_K.constant_assist] * constant_direction(v_ref, error, direction, c)
     return force_limited(along + spring + damper, c)
 
 
@@ -777,7 +777,7 @@ def controller_output_finger(
     else:
         direction = motion_direction(vr, error, c[CTRL_K.motion_threshold])
         if flags & CF_CONSTANT:
-            desired = constant_assistance(error, v, vr, c, flags)
+            desired = constant_assistance(error, v, vr, direction, c, flags)
             case = _TRACK
         else:
             sensitivity = st[ST.sensitivity, f]
