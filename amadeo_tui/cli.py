@@ -176,7 +176,8 @@ ControllerOption = Annotated[
         "repetition), wolbrecht (pid plus an adaptive model of the need over the "
         "position) or constant, with modifiers: rlnn+assist (the network learns the "
         "assistance), rlnn+frozen, rlnn+zero, rlnn+persistence, rlnn+assist+binary, "
-        "pid+shared (governor and hold), +governor, +no-hold...",
+        "pid+shared (governor and hold), +governor, +no-hold...; or your own policy, "
+        "python:module:factory (docs/python.md).",
     ),
 ]
 FrozenOption = Annotated[
@@ -528,7 +529,7 @@ def batch(
             started()
             bar.update(task, completed=100 * k / n)
 
-        result = run_many(params, config, duration, seed, progress, threads=threads)
+        result = run_many(params, config, duration, seed, progress, threads, variant.policy)
     summaries = [
         result.summary(i, SessionInfo(p.name, seed, variant.name, "sim"))
         for i, p in enumerate(params)

@@ -143,7 +143,9 @@ def compare(
                 progress((b + k / max(1, n)) / batches)
 
         config = variant.apply(ControllerConfig())
-        result = run_many([patient] * seeds, config, duration_s, seed, tell, threads=threads)
+        result = run_many(
+            [patient] * seeds, config, duration_s, seed, tell, threads, variant.policy
+        )
         info = SessionInfo(patient.name, seed, variant.name, "sim")
         fingers = [result.summary(i, info).fingers for i in range(seeds)]
         values[patient.name, variant.name] = np.array(

@@ -21,6 +21,7 @@ from amadeo_console.core.device import Device
 from amadeo_console.core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
 from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease, within_speed
 from amadeo_console.core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
+from amadeo_console.core.policy import PolicyError, PolicyRunner, load_policy, probe
 from amadeo_console.core.protocol import N_FINGERS, Mode, State
 from amadeo_console.core.recording import Recorder, RecordingError, new_recording_path
 from amadeo_console.core.rlnn import RLNNConfig, read_weights
@@ -222,6 +223,9 @@ def session_on(
     # Separate streams: the emulator's noise and the controller's initial weights.
     rng = np.random.default_rng([req.seed, 1])
     session = Session(device, config, req.duration_s, info, rng, req.safe_policy)
+    spec = Variant.parse(req.controller).policy
+    if spec is not None:
+        session.policy = policy_runner(spec, 1, session.period_s, device.url != "sim")
     if req.weights is not None:
         if session.controller.rlnn is None:
             raise SetupError("--weights needs --controller rlnn")
@@ -230,6 +234,18 @@ def session_on(
         else:
             session.controller.rlnn.set_weights(weights)
     return session
+
+
+def policy_runner(spec: str, n_sessions: int, period_s: float, realtime: bool) -> PolicyRunner:
+    """The policy ``spec`` names, loaded and probed (``core.policy``), ready to answer
+    ``n_sessions`` sessions a period (``realtime``: on a device's clock); a SetupError
+    (one line) if it cannot."""
+    try:
+        policy = load_policy(spec)
+        probe(policy, period_s)
+    except PolicyError as exc:
+        raise SetupError(str(exc)) from None
+    return PolicyRunner(policy, n_sessions, period_s, realtime)
 
 
 def build_session(
@@ -279,13 +295,18 @@ def run_many(
     seed: int,
     progress: Callable[[int, int], None] | None = None,
     threads: int | None = None,
+    policy: str | None = None,
 ) -> BatchResult:
     """Many sim sessions at once, vectorised over sessions and fingers. From 40
     sessions on the kernels share the fingers among ``threads`` CPU threads (None:
-    all numba may use); the results do not depend on it."""
+    all numba may use); the results do not depend on it. ``policy``: a researcher's
+    (``python:module:factory``), answering for every session each period."""
     device = build_batch(patients, config, seed)
+    period = device.period_s
+    runner = None if policy is None else policy_runner(policy, len(patients), period, False)
+    rng = np.random.default_rng([seed, 1])
     with kernels.threads(threads):
-        return run_batch(device, config, duration_s, np.random.default_rng([seed, 1]), progress)
+        return run_batch(device, config, duration_s, rng, progress, runner)
 
 
 def software_version() -> str:

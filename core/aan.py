@@ -17,7 +17,7 @@ tunnel) gets no assistance at all: the help ramps in over ``ramp_mm`` before the
 tunnel's edge, so the patient always has the chance to move the slide first. Each
 finger's sensitivity (0-1) scales its assistance.
 
-The per-period computation is ``core.kernels``' ``_assist`` (inside the controller's
+The per-period computation is ``core.kernels``' ``aan_force`` (inside the controller's
 kernel); this module holds the settings and the cases.
 """
 

@@ -14,6 +14,17 @@ class Estimate(StrEnum):
     PERSISTENCE = "persistence"
 
 
+class Action(StrEnum):
+    """What a researcher's policy (``core.policy``) commands, per finger."""
+
+    FORCE = "force"
+    """The assistive robot force the finger needs, N (times its sensitivity knob): the
+    PID force loop, the setpoint and the safety stage follow, as for ``pid``."""
+    OFFSET = "offset"
+    """The setpoint's offset ahead of the finger's predicted position, mm (the servo
+    pushes with its stiffness, 2 N/mm, times it): only the safety stage follows."""
+
+
 class SafePolicy(StrEnum):
     """What a session does when its device reports SAFE (its watchdog latched)."""
 

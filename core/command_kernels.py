@@ -269,11 +269,47 @@ def exercise_targets(t, sessions, exercise_k, x_out, v_out):
 
 
 @kernel()
+def aan_assistance(obs, c, flags, out):
+    """The assist-as-needed force of ``pid`` for each finger of a policy's observation
+    (``observe_fingers``'s rows) into ``out``, before its sensitivity: the AAN of
+    ``controller_output_finger`` on the measured force, so that a policy answering
+    it runs a ``pid`` session."""
+    for f in range(obs.shape[0]):
+        x, v, force, x_ref, v_ref = obs[f, 0], obs[f, 1], obs[f, 2], obs[f, 3], obs[f, 4]
+        error = x_ref - x
+        direction = ck.motion_direction(v_ref, error, c[CTRL_K.motion_threshold])
+        out[f], _ = ck.aan_force(error, v, v_ref, direction, force, 1.0, c, flags)
+
+
+@kernel()
+def exercise_phase(t, omega):
+    """Where in the grasp/release cycle (angular frequency ``omega``) ``t`` is, 0-1 (the
+    cycle starts at ``t = 0``; 0 before)."""
+    cycles = omega * (t if t > 0.0 else 0.0) / (2.0 * math.pi)
+    return cycles - math.floor(cycles)
+
+
+@kernel()
 def exercise_phase_bin(t, omega):
     """Which of ``EMKEN_BINS`` equal parts of the grasp/release cycle (angular
-    frequency ``omega``) ``t`` falls in (the cycle starts at ``t = 0``; 0 before)."""
-    cycles = omega * (t if t > 0.0 else 0.0) / (2.0 * math.pi)
-    return min(int((cycles - math.floor(cycles)) * EMKEN_BINS), EMKEN_BINS - 1)
+    frequency ``omega``) ``t`` falls in (``exercise_phase``)."""
+    return min(int(exercise_phase(t, omega) * EMKEN_BINS), EMKEN_BINS - 1)
+
+
+@kernel()
+def observe_fingers(position, force, st, c, x_ref, v_ref, phase, out):
+    """A policy's observation of a period (``core.policy.OBSERVATION``), per finger into
+    the rows of ``out``: the position, velocity and force as the period's controller
+    takes them (``finger_measurement``; nothing of ``st`` changes), the target and
+    its velocity at the controller's aim (``x_ref``, ``v_ref``), and ``phase``."""
+    for f in range(position.shape[0]):
+        x, force_f, v, _ = ck.finger_measurement(f, position, force, st, c)
+        out[f, 0] = x
+        out[f, 1] = v
+        out[f, 2] = force_f
+        out[f, 3] = x_ref[f]
+        out[f, 4] = v_ref[f]
+        out[f, 5] = phase
 
 
 def _command_period(

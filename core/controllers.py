@@ -37,7 +37,7 @@ from amadeo_console.core import blocks, kernels
 from amadeo_console.core import command_kernels as cmd
 from amadeo_console.core.aan import AANConfig
 from amadeo_console.core.blocks import B_INPUTS, B_OUT, B_V_REF, B_X_REF, CTRL_OUT, INPUT, INTERNALS
-from amadeo_console.core.choices import Estimate
+from amadeo_console.core.choices import Action, Estimate
 from amadeo_console.core.exercise import ContinuousPassiveMotion, ExerciseConfig, GraspRelease
 from amadeo_console.core.fastnp import count_nonzero as _count
 from amadeo_console.core.pid import PID, PID_ROWS, PIDConfig
@@ -154,6 +154,10 @@ class ControllerConfig:
     smaller than half a jump cannot be made, only hunted for. 0: off."""
     hold_velocity_mm_s: float = 1.0
     """Below this speed a slide counts as at rest for ``hold_band_n``, mm/s."""
+    action: Action | None = None
+    """A policy's action replaces the assistance (``Action.FORCE``) or the PID's output
+    (``Action.OFFSET``): ``command`` then takes it each period (``core.policy``). Only
+    over ``pid``'s force loop. None: the controller's own."""
     slide_mass_kg: float = 0.25
     """Moving mass of a slide (the device's data), for the robot-force estimate, kg."""
     friction_velocity_mm_s: float = 3.0
@@ -164,6 +168,8 @@ class ControllerConfig:
             raise ValueError("sensitivity needs five values")
         if any(not 0.0 <= s <= 1.0 for s in self.sensitivity):
             raise ValueError("sensitivity values must be within 0-1 (0-100 %)")
+        if self.action is not None and self.kind != ControllerKind.PID:
+            raise ValueError("a policy's action runs over the pid controller only")
         if self.hold_band_n < 0 or self.hold_velocity_mm_s < 0:
             raise ValueError("hold_band_n and hold_velocity_mm_s must be >= 0")
         if not 0.0 <= self.constant_assist_n <= self.safety.max_force_n:
@@ -375,8 +381,11 @@ class Controller:
             | (kernels.CF_UNIT_STIFFNESS if aan.tracking_stiffness_n_per_mm == 1.0 else 0)
             | (kernels.CF_UNIT_RAMP if aan.ramp_mm == 1.0 else 0)
             | (kernels.CF_UNIT_CONSTANT_STIFFNESS if self._unit_stiffness else 0)
+            | (kernels.CF_ACTION_FORCE if cfg.action == Action.FORCE else 0)
+            | (kernels.CF_ACTION_OFFSET if cfg.action == Action.OFFSET else 0)
         )
         self._none = np.zeros(0)  # no force target
+        self._no_action = _read_only(np.zeros(self.n))
         self._xb = self.rlnn._xb if self.rlnn is not None else np.zeros((0, N_INPUTS + 1))
         batch = self.n >= kernels.PARALLEL_MIN_FINGERS  # threads share the fingers
         self._command_kernel = cmd.command_period_batch if batch else cmd.command_period
@@ -554,6 +563,20 @@ class Controller:
         return position, force
 
     # -- one period -------------------------------------------------------------
+    def observe(self, t: float, position: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """What a policy sees of the period at ``t`` before its command
+        (``core.policy.OBSERVATION``), per finger, (n, 6): the measurement and the
+        filtered velocity as ``command`` will take them, and the exercise's target,
+        its velocity and phase at the controller's aim (``t`` plus its lead). Changes
+        nothing."""
+        position, force = self._measurement(position, force)
+        aim = t + self.lead_s
+        x_ref, v_ref = self.reference(aim)
+        phase = cmd.exercise_phase(aim, self._ex[3]) if self._standard else 0.0
+        out = np.empty((self.n, 6))
+        cmd.observe_fingers(position, force, self._rows, self._k, x_ref, v_ref, phase, out)
+        return out
+
     @property
     def state_block(self) -> np.ndarray:
         """The per-finger state, live (``core.command_kernels.ST``'s rows: the
@@ -608,6 +631,7 @@ class Controller:
         safety: SafetyStage,
         hold: np.ndarray | None = None,
         force_target: np.ndarray | None = None,
+        action: np.ndarray | None = None,
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
         """One period's command, ``safety`` last: one call of the compiled
         ``core.command_kernels.command_period`` (its ``_batch`` variant, on numba's
@@ -615,8 +639,10 @@ class Controller:
         device cannot take assistance now (IDLE commands). ``force_target`` (N, per
         finger) replaces the AAN: the loop then regulates the force each finger
         receives from its slide (``-force``), as in the force-control experiments (step
-        response, training). Returns the safe command (mode, flags, setpoint, speed)
-        and the internals."""
+        response, training). ``action`` (per finger; ``ControllerConfig.action`` says
+        what it is) is a policy's: required with an action, refused without (None:
+        zeros, for a period the session holds anyway). Returns the safe command (mode,
+        flags, setpoint, speed) and the internals."""
         n = self.n
         position, force = self._measurement(position, force)
         sessions = safety.sessions(self._modes[0], hold)
@@ -635,6 +661,14 @@ class Controller:
             if target.shape != (n,):
                 raise ValueError(f"the controller needs {n} force targets")
             flags |= kernels.CF_FORCE_TARGET
+        if self.cfg.action is not None:
+            if force_target is not None:
+                raise ValueError("a force target and a policy's action exclude each other")
+            target = self._no_action if action is None else np.asarray(action, dtype=float)
+            if target.shape != (n,):
+                raise ValueError(f"the policy's action needs {n} values")
+        elif action is not None:
+            raise ValueError("an action needs a controller with ControllerConfig.action")
         rl = self.rlnn
         steps = 0 if rl is None else rl.steps
         n_bad = self._command_kernel(

@@ -22,6 +22,7 @@ from amadeo_console.core.convergence import ConvergenceWatch
 from amadeo_console.core.device import Device
 from amadeo_console.core.link import LinkLost
 from amadeo_console.core.metrics import FingerSummary, Metrics, finger_dicts
+from amadeo_console.core.policy import PolicyRunner, clip_observation
 from amadeo_console.core.protocol import FINGERS, N_FINGERS, Mode, State, seq_diff
 from amadeo_console.core.recording import ERROR, EVENT_LEVELS, INFO, Recorder
 from amadeo_console.core.rlnn import RLNNConfig, learning_summary
@@ -122,6 +123,8 @@ def warm_up(config: ControllerConfig, period_s: float) -> None:
     position = np.full(N_FINGERS, 20.0)
     force = np.zeros(N_FINGERS)
     for k in range(2):
+        if config.action is not None:
+            loop.observe(k * period_s, position, force)  # a policy's observation too
         (_, _, setpoint, _), _ = loop.period(k * period_s, position, force)
         position = setpoint
     # A non-finite force: the NaN guard.
@@ -142,19 +145,56 @@ class Loop:
         self.convergence = ConvergenceWatch(n_sessions * N_FINGERS)
 
     def period(
-        self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
+        self,
+        t: float,
+        position: np.ndarray,
+        force: np.ndarray,
+        hold: np.ndarray | None = None,
+        action: np.ndarray | None = None,
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
         """``hold``: sessions whose device cannot take assistance now (IDLE commands)."""
-        safe, internals = self.command(t, position, force, hold)
+        safe, internals = self.command(t, position, force, hold, action)
         self.account(t, position, force, internals)
         return safe, internals
 
     def command(
-        self, t: float, position: np.ndarray, force: np.ndarray, hold: np.ndarray | None = None
+        self,
+        t: float,
+        position: np.ndarray,
+        force: np.ndarray,
+        hold: np.ndarray | None = None,
+        action: np.ndarray | None = None,
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], Internals]:
         """The period's first half: controller and safety stage, what the device needs
-        (``Controller.command``: one call of ``core.command_kernels.command_period``)."""
-        return self.controller.command(t, position, force, self.safety, hold)
+        (``Controller.command``: one call of ``core.command_kernels.command_period``);
+        ``action``: a policy's (``core.policy``)."""
+        return self.controller.command(t, position, force, self.safety, hold, action=action)
+
+    def observe(self, t: float, position: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """A policy's observation of the period, (sessions, 5, 6), within its bounds
+        (``Controller.observe``, ``core.policy.OBSERVATION``)."""
+        obs = self.controller.observe(t, position, force)
+        return clip_observation(obs.reshape(self.controller.n_sessions, N_FINGERS, -1))
+
+    def act(
+        self,
+        policy: PolicyRunner | None,
+        t: float,
+        position: np.ndarray,
+        force: np.ndarray,
+        hold: np.ndarray | None,
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The policy's action for the period (None without a policy) and the sessions
+        held: those ``hold`` holds, and those the policy did not answer for in time or
+        rightly. A held period does not ask the policy."""
+        if policy is None:
+            return None, hold
+        if hold is not None and hold.all():
+            return None, hold
+        action, unanswered = policy.act(self.observe(t, position, force))
+        if unanswered is None:
+            return action, hold
+        return action, unanswered if hold is None else (hold | unanswered)
 
     def account(
         self, t: float, position: np.ndarray, force: np.ndarray, internals: Internals
@@ -217,6 +257,10 @@ class Session:
         handed over without waiting (each queues and sends from a thread of its own)."""
         self.paused = False
         """While True the session holds: IDLE commands, the session clock runs on."""
+        self.policy: PolicyRunner | None = None
+        """A researcher's policy (``core.policy``), set before ``steps()``: its action
+        each period, for a controller with ``ControllerConfig.action``."""
+        self._policy_told = False
         self.t = 0.0
         """Session time of the newest STATE, s."""
         self._reset_next = False
@@ -296,6 +340,9 @@ class Session:
     def steps(self) -> Iterator[StepRecord]:
         device = self.device
         recorder = self.recorder
+        if (self.policy is None) != (self.config.action is None):
+            device.close()
+            raise ValueError("a policy and a controller with an action go together")
         try:
             warm_up(self.config, self.period_s)
             state = device.start()
@@ -313,7 +360,9 @@ class Session:
                 t = self.t = k * self.period_s
                 self._watch_device(t, state)
                 hold = self._hold if self._latched else (self._paused if self.paused else None)
-                safe, internals = self.loop.command(t, state.position, state.force, hold)
+                action, hold = self.loop.act(self.policy, t, state.position, state.force, hold)
+                safe, internals = self.loop.command(t, state.position, state.force, hold, action)
+                self._tell_policy(t)
                 command = self.safety.command(state.seq, *safe, reset=self._reset_next)
                 self._reset_next = False
                 # The command goes first: the measures, and whoever reads the record, come
@@ -335,6 +384,8 @@ class Session:
                     return
         finally:
             device.close()
+            if self.policy is not None:
+                self.policy.close()
             for name, stream in self.streams.items():
                 stream.close()
                 failure = stream.stats().get("failure")
@@ -344,6 +395,13 @@ class Session:
                 self._finish_recording(recorder)
             elif recorder is not None:
                 recorder.discard()
+
+    def _tell_policy(self, t: float) -> None:
+        """The policy's first held period, as an event (the summary counts them all)."""
+        policy = self.policy
+        if policy is not None and not self._policy_told and policy.first_problem is not None:
+            self._policy_told = True
+            self._event(t, "policy_held", policy.first_problem)
 
     def _record_events(self, recorder: Recorder) -> None:
         """The controller's events since the last call, to the recording."""
@@ -387,6 +445,7 @@ class Session:
         if (
             fast is not None
             and quiet
+            and self.policy is None  # a policy answers each period as it comes
             and not self.streams  # live streams take each period as it comes
             and self.steps_done == 0
             and self._closed_loop(fast, progress)
@@ -442,7 +501,6 @@ class Session:
         return True
 
     def summary(self) -> Summary:
-        c = self.safety.counts
         events: list[dict[str, object]] = [
             {"t_s": round(t, 3), "finger": i, "event": e} for t, i, e in self.controller.events
         ]
@@ -459,7 +517,7 @@ class Session:
             fingers=self.metrics.fingers(0),
             events=events,
             converged_s=self.loop.convergence.times(0) if self.controller.rlnn is not None else [],
-            safety=dict(vars(c)),
+            safety=safety_counts(self.loop, self.policy),
             link=self.device.link_stats(),
             ended=self.ended,
             recording=None if self.recorder is None else self.recorder.summary(),
@@ -467,11 +525,18 @@ class Session:
         )
 
 
+def safety_counts(loop: Loop, policy: PolicyRunner | None) -> dict[str, int]:
+    """The safety stage's counts, and a policy's (``PolicyRunner.counts``) if any."""
+    counts = dict(vars(loop.safety.counts))
+    return counts if policy is None else counts | policy.counts
+
+
 @dataclass(frozen=True)
 class BatchResult:
     steps: int
     period_s: float
     loop: Loop
+    policy: PolicyRunner | None = None
 
     def summary(self, session: int, info: SessionInfo) -> Summary:
         events = [
@@ -489,7 +554,7 @@ class BatchResult:
             fingers=self.loop.metrics.fingers(session),
             events=events,
             converged_s=self.loop.convergence.times(session) if rl is not None else [],
-            safety=dict(vars(self.loop.safety.counts)),
+            safety=safety_counts(self.loop, self.policy),
         )
 
 
@@ -499,22 +564,32 @@ def run_batch(
     duration_s: float,
     rng: np.random.Generator,
     progress: Callable[[int, int], None] | None = None,
+    policy: PolicyRunner | None = None,
 ) -> BatchResult:
-    """Run ``device.n_sessions`` sessions at once, vectorised, for ``duration_s``."""
+    """Run ``device.n_sessions`` sessions at once, vectorised, for ``duration_s``;
+    ``policy``: a researcher's (``core.policy``), for a ``config`` with an action."""
     if not duration_s > 0:
         raise ValueError("duration must be > 0 s")
+    if (policy is None) != (config.action is None):
+        raise ValueError("a policy and a controller with an action go together")
     period = device.period_s
     n_steps = round(duration_s / period)
     loop = Loop(config, device.n_sessions, period, rng)
     fast = getattr(device, "run_closed_loop", None)
     tell = None if progress is None else (lambda k: progress(k, n_steps))
-    if fast is not None and fast(loop, n_steps, tell):
+    if policy is None and fast is not None and fast(loop, n_steps, tell):
         return BatchResult(n_steps, period, loop)  # the device ran the loop itself
     position, force = device.start()
     every = max(1, n_steps // 100)
-    for k in range(n_steps):
-        (mode, flags, setpoint, speed), _ = loop.period(k * period, position, force)
-        position, force = device.exchange(mode, flags, setpoint, speed)
-        if progress is not None and (k + 1) % every == 0:
-            progress(k + 1, n_steps)
-    return BatchResult(n_steps, period, loop)
+    try:
+        for k in range(n_steps):
+            t = k * period
+            action, hold = loop.act(policy, t, position, force, None)
+            (mode, flags, setpoint, speed), _ = loop.period(t, position, force, hold, action)
+            position, force = device.exchange(mode, flags, setpoint, speed)
+            if progress is not None and (k + 1) % every == 0:
+                progress(k + 1, n_steps)
+    finally:
+        if policy is not None:
+            policy.close()
+    return BatchResult(n_steps, period, loop, policy)

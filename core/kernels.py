@@ -488,9 +488,37 @@ CF_WOLBRECHT = 16384
 CF_BINARY = 8192
 """The ``assist`` role's reinforcement is the paper's binary one (failure: 1), not the
 continuous cost."""
+CF_ACTION_FORCE = 32768
+"""A policy's action is the robot force each finger needs, N (times its sensitivity):
+it replaces the assistance; the robot-force estimate, the PID force loop, the setpoint
+and the safety stage follow as for ``pid``."""
+CF_ACTION_OFFSET = 65536
+"""A policy's action is each finger's setpoint offset ahead of its predicted position,
+mm: it replaces the PID's output; the safety stage follows."""
 
 # AAN cases (core.aan.AANCase).
 _TRACK, _SUPPLY, _FRICTION_CASE, _ADEQUATE = 0, 1, 2, 3
+
+
+@kernel(inline="always")
+def finger_measurement(f, position, force, st, c):
+    """Finger ``f``'s measurement as a period takes it, from the controller's state
+    block ``st`` (``ST`` rows), without changing it: the position and force (the last
+    finite ones where a value is not finite) and the filtered velocity. Returns
+    (x, force, v, 1 if the measurement was not finite else 0)."""
+    held = 0
+    x = position[f]
+    force_f = force[f]
+    if not (math.isfinite(x) and math.isfinite(force_f)):
+        x = st[ST.last_good_position, f]
+        force_f = st[ST.last_good_force, f]
+        held = 1
+    prev = st[ST.prev_position, f]
+    if math.isnan(prev):  # before the first period
+        prev = x
+    v_filtered = c[CTRL_K.filter] * st[ST.velocity, f]
+    v = v_filtered + c[CTRL_K.one_minus_filter] * (x - prev) / c[CTRL_K.dt]
+    return x, force_f, v, held
 
 
 @kernel(inline="always")
@@ -507,18 +535,7 @@ def controller_inputs_finger(f, position, force, st, block, c, flags, xb):
     x_ref, v_ref = block[B_X_REF], block[B_V_REF]
     rlnn = (flags & CF_RLNN) != 0
     residual = (flags & CF_RESIDUAL) != 0
-    held = 0
-    x = position[f]
-    force_f = force[f]
-    if not (math.isfinite(x) and math.isfinite(force_f)):
-        x = st[ST.last_good_position, f]
-        force_f = st[ST.last_good_force, f]
-        held = 1
-    prev = st[ST.prev_position, f]
-    if math.isnan(prev):  # before the first period
-        prev = x
-    v_filtered = c[CTRL_K.filter] * st[ST.velocity, f]
-    v = v_filtered + c[CTRL_K.one_minus_filter] * (x - prev) / c[CTRL_K.dt]
+    x, force_f, v, held = finger_measurement(f, position, force, st, c)
     error = x_ref[f] - x
     df = force_f - st[ST.prev_force, f]
     out[INPUT.x, f] = x
@@ -739,9 +756,10 @@ def controller_output_finger(
     RLNN, with ``CF_PERSISTENCE`` or in the ``assist`` role), the AAN assistance (in
     the ``assist`` role with the network's learned force; plus, for ``emken``, its
     learned force at the exercise's ``phase_bin``, for ``wolbrecht`` its model's; or
-    the standard protocol's, or a force target), the robot-force estimate, the
-    governor (``CF_GOVERNOR``) and the hold rule (``CF_HOLD``), which any controller
-    may use, the PID force loop, the setpoint and speed, PASSIVE's position control
+    the standard protocol's, a force target, or a policy's action: ``CF_ACTION_*``),
+    the robot-force estimate, the governor (``CF_GOVERNOR``) and the hold rule
+    (``CF_HOLD``), which any controller may use, the PID force loop (or a policy's
+    offset), the setpoint and speed, PASSIVE's position control
     (``passive``: is the finger's session PASSIVE?). ``emken``'s and ``wolbrecht``'s
     forces are given and learned only in a period that ``learns`` (ACTIVE, the session
     not held); so is the ``assist`` network's correction kept.
@@ -771,8 +789,15 @@ def controller_output_finger(
             force, u, online_error, (flags & CF_RESIDUAL) != 0, rlnn_k, c[CTRL_K.scale]
         )
     # The robot force the finger needs.
+    offset_given = (flags & CF_ACTION_OFFSET) != 0
     if targeted:
         desired = force_target[f]
+        case = _SUPPLY
+    elif flags & CF_ACTION_FORCE:
+        desired = st[ST.sensitivity, f] * force_target[f]
+        case = _SUPPLY
+    elif offset_given:
+        desired = force_target[f] * c[CTRL_K.servo_stiffness]  # what it asks of the servo
         case = _SUPPLY
     else:
         direction = motion_direction(vr, error, c[CTRL_K.motion_threshold])
@@ -787,7 +812,7 @@ def controller_output_finger(
                     f, u, error, v, vr, direction, patient, sensitivity, learns, st, c, flags
                 )
             else:
-                desired, case = _assist(error, v, vr, direction, patient, sensitivity, c, flags)
+                desired, case = aan_force(error, v, vr, direction, patient, sensitivity, c, flags)
             if flags & CF_EMKEN and learns:
                 desired += sensitivity * emken_assistance(f, phase_bin, learn_bin, error, st, c)
             if flags & CF_WOLBRECHT and learns:
@@ -804,11 +829,14 @@ def controller_output_finger(
     if flags & CF_HOLD:
         measured = -force if targeted else robot_now
         hold = at_rest_on_target(desired, measured, v, c)
-    new_offset, new_integral, derivative, rate = pid_update(
-        reference - robot_est, robot_est, st[ST.pid_prev_measured, f],
-        st[ST.pid_derivative, f], st[ST.pid_offset, f], st[ST.pid_integral, f], freeze,
-        hold, c,
-    )  # fmt: skip
+    if offset_given:
+        new_offset, new_integral, derivative, rate = force_target[f], 0.0, 0.0, 0.0
+    else:
+        new_offset, new_integral, derivative, rate = pid_update(
+            reference - robot_est, robot_est, st[ST.pid_prev_measured, f],
+            st[ST.pid_derivative, f], st[ST.pid_offset, f], st[ST.pid_integral, f], freeze,
+            hold, c,
+        )  # fmt: skip
     setpoint = x + v * c[CTRL_K.lead_s] + new_offset
     speed = c[CTRL_K.max_speed]
     # PASSIVE: position control along the CPM profile.
@@ -837,14 +865,14 @@ def learned_assistance(f, u, error, v, v_ref, direction, patient, sensitivity, l
                        c, flags):  # fmt: skip
     """The ``assist`` role's assistance: the network's learned force (``u`` times the
     force scale, only along the motion: it assists, never resists) plus the AAN's
-    (``_assist``) on top, both times the sensitivity. Keeps the learned force and
+    (``aan_force``) on top, both times the sensitivity. Keeps the learned force and
     the AAN's correction of it (``teacher``: the AAN's force, less a spring on the lead
     beyond the tunnel where the finger is pushed ahead of its target) in ``st``:
     the next period's outcome is what the network should have given. A period that
     does not ``learn`` (PASSIVE, or the session held) keeps no correction. Returns
     (assistance, AAN case)."""
     learned = maximum(0.0, c[CTRL_K.scale] * u * direction) * direction
-    aan, case = _assist(error, v, v_ref, direction, patient, 1.0, c, flags)
+    aan, case = aan_force(error, v, v_ref, direction, patient, 1.0, c, flags)
     lead = maximum(0.0, -error * direction - c[CTRL_K.tunnel])
     st[ST.assist_force, f] = learned
     st[ST.assist_teacher, f] = aan - tracking_spring(lead, c, flags) * direction if learns else 0.0
@@ -852,7 +880,7 @@ def learned_assistance(f, u, error, v, v_ref, direction, patient, sensitivity, l
 
 
 @kernel(inline="always")
-def _assist(error, v, v_ref, direction, patient, sensitivity, c, flags):
+def aan_force(error, v, v_ref, direction, patient, sensitivity, c, flags):
     """``core.aan.assist_from_error`` for one finger: (assistance, AAN case)."""
     abs_error = abs(error)
     tunnel = c[CTRL_K.tunnel]

@@ -90,5 +90,24 @@ class Metrics:
         ]
 
 
+WORK_WEIGHT_MM2_S_PER_J = 30.0
+"""The assist-as-needed objective's price of robot work: 1 J of it costs as much as
+30 mm²·s of squared tracking error (``objective``). With it the two terms weigh about
+the same for ``pid`` on the moderate preset over 60 s (297 and 299 mm²·s, mean of 10
+seeds); a controller that gives less help for the same tracking scores better."""
+
+
+def objective(
+    sq_error: np.ndarray, robot_work: np.ndarray, period_s: float, work_weight: float
+) -> np.ndarray:
+    """The assist-as-needed objective per session, lower is better: what ``compare``
+    weighs, tracking error against robot work, in one figure,
+    ``J = dt * mean_f sum_k e_fk^2 + w * sum_f W_f`` (mm²·s: the session's duration
+    times the mean of its fingers' squared tracking RMS, plus ``w`` times its robot
+    work in J). From the per-finger sums of ``Metrics`` (session-major)."""
+    tracking = period_s * sq_error.reshape(-1, N_FINGERS).mean(axis=1)
+    return tracking + work_weight * robot_work.reshape(-1, N_FINGERS).sum(axis=1)
+
+
 def finger_dicts(fingers: list[FingerSummary]) -> list[dict[str, float | str]]:
     return [asdict(f) for f in fingers]

@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from amadeo_console.core.controllers import ControllerConfig, ControllerKind, Estimate
+from amadeo_console.core.policy import is_policy, policy_action
 from amadeo_console.core.rlnn import Reinforcement, Role
 
 _RLNN_ONLY = ("frozen", "zero", "persistence", "assist", "estimate", "binary", "continuous")
@@ -43,9 +44,14 @@ class Variant:
 
     kind: ControllerKind = ControllerKind.RLNN
     modifiers: tuple[str, ...] = ()
+    policy: str | None = None
+    """A researcher's policy, ``python:module:factory`` (``core.policy``), over
+    ``pid``'s force loop; None: the controller's own assistance."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kind", ControllerKind(self.kind))
+        if self.policy is not None and (self.kind != ControllerKind.PID or self.modifiers):
+            raise ValueError("a policy runs over the plain pid controller")
         for m in self.modifiers:
             if m not in MODIFIERS:
                 raise ValueError(f"unknown modifier {m!r} (known: {', '.join(MODIFIERS)})")
@@ -68,6 +74,10 @@ class Variant:
         wrong."""
         if isinstance(spec, Variant):
             return spec
+        if is_policy(str(spec)):
+            name = str(spec).strip()
+            policy_action(name)  # a PolicyError (one line) if it does not load
+            return cls(ControllerKind.PID, (), name)
         kind, *mods = str(spec).strip().lower().split("+")
         kinds = ", ".join(k.value for k in ControllerKind)
         try:
@@ -78,6 +88,8 @@ class Variant:
 
     @property
     def name(self) -> str:
+        if self.policy is not None:
+            return self.policy
         return "+".join((self.kind.value, *self.modifiers))
 
     def __str__(self) -> str:
@@ -86,6 +98,8 @@ class Variant:
     def apply(self, config: ControllerConfig) -> ControllerConfig:
         """``config`` as this variant: its kind, then each modifier."""
         config = replace(config, kind=self.kind)
+        if self.policy is not None:
+            return replace(config, action=policy_action(self.policy))
         mods = set(self.modifiers)
         if "frozen" in mods:
             config = replace(config, rlnn=replace(config.rlnn, learning=False))

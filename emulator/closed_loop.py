@@ -321,6 +321,8 @@ def unsupported(loop: Loop, em: Emulator) -> str | None:
         return "an active exercise of another kind"
     if type(ctrl.passive_exercise) is not ContinuousPassiveMotion:
         return "a passive exercise of another kind"
+    if ctrl.cfg.action is not None:
+        return "a policy's action (each period from Python)"
     if em.n != ctrl.n:
         return "a loop and an emulator of different sizes"
     if em.command_pending:
