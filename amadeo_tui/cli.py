@@ -196,6 +196,12 @@ EstimateOption = Annotated[
 ]
 
 
+PATIENTS_HELP = (
+    "Comma-separated presets, .toml files or cohorts (a .csv table, or generate:N:SEED; "
+    "docs/python.md)."
+)
+
+
 def controller_variant(
     controller: str,
     frozen: bool = False,
@@ -487,7 +493,7 @@ def save_npz(rlnn: RLNN, path: Path, patient: str) -> None:
 @app.command()
 def batch(
     patients: Annotated[
-        str, typer.Option(help="Comma-separated presets or .toml files.")
+        str, typer.Option(help=PATIENTS_HELP)
     ] = "healthy,mild,moderate,severe,flaccid",
     controller: ControllerOption = "rlnn",
     frozen: FrozenOption = False,
@@ -513,14 +519,14 @@ def batch(
 
     from amadeo_console.core.controllers import ControllerConfig
     from amadeo_console.core.engine import SessionInfo
-    from amadeo_console.emulator.patient import load
+    from amadeo_console.emulator.cohort import load_patients
     from amadeo_console.tui.sessions import run_many
 
     names = [p.strip() for p in patients.split(",") if p.strip()]
     if not names:
         fail("--patients needs at least one patient")
     variant = controller_variant(controller, frozen, zero_weights, estimate)
-    params = [load(n) for n in names for _ in range(sessions)]
+    params = [p for n in names for p in load_patients(n) for _ in range(sessions)]
     config = variant.apply(ControllerConfig())
     with progress_bar(f"{len(params)} sessions") as bar, preparing_notice() as started:
         task = bar.add_task("batch", total=100)
@@ -565,9 +571,7 @@ def compare_cmd(
     controllers: Annotated[
         str, typer.Option(help="Comma-separated controllers, with modifiers (see run).")
     ] = ",".join(DEFAULT_VARIANTS),
-    patients: Annotated[
-        str, typer.Option(help="Comma-separated presets or .toml files.")
-    ] = "mild,moderate,severe",
+    patients: Annotated[str, typer.Option(help=PATIENTS_HELP)] = "mild,moderate,severe",
     baseline: Annotated[
         str, typer.Option(help="The controller the others are paired against.")
     ] = "rlnn",
@@ -583,6 +587,17 @@ def compare_cmd(
     csv_path: Annotated[
         Path | None, typer.Option("--csv", help="Write every session's measures to FILE.")
     ] = None,
+    dask: Annotated[
+        str | None,
+        typer.Option(
+            help="Run the grid on a Dask cluster: a scheduler's address (tcp://host:8786) "
+            "or 'local' (worker processes here); same figures.",
+        ),
+    ] = None,
+    dask_workers: Annotated[
+        int | None,
+        typer.Option(help="Worker processes of --dask local (default: one a CPU).", min=1),
+    ] = None,
 ) -> None:
     """Compare controllers over patients and paired seeds: means, 95 % intervals and
     paired differences against a baseline (* where the interval excludes zero)."""
@@ -594,7 +609,11 @@ def compare_cmd(
         fail("--controllers and --patients need at least one each")
     base = controller_variant(baseline)
     label = f"{len(names)} patients x {len(variants)} controllers"
-    with progress_bar(label) as bar, preparing_notice() as started:
+    with (
+        dask_client(dask, dask_workers) as client,  # reached before the progress bar
+        progress_bar(label) as bar,
+        preparing_notice() as started,
+    ):
         task = bar.add_task("compare", total=1000)
 
         def progress(fraction: float) -> None:
@@ -602,7 +621,9 @@ def compare_cmd(
             bar.update(task, completed=1000 * fraction)
 
         try:
-            result = compare(names, variants, base, seeds, duration, seed, threads, progress)
+            result = compare(
+                names, variants, base, seeds, duration, seed, threads, progress, client
+            )
         except ValueError as exc:  # a bad patient (PatientFileError) or controller
             fail(str(exc))
     if csv_path is not None:
@@ -616,6 +637,22 @@ def compare_cmd(
     for patient, table in zip(result.patients, comparison_tables(result), strict=True):
         out.print(table)
         out.print(comparison_plot(result, patient), highlight=False, markup=False)
+
+
+@contextlib.contextmanager
+def dask_client(address: str | None, workers: int | None) -> Iterator[object | None]:
+    """``--dask``'s client (None without it: the grid runs here)."""
+    if address is None:
+        if workers is not None:
+            fail("--dask-workers needs --dask local")
+        yield None
+        return
+    from amadeo_console.tui.dask_grid import client_for
+
+    with client_for(address, workers) as client:
+        n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        err.print(f"dask: {n} workers at {client.scheduler.address}", highlight=False)
+        yield client
 
 
 def comparison_plot(result: Comparison, patient: str) -> str:

@@ -23,7 +23,8 @@ from amadeo_console.core.engine import SessionInfo
 from amadeo_console.core.metrics import FingerSummary
 from amadeo_console.core.stats import Interval, mean_interval, paired
 from amadeo_console.core.variants import Variant
-from amadeo_console.emulator.patient import load
+from amadeo_console.emulator.cohort import load_patients
+from amadeo_console.emulator.patient import PatientParams
 from amadeo_console.tui.sessions import run_many
 
 
@@ -107,6 +108,27 @@ class Comparison:
                         out.writerow([patient, variant, i, *(f"{v:.6g}" for v in row)])
 
 
+def batch_values(
+    patient: PatientParams,
+    variant: Variant,
+    seeds: int,
+    duration_s: float,
+    seed: int,
+    threads: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
+    """One patient and controller: ``seeds`` paired sim sessions, every measure of
+    each, (seeds, measures). What every cell of a comparison runs, locally or on a
+    Dask worker (``amadeo_tui.dask_grid``)."""
+    config = variant.apply(ControllerConfig())
+    result = run_many(
+        [patient] * seeds, config, duration_s, seed, progress, threads, variant.policy
+    )
+    info = SessionInfo(patient.name, seed, variant.name, "sim")
+    fingers = [result.summary(i, info).fingers for i in range(seeds)]
+    return np.array([[m.of(fs) for m in MEASURES] for fs in fingers])
+
+
 def compare(
     patients: Sequence[str],
     variants: Sequence[Variant],
@@ -116,15 +138,18 @@ def compare(
     seed: int = 1,
     threads: int | None = None,
     progress: Callable[[float], None] | None = None,
+    dask: object | None = None,
 ) -> Comparison:
-    """Run every variant on every patient (presets or TOML files), ``seeds`` sessions
-    each. ``progress(fraction)`` says how much of the work is done, 0-1. The baseline
-    joins the variants if they lack it. A bad patient raises ``PatientFileError``
-    before anything runs."""
+    """Run every variant on every patient (presets, TOML files or cohorts:
+    ``emulator.cohort``), ``seeds`` sessions each. ``progress(fraction)`` says how
+    much of the work is done, 0-1. The baseline joins the variants if they lack it.
+    A bad patient raises ``PatientFileError`` before anything runs. ``dask``: a Dask
+    client (``amadeo_tui.dask_grid.client_for``) whose cluster runs the cells, one
+    task each; the figures are the same."""
     if seeds < 2:
         raise ValueError("a comparison needs at least 2 seeds")
-    params = {spec: load(spec) for spec in patients}
-    if len({p.name for p in params.values()}) != len(params):
+    params = [p for spec in patients for p in load_patients(spec)]
+    if len({p.name for p in params}) != len(params):
         raise ValueError("two patients have the same name")
     names = [v.name for v in variants]
     if baseline.name not in names:
@@ -132,29 +157,29 @@ def compare(
         names.insert(0, baseline.name)
     if len(set(names)) != len(names):
         raise ValueError("a controller is named twice")
-    batches = len(params) * len(variants)
-    values: dict[tuple[str, str], np.ndarray] = {}
-    for b, (patient, variant) in enumerate(
-        (patient, variant) for patient in params.values() for variant in variants
-    ):
+    cells = [(patient, variant) for patient in params for variant in variants]
+    if dask is not None:
+        from amadeo_console.tui.dask_grid import run_grid
 
-        def tell(k: int, n: int, b: int = b) -> None:
-            if progress is not None:
-                progress((b + k / max(1, n)) / batches)
+        tasks = [(p, v, seeds, duration_s, seed, 1) for p, v in cells]
+        arrays = run_grid(dask, batch_values, tasks, progress)
+    else:
+        arrays = []
+        for b, (patient, variant) in enumerate(cells):
 
-        config = variant.apply(ControllerConfig())
-        result = run_many(
-            [patient] * seeds, config, duration_s, seed, tell, threads, variant.policy
-        )
-        info = SessionInfo(patient.name, seed, variant.name, "sim")
-        fingers = [result.summary(i, info).fingers for i in range(seeds)]
-        values[patient.name, variant.name] = np.array(
-            [[m.of(fs) for m in MEASURES] for fs in fingers]
-        )
+            def tell(k: int, n: int, b: int = b) -> None:
+                if progress is not None:
+                    progress((b + k / max(1, n)) / len(cells))
+
+            arrays.append(batch_values(patient, variant, seeds, duration_s, seed, threads, tell))
+    values = {
+        (patient.name, variant.name): np.asarray(a)
+        for (patient, variant), a in zip(cells, arrays, strict=True)
+    }
     if progress is not None:
         progress(1.0)
     return Comparison(
-        tuple(p.name for p in params.values()),
+        tuple(p.name for p in params),
         tuple(names),
         baseline.name,
         seeds,
