@@ -4,9 +4,9 @@ Each (patient, controller) batch of seeds is one task, the same function a local
 calls (``amadeo_tui.compare.batch_values``), so the figures are the same bit for bit
 whichever worker runs it. ``local`` starts a ``LocalCluster`` of worker processes
 (one thread each) that end when this process ends, SIGKILL included: Dask's workers
-watch their parent, and each also asks the kernel (``amadeo_tui.lifeline.die_with``). An address is a running scheduler's
-(``tcp://host:8786``); its workers need this package installed, and the patient and
-policy files at the same paths.
+watch their parent, and each also asks the kernel (``amadeo_tui.lifeline.die_with``).
+An address is a running scheduler's (``tcp://host:8786``); its workers need this
+package installed, and the patient and policy files at the same paths.
 """
 
 from __future__ import annotations
