@@ -1,6 +1,6 @@
 """Train ``examples/linear_policy.py`` on the Gymnasium environment with numpy alone.
 
-    python examples/train_policy.py                      # about 2 minutes on 2 cores
+    python examples/train_policy.py                      # about half a minute on 2 cores
     amadeo run --controller python:examples/linear_policy.py:policy
 
 The cross-entropy method: each generation draws ``--population`` weight vectors around
