@@ -1112,7 +1112,7 @@ class _File:
         raise RecordingError(f"{self.path} is not an amadeo session recording: it has no channels")
 
 
-def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
+def read_recording(path: Path | str, topics: tuple[str, ...] = TOPICS) -> Recording:
     """Read every message of ``topics`` in file order. A torn file (a crash, a full disk)
     is read up to its last whole record; a file that is not an MCAP recording, or not
     this project's (without one of the channels of ``TOPICS``, or with a message of
@@ -1123,7 +1123,7 @@ def read_recording(path: Path, topics: tuple[str, ...] = TOPICS) -> Recording:
     logs: dict[str, list[int]] = {t: [] for t in topics}
     metadata: dict[str, dict[str, str]] = {}
     attachments: dict[str, bytes] = {}
-    file = _File(path)
+    file = _File(Path(path))
     for record, msg in file.records():
         if isinstance(record, Message):
             topic = file.channels.get(record.channel_id)

@@ -8,6 +8,7 @@ import importlib
 import json
 import sys
 import textwrap
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from amadeo_console.core.protocol import N_FINGERS, Mode
+from amadeo_console.tui.runner import ProcessRunner
 from amadeo_console.tui.sessions import SessionRequest, SetupError, build_session, policy_runner
 from tests.test_bad_files import run_cli
 
@@ -132,6 +134,10 @@ def run_steps(  # noqa: ANN201
     records = []
     for record in session.steps():
         records.append(record)
+        if realtime:
+            # A device's loop waits for the device's state most of each period; one
+            # that never waits can keep the policy's thread from the GIL for 100s of ms.
+            time.sleep(0.001)
         held = sum(r.command.mode == Mode.IDLE for r in records)
         if open_after is not None and held == open_after:
             importlib.import_module(MODULE).GATE.set()
@@ -153,10 +159,12 @@ def test_a_policy_that_cannot_run_is_refused_in_one_line(
     policies: Path, factory: str, message: str
 ) -> None:
     cases = [
-        [cmd, "--controller", spec(policies, factory), *extra]
-        for cmd, extra in (
-            ("run", ["--duration", "0.1", "--no-record"]),
-            ("batch", ["--patients", "mild", "--duration", "0.1"]),
+        [cmd, option, spec(policies, factory), *extra]
+        for cmd, option, extra in (
+            ("run", "--controller", ["--duration", "0.1", "--no-record"]),
+            ("batch", "--controller", ["--patients", "mild", "--duration", "0.1"]),
+            ("compare", "--controllers", ["--patients", "mild", "--seeds", "2"]),
+            ("console", "--controller", ["--duration", "1", "--no-record"]),
         )
     ]
     for res in run_cli(cases):
@@ -309,3 +317,31 @@ def test_the_observation_is_what_the_controller_takes() -> None:
     np.testing.assert_allclose(obs[:, 5], (aim / cycle) % 1.0, rtol=1e-12)
     assert session.policy is not None
     session.policy.close()
+
+
+def session_of(req: SessionRequest) -> object:
+    return build_session(req)[0]
+
+
+def test_the_console_s_session_process_runs_a_policy_on_the_emulator() -> None:
+    """The console's path: its session process builds the session with the policy,
+    which answers from its thread over UDP; the summary names it and counts its calls."""
+    mine = "python:amadeo_console.core.policy:pid_assistance"
+    req = SessionRequest(device="emulator", patient="mild", duration_s=1.0, controller=mine)
+    runner = ProcessRunner(session_of, req, realtime=True)
+    try:
+        deadline = time.monotonic() + 60
+        while runner.snapshot().state == "preparing" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert runner.snapshot().state == "ready"
+        runner.start()
+        deadline = time.monotonic() + 20
+        while not runner.finished and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert runner.finished
+    finally:
+        runner.stop()
+    summary = runner.summary
+    assert summary is not None and summary.controller == mine
+    assert summary.safety["policy_calls"] > 50
+    assert summary.safety["policy_errors"] == summary.safety["policy_rejected"] == 0
