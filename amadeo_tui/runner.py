@@ -476,8 +476,9 @@ class SessionRunner:
 
 
 def release(session: Session) -> None:
-    """A session that never started: free its device, discard its empty recording."""
-    session.device.close()
+    """A session that never started: free its device and policy, discard its empty
+    recording."""
+    session.release()
     if session.recorder is not None:
         session.recorder.discard()
 

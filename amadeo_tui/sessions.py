@@ -223,9 +223,6 @@ def session_on(
     # Separate streams: the emulator's noise and the controller's initial weights.
     rng = np.random.default_rng([req.seed, 1])
     session = Session(device, config, req.duration_s, info, rng, req.safe_policy)
-    spec = Variant.parse(req.controller).policy
-    if spec is not None:
-        session.policy = policy_runner(spec, 1, session.period_s, device.url != "sim")
     if req.weights is not None:
         if session.controller.rlnn is None:
             raise SetupError("--weights needs --controller rlnn")
@@ -233,6 +230,9 @@ def session_on(
             session.controller.rlnn.load(req.weights)
         else:
             session.controller.rlnn.set_weights(weights)
+    spec = Variant.parse(req.controller).policy
+    if spec is not None:  # last: its process runs from here on
+        session.policy = policy_runner(spec, 1, session.period_s, device.url != "sim")
     return session
 
 
@@ -242,10 +242,10 @@ def policy_runner(spec: str, n_sessions: int, period_s: float, realtime: bool) -
     (one line) if it cannot."""
     try:
         policy = load_policy(spec)
-        probe(policy, period_s)
+        probe(policy, period_s, n_sessions)
+        return PolicyRunner(policy, n_sessions, period_s, lifeline if realtime else None)
     except PolicyError as exc:
         raise SetupError(str(exc)) from None
-    return PolicyRunner(policy, n_sessions, period_s, realtime)
 
 
 def build_session(
@@ -367,12 +367,12 @@ def attach_recorder(
 
 def attach_lsl(session: Session, req: SessionRequest, patient_id: str) -> None:
     """Stream the session over Lab Streaming Layer (``core.lsl``); a SetupError (the
-    device released) if pylsl cannot load."""
+    session released) if pylsl cannot load."""
     from amadeo_console.core.lsl import LslOutlet, lsl_available
 
     why = lsl_available()
     if why is not None:
-        session.device.close()
+        session.release()
         raise SetupError(why)
     info = {
         "patient_id": patient_id,
@@ -387,7 +387,7 @@ def attach_lsl(session: Session, req: SessionRequest, patient_id: str) -> None:
 
 def attach_foxglove(session: Session, bind: tuple[str, int]) -> str:
     """Serve the session live to Foxglove (``core.foxglove_live``); its ws:// URL. A
-    SetupError (the device released) if foxglove-sdk cannot load or the port is taken."""
+    SetupError (the session released) if foxglove-sdk cannot load or the port is taken."""
     from amadeo_console.core.foxglove_live import FoxgloveLive, foxglove_available
 
     why = foxglove_available()
@@ -397,7 +397,7 @@ def attach_foxglove(session: Session, bind: tuple[str, int]) -> str:
         except OSError as exc:
             why = str(exc)
     if why is not None:
-        session.device.close()
+        session.release()
         raise SetupError(why)
     session.streams["foxglove"] = live
     return live.url
@@ -413,6 +413,6 @@ def build_recorded_session(
         try:
             attach_recorder(session, req, folder, patient_id)
         except SetupError:
-            session.device.close()
+            session.release()
             raise
     return session

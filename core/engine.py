@@ -272,6 +272,13 @@ class Session:
         self._recording_alarms: list[str] = []
 
     # -- the operator ------------------------------------------------------------------
+    def release(self) -> None:
+        """Let go of what the session holds, the device and the policy's process (the
+        end of ``steps``, or a session that will not run)."""
+        self.device.close()
+        if self.policy is not None:
+            self.policy.close()
+
     def protective_stop(self, why: str = "operator") -> None:
         """Latch the protective stop: every command from the next one on is IDLE with
         STOP, until ``reset()``."""
@@ -340,9 +347,11 @@ class Session:
     def steps(self) -> Iterator[StepRecord]:
         device = self.device
         recorder = self.recorder
-        if (self.policy is None) != (self.config.action is None):
-            device.close()
-            raise ValueError("a policy and a controller with an action go together")
+        try:
+            check_pairing(self.policy, self.config)
+        except ValueError:
+            self.release()
+            raise
         try:
             warm_up(self.config, self.period_s)
             state = device.start()
@@ -383,9 +392,7 @@ class Session:
                     self._event(t, "link_gave_up", str(exc))
                     return
         finally:
-            device.close()
-            if self.policy is not None:
-                self.policy.close()
+            self.release()
             for name, stream in self.streams.items():
                 stream.close()
                 failure = stream.stats().get("failure")
@@ -397,11 +404,13 @@ class Session:
                 recorder.discard()
 
     def _tell_policy(self, t: float) -> None:
-        """The policy's first held period, as an event (the summary counts them all)."""
+        """The policy's first held period (in a simulation: first slow one), as an event
+        (the summary counts them all)."""
         policy = self.policy
         if policy is not None and not self._policy_told and policy.first_problem is not None:
             self._policy_told = True
-            self._event(t, "policy_held", policy.first_problem)
+            kind = "policy_held" if policy.realtime else "policy_slow"
+            self._event(t, kind, policy.first_problem)
 
     def _record_events(self, recorder: Recorder) -> None:
         """The controller's events since the last call, to the recording."""
@@ -525,6 +534,12 @@ class Session:
         )
 
 
+def check_pairing(policy: PolicyRunner | None, config: ControllerConfig) -> None:
+    """A ValueError unless a policy comes with a controller that takes an action."""
+    if (policy is None) != (config.action is None):
+        raise ValueError("a policy and a controller with an action go together")
+
+
 def safety_counts(loop: Loop, policy: PolicyRunner | None) -> dict[str, int]:
     """The safety stage's counts, and a policy's (``PolicyRunner.counts``) if any."""
     counts = dict(vars(loop.safety.counts))
@@ -570,8 +585,7 @@ def run_batch(
     ``policy``: a researcher's (``core.policy``), for a ``config`` with an action."""
     if not duration_s > 0:
         raise ValueError("duration must be > 0 s")
-    if (policy is None) != (config.action is None):
-        raise ValueError("a policy and a controller with an action go together")
+    check_pairing(policy, config)
     period = device.period_s
     n_steps = round(duration_s / period)
     loop = Loop(config, device.n_sessions, period, rng)

@@ -790,6 +790,12 @@ def controller_output_finger(
         )
     # The robot force the finger needs.
     offset_given = (flags & CF_ACTION_OFFSET) != 0
+    given = 0.0
+    if offset_given:  # the knob scales it, within the PID's output limit
+        given = st[ST.sensitivity, f] * force_target[f]
+        limit = c[CTRL_K.pid_limit]
+        if math.isfinite(given):  # NaN and infinities stay, for the NaN guard
+            given = min(max(given, -limit), limit)
     if targeted:
         desired = force_target[f]
         case = _SUPPLY
@@ -797,7 +803,7 @@ def controller_output_finger(
         desired = st[ST.sensitivity, f] * force_target[f]
         case = _SUPPLY
     elif offset_given:
-        desired = force_target[f] * c[CTRL_K.servo_stiffness]  # what it asks of the servo
+        desired = given * c[CTRL_K.servo_stiffness]  # what it asks of the servo
         case = _SUPPLY
     else:
         direction = motion_direction(vr, error, c[CTRL_K.motion_threshold])
@@ -830,7 +836,7 @@ def controller_output_finger(
         measured = -force if targeted else robot_now
         hold = at_rest_on_target(desired, measured, v, c)
     if offset_given:
-        new_offset, new_integral, derivative, rate = force_target[f], 0.0, 0.0, 0.0
+        new_offset, new_integral, derivative, rate = given, 0.0, 0.0, 0.0
     else:
         new_offset, new_integral, derivative, rate = pid_update(
             reference - robot_est, robot_est, st[ST.pid_prev_measured, f],

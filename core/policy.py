@@ -10,12 +10,12 @@ every session of a batch, (sessions, 5, 6) to (sessions, 5). The action runs ove
 it, as after every controller.
 
 On a device the control loop never waits on a policy longer than its budget, half the
-period (``PolicyRunner``): the policy answers from a thread of its own, and a period
+period (``PolicyRunner``): the policy answers from a process of its own, and a period
 it does not answer in time (``late``), answers with the wrong shape (``rejected``) or
 with an exception (``errors``) is counted and held (IDLE commands) while the session
 runs on. A simulation (``sim``, ``batch``, ``compare``) waits for every answer, so that
-its figures do not depend on the machine's speed, and counts those over budget
-(``slow``).
+its figures do not depend on the machine's speed, counts those over budget
+(``slow``), and ends at a wrong answer or an exception.
 ``load_policy`` refuses, with one line (``PolicyError``), a policy that does not load;
 ``probe`` one that answers a sample observation with the wrong shape or too slowly.
 """
@@ -26,11 +26,13 @@ import functools
 import importlib
 import importlib.util
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -63,10 +65,10 @@ OBS_LOW = np.array([low for _, low, _ in OBSERVATION])
 OBS_HIGH = np.array([high for _, _, high in OBSERVATION])
 BUDGET_OF_PERIOD = 0.5
 """A policy answers within this share of the period, or its period is held."""
-SWITCH_INTERVAL_S = 0.0005
-"""While a policy runs, the interpreter hands the processor between threads this often
-(``sys.setswitchinterval``; Python's default is 5 ms, half a period): the policy's
-thread then answers, and the loop's wakes at its deadline, within it."""
+START_TIMEOUT_S = 10.0
+"""How long a device's session waits for its policy's process to have loaded it, s."""
+CLOSE_TIMEOUT_S = 0.5
+"""How long the session's end waits for the policy's process to end before killing it."""
 
 
 class PolicyError(ValueError):
@@ -100,7 +102,13 @@ def _module(name: str) -> object:
         spec = importlib.util.spec_from_file_location(f"amadeo_policy_{path.stem}", path)
         assert spec is not None and spec.loader is not None
         module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+        # Registered while it runs, as an import is: dataclasses and pickle look it up.
+        sys.modules[spec.name] = module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            sys.modules.pop(spec.name, None)
+            raise
         return module
     if "" not in sys.path and str(Path.cwd()) not in sys.path:
         sys.path.insert(0, str(Path.cwd()))  # a module beside the user, as python -m finds
@@ -161,61 +169,97 @@ def action_of(raw: object, sessions: int) -> np.ndarray | None:
     return a if a.shape == (sessions, N_FINGERS) else None
 
 
+def answers(policy: Policy, obs: np.ndarray) -> tuple[list[np.ndarray | None], str | None]:
+    """The policy's action for each session of ``obs`` (sessions, 5, 6): a (5,) array,
+    or None where its answer is not 5 numbers; or, if the policy (or turning its answer
+    into numbers) raised, no actions and the exception in one line."""
+    n = obs.shape[0]
+    try:
+        if policy.batched:
+            got = action_of(policy.act(obs), n)
+            return ([None] * n if got is None else list(got)), None
+        return [_first(action_of(policy.act(o), 1)) for o in obs], None
+    except Exception as exc:  # noqa: BLE001 - the user's code: counted, held
+        return [], f"{type(exc).__name__}: {exc}"
+
+
+def _first(a: np.ndarray | None) -> np.ndarray | None:
+    return None if a is None else a[0]
+
+
+def budget_s(period_s: float, n_sessions: int = 1) -> float:
+    """How long a policy may take to answer a period of ``n_sessions`` sessions, s."""
+    return BUDGET_OF_PERIOD * period_s * n_sessions
+
+
+class Children(Protocol):
+    """How a runner starts the policy's process and lets it go (``amadeo_tui.lifeline``:
+    a child that cannot outlive this process; ``core`` imports no UI module, so the
+    session's wiring hands it over)."""
+
+    def start(
+        self, target: Callable[..., None], args: tuple[object, ...], name: str, *, daemon: bool
+    ) -> tuple[BaseProcess, Connection]: ...
+
+    def release(self, conn: Connection) -> None: ...
+
+
 class PolicyRunner:
     """Calls a policy each period: ``act`` returns the period's action and the sessions
-    it holds. An answer of the wrong shape, or an exception, holds the sessions it
-    concerns. Each is counted (``counts``), with every call.
+    it holds. Every call is counted (``counts``), with what went wrong.
 
-    ``realtime`` (a device's session): the policy answers from a thread of its own
-    and the loop waits at most ``budget_s`` (``BUDGET_OF_PERIOD`` of the period); a
-    period it did not answer in time, or while it was still busy with an earlier one,
-    is held (``policy_late``). Otherwise (a simulation, whose time is not the wall
-    clock's): the policy is called directly and its answer always used, so that a
-    simulation gives the same figures however fast the machine; a call that took
-    longer than the budget (half a period per session) is counted
-    (``policy_slow``)."""
+    With ``children`` (a device's session, one session): the policy answers from a
+    process of its own, so that nothing it does (a C call that keeps Python's lock, a
+    hang, a crash) can hold up the loop, which waits at most ``budget_s``, half the
+    period. A period it did not answer in time, or while still busy with an earlier
+    one, is held (``policy_late``), as is one it answered wrongly (``policy_rejected``)
+    or with an exception (``policy_errors``), and every period once its process is
+    gone (``policy_errors``); the loop runs on. Without (a simulation, whose time is not
+    the wall clock's): the policy is called directly and its answer always used, so
+    that a simulation gives the same figures however fast the machine; a call over
+    budget (half a period a session) is counted (``policy_slow``), and a wrong answer
+    or an exception ends the run with a PolicyError (its figures would not be the
+    policy's)."""
 
     def __init__(
-        self, policy: Policy, n_sessions: int, period_s: float, realtime: bool = True
+        self,
+        policy: Policy,
+        n_sessions: int,
+        period_s: float,
+        children: Children | None = None,
     ) -> None:
         self.policy = policy
         self.n_sessions = n_sessions
-        self.realtime = realtime
-        self.budget_s = BUDGET_OF_PERIOD * period_s * (1 if realtime else n_sessions)
-        late = "policy_late" if realtime else "policy_slow"
+        self.realtime = children is not None
+        self.budget_s = budget_s(period_s, 1 if self.realtime else n_sessions)
+        late = "policy_late" if self.realtime else "policy_slow"
         self.counts = {"policy_calls": 0, late: 0, "policy_rejected": 0, "policy_errors": 0}
         self.first_problem: str | None = None
         """The first late, slow, rejected or failed period's one-line description."""
-        self._go = threading.Event()
-        self._done = threading.Event()
-        self._busy = False
-        self._closed = False
-        self._obs = np.zeros((n_sessions, N_FINGERS, len(OBSERVATION)))
-        self._answers: list[object] = []
-        self._failure: BaseException | None = None
-        self._switch = sys.getswitchinterval()
-        if realtime:
-            sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL_S))
-            self._thread = threading.Thread(target=self._serve, name="amadeo-policy", daemon=True)
-            self._thread.start()
+        self._children = children
+        self._seq = 0
+        self._pending: int | None = None
+        """The period the policy's process is still answering (None: it is free)."""
+        self._gone: str | None = None
+        if children is not None:
+            self._process, self._conn = children.start(
+                _serve_policy, (policy.spec,), "amadeo-policy", daemon=True
+            )
+            self._started(policy.spec)
 
-    def _answer(self, obs: np.ndarray) -> None:
-        """The policy's answers to ``obs`` (or its exception), kept for ``_actions``."""
-        act = self.policy.act
+    def _started(self, spec: str) -> None:
+        """Wait for the policy's process to have loaded it; a PolicyError if it cannot."""
+        text = f"its process did not start within {START_TIMEOUT_S:g} s"
         try:
-            self._answers = [act(obs)] if self.policy.batched else [act(o) for o in obs]
-            self._failure = None
-        except Exception as exc:  # noqa: BLE001 - the user's code: counted, held
-            self._answers, self._failure = [], exc
-
-    def _serve(self) -> None:
-        while True:
-            self._go.wait()
-            self._go.clear()
-            if self._closed:
-                return
-            self._answer(self._obs)
-            self._done.set()
+            if self._conn.poll(START_TIMEOUT_S):
+                kind, text = self._conn.recv()
+                if kind == "ready":
+                    return
+        except (EOFError, OSError):
+            self._process.join(1.0)
+            text = f"its process ended at its start (exit code {self._process.exitcode})"
+        self.close()
+        raise PolicyError(text if text.startswith("policy ") else f"policy {spec!r}: {text}")
 
     def _problem(self, kind: str, text: str) -> None:
         self.counts[kind] += 1
@@ -225,92 +269,147 @@ class PolicyRunner:
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The action of every finger (sessions × 5, flat; zeros where held) for the
         observation (sessions, 5, 6), and the sessions held (None: none)."""
-        n = self.n_sessions
-        action = np.zeros(n * N_FINGERS)
-        held = np.ones(n, dtype=bool)
-        ms = f"{self.budget_s * 1e3:g} ms"
+        action = np.zeros(self.n_sessions * N_FINGERS)
+        held = np.ones(self.n_sessions, dtype=bool)
         if not self.realtime:
             self.counts["policy_calls"] += 1
             start = time.perf_counter()
-            self._answer(obs)
+            per_session, failure = answers(self.policy, obs)
             if time.perf_counter() - start > self.budget_s:
+                ms = f"{self.budget_s * 1e3:g} ms"
                 self._problem("policy_slow", f"the policy took more than {ms} to answer")
-            return self._actions(action, held)
-        if self._busy and not self._done.is_set():
+            if failure is not None or any(a is None for a in per_session):
+                raise PolicyError(f"policy {self.policy.spec!r} {_wrong(failure)}")
+            return self._actions(per_session, failure, action, held)
+        if self._gone is not None:
+            self._problem("policy_errors", self._gone)
+            return action, held
+        try:
+            return self._ask(obs, action, held)
+        except (EOFError, OSError):
+            self._process.join(0.1)
+            self._gone = f"the policy's process ended (exit code {self._process.exitcode})"
+            self._problem("policy_errors", self._gone)
+            return action, held
+
+    def _ask(
+        self, obs: np.ndarray, action: np.ndarray, held: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One period through the policy's process, at most ``budget_s``."""
+        conn = self._conn
+        while self._pending is not None and conn.poll(0):
+            if conn.recv()[0] == self._pending:  # a late answer: too late to use
+                self._pending = None
+        if self._pending is not None:
             self._problem("policy_late", "the policy was still busy with an earlier period")
             return action, held
         self.counts["policy_calls"] += 1
-        self._busy = True
-        self._obs = obs
-        self._done.clear()
-        self._go.set()
-        if not self._done.wait(self.budget_s):
-            self._problem("policy_late", f"the policy did not answer within {ms}")
-            return action, held
-        self._busy = False
-        return self._actions(action, held)
+        self._seq += 1
+        deadline = time.monotonic() + self.budget_s
+        conn.send((self._seq, obs))
+        self._pending = self._seq
+        while conn.poll(max(0.0, deadline - time.monotonic())):
+            seq, per_session, failure = conn.recv()
+            if seq == self._seq:
+                self._pending = None
+                return self._actions(per_session, failure, action, held)
+        ms = f"{self.budget_s * 1e3:g} ms"
+        self._problem("policy_late", f"the policy did not answer within {ms}")
+        return action, held
 
     def _actions(
-        self, action: np.ndarray, held: np.ndarray
+        self,
+        per_session: list[np.ndarray | None],
+        failure: str | None,
+        action: np.ndarray,
+        held: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """The answers into ``action``; the sessions without a usable one stay held."""
-        n = self.n_sessions
-        if self._failure is not None:
-            exc = self._failure
-            self._problem("policy_errors", f"the policy failed: {type(exc).__name__}: {exc}")
+        if failure is not None:
+            self._problem("policy_errors", f"the policy failed: {failure}")
             return action, held
-        if self.policy.batched:
-            got = action_of(self._answers[0], n)
-            per_session = [None] * n if got is None else list(got)
-        else:
-            per_session = [action_of(a, 1) for a in self._answers]
         for s, a in enumerate(per_session):
             if a is None:
-                self._problem(
-                    "policy_rejected", f"the policy's action is not {N_FINGERS} numbers a session"
-                )
+                self._problem("policy_rejected", f"the policy {_wrong(None)}")
                 continue
-            action[s * N_FINGERS : (s + 1) * N_FINGERS] = a.reshape(-1)
+            action[s * N_FINGERS : (s + 1) * N_FINGERS] = a
             held[s] = False
         return action, (held if held.any() else None)
 
     def close(self) -> None:
-        """Stop the policy's thread (it ends once a call in progress returns)."""
-        if not self._closed:
-            self._closed = True
-            if self.realtime:
-                self._go.set()
-                sys.setswitchinterval(self._switch)
+        """Let the policy's process go: it ends at once, or is ended (a hung policy)."""
+        children, self._children = self._children, None
+        if children is None:
+            return
+        children.release(self._conn)
+        self._process.join(CLOSE_TIMEOUT_S)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(CLOSE_TIMEOUT_S)
 
 
-def probe(policy: Policy, period_s: float, calls: int = 5) -> None:
-    """Call ``policy`` on a sample observation, once to warm it up and ``calls`` times
-    timed; a PolicyError (one line) if it fails, answers with the wrong shape, or its
-    median answer takes longer than its budget (half the period)."""
-    budget = BUDGET_OF_PERIOD * period_s
-    obs = sample_observation(1)
+def _wrong(failure: str | None) -> str:
+    if failure is not None:
+        return f"failed: {failure}"
+    return f"answered with something that is not {N_FINGERS} numbers a session"
+
+
+def _serve_policy(conn: Connection, spec: str) -> None:
+    """The policy's process: load it, then answer each (period, observation) until the
+    session's end closes the pipe."""
+    try:
+        policy = load_policy(spec)
+    except PolicyError as exc:
+        conn.send(("failed", str(exc)))
+        return
+    conn.send(("ready", ""))
+    while True:
+        try:
+            seq, obs = conn.recv()
+        except (EOFError, OSError):
+            return
+        conn.send((seq, *answers(policy, obs)))
+
+
+def probe(policy: Policy, period_s: float, n_sessions: int = 1, calls: int = 5) -> None:
+    """Call ``policy`` on a sample observation of ``n_sessions`` sessions (one, for a
+    policy that is not batched), once to warm it up and ``calls`` times timed; a
+    PolicyError (one line) if it fails, answers with the wrong shape, or its median
+    answer takes longer than its budget (half the period a session)."""
+    n = n_sessions if policy.batched else 1
+    budget = budget_s(period_s, n)
+    obs = sample_observation(n)
     took = []
     for _ in range(calls + 1):
         start = time.perf_counter()
         try:
             raw = policy.act(obs if policy.batched else obs[0])
+            wrong = action_of(raw, n) is None
         except Exception as exc:  # noqa: BLE001
             raise PolicyError(
                 f"policy {policy.spec!r} failed on a sample observation: "
                 f"{type(exc).__name__}: {exc}"
             ) from None
         took.append(time.perf_counter() - start)
-        if action_of(raw, 1) is None:
-            shape = np.shape(raw) if isinstance(raw, np.ndarray | list | tuple) else type(raw)
+        if wrong:
             raise PolicyError(
-                f"policy {policy.spec!r} returned {shape}, not {N_FINGERS} numbers (one per finger)"
+                f"policy {policy.spec!r} returned {_shape(raw)}, not {N_FINGERS} numbers "
+                "(one per finger)" + (f" for each of {n} sessions" if policy.batched else "")
             )
     median = float(np.median(took[1:]))
     if median > budget:
         raise PolicyError(
             f"policy {policy.spec!r} takes {median * 1e3:.1f} ms to answer, more than "
-            f"its {budget * 1e3:g} ms (half the {period_s * 1e3:g} ms period)"
+            f"its {budget * 1e3:g} ms (half the {period_s * 1e3:g} ms period"
+            + (f" a session, {n} sessions)" if n > 1 else ")")
         )
+
+
+def _shape(raw: object) -> object:
+    try:
+        return np.shape(raw) if isinstance(raw, np.ndarray | list | tuple) else type(raw)
+    except ValueError:  # a ragged list
+        return "a ragged list"
 
 
 def action_bounds(action: Action, max_force_n: float, servo_n_per_mm: float) -> float:

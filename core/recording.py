@@ -101,6 +101,7 @@ EVENT_LEVELS = {
     "tyros_reconnected": WARNING,
     "tyros_rom_changed": WARNING,
     "stream_failed": ERROR,
+    "policy_held": WARNING,
 }
 """The level of each session event kind (INFO for the others)."""
 

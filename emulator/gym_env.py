@@ -148,7 +148,7 @@ class AmadeoEnv(gym.Env[np.ndarray, np.ndarray]):
     table, or ``generate:N:SEED``), from which each ``reset`` draws one with its seed
     (``options={"patient": ...}`` names another for that episode). ``action``:
     ``"force"`` or ``"offset"``. ``work_weight``: the objective's price of a joule of
-    robot work, mm²·s. ``sensitivity``: the knobs, 0-1 (they scale a force action)."""
+    robot work, mm²·s. ``sensitivity``: the knobs, 0-1 (they scale either action)."""
 
     metadata: dict[str, Any] = {"render_modes": []}
 

@@ -158,13 +158,14 @@ def kill_the_session(out: Path) -> SessionKilled:
         term.close()
 
 
-def kill_the_command(command: list[str], ready: str) -> float | None:
-    """``amadeo COMMAND`` killed once ``ready`` is on its screen and its children run:
+def kill_the_command(command: list[str], ready: str, children: int = 0) -> float | None:
+    """``amadeo COMMAND`` killed once ``ready`` is on its screen and its ``children``
+    (processes under it; 0: a console's session and emulator, or a run's emulator) run:
     s from the kill to the last of them gone (None: some stayed)."""
     term = amadeo(*command)
     try:
         term.wait_for(ready, 90)
-        wanted = 2 if command[0] == "console" else 1  # session + emulator, or emulator
+        wanted = children or (2 if command[0] == "console" else 1)
         end = time.monotonic() + 30
         while len(descendants(term.pid)) < wanted:
             assert time.monotonic() < end, "the command's children did not start"

@@ -208,3 +208,16 @@ def test_absurd_actions_are_held_by_the_nan_guard_and_the_safety_stage(
         assert kinds == {"nan_recovery"}
         assert len(loop.controller.events) == 50 * N_FINGERS
     assert max(f.peak_force_n for f in env.summary().fingers) < 2 * safety.max_force_n
+
+
+def test_the_knobs_scale_an_offset_action() -> None:
+    """A therapist's knob at k scales a 4 mm offset to k x 4 mm (at 0, no push): the
+    first period's setpoints, from the same state, differ by exactly that."""
+    first = {}
+    for k in (0.0, 0.5, 1.0):
+        env = AmadeoEnv("moderate", action="offset", duration_s=0.1, sensitivity=k)
+        env.reset(seed=2)
+        env.step(np.full(N_FINGERS, 4.0))
+        first[k] = np.asarray(env.sim.command[2])
+    np.testing.assert_allclose(first[0.5] - first[0.0], 2.0, atol=1e-9)
+    np.testing.assert_allclose(first[1.0] - first[0.0], 4.0, atol=1e-9)

@@ -68,16 +68,24 @@ def test_a_killed_session_process_is_shown_and_its_stop_says_it_was_not_sent(
     assert seen.left == []
 
 
+POLICY = ["--controller", "python:amadeo_console.core.policy:pid_assistance"]
+
+
 @pytest.mark.parametrize(
-    ("command", "ready"),
+    ("command", "ready", "children"),
     [
-        (["run", "--device", "emulator", "--duration", "60", "--no-record"], "session"),
-        (["console", "--device", "emulator", "--duration", "60", "--no-record"], "ready"),
-    ],
-    ids=["run", "console"],
+        (["run", "--device", "emulator", "--duration", "60", "--no-record"], "session", 1),
+        (["console", "--device", "emulator", "--duration", "60", "--no-record"], "ready", 2),
+        # The emulator and the policy's process.
+        (["run", "--device", "emulator", *POLICY, "--duration", "60", "--no-record"], "session", 2),
+    ],  # fmt: skip
+    ids=["run", "console", "run-policy"],
 )
-def test_no_process_outlives_a_killed_command(command: list[str], ready: str) -> None:
-    left = kill_the_command(command, ready)  # run: its progress bar; console: its screen
+def test_no_process_outlives_a_killed_command(
+    command: list[str], ready: str, children: int
+) -> None:
+    # run: its progress bar; console: its screen
+    left = kill_the_command(command, ready, children)
     assert left is not None and left < LEFT_S
 
 

@@ -21,16 +21,19 @@ from amadeo_console.tui.sessions import SessionRequest, SetupError, build_sessio
 from tests.test_bad_files import run_cli
 
 POLICIES = '''
-import threading
+import os
+import pathlib
 import time
 import numpy as np
 
-GATE = threading.Event()
-"""What a ``late`` policy waits for, on its late calls (the test opens it)."""
+GATE = pathlib.Path(__file__).with_suffix(".gate")
+"""What a ``late`` policy waits for, on its late calls: this file (the test makes it;
+the policy runs in a process of its own on a device)."""
 
 class Counting:
     """pid's assistance would be better; zeros are enough here. Misbehaves on the calls
-    ``bad`` names (the probe makes the first six)."""
+    ``bad`` names (in a simulation the probe makes the first six; on a device the
+    policy's process loads one of its own)."""
 
     def __init__(self, bad=(), how="sleep", value=0.0):
         self.calls, self.bad, self.how, self.value = 0, set(bad), how, value
@@ -41,7 +44,15 @@ class Counting:
             if self.how == "sleep":
                 time.sleep(0.05)
             elif self.how == "wait":
-                GATE.wait(10.0)
+                deadline = time.monotonic() + 10.0
+                while not GATE.exists() and time.monotonic() < deadline:
+                    time.sleep(0.0005)
+            elif self.how == "hog":
+                pow(7, 1_000_000)  # a C call that keeps Python's lock, about 0.25 s
+            elif self.how == "exit":
+                os._exit(3)
+            elif self.how == "overflow":
+                return [10**400] * 5
             elif self.how == "raise":
                 raise RuntimeError("boom")
             elif self.how == "shape":
@@ -60,6 +71,30 @@ def sleepy():
 
 def failing():
     return Counting(bad=range(40, 43), how="raise")
+
+def hog():
+    return Counting(bad={40}, how="hog")
+
+def dying():
+    return Counting(bad={40}, how="exit")
+
+def ragged():
+    return lambda obs: [1.0, [2.0, 3.0]]
+
+def overflowing():
+    return Counting(bad=range(40, 43), how="overflow")
+
+def overflowing_at_once():
+    return lambda obs: [10**400] * 5
+
+class Batched:
+    batched = True
+
+    def __call__(self, obs):
+        return np.zeros(5)  # one session's answer, whatever the batch
+
+def batched_wrong():
+    return Batched()
 
 def misshapen():
     return Counting(bad=range(40, 43), how="shape")
@@ -103,6 +138,7 @@ def policies(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     folder = tmp_path_factory.mktemp("policies")
     path = folder / f"{MODULE}.py"
     path.write_text(textwrap.dedent(POLICIES), encoding="utf-8")
+    path.with_suffix(".gate").unlink(missing_ok=True)
     sys.path.insert(0, str(folder))
     yield path
     sys.path.remove(str(folder))
@@ -134,13 +170,9 @@ def run_steps(  # noqa: ANN201
     records = []
     for record in session.steps():
         records.append(record)
-        if realtime:
-            # A device's loop waits for the device's state most of each period; one
-            # that never waits can keep the policy's thread from the GIL for 100s of ms.
-            time.sleep(0.001)
         held = sum(r.command.mode == Mode.IDLE for r in records)
         if open_after is not None and held == open_after:
-            importlib.import_module(MODULE).GATE.set()
+            importlib.import_module(MODULE).GATE.touch()
     return session, records
 
 
@@ -153,6 +185,8 @@ def run_steps(  # noqa: ANN201
         ("wrong_shape", "returned (3,), not 5 numbers"),
         ("slow", "more than its 5 ms (half the 10 ms period)"),
         ("bad_action", "its action must be one of force, offset"),
+        ("ragged", "returned a ragged list, not 5 numbers"),
+        ("overflowing_at_once", "failed on a sample observation: OverflowError"),
     ],
 )
 def test_a_policy_that_cannot_run_is_refused_in_one_line(
@@ -188,12 +222,18 @@ def test_a_module_that_does_not_load_is_one_line() -> None:
 
 @pytest.mark.parametrize(
     ("factory", "count"),
-    [("late", "policy_late"), ("failing", "policy_errors"), ("misshapen", "policy_rejected")],
+    [
+        ("late", "policy_late"),
+        ("failing", "policy_errors"),
+        ("misshapen", "policy_rejected"),
+        ("overflowing", "policy_errors"),
+    ],
 )
 def test_a_late_wrong_or_failing_answer_is_counted_and_held(
     policies: Path, factory: str, count: str
 ) -> None:
-    """Calls 40-42 of the policy misbehave (34-36 of the session's; the late one waits
+    """Calls 40-42 of the policy misbehave (the session's periods 40-42: its process
+    loads a policy of its own, which the start's probe did not call; the late one waits
     until 10 periods were held): each period it did not answer rightly in time is
     counted and its command is IDLE, and the session runs every period."""
     session, records = run_steps(f"python:{MODULE}:{factory}", 3.0, 10, realtime=True)
@@ -205,7 +245,7 @@ def test_a_late_wrong_or_failing_answer_is_counted_and_held(
     )
     assert counts[count] >= (10 if factory == "late" else 3)
     assert late_or_wrong == len(idle)
-    assert idle[0] == pytest.approx(0.33)  # the 34th period
+    assert idle[0] == pytest.approx(0.39)  # the 40th period
     assert any(r.command.mode == Mode.ACTIVE for r in records if r.t > idle[-1])
     kinds = [e["event"] for e in session.summary().events]
     assert kinds.count("policy_held") == 1
@@ -345,3 +385,73 @@ def test_the_console_s_session_process_runs_a_policy_on_the_emulator() -> None:
     assert summary is not None and summary.controller == mine
     assert summary.safety["policy_calls"] > 50
     assert summary.safety["policy_errors"] == summary.safety["policy_rejected"] == 0
+
+
+def test_on_a_device_a_policy_that_keeps_python_s_lock_does_not_stall_the_loop(
+    policies: Path,
+) -> None:
+    """Call 40 keeps Python's lock about 0.25 s in a C call; in its own process it
+    cannot hold up the loop, which holds those periods and runs on over UDP (a thread
+    would have stopped the loop, and the emulator's watchdog latched SAFE)."""
+    session, records = run_steps(spec(policies, "hog"), 2.0, device="emulator")
+    counts = session.summary().safety
+    idle = [r.t for r in records if r.command.mode == Mode.IDLE]
+    assert counts["policy_late"] >= 10 and len(idle) == counts["policy_late"]
+    assert session.steps_done == len(records) >= 190 and session.ended is None
+    assert not any(r.state.safe for r in records)
+    assert any(r.command.mode == Mode.ACTIVE for r in records if r.t > idle[-1])
+
+
+def test_a_policy_process_that_dies_holds_every_period_after(policies: Path) -> None:
+    """Its process ends (``os._exit(3)``) at call 40."""
+    session, records = run_steps(spec(policies, "dying"), 1.0, realtime=True)
+    counts = session.summary().safety
+    held = [r for r in records if r.command.mode == Mode.IDLE]
+    assert len(records) == 100 and len(held) == 61  # periods 40-100
+    # Late until its end reaches the pipe (the kernel frees its memory first), then
+    # failed: every period after, with the loop running on.
+    assert counts["policy_late"] + counts["policy_errors"] == 61
+    assert counts["policy_errors"] >= 1 and counts["policy_calls"] == 40
+    assert session.policy is not None
+    assert session.policy._gone == "the policy's process ended (exit code 3)"
+
+
+def test_the_policy_s_process_ends_with_its_session(policies: Path) -> None:
+    session, _ = run_steps(spec(policies, "zeros"), 0.2, realtime=True)
+    assert session.policy is not None and not session.policy._process.is_alive()
+
+
+def test_in_a_simulation_a_wrong_answer_ends_the_run_in_one_line(policies: Path) -> None:
+    cases = [
+        ["run", "--controller", spec(policies, "failing"), "--duration", "1", "--no-record"],
+        ["batch", "--controller", spec(policies, "misshapen"), "--patients", "mild",
+         "--duration", "1"],
+        ["batch", "--controller", spec(policies, "batched_wrong"), "--patients",
+         "mild,severe", "--duration", "1"],
+    ]  # fmt: skip
+    failing, misshapen, batched = run_cli(cases)
+    for res in (failing, misshapen, batched):
+        assert res.code == 2 and res.stderr.startswith("error: policy 'python:"), res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert "failed: RuntimeError: boom" in failing.stderr
+    assert "not 5 numbers a session" in misshapen.stderr
+    assert "not 5 numbers (one per finger) for each of 2 sessions" in batched.stderr
+
+
+def test_a_policy_file_with_a_dataclass_loads(tmp_path: Path) -> None:
+    path = tmp_path / "dataclass_policy.py"
+    path.write_text(
+        "from __future__ import annotations\n"
+        "from dataclasses import dataclass\n"
+        "import numpy as np\n\n"
+        "@dataclass\n"
+        "class Gain:\n"
+        "    k: float = 0.0\n\n"
+        "    def __call__(self, obs: np.ndarray) -> np.ndarray:\n"
+        "        return self.k * (obs[:, 3] - obs[:, 0])\n\n"
+        "def policy() -> Gain:\n"
+        "    return Gain(0.1)\n",
+        encoding="utf-8",
+    )
+    session, records = run_steps(f"python:{path}:policy", 0.2)
+    assert len(records) == 20 and session.summary().safety["policy_calls"] == 20
