@@ -211,15 +211,15 @@ def controller_variant(
     """``--controller`` with the ablation flags as its modifiers (one-line error)."""
     from amadeo_console.core.variants import Variant
 
-    extra = [
-        name
-        for name, on in (
-            ("frozen", frozen),
-            ("zero", zero_weights),
-            ("persistence", estimate == Estimate.PERSISTENCE),
-        )
-        if on
-    ]
+    flags = (
+        ("frozen", "--frozen", frozen),
+        ("zero", "--zero-weights", zero_weights),
+        ("persistence", "--estimate persistence", estimate == Estimate.PERSISTENCE),
+    )
+    extra = [name for name, _, on in flags if on]
+    given = [option for _, option, on in flags if on]
+    if given and controller.startswith("python:"):
+        fail(f"--controller: {given[0]} is for the RLNN's controllers, not a policy")
     try:
         return Variant.parse("+".join([controller, *extra]))
     except ValueError as exc:

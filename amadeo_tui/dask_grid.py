@@ -74,10 +74,20 @@ def run_grid(
     progress: Callable[[float], None] | None = None,
 ) -> list[object]:
     """``function(*task)`` for every task on the cluster, in the tasks' order;
-    ``progress(fraction done)`` as each finishes."""
+    ``progress(fraction done)`` as each finishes. A task's own one-line error (a
+    ValueError: a bad patient or policy) comes as it is; anything else the cluster
+    raises (a worker killed, a worker without this package) is a SetupError."""
     *_, as_completed = _imports()
     futures = [client.submit(function, *task, pure=False) for task in tasks]
-    for done, _ in enumerate(as_completed(futures), start=1):
-        if progress is not None:
-            progress(done / len(futures))
-    return client.gather(futures)
+    try:
+        for done, _ in enumerate(as_completed(futures), start=1):
+            if progress is not None:
+                progress(done / len(futures))
+        return client.gather(futures)
+    except ValueError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the cluster's: one line
+        why = str(exc).splitlines()[0] if str(exc) else ""
+        raise SetupError(
+            f"the Dask cluster failed the grid: {type(exc).__name__}{': ' if why else ''}{why}"
+        ) from None

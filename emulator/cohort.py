@@ -77,8 +77,12 @@ def _cell(text: str, where: str) -> float | list[float]:
 def read_table(path: Path) -> list[PatientParams]:
     """A cohort table (``.csv``): one patient a row (see the module)."""
     try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
+        # utf-8-sig: a spreadsheet's "CSV UTF-8" starts with a byte-order mark.
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            rows = [
+                {None if k is None else k.strip(): v for k, v in row.items()}
+                for row in csv.DictReader(fh)
+            ]
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise PatientFileError(f"cannot read cohort {path}: {exc}") from None
     if not rows:
@@ -90,7 +94,7 @@ def read_table(path: Path) -> list[PatientParams]:
             raise PatientFileError(f"{where}: the row's cells do not match the header")
         table: dict[str, object] = {}
         for key, text in row.items():
-            key = key.strip()
+            assert key is not None  # a row longer than the header was refused above
             if key in ("name", "base") or not text.strip():
                 continue
             table[key] = _cell(text, f"{where}: {key}")

@@ -28,6 +28,15 @@ def test_a_table_row_is_a_patient_with_its_base(tmp_path: Path) -> None:
     assert p2.gain_n_per_mm == preset("severe").gain_n_per_mm
 
 
+def test_a_spreadsheet_s_table_with_a_byte_order_mark_and_spaces_reads(tmp_path: Path) -> None:
+    """Excel's "CSV UTF-8" starts with a byte-order mark; headers may have spaces."""
+    table = tmp_path / "cohort.csv"
+    table.write_bytes(b"\xef\xbb\xbfname, base ,strength_n\np1, severe ,2.5\n")
+    (p1,) = load_patients(str(table))
+    assert p1.name == "p1" and p1.strength_n == (2.5,) * 5
+    assert p1.gain_n_per_mm == preset("severe").gain_n_per_mm
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [
@@ -64,10 +73,19 @@ def test_the_generator_is_seeded_and_between_healthy_and_severe() -> None:
     assert strengths.std() > 1.0  # they differ from one another
 
 
-@pytest.mark.parametrize("spec", ["generate:x", "generate:3:1:2", "generate:0", "generate:3:-1"])
-def test_a_bad_generator_spec_is_one_line(spec: str) -> None:
-    with pytest.raises(PatientFileError):
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("generate:x", "'generate:x': use generate:N or generate:N:SEED"),
+        ("generate:3:1:2", "'generate:3:1:2': use generate:N"),
+        ("generate:0", "holds 1-10000 patients, not 0"),
+        ("generate:3:-1", "'generate:3:-1': use generate:N"),
+    ],
+)
+def test_a_bad_generator_spec_is_one_line(spec: str, message: str) -> None:
+    with pytest.raises(PatientFileError) as caught:
         load_patients(spec)
+    assert message in str(caught.value) and "\n" not in str(caught.value)
 
 
 def test_a_preset_or_file_is_a_cohort_of_one() -> None:

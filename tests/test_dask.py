@@ -4,6 +4,8 @@ command, SIGKILL included."""
 
 from __future__ import annotations
 
+import operator
+
 import pytest
 
 pytest.importorskip("distributed")
@@ -31,6 +33,9 @@ def test_a_local_cluster_of_two_workers_gives_the_local_figures() -> None:
     with dask_grid.client_for("local", 2) as client:
         assert len(client.scheduler_info(n_workers=-1)["workers"]) == 2
         there = compare(*args, progress=told.append, dask=client)
+        # A failure that is not a task's one-line error (here a ZeroDivisionError).
+        with pytest.raises(SetupError, match=r"^the Dask cluster failed the grid: Zero"):
+            dask_grid.run_grid(client, operator.truediv, [(1, 2), (1, 0)])
     assert there.to_json() == here.to_json()
     for key, values in here.values.items():
         assert values.tobytes() == there.values[key].tobytes()

@@ -455,3 +455,12 @@ def test_a_policy_file_with_a_dataclass_loads(tmp_path: Path) -> None:
     )
     session, records = run_steps(f"python:{path}:policy", 0.2)
     assert len(records) == 20 and session.summary().safety["policy_calls"] == 20
+
+
+def test_the_rlnn_s_ablation_flags_are_refused_with_a_policy() -> None:
+    mine = "python:amadeo_console.core.policy:pid_assistance"
+    cases = [["run", "--controller", mine, *flag, "--no-record"] for flag in
+             (["--frozen"], ["--zero-weights"], ["--estimate", "persistence"])]  # fmt: skip
+    for res, flag in zip(run_cli(cases), ("--frozen", "--zero-weights", "--estimate"), strict=True):
+        assert res.code == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert f"{flag}" in res.stderr and "is for the RLNN's controllers" in res.stderr
