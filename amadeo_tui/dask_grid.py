@@ -6,7 +6,8 @@ whichever worker runs it. ``local`` starts a ``LocalCluster`` of worker processe
 (one thread each) that end when this process ends, SIGKILL included: Dask's workers
 watch their parent, and each also asks the kernel (``amadeo_tui.lifeline.die_with``).
 An address is a running scheduler's (``tcp://host:8786``); its workers need this
-package installed, and the patient and policy files at the same paths.
+package installed (patients are read here and sent), and a policy's file at the same
+absolute path (each worker loads it).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``amadeo compare`` on Dask: wall time on 1 and 2 local workers against the local run,
 and whether the figures are the same; prints a markdown table.
 
-    .venv/bin/python benchmarks/bench_dask.py            # about 2 minutes on 2 cores
+    .venv/bin/python benchmarks/bench_dask.py            # about a minute on 2 cores
     .venv/bin/python benchmarks/bench_dask.py --quick
 
 The grid: 4 patients (mild, moderate, severe and a generated one) x 4 controllers

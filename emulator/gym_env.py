@@ -217,21 +217,27 @@ class AmadeoVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._rng = np.random.default_rng()
         self._ended = False
 
-    def _start(self, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
-        picks = np.random.default_rng([seed, 2]).integers(len(self.cohort), size=self.num_envs)
-        obs = self.sim.reset([self.cohort[i] for i in picks], seed)
+    def _start(
+        self, seed: int, cohort: list[PatientParams] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        cohort = self.cohort if cohort is None else cohort
+        picks = np.random.default_rng([seed, 2]).integers(len(cohort), size=self.num_envs)
+        obs = self.sim.reset([cohort[i] for i in picks], seed)
         self._ended = False
-        return obs, {"patient": np.array([self.cohort[i].name for i in picks]), "seed": seed}
+        return obs, {"patient": np.array([cohort[i].name for i in picks]), "seed": seed}
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """The batch's seed (as ``amadeo batch --seed``), or one drawn from the last."""
+        """The batch's seed (as ``amadeo batch --seed``), or one drawn from the last;
+        ``options={"patient": ...}``: this batch's patients (the next batches draw from
+        the environment's own again)."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+        cohort = None
         if options and "patient" in options:
-            self.cohort = load_patients(str(options["patient"]))
-        return self._start(_seed_of(self._rng) if seed is None else seed)
+            cohort = load_patients(str(options["patient"]))
+        return self._start(_seed_of(self._rng) if seed is None else seed, cohort)
 
     def step(
         self, actions: np.ndarray

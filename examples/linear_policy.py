@@ -40,10 +40,13 @@ class LinearPolicy:
     batched = True
 
     def __init__(self, weights: np.ndarray) -> None:
-        self.weights = np.asarray(weights, dtype=float).reshape(N_WEIGHTS)
+        """``weights``: (4,), or (sessions, 4), a set for each session of a batch."""
+        self.weights = np.asarray(weights, dtype=float)
+        assert self.weights.shape[-1] == N_WEIGHTS
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return features(np.asarray(obs, dtype=float)) @ self.weights
+        f = features(np.asarray(obs, dtype=float))
+        return (f * self.weights[..., None, :]).sum(axis=-1)
 
 
 def policy() -> LinearPolicy:

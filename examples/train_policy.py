@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from linear_policy import N_WEIGHTS, WEIGHTS, LinearPolicy, features  # noqa: E402
+from linear_policy import N_WEIGHTS, WEIGHTS, LinearPolicy  # noqa: E402
 
 from amadeo_console.core.policy import pid_assistance  # noqa: E402
 from amadeo_console.core.stats import mean_interval, paired  # noqa: E402
@@ -57,11 +57,8 @@ def train(args: argparse.Namespace) -> np.ndarray:
         start = time.perf_counter()
         thetas = mean + spread * rng.normal(size=(pop, N_WEIGHTS))
         thetas[0] = mean
-        weights = np.repeat(thetas, per, axis=0)  # session i runs candidate i // per
-
-        def act(obs: np.ndarray, weights: np.ndarray = weights) -> np.ndarray:
-            return np.einsum("nfk,nk->nf", features(obs), weights)
-
+        # Session i runs candidate i // per.
+        act = LinearPolicy(np.repeat(thetas, per, axis=0))
         scores = episode_returns(env, act, seed=1000 + g).reshape(pop, per).mean(axis=1)
         elite = thetas[np.argsort(-scores)[: max(2, pop // 4)]]
         mean, spread = elite.mean(axis=0), np.maximum(elite.std(axis=0), MIN_SPREAD)

@@ -19,6 +19,7 @@ from amadeo_console.core.metrics import WORK_WEIGHT_MM2_S_PER_J  # noqa: E402
 from amadeo_console.core.policy import pid_assistance  # noqa: E402
 from amadeo_console.core.protocol import N_FINGERS  # noqa: E402
 from amadeo_console.emulator import gym_env  # noqa: E402
+from amadeo_console.emulator.cohort import load_patients  # noqa: E402
 from amadeo_console.emulator.gym_env import AmadeoEnv, AmadeoVectorEnv  # noqa: E402
 from amadeo_console.emulator.patient import preset  # noqa: E402
 from amadeo_console.tui.sessions import SessionRequest, build_session, run_many  # noqa: E402
@@ -85,7 +86,7 @@ def test_an_episode_of_pids_assistance_is_amadeo_run_with_pid(
 
 def test_a_session_with_the_policy_is_a_pid_session() -> None:
     """``--controller python:...pid_assistance``: the session's own path (a period at a
-    time, the policy on its thread) gives pid's session."""
+    time, the policy called each period) gives pid's session."""
     common = {"patient": "mild", "duration_s": 1.5, "seed": 4}
     mine, _ = build_session(SessionRequest(controller=PID_POLICY, **common))
     summary = mine.run()
@@ -158,7 +159,8 @@ def test_the_vector_env_passes_the_checks_and_resets_next_step() -> None:
     env = AmadeoVectorEnv(3, "generate:5:2", duration_s=0.05)
     check_vector_env(env)
     obs, info = env.reset(seed=1)
-    assert len(set(info["patient"])) >= 1
+    cohort = {p.name for p in load_patients("generate:5:2")}
+    assert len(info["patient"]) == 3 and set(info["patient"]) <= cohort
     for k in range(5):
         obs, reward, _, truncated, _ = env.step(np.zeros((3, N_FINGERS)))
         assert truncated.all() == (k == 4)
@@ -192,6 +194,7 @@ def test_absurd_actions_are_held_by_the_nan_guard_and_the_safety_stage(
     env.reset(seed=1)
     safety = env.sim.config.safety
     limit_mm = safety.max_force_n / safety.servo_stiffness_n_per_mm
+    offsets, setpoints = [], []
     for _ in range(50):
         position = env.sim.position.copy()
         obs, reward, *_ = env.step(np.full(N_FINGERS, value))
@@ -200,10 +203,16 @@ def test_absurd_actions_are_held_by_the_nan_guard_and_the_safety_stage(
         assert ((setpoint >= 0.0) & (setpoint <= 100.0)).all()
         assert (np.abs(setpoint - position) <= limit_mm + 1e-9).all()
         assert np.isfinite(obs).all() and np.isfinite(reward)
+        offsets.append(setpoint - position)
+        setpoints.append(np.array(setpoint))
     loop = env.sim.loop
     kinds = {e for _, _, e in loop.controller.events}
+    pushed = np.array(offsets)
     if np.isfinite(value):
         assert loop.safety.counts.force_clamps > 0 and not kinds
+        # Pushed as far as the force limit lets (or to the end of the travel).
+        at_limit = np.isclose(pushed, np.sign(value) * limit_mm) | np.isclose(setpoints, 0.0)
+        assert at_limit.mean() > 0.9 and (np.sign(pushed) != -np.sign(value)).all()
     else:
         assert kinds == {"nan_recovery"}
         assert len(loop.controller.events) == 50 * N_FINGERS
@@ -221,3 +230,13 @@ def test_the_knobs_scale_an_offset_action() -> None:
         first[k] = np.asarray(env.sim.command[2])
     np.testing.assert_allclose(first[0.5] - first[0.0], 2.0, atol=1e-9)
     np.testing.assert_allclose(first[1.0] - first[0.0], 4.0, atol=1e-9)
+
+
+def test_a_vector_reset_s_patient_is_for_that_batch_only() -> None:
+    env = AmadeoVectorEnv(2, "mild", duration_s=0.02)
+    _, info = env.reset(seed=1, options={"patient": "severe"})
+    assert list(info["patient"]) == ["severe", "severe"]
+    env.step(np.zeros((2, N_FINGERS)))
+    env.step(np.zeros((2, N_FINGERS)))  # the episode ends
+    _, _, _, _, info = env.step(np.zeros((2, N_FINGERS)))  # the next batch
+    assert list(info["patient"]) == ["mild", "mild"]

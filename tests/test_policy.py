@@ -293,8 +293,11 @@ def test_absurd_values_from_a_session_policy_are_held(policies: Path, factory: s
     events = {e["event"] for e in session.summary().events}
     if factory == "nan":
         assert events == {"nan_recovery"}
-    else:
+    else:  # 1e9 N: pushed as far as the force limit lets, all but the first periods
         assert safety["force_clamps"] > 0
+        pushed = [np.asarray(r.command.position_setpoint) - np.asarray(r.state.position)
+                  for r in records]  # fmt: skip
+        assert np.isclose(pushed, limit).mean() > 0.9
 
 
 def test_an_offset_policy_pushes_the_fingers_ahead(policies: Path) -> None:
