@@ -19,14 +19,18 @@ from amadeo_console.core import kernels
 from amadeo_console.core.controllers import ControllerConfig, ControllerKind
 from amadeo_console.core.device import Device
 from amadeo_console.core.engine import BatchResult, SafePolicy, Session, SessionInfo, run_batch
-from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease, within_speed
+from amadeo_console.core.exercise import within_speed
 from amadeo_console.core.link import LinkConfig, LinkError, UdpDevice, parse_udp_url
 from amadeo_console.core.policy import PolicyError, PolicyRunner, load_policy, probe
 from amadeo_console.core.protocol import N_FINGERS, Mode, State
 from amadeo_console.core.recording import Recorder, RecordingError, new_recording_path
 from amadeo_console.core.rlnn import RLNNConfig, read_weights
 from amadeo_console.core.variants import Variant
-from amadeo_console.emulator.device import BatchSimulator, SimulatedDevice
+from amadeo_console.emulator.device import (
+    SimulatedDevice,
+    build_batch,
+    intention_for,
+)
 from amadeo_console.emulator.patient import PatientParams, load
 from amadeo_console.emulator.robot import Emulator
 from amadeo_console.emulator.server import STANDALONE_SPIN_S, EmulatorServer, bound_socket
@@ -78,13 +82,6 @@ def at_tyros_speed(config: ControllerConfig) -> ControllerConfig:
     from amadeo_console.core.tyros import slowest_speed_mm_s
 
     return replace(config, exercise=within_speed(config.exercise, slowest_speed_mm_s()))
-
-
-def intention_for(config: ControllerConfig) -> GraspRelease | ContinuousPassiveMotion:
-    """What the emulated patient sees: the exercise of the session's mode."""
-    if config.mode == Mode.PASSIVE:
-        return ContinuousPassiveMotion(config.exercise)
-    return GraspRelease(config.exercise)
 
 
 def emulator_for(req: SessionRequest, base: ControllerConfig | None = None) -> Emulator:
@@ -273,19 +270,6 @@ def build_session(
     except Exception:
         device.close()
         raise
-
-
-def build_batch(
-    patients: list[PatientParams], config: ControllerConfig, seed: int, period_s: float = 0.010
-) -> BatchSimulator:
-    emulator = Emulator(
-        patients,
-        intention_for(config),
-        seed=seed,
-        period_s=period_s,
-        initial_position_mm=config.exercise.rom_min_mm,
-    )
-    return BatchSimulator(emulator)
 
 
 def run_many(

@@ -38,7 +38,7 @@ the learning rate in use; also the RLNN's state rows, in this order."""
 
 SAFETY_K = rows(
     "SafetyConstants", "max_force", "stiffness", "yield_force", "max_step", "position_min",
-    "position_max", "max_velocity",
+    "position_max", "max_velocity", "max_offset",
 )  # fmt: skip
 """The safety stage's constants (``SafetyStage``)."""
 SAFETY_COUNT = rows(

@@ -421,7 +421,7 @@ def safe_finger(f, idle, safe_idle, setpoint, speed, position, force, state, k, 
     it, then the force limit, the yield to a finger pushing beyond it, the slew limit,
     the range; ``idle`` holds it where it is. Updates its ``state`` (``SAFETY_ST``)."""
     stiffness = k[SAFETY_K.stiffness]
-    limit = k[SAFETY_K.max_force] / stiffness
+    limit = k[SAFETY_K.max_offset]
     give = k[SAFETY_K.yield_force] / stiffness
     max_step = k[SAFETY_K.max_step]
     p_min, p_max = k[SAFETY_K.position_min], k[SAFETY_K.position_max]

@@ -43,6 +43,7 @@ from amadeo_console.core.protocol import (
     POSITION_MAX_MM,
     POSITION_MIN_MM,
 )
+from amadeo_console.core.safety import SafetyConfig
 
 PREFIX = "python:"
 """How ``--controller`` names a policy: ``python:module:factory``."""
@@ -412,10 +413,10 @@ def _shape(raw: object) -> object:
         return "a ragged list"
 
 
-def action_bounds(action: Action, max_force_n: float, servo_n_per_mm: float) -> float:
+def action_bounds(action: Action, safety: SafetyConfig) -> float:
     """The action's documented bound, ± (the safety stage limits whatever comes):
     the force limit, N, or the offset that asks it of the servo, mm."""
-    return max_force_n if action == Action.FORCE else max_force_n / servo_n_per_mm
+    return safety.max_force_n if action == Action.FORCE else safety.max_offset_mm
 
 
 class PidAssistance:

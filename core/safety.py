@@ -75,6 +75,12 @@ class SafetyConfig:
         if not self.servo_stiffness_n_per_mm > 0:
             raise ValueError("servo_stiffness_n_per_mm must be > 0")
 
+    @property
+    def max_offset_mm(self) -> float:
+        """The setpoint offset that asks the force limit of the servo: the stage's
+        clamp on every command's offset from the measured position, mm."""
+        return self.max_force_n / self.servo_stiffness_n_per_mm
+
 
 @dataclass(frozen=True)
 class SafetyCounts:
@@ -119,6 +125,7 @@ class SafetyStage:
         k[blocks.SAFETY_K.position_min] = cfg.position_min_mm
         k[blocks.SAFETY_K.position_max] = cfg.position_max_mm
         k[blocks.SAFETY_K.max_velocity] = cfg.max_velocity_cm_s
+        k[blocks.SAFETY_K.max_offset] = cfg.max_offset_mm
         self._k = k
 
     @property

@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
+from amadeo_console.core.controllers import ControllerConfig
+from amadeo_console.core.exercise import ContinuousPassiveMotion, GraspRelease
 from amadeo_console.core.kernels import PARALLEL_MIN_FINGERS
 from amadeo_console.core.protocol import SEQ_MODULUS, Command, Mode, State
 from amadeo_console.core.step_record import PeriodBlock
@@ -21,6 +23,7 @@ from amadeo_console.emulator.closed_loop import (
     run_closed_loop,
     unsupported,
 )
+from amadeo_console.emulator.patient import PatientParams
 from amadeo_console.emulator.robot import Emulator, Truth
 
 if TYPE_CHECKING:
@@ -200,4 +203,33 @@ class BatchSimulator:
         return True
 
 
-__all__ = ["BatchSimulator", "Emulator", "SimulatedDevice", "Truth"]
+def intention_for(config: ControllerConfig) -> GraspRelease | ContinuousPassiveMotion:
+    """What the emulated patient sees: the exercise of the session's mode."""
+    if config.mode == Mode.PASSIVE:
+        return ContinuousPassiveMotion(config.exercise)
+    return GraspRelease(config.exercise)
+
+
+def build_batch(
+    patients: list[PatientParams], config: ControllerConfig, seed: int, period_s: float = 0.010
+) -> BatchSimulator:
+    """A batch of ``patients`` for ``config``'s sessions (``amadeo batch``, the
+    Gymnasium environment), seeded, at the exercise's start."""
+    emulator = Emulator(
+        patients,
+        intention_for(config),
+        seed=seed,
+        period_s=period_s,
+        initial_position_mm=config.exercise.rom_min_mm,
+    )
+    return BatchSimulator(emulator)
+
+
+__all__ = [
+    "BatchSimulator",
+    "Emulator",
+    "SimulatedDevice",
+    "Truth",
+    "build_batch",
+    "intention_for",
+]

@@ -30,14 +30,12 @@ from gymnasium.vector.utils import batch_space
 from amadeo_console.core.choices import Action
 from amadeo_console.core.controllers import ControllerConfig, ControllerKind
 from amadeo_console.core.engine import BatchResult, Loop, SessionInfo, Summary
-from amadeo_console.core.exercise import GraspRelease
 from amadeo_console.core.metrics import WORK_WEIGHT_MM2_S_PER_J, objective
 from amadeo_console.core.policy import OBS_HIGH, OBS_LOW, OBSERVATION, action_bounds
 from amadeo_console.core.protocol import DEFAULT_PERIOD_S, N_FINGERS
 from amadeo_console.emulator.cohort import load_patients
-from amadeo_console.emulator.device import BatchSimulator
+from amadeo_console.emulator.device import build_batch
 from amadeo_console.emulator.patient import PatientParams
-from amadeo_console.emulator.robot import Emulator
 
 ENV_ID = "Amadeo-v0"
 
@@ -50,7 +48,7 @@ def _observation_space() -> gym.spaces.Box:
 
 
 def _action_space(action: Action, config: ControllerConfig) -> gym.spaces.Box:
-    bound = action_bounds(action, config.safety.max_force_n, config.safety.servo_stiffness_n_per_mm)
+    bound = action_bounds(action, config.safety)
     return gym.spaces.Box(-bound, bound, (N_FINGERS,), dtype=np.float64)
 
 
@@ -88,14 +86,7 @@ class SimBatch:
         """A new batch of ``patients`` with ``seed``; the first observation."""
         assert len(patients) == self.n
         config = self.config
-        emulator = Emulator(
-            list(patients),
-            GraspRelease(config.exercise),
-            seed=seed,
-            period_s=self.period_s,
-            initial_position_mm=config.exercise.rom_min_mm,
-        )
-        self.device = BatchSimulator(emulator)
+        self.device = build_batch(list(patients), config, seed, self.period_s)
         self.loop = Loop(config, self.n, self.period_s, np.random.default_rng([seed, 1]))
         self.position, self.force = self.device.start()
         self.patients = list(patients)
