@@ -8,7 +8,6 @@ import importlib
 import json
 import sys
 import textwrap
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from amadeo_console.core.protocol import N_FINGERS, Mode
 from amadeo_console.tui.runner import ProcessRunner
 from amadeo_console.tui.sessions import SessionRequest, SetupError, build_session, policy_runner
 from tests.test_bad_files import run_cli
+from tests.test_runner import run_to_its_end
 
 POLICIES = '''
 import os
@@ -368,20 +368,13 @@ def session_of(req: SessionRequest) -> object:
 
 def test_the_console_s_session_process_runs_a_policy_on_the_emulator() -> None:
     """The console's path: its session process builds the session with the policy,
-    which answers from its thread over UDP; the summary names it and counts its calls."""
+    which answers from a process of its own while the session runs the emulator over
+    UDP; the summary names it and counts its calls."""
     mine = "python:amadeo_console.core.policy:pid_assistance"
     req = SessionRequest(device="emulator", patient="mild", duration_s=1.0, controller=mine)
     runner = ProcessRunner(session_of, req, realtime=True)
     try:
-        deadline = time.monotonic() + 60
-        while runner.snapshot().state == "preparing" and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert runner.snapshot().state == "ready"
-        runner.start()
-        deadline = time.monotonic() + 20
-        while not runner.finished and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert runner.finished
+        run_to_its_end(runner)
     finally:
         runner.stop()
     summary = runner.summary

@@ -59,6 +59,19 @@ def build(req: SessionRequest) -> Session:
     return build_session(req)[0]
 
 
+def run_to_its_end(runner: ProcessRunner) -> None:
+    """Wait for the session process to be ready, start it, wait for its end."""
+    deadline = time.monotonic() + 60
+    while runner.snapshot().state == "preparing" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert runner.snapshot().state == "ready"
+    runner.start()
+    deadline = time.monotonic() + 20
+    while not runner.finished and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert runner.finished
+
+
 def test_the_session_process_sends_frames_with_their_history() -> None:
     req = SessionRequest(device="sim", patient="mild", duration_s=2.0, seed=4)
     runner = ProcessRunner(build, req, realtime=True)
@@ -67,14 +80,7 @@ def test_the_session_process_sends_frames_with_their_history() -> None:
         # are cached), then it is ready.
         first = runner.snapshot()
         assert first.state in ("preparing", "ready") and len(first.history_t) == 0
-        deadline = time.monotonic() + 60
-        while runner.snapshot().state == "preparing" and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert runner.snapshot().state == "ready"
-        runner.start()
-        deadline = time.monotonic() + 20
-        while not runner.finished and time.monotonic() < deadline:
-            time.sleep(0.05)
+        run_to_its_end(runner)
         snap = runner.snapshot()
         assert runner.finished and snap.t == 1.99
         assert snap.history_t[-1] == snap.t and np.all(np.diff(snap.history_t) > 0)
