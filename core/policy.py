@@ -357,19 +357,19 @@ def _wrong(failure: str | None) -> str:
 
 def _serve_policy(conn: Connection, spec: str) -> None:
     """The policy's process: load it, then answer each (period, observation) until the
-    session's end closes the pipe."""
+    session's end closes the pipe (an answer it was still working on goes nowhere)."""
     try:
-        policy = load_policy(spec)
-    except PolicyError as exc:
-        conn.send(("failed", str(exc)))
-        return
-    conn.send(("ready", ""))
-    while True:
         try:
-            seq, obs = conn.recv()
-        except (EOFError, OSError):
+            policy = load_policy(spec)
+        except PolicyError as exc:
+            conn.send(("failed", str(exc)))
             return
-        conn.send((seq, *answers(policy, obs)))
+        conn.send(("ready", ""))
+        while True:
+            seq, obs = conn.recv()
+            conn.send((seq, *answers(policy, obs)))
+    except (EOFError, OSError):  # the session is over
+        return
 
 
 def probe(policy: Policy, period_s: float, n_sessions: int = 1, calls: int = 5) -> None:

@@ -17,7 +17,7 @@ import pytest
 from amadeo_console.core.protocol import N_FINGERS, Mode
 from amadeo_console.tui.runner import ProcessRunner
 from amadeo_console.tui.sessions import SessionRequest, SetupError, build_session, policy_runner
-from tests.test_bad_files import run_cli
+from tests.test_bad_files import run_cli, run_process
 from tests.test_runner import run_to_its_end
 
 POLICIES = '''
@@ -43,6 +43,8 @@ class Counting:
         if self.calls in self.bad:
             if self.how == "sleep":
                 time.sleep(0.05)
+            elif self.how == "long":
+                time.sleep(0.3)
             elif self.how == "wait":
                 deadline = time.monotonic() + 10.0
                 while not GATE.exists() and time.monotonic() < deadline:
@@ -71,6 +73,9 @@ def sleepy():
 
 def failing():
     return Counting(bad=range(40, 43), how="raise")
+
+def late_at_end():
+    return Counting(bad=range(95, 200), how="long")
 
 def hog():
     return Counting(bad={40}, how="hog")
@@ -460,3 +465,14 @@ def test_the_rlnn_s_ablation_flags_are_refused_with_a_policy() -> None:
     for res, flag in zip(run_cli(cases), ("--frozen", "--zero-weights", "--estimate"), strict=True):
         assert res.code == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert f"{flag}" in res.stderr and "is for the RLNN's controllers" in res.stderr
+
+
+def test_a_policy_still_answering_at_the_end_leaves_no_traceback(policies: Path) -> None:
+    """The session ends while its policy's process sleeps on a late call: the answer it
+    then sends goes nowhere, quietly."""
+    res = run_process(
+        ["run", "--device", "emulator", "--controller", spec(policies, "late_at_end"),
+         "--duration", "1", "--no-record"]
+    )  # fmt: skip
+    assert res.code == 0, res.stderr
+    assert "Traceback" not in res.stderr and "Error" not in res.stderr, res.stderr
