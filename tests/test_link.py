@@ -73,12 +73,14 @@ def assert_never_older(records: list[StepRecord]) -> None:
 
 @pytest.mark.slow
 def test_a_session_survives_an_impaired_link(rig: Callable[..., LinkRig]) -> None:
-    req = SessionRequest(patient="moderate", duration_s=60.0, seed=1)
+    """30 s in real time (3000 periods: the loss figure's binomial spread is 0.55 %,
+    the bound 2 %); ``benchmarks/link_results.py`` runs the 60 s of docs/results.md."""
+    req = SessionRequest(patient="moderate", duration_s=30.0, seed=1)
     imp = Impairment(loss=0.10, duplicate=0.05, reorder=0.05, delay_ms=2.0, jitter_ms=2.0)
     r = rig(req, imp)
     records = list(r.session.steps())
     summary = r.session.summary()
-    assert summary.duration_s == pytest.approx(60.0, abs=0.05)
+    assert summary.duration_s == pytest.approx(30.0, abs=0.05)
     assert_never_older(records)
     acks = [rec.state.ack for rec in records if rec.state.ack]
     assert all(not seq_newer(a, b) for a, b in zip(acks, acks[1:], strict=False))
