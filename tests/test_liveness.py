@@ -76,10 +76,15 @@ POLICY = ["--controller", "python:amadeo_console.core.policy:pid_assistance"]
     [
         (["run", "--device", "emulator", "--duration", "60", "--no-record"], "session", 1),
         (["console", "--device", "emulator", "--duration", "60", "--no-record"], "ready", 2),
-        # The emulator and the policy's process.
+        # The emulator and the policy's process; and under a console, its session too.
         (["run", "--device", "emulator", *POLICY, "--duration", "60", "--no-record"], "session", 2),
+        (
+            ["console", "--device", "emulator", *POLICY, "--duration", "60", "--no-record"],
+            "ready",
+            3,
+        ),
     ],  # fmt: skip
-    ids=["run", "console", "run-policy"],
+    ids=["run", "console", "run-policy", "console-policy"],
 )
 def test_no_process_outlives_a_killed_command(
     command: list[str], ready: str, children: int
