@@ -687,7 +687,12 @@ def comparison_tables(result: Comparison) -> list[Table]:
             f"against {result.baseline}"
         )
         for col in ("measure", "controller", "mean [95 %]", "difference [95 %]", "p"):
-            table.add_column(col, justify="left" if col in ("measure", "controller") else "right")
+            # A policy's name (python:path:factory) folds rather than lose its end.
+            table.add_column(
+                col,
+                justify="left" if col in ("measure", "controller") else "right",
+                overflow="fold" if col == "controller" else "ellipsis",
+            )
         for m, measure in enumerate(MEASURES):
             label = f"{measure.name} ({measure.unit})" if measure.unit else measure.name
             for k, variant in enumerate(result.variants):

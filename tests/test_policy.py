@@ -476,3 +476,15 @@ def test_a_policy_still_answering_at_the_end_leaves_no_traceback(policies: Path)
     )  # fmt: skip
     assert res.code == 0, res.stderr
     assert "Traceback" not in res.stderr and "Error" not in res.stderr, res.stderr
+
+
+def test_compare_s_table_shows_a_policy_s_whole_name() -> None:
+    """At 80 columns the name folds over lines rather than end in an ellipsis (two
+    policies would otherwise look the same)."""
+    mine = "python:amadeo_console.core.policy:pid_assistance"
+    (res,) = run_cli([["compare", "--controllers", f"{mine},pid", "--patients", "mild",
+                       "--seeds", "2", "--duration", "0.5"]])  # fmt: skip
+    assert res.code == 0, res.stderr
+    cells = [line.split("│")[2].strip() for line in res.stdout.splitlines()
+             if line.startswith("│") and line.count("│") >= 6]  # fmt: skip
+    assert mine in "".join(cells) and "…" not in "".join(cells)
