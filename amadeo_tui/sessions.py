@@ -235,11 +235,13 @@ def session_on(
 
 def policy_runner(spec: str, n_sessions: int, period_s: float, realtime: bool) -> PolicyRunner:
     """The policy ``spec`` names, loaded and probed (``core.policy``), ready to answer
-    ``n_sessions`` sessions a period (``realtime``: on a device's clock); a SetupError
-    (one line) if it cannot."""
+    ``n_sessions`` sessions a period (``realtime``: on a device's clock, from a process
+    of its own, which probes it there: warm, timed where it runs); a SetupError (one
+    line) if it cannot."""
     try:
         policy = load_policy(spec)
-        probe(policy, period_s, n_sessions)
+        if not realtime:
+            probe(policy, period_s, n_sessions)
         return PolicyRunner(policy, n_sessions, period_s, lifeline if realtime else None)
     except PolicyError as exc:
         raise SetupError(str(exc)) from None

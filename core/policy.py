@@ -25,6 +25,8 @@ from __future__ import annotations
 import functools
 import importlib
 import importlib.util
+import os
+import select
 import sys
 import time
 from collections.abc import Callable
@@ -68,6 +70,8 @@ BUDGET_OF_PERIOD = 0.5
 """A policy answers within this share of the period, or its period is held."""
 START_TIMEOUT_S = 10.0
 """How long a device's session waits for its policy's process to have loaded it, s."""
+ERROR_CHARS = 200
+"""A policy's error, as counted and shown, is cut to this many characters."""
 CLOSE_TIMEOUT_S = 0.5
 """How long the session's end waits for the policy's process to end before killing it."""
 
@@ -128,7 +132,7 @@ def load_policy(spec: str) -> Policy:
     except PolicyError:
         raise
     except Exception as exc:  # noqa: BLE001 - the user's module: any error, one line
-        raise PolicyError(f"policy {spec!r} does not load: {type(exc).__name__}: {exc}") from None
+        raise PolicyError(f"policy {spec!r} does not load: {one_line(exc)}") from None
     factory = getattr(module, factory_name, None)
     if not callable(factory):
         raise PolicyError(f"policy {spec!r}: the module has no function {factory_name!r}")
@@ -181,7 +185,22 @@ def answers(policy: Policy, obs: np.ndarray) -> tuple[list[np.ndarray | None], s
             return ([None] * n if got is None else list(got)), None
         return [_first(action_of(policy.act(o), 1)) for o in obs], None
     except Exception as exc:  # noqa: BLE001 - the user's code: counted, held
-        return [], f"{type(exc).__name__}: {exc}"
+        return [], one_line(exc)
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as one line, of ``ERROR_CHARS`` at most."""
+    text = str(exc).strip().splitlines()
+    line = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+    return line if len(line) <= ERROR_CHARS else line[: ERROR_CHARS - 1] + "…"
+
+
+def _readable(conn: Connection, timeout: float) -> bool:
+    """Whether ``conn`` has something to read within ``timeout`` s, to the microsecond
+    (``Connection.poll`` rounds its wait up to a whole millisecond)."""
+    if os.name != "posix":
+        return conn.poll(timeout)
+    return bool(select.select([conn], [], [], timeout)[0])
 
 
 def _first(a: np.ndarray | None) -> np.ndarray | None:
@@ -244,12 +263,13 @@ class PolicyRunner:
         self._gone: str | None = None
         if children is not None:
             self._process, self._conn = children.start(
-                _serve_policy, (policy.spec,), "amadeo-policy", daemon=True
+                _serve_policy, (policy.spec, period_s), "amadeo-policy", daemon=True
             )
             self._started(policy.spec)
 
     def _started(self, spec: str) -> None:
-        """Wait for the policy's process to have loaded it; a PolicyError if it cannot."""
+        """Wait for the policy's process to have loaded and probed it; a PolicyError if
+        it cannot."""
         text = f"its process did not start within {START_TIMEOUT_S:g} s"
         try:
             if self._conn.poll(START_TIMEOUT_S):
@@ -288,8 +308,11 @@ class PolicyRunner:
         try:
             return self._ask(obs, action, held)
         except (EOFError, OSError):
-            self._process.join(0.1)
-            self._gone = f"the policy's process ended (exit code {self._process.exitcode})"
+            # Not waited for: its exit code if it is known already.
+            code = self._process.exitcode
+            self._gone = "the policy's process ended" + (
+                f" (exit code {code})" if code is not None else ""
+            )
             self._problem("policy_errors", self._gone)
             return action, held
 
@@ -309,7 +332,7 @@ class PolicyRunner:
         deadline = time.monotonic() + self.budget_s
         conn.send((self._seq, obs))
         self._pending = self._seq
-        while conn.poll(max(0.0, deadline - time.monotonic())):
+        while _readable(conn, max(0.0, deadline - time.monotonic())):
             seq, per_session, failure = conn.recv()
             if seq == self._seq:
                 self._pending = None
@@ -355,12 +378,14 @@ def _wrong(failure: str | None) -> str:
     return f"answered with something that is not {N_FINGERS} numbers a session"
 
 
-def _serve_policy(conn: Connection, spec: str) -> None:
-    """The policy's process: load it, then answer each (period, observation) until the
-    session's end closes the pipe (an answer it was still working on goes nowhere)."""
+def _serve_policy(conn: Connection, spec: str, period_s: float) -> None:
+    """The policy's process: load and probe it (which warms it up, here, where it
+    runs), then answer each (period, observation) until the session's end closes the
+    pipe (an answer it was still working on goes nowhere)."""
     try:
         try:
             policy = load_policy(spec)
+            probe(policy, period_s)
         except PolicyError as exc:
             conn.send(("failed", str(exc)))
             return
@@ -388,8 +413,7 @@ def probe(policy: Policy, period_s: float, n_sessions: int = 1, calls: int = 5) 
             wrong = action_of(raw, n) is None
         except Exception as exc:  # noqa: BLE001
             raise PolicyError(
-                f"policy {policy.spec!r} failed on a sample observation: "
-                f"{type(exc).__name__}: {exc}"
+                f"policy {policy.spec!r} failed on a sample observation: {one_line(exc)}"
             ) from None
         took.append(time.perf_counter() - start)
         if wrong:

@@ -32,8 +32,8 @@ the policy runs in a process of its own on a device)."""
 
 class Counting:
     """pid's assistance would be better; zeros are enough here. Misbehaves on the calls
-    ``bad`` names (in a simulation the probe makes the first six; on a device the
-    policy's process loads one of its own)."""
+    ``bad`` names (the probe makes the first six; on a device, in the policy's own
+    process, on a policy of its own)."""
 
     def __init__(self, bad=(), how="sleep", value=0.0):
         self.calls, self.bad, self.how, self.value = 0, set(bad), how, value
@@ -162,7 +162,7 @@ def run_steps(  # noqa: ANN201
     device: str = "sim",
 ):
     """A session's records; ``realtime``: its policy answers as on a device's clock
-    (``PolicyRunner(realtime=True)``, on the sim device); ``open_after``: open the late
+    (``PolicyRunner`` with its process, on the sim device); ``open_after``: open the late
     policy's gate once that many periods were held."""
     session, _ = build_session(
         SessionRequest(
@@ -237,10 +237,10 @@ def test_a_module_that_does_not_load_is_one_line() -> None:
 def test_a_late_wrong_or_failing_answer_is_counted_and_held(
     policies: Path, factory: str, count: str
 ) -> None:
-    """Calls 40-42 of the policy misbehave (the session's periods 40-42: its process
-    loads a policy of its own, which the start's probe did not call; the late one waits
-    until 10 periods were held): each period it did not answer rightly in time is
-    counted and its command is IDLE, and the session runs every period."""
+    """Calls 40-42 of the policy misbehave (the session's periods 34-36: its process
+    loads a policy of its own and probes it with six calls; the late one waits until 10
+    periods were held): each period it did not answer rightly in time is counted and
+    its command is IDLE, and the session runs every period."""
     session, records = run_steps(f"python:{MODULE}:{factory}", 3.0, 10, realtime=True)
     assert len(records) == 300
     counts = session.summary().safety
@@ -250,7 +250,7 @@ def test_a_late_wrong_or_failing_answer_is_counted_and_held(
     )
     assert counts[count] >= (10 if factory == "late" else 3)
     assert late_or_wrong == len(idle)
-    assert idle[0] == pytest.approx(0.39)  # the 40th period
+    assert idle[0] == pytest.approx(0.33)  # the 34th period
     assert any(r.command.mode == Mode.ACTIVE for r in records if r.t > idle[-1])
     kinds = [e["event"] for e in session.summary().events]
     assert kinds.count("policy_held") == 1
@@ -404,17 +404,20 @@ def test_on_a_device_a_policy_that_keeps_python_s_lock_does_not_stall_the_loop(
 
 
 def test_a_policy_process_that_dies_holds_every_period_after(policies: Path) -> None:
-    """Its process ends (``os._exit(3)``) at call 40."""
+    """Its process ends (``os._exit(3)``) at call 40, the session's 34th period."""
     session, records = run_steps(spec(policies, "dying"), 1.0, realtime=True)
     counts = session.summary().safety
     held = [r for r in records if r.command.mode == Mode.IDLE]
-    assert len(records) == 100 and len(held) == 61  # periods 40-100
+    assert len(records) == 100 and len(held) == 67  # periods 34-100
     # Late until its end reaches the pipe (the kernel frees its memory first), then
     # failed: every period after, with the loop running on.
-    assert counts["policy_late"] + counts["policy_errors"] == 61
-    assert counts["policy_errors"] >= 1 and counts["policy_calls"] == 40
+    assert counts["policy_late"] + counts["policy_errors"] == 67
+    assert counts["policy_errors"] >= 1 and counts["policy_calls"] == 34
     assert session.policy is not None
-    assert session.policy._gone == "the policy's process ended (exit code 3)"
+    assert session.policy._gone in (
+        "the policy's process ended",
+        "the policy's process ended (exit code 3)",
+    )
 
 
 def test_the_policy_s_process_ends_with_its_session(policies: Path) -> None:
