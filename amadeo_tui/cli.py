@@ -209,6 +209,7 @@ def controller_variant(
     estimate: Estimate = Estimate.NETWORK,
 ) -> Variant:
     """``--controller`` with the ablation flags as its modifiers (one-line error)."""
+    from amadeo_console.core.policy import is_policy
     from amadeo_console.core.variants import Variant
 
     flags = (
@@ -218,7 +219,7 @@ def controller_variant(
     )
     extra = [name for name, _, on in flags if on]
     given = [option for _, option, on in flags if on]
-    if given and controller.startswith("python:"):
+    if given and is_policy(controller):
         fail(f"--controller: {given[0]} is for the RLNN's controllers, not a policy")
     try:
         return Variant.parse("+".join([controller, *extra]))

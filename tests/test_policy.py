@@ -135,6 +135,8 @@ def bad_action():
 
 
 MODULE = "amadeo_test_policies"
+PID_POLICY = "python:amadeo_console.core.policy:pid_assistance"
+"""The policy that answers pid's own assistance."""
 
 
 @pytest.fixture(scope="module")
@@ -321,22 +323,21 @@ def test_a_setup_error_names_the_policy(policies: Path) -> None:
 
 def test_batch_and_compare_take_a_policy(policies: Path) -> None:
     """The pid-reproducing policy in ``batch`` and ``compare`` gives pid's figures."""
-    mine = "python:amadeo_console.core.policy:pid_assistance"
     batch, compare = run_cli(
         [
-            ["batch", "--controller", mine, "--patients", "mild,severe", "--duration", "1",
+            ["batch", "--controller", PID_POLICY, "--patients", "mild,severe", "--duration", "1",
              "--json"],
-            ["compare", "--controllers", f"{mine},pid", "--baseline", "pid", "--patients",
+            ["compare", "--controllers", f"{PID_POLICY},pid", "--baseline", "pid", "--patients",
              "mild", "--seeds", "3", "--duration", "1", "--json"],
         ]
     )  # fmt: skip
     assert batch.code == 0 and compare.code == 0, batch.stderr + compare.stderr
     sessions = json.loads(batch.stdout)
-    assert [s["controller"] for s in sessions] == [mine, mine]
+    assert [s["controller"] for s in sessions] == [PID_POLICY, PID_POLICY]
     assert all(s["safety"]["policy_calls"] == 100 for s in sessions)
     rows = json.loads(compare.stdout)["results"]
     for row in rows:
-        if row["controller"] == mine:
+        if row["controller"] == PID_POLICY:
             assert row["difference"]["mean"] == 0.0
     assert len(rows) == 2 * 5
 
@@ -344,9 +345,7 @@ def test_batch_and_compare_take_a_policy(policies: Path) -> None:
 def test_the_observation_is_what_the_controller_takes() -> None:
     """The observation's velocity, position and force are the period's inputs, and the
     target is the controller's aim."""
-    session, _ = build_session(
-        SessionRequest(controller="python:amadeo_console.core.policy:pid_assistance")
-    )
+    session, _ = build_session(SessionRequest(controller=PID_POLICY))
     loop = session.loop
     zeros, force = np.zeros(N_FINGERS), np.linspace(-1.0, 3.0, N_FINGERS)
     loop.command(0.49, np.full(N_FINGERS, 10.0), force, None, zeros)
@@ -375,15 +374,14 @@ def test_the_console_s_session_process_runs_a_policy_on_the_emulator() -> None:
     """The console's path: its session process builds the session with the policy,
     which answers from a process of its own while the session runs the emulator over
     UDP; the summary names it and counts its calls."""
-    mine = "python:amadeo_console.core.policy:pid_assistance"
-    req = SessionRequest(device="emulator", patient="mild", duration_s=1.0, controller=mine)
+    req = SessionRequest(device="emulator", patient="mild", duration_s=1.0, controller=PID_POLICY)
     runner = ProcessRunner(session_of, req, realtime=True)
     try:
         run_to_its_end(runner)
     finally:
         runner.stop()
     summary = runner.summary
-    assert summary is not None and summary.controller == mine
+    assert summary is not None and summary.controller == PID_POLICY
     assert summary.safety["policy_calls"] > 50
     assert summary.safety["policy_errors"] == summary.safety["policy_rejected"] == 0
 
@@ -462,8 +460,7 @@ def test_a_policy_file_with_a_dataclass_loads(tmp_path: Path) -> None:
 
 
 def test_the_rlnn_s_ablation_flags_are_refused_with_a_policy() -> None:
-    mine = "python:amadeo_console.core.policy:pid_assistance"
-    cases = [["run", "--controller", mine, *flag, "--no-record"] for flag in
+    cases = [["run", "--controller", PID_POLICY, *flag, "--no-record"] for flag in
              (["--frozen"], ["--zero-weights"], ["--estimate", "persistence"])]  # fmt: skip
     for res, flag in zip(run_cli(cases), ("--frozen", "--zero-weights", "--estimate"), strict=True):
         assert res.code == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
@@ -484,10 +481,9 @@ def test_a_policy_still_answering_at_the_end_leaves_no_traceback(policies: Path)
 def test_compare_s_table_shows_a_policy_s_whole_name() -> None:
     """At 80 columns the name folds over lines rather than end in an ellipsis (two
     policies would otherwise look the same)."""
-    mine = "python:amadeo_console.core.policy:pid_assistance"
-    (res,) = run_cli([["compare", "--controllers", f"{mine},pid", "--patients", "mild",
+    (res,) = run_cli([["compare", "--controllers", f"{PID_POLICY},pid", "--patients", "mild",
                        "--seeds", "2", "--duration", "0.5"]])  # fmt: skip
     assert res.code == 0, res.stderr
     cells = [line.split("│")[2].strip() for line in res.stdout.splitlines()
              if line.startswith("│") and line.count("│") >= 6]  # fmt: skip
-    assert mine in "".join(cells) and "…" not in "".join(cells)
+    assert PID_POLICY in "".join(cells) and "…" not in "".join(cells)
